@@ -1,0 +1,35 @@
+# Two commands for a newcomer: `make run` (the paper's experiment, quick preset) and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+RUN_DIR ?= runs/quick-$(shell date +%Y%m%d-%H%M%S)
+PRESET ?= quick
+
+.PHONY: run test lint paper bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+
+$(VENV)/.installed: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install -q -e .
+	touch $@
+
+$(VENV)/.installed-dev: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install -q -e '.[dev]'
+	touch $(VENV)/.installed $@
+
+run: $(VENV)/.installed
+	$(BIN)/skylight-jax run --preset $(PRESET) --out $(RUN_DIR)
+
+paper: $(VENV)/.installed
+	$(BIN)/skylight-jax run --preset paper --out runs/paper-$(shell date +%Y%m%d-%H%M%S)
+
+lint: $(VENV)/.installed-dev
+	$(BIN)/ruff check skylight_jax tests experiments
+
+test: lint
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache
