@@ -1,0 +1,113 @@
+"""Scale-out of vmapped batches: a 1-D device mesh, local sharding, and jax.distributed.
+
+A batch function ``f(params) -> outputs`` (already vmapped over a leading axis) is jitted with
+its inputs and outputs sharded along that axis over every device of the mesh: all local
+devices, and, when the process was started under `jax.distributed`, the devices of every host.
+The batch is padded to a multiple of the device count by repeating its last member; the pad is
+dropped from the outputs, so sharded and unsharded results are equal.
+
+Multi-host launch: set ``SKYLIGHT_COORDINATOR=host:port``, ``SKYLIGHT_NUM_PROCESSES=N`` and
+``SKYLIGHT_PROCESS_ID=i`` (or pass them to `init_distributed`) in each process, then run the
+same command everywhere. Every process computes its slice; all of them get the whole result.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+BATCH_AXIS = "batch"
+_initialized = False
+
+
+def init_distributed(coordinator: str | None = None, num_processes: int | None = None,
+                     process_id: int | None = None) -> bool:
+    """Joins a multi-process JAX job when asked to (arguments or SKYLIGHT_* variables).
+
+    Returns True when running multi-process. Safe to call more than once.
+    """
+    global _initialized
+    coordinator = coordinator or os.environ.get("SKYLIGHT_COORDINATOR")
+    if not coordinator:
+        return jax.process_count() > 1
+    if _initialized:
+        return True
+    num_processes = int(num_processes or os.environ["SKYLIGHT_NUM_PROCESSES"])
+    process_id = int(process_id if process_id is not None else os.environ["SKYLIGHT_PROCESS_ID"])
+    if num_processes < 1 or not 0 <= process_id < num_processes:
+        raise ValueError(
+            f"process_id must be in [0, {num_processes}), got {process_id}")
+    # CPU cross-process collectives (the all-gather of results) go through gloo; the flag
+    # only concerns CPU devices. Asking for the backend here would initialise it too early.
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id)
+    _initialized = True
+    return True
+
+
+def batch_mesh(devices=None) -> Mesh:
+    """A 1-D mesh named ``batch`` over `devices` (default: every device of every process)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.asarray(devices), (BATCH_AXIS,))
+
+
+def _pad(x: np.ndarray, total: int) -> np.ndarray:
+    if x.shape[0] == total:
+        return x
+    reps = np.repeat(x[-1:], total - x.shape[0], axis=0)
+    return np.concatenate([x, reps], axis=0)
+
+
+def sharded_map(batch_fn, params, *, mesh: Mesh | None = None, static=()):
+    """Runs ``batch_fn(params, *static)`` with `params` sharded along axis 0 over `mesh`.
+
+    batch_fn: a function of a pytree of (b, ...) arrays returning a pytree of (b, ...) arrays
+      (usually ``jax.vmap`` of a single-member function); `static` is passed through
+      unchanged (e.g. a BVH or a model, replicated on every device).
+    params: pytree of host arrays with a common leading batch size b.
+    Returns a pytree of numpy arrays of leading size b, identical on every process.
+    """
+    mesh = batch_mesh() if mesh is None else mesh
+    leaves, treedef = jax.tree_util.tree_flatten(params)
+    if not leaves:
+        raise ValueError("params must contain at least one array")
+    b = int(np.shape(leaves[0])[0])
+    if b == 0 or any(np.shape(x)[0] != b for x in leaves):
+        raise ValueError("every parameter array needs the same leading batch size >= 1")
+    n_dev = mesh.devices.size
+    total = -(-b // n_dev) * n_dev
+    sharding = NamedSharding(mesh, P(BATCH_AXIS))
+    n_proc = jax.process_count()
+    placed = []
+    for x in leaves:
+        x = _pad(np.asarray(x), total)
+        if n_proc == 1:
+            placed.append(jax.device_put(x, sharding))
+        else:
+            # each process contributes the rows of its own devices
+            per = total // n_proc
+            pid = jax.process_index()
+            placed.append(jax.make_array_from_process_local_data(
+                sharding, x[pid * per:(pid + 1) * per]))
+    args = jax.tree_util.tree_unflatten(treedef, placed)
+    out = _jitted(batch_fn)(args, *static)
+    if n_proc > 1:
+        from jax.experimental import multihost_utils
+
+        out = multihost_utils.process_allgather(out, tiled=True)
+    return jax.tree_util.tree_map(lambda y: np.asarray(y)[:b], out)
+
+
+_JIT_CACHE: dict = {}
+
+
+def _jitted(fn):
+    # one jit wrapper per batch function, so repeated sweeps reuse the compiled executable
+    key = fn
+    if key not in _JIT_CACHE:
+        _JIT_CACHE[key] = jax.jit(fn)
+    return _JIT_CACHE[key]

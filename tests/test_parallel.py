@@ -1,0 +1,78 @@
+"""Sharded batches equal unsharded ones: 2 host devices, and 2 processes on 127.0.0.1."""
+
+import json
+import os
+import pathlib
+import socket
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from skylight_jax import parallel
+
+HERE = pathlib.Path(__file__).parent
+
+
+def _member(p):
+    x = jnp.linspace(0.0, 1.0, 64)
+    return {"y": jnp.sum(jnp.sin(p["a"] * x) * p["b"]), "v": p["a"] * x[:3]}
+
+
+def _params(n=7):
+    return {"a": np.linspace(0.5, 3.0, n).astype(np.float32), "b": np.arange(n, dtype=np.float32)}
+
+
+def test_two_host_devices_present():
+    assert len(jax.devices()) == 2, "conftest must force 2 host devices"
+
+
+@pytest.mark.parametrize("n", [1, 2, 7])
+def test_sharded_equals_unsharded(n):
+    p = _params(n)
+    ref = jax.vmap(_member)({k: jnp.asarray(v) for k, v in p.items()})
+    got = parallel.sharded_map(jax.vmap(_member), p)
+    np.testing.assert_array_equal(got["y"], np.asarray(ref["y"]))
+    np.testing.assert_array_equal(got["v"], np.asarray(ref["v"]))
+    assert got["y"].shape == (n,)
+
+
+def test_sharded_map_rejects_ragged_batches():
+    with pytest.raises(ValueError, match="leading batch size"):
+        parallel.sharded_map(jax.vmap(_member), {"a": np.ones(3), "b": np.ones(4)})
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_jax_distributed(tmp_path):
+    port = _free_port()
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    procs, outs = [], []
+    for pid in range(2):
+        out = tmp_path / f"out{pid}.json"
+        outs.append(out)
+        procs.append(subprocess.Popen(
+            [sys.executable, str(HERE / "helpers" / "dist_worker.py"), str(port), str(pid),
+             str(out)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
+    logs = []
+    for p in procs:
+        try:
+            logs.append(p.communicate(timeout=120)[0].decode(errors="replace"))
+        except subprocess.TimeoutExpired:
+            for q in procs:
+                q.kill()
+            raise
+    assert all(p.returncode == 0 for p in procs), "\n".join(logs)[-3000:]
+    ref = jax.vmap(_member)({k: jnp.asarray(v) for k, v in _params().items()})
+    for out in outs:
+        res = json.loads(out.read_text())
+        assert res["devices"] == 2
+        np.testing.assert_allclose(res["y"], np.asarray(ref["y"]), rtol=1e-6)
+        np.testing.assert_allclose(res["v"], np.asarray(ref["v"]), rtol=1e-6)
