@@ -1,0 +1,491 @@
+"""Informed next-best-view rover planning from a prior (lander) voxel model.
+
+Paper sections 3.3 and 4.5. The pipeline, one stage per function:
+
+1. `candidate_positions` (host): a square grid of rover positions over the area of interest,
+   without the pit and its keep-out ring; `candidate_poses`: 8 pans x 2 tilts at each.
+2. `score_views` (jitted, chunked with `lax.map`): for every candidate view, the flat ids of
+   the voxels it would newly see, from ONE call per chunk into `voxels.visible_unseen` (the
+   traversal kernel of the voxel module; this module never walks voxels itself).
+3. `position_voxel_ids` (jitted): each position's ids over its views, deduplicated, in a
+   padded (P, K) array, with the view that first sees each id.
+4. `greedy_select` (jitted `lax.while_loop`): take the position maximising
+   gain / distance, mark its voxels seen, repeat until no position has `min_gain` unseen
+   voxels or the static `max_steps` budget runs out (then `overflow` is set).
+5. `plan_rover_views` (host driver): the stages above, then the nearest-neighbour reordering
+   of the chosen positions from the start, the keep-out-aware route and its length.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from skylight_jax import paths
+from skylight_jax.grid import VoxelGrid
+
+__all__ = [
+    "PlannerConfig",
+    "GreedyResult",
+    "RoverPlan",
+    "candidate_positions",
+    "candidate_poses",
+    "scoring_spec",
+    "score_views",
+    "score_views_loop",
+    "position_voxel_ids",
+    "greedy_select",
+    "plan_rover_views",
+]
+
+_GAINS = ("first", "depth")
+_DISTANCES = ("straight", "keepout")
+_VIEW_RULES = ("seeing", "all")
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """Informed rover planning settings; defaults are the paper's where it gives them.
+
+    grid_spacing_m: candidate rover grid step, metres (section 4.5: 5 m squares).
+    n_pans: pans per position, evenly covering the circle (section 4.5: 8 with a 45 deg FOV).
+    tilts_deg: sensor elevations per pan, degrees (section 4.5 says 2 tilts but not which;
+        assumption: -10 deg, which looks across the pit at the far wall and the terrain
+        beyond, and -30 deg, which looks at the near ground and down the near rim).
+    mast_height_m: sensor height above the terrain, metres (assumption: a 1.5 m mast).
+    keepout_width_m: keep-out ring beyond the rim, metres (section 4.4: 7.5 m).
+    score_resolution: rays per image side used for scoring (the lidar has 128; scoring a
+        subsampled square of the same FOV is the usual next-best-view shortcut, Kruse et al.
+        section 2: "a relatively small number of rays").
+    gain: "first" (the paper: a ray's first non-EMPTY voxel counts when it is UNSEEN) or
+        "depth" (the literature alternative: the UNSEEN voxels along the ray, up to `depth`
+        of them, until it reaches an OCCUPIED voxel).
+    depth: voxels per ray for gain="depth" (must be 1 for "first").
+    min_gain: a position is taken only while it would see at least this many unseen
+        voxels (1 = the paper's "until there are no rover positions for which previously
+        unseen voxels are visible").
+    min_distance_m: distance floor in the metric gain / distance, metres, so a candidate at
+        the current position does not divide by zero.
+    distance: "straight" (the paper's metric: straight-line distance) or "keepout" (the
+        tangent-arc-tangent path length around the keep-out disk).
+    views: "seeing" (keep a chosen position's views that contribute at least one newly seen
+        voxel) or "all" (keep all 16).
+    max_steps: static budget of greedy steps (the loop's fixed output size); hitting it with
+        gain left sets `overflow`.
+    chunk_size: views scored per `lax.map` step (bounds memory; results do not depend on it).
+    """
+
+    grid_spacing_m: float = 5.0  # section 4.5
+    n_pans: int = 8  # section 4.5
+    tilts_deg: tuple[float, ...] = (-10.0, -30.0)  # assumption, see above
+    mast_height_m: float = 1.5  # assumption
+    keepout_width_m: float = 7.5  # section 4.4
+    score_resolution: int = 32
+    gain: str = "first"  # section 3.3
+    depth: int = 1
+    min_gain: int = 1  # section 3.3
+    min_distance_m: float = 1.0
+    distance: str = "straight"  # section 3.3
+    views: str = "seeing"
+    max_steps: int = 256
+    chunk_size: int = 64
+
+    def __post_init__(self):
+        object.__setattr__(self, "tilts_deg", tuple(float(t) for t in self.tilts_deg))
+        _positive("PlannerConfig.grid_spacing_m", self.grid_spacing_m)
+        _positive("PlannerConfig.min_distance_m", self.min_distance_m)
+        _nonneg("PlannerConfig.mast_height_m", self.mast_height_m)
+        _nonneg("PlannerConfig.keepout_width_m", self.keepout_width_m)
+        for name in ("n_pans", "score_resolution", "max_steps", "chunk_size", "depth"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"PlannerConfig.{name} must be an integer >= 1, got {value!r}")
+        if not (isinstance(self.min_gain, int) and self.min_gain >= 1):
+            raise ValueError(f"PlannerConfig.min_gain must be an integer >= 1, got "
+                             f"{self.min_gain!r}")
+        if not self.tilts_deg or not all(-90.0 <= t <= 90.0 for t in self.tilts_deg):
+            raise ValueError(f"PlannerConfig.tilts_deg must be 1+ angles in [-90, 90], got "
+                             f"{self.tilts_deg!r}")
+        if self.gain not in _GAINS:
+            raise ValueError(f"PlannerConfig.gain must be one of {_GAINS}, got {self.gain!r}")
+        if self.gain == "first" and self.depth != 1:
+            raise ValueError(f"PlannerConfig.depth must be 1 when gain='first', got {self.depth}")
+        if self.distance not in _DISTANCES:
+            raise ValueError(f"PlannerConfig.distance must be one of {_DISTANCES}, got "
+                             f"{self.distance!r}")
+        if self.views not in _VIEW_RULES:
+            raise ValueError(f"PlannerConfig.views must be one of {_VIEW_RULES}, got "
+                             f"{self.views!r}")
+
+    @property
+    def n_views(self) -> int:
+        """Views per candidate position: pans x tilts."""
+        return self.n_pans * len(self.tilts_deg)
+
+
+def _positive(name, value):
+    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+
+
+def _nonneg(name, value):
+    if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# 1. candidates (host)
+
+
+def candidate_positions(scene, cfg: PlannerConfig) -> np.ndarray:
+    """Candidate rover sensor positions over the target area, outside the keep-out disk.
+
+    The grid has `cfg.grid_spacing_m` squares centred in the target area
+    (`scene.target_bounds`); positions with r < pit_radius + keepout_width from the pit
+    centre are dropped. z is the terrain height plus the mast height.
+    Returns (P, 3) float32, metres.
+    """
+    (xmin, ymin), (xmax, ymax) = scene.target_bounds
+    s = cfg.grid_spacing_m
+    nx = max(1, int(math.floor((xmax - xmin) / s + 1e-9)))
+    ny = max(1, int(math.floor((ymax - ymin) / s + 1e-9)))
+    # Cell centres, so the grid is symmetric about the target area's centre.
+    xs = xmin + (xmax - xmin - nx * s) / 2 + (np.arange(nx) + 0.5) * s
+    ys = ymin + (ymax - ymin - ny * s) / 2 + (np.arange(ny) + 0.5) * s
+    xy = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+    center = np.asarray(scene.pit_center, np.float64)[:2]
+    r_keep = paths.keepout_radius(float(scene.pit_radius), cfg.keepout_width_m)
+    xy = xy[np.linalg.norm(xy - center, axis=1) >= r_keep]
+    z = np.asarray(scene.terrain_height(xy), np.float64) + cfg.mast_height_m
+    return np.concatenate([xy, z[:, None]], axis=1).astype(np.float32)
+
+
+def candidate_poses(positions, cfg: PlannerConfig):
+    """The `cfg.n_views` views at each position: pans 0, 360/n, ... deg times the tilts.
+
+    positions: (P, 3) float, metres. Returns a `sensors.Pose` with leading shape (P, V),
+    view v = pan index (v // n_tilts), tilt index (v % n_tilts).
+    """
+    from skylight_jax import sensors
+
+    positions = np.asarray(positions, np.float32)
+    pans = np.arange(cfg.n_pans) * (360.0 / cfg.n_pans)
+    tilts = np.asarray(cfg.tilts_deg)
+    pan_v = np.repeat(pans, len(tilts))
+    tilt_v = np.tile(tilts, cfg.n_pans)
+    p = positions.shape[0]
+    return sensors.make_pose(
+        np.broadcast_to(positions[:, None, :], (p, cfg.n_views, 3)),
+        np.broadcast_to(pan_v, (p, cfg.n_views)),
+        np.broadcast_to(tilt_v, (p, cfg.n_views)),
+    )
+
+
+def scoring_spec(spec, cfg: PlannerConfig):
+    """The rover lidar spec with `cfg.score_resolution` rays per side (same FOV, range)."""
+    return dataclasses.replace(spec, resolution=cfg.score_resolution)
+
+
+# --------------------------------------------------------------------------------------------
+# 2. the scoring kernel
+
+
+def _view_ids(model, pose, *, grid, spec, gain, depth):
+    """Flat ids of the unseen voxels ONE view would see: (n_rays * depth,) int32, -1 = none."""
+    from skylight_jax import sensors, voxels
+
+    dirs = sensors.ray_directions(pose, spec)
+    origins = jnp.broadcast_to(pose.position, dirs.shape)
+    ids = voxels.visible_unseen(model, grid, origins, dirs, spec.max_range, gain=gain,
+                                depth=depth)
+    return ids.reshape(-1)
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "spec", "gain", "depth", "chunk_size"))
+def score_views(model, poses, *, grid: VoxelGrid, spec, gain: str = "first", depth: int = 1,
+                chunk_size: int = 64):
+    """Newly visible voxel ids for a batch of views, all at once.
+
+    model: (nx, ny, nz) uint8 voxel states; poses: `sensors.Pose` with leading shape (n,).
+    spec: the (subsampled) lidar spec whose rays are cast; gain/depth: see `PlannerConfig`.
+    Returns (n, n_rays * depth) int32 flat voxel ids, -1 where a ray sees nothing new.
+    The views are vmapped in chunks of `chunk_size` under `lax.map`, so memory is bounded
+    and the result does not depend on `chunk_size`.
+    """
+    n = poses.pan.shape[0]
+    c = min(chunk_size, n)
+    n_chunks = -(-n // c)
+    pad = n_chunks * c - n
+    padded = jax.tree_util.tree_map(
+        lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x, poses)
+    chunks = jax.tree_util.tree_map(lambda x: x.reshape((n_chunks, c) + x.shape[1:]), padded)
+    one = functools.partial(_view_ids, grid=grid, spec=spec, gain=gain, depth=depth)
+    out = jax.lax.map(lambda ch: jax.vmap(one, in_axes=(None, 0))(model, ch), chunks)
+    return out.reshape((n_chunks * c,) + out.shape[2:])[:n]
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "spec", "gain", "depth"))
+def _one_view_jit(model, pose, *, grid, spec, gain, depth):
+    return _view_ids(model, pose, grid=grid, spec=spec, gain=gain, depth=depth)
+
+
+def score_views_loop(model, poses, *, grid: VoxelGrid, spec, gain: str = "first",
+                     depth: int = 1) -> np.ndarray:
+    """Reference / baseline: a Python loop over views, one jitted call per view.
+
+    Same inputs and output as `score_views`, as numpy.
+    """
+    n = poses.pan.shape[0]
+    rows = []
+    for i in range(n):
+        pose = jax.tree_util.tree_map(lambda x, i=i: x[i], poses)
+        rows.append(np.asarray(_one_view_jit(model, pose, grid=grid, spec=spec, gain=gain,
+                                             depth=depth)))
+    return np.stack(rows)
+
+
+# --------------------------------------------------------------------------------------------
+# 3. ids per position
+
+
+@jax.jit
+def position_voxel_ids(view_ids):
+    """Each position's distinct voxel ids over its views, and the first view that sees each.
+
+    view_ids: (P, V, M) int32 flat ids per view (-1 = none).
+    Returns (ids (P, V*M) int32, view_of (P, V*M) int32): per row the distinct ids in
+    increasing order after the -1 padding (duplicates and misses are -1), and for each the
+    lowest view index that sees it (-1 where the id is -1).
+    """
+    p, v, m = view_ids.shape
+    flat = view_ids.reshape(p, v * m)
+    view = jnp.broadcast_to(jnp.repeat(jnp.arange(v, dtype=jnp.int32), m), (p, v * m))
+    # A stable sort by id keeps equal ids in view order, so the first of a run is the
+    # lowest view that sees the voxel.
+    order = jnp.argsort(flat, axis=1, stable=True)
+    ids = jnp.take_along_axis(flat, order, axis=1)
+    view = jnp.take_along_axis(view, order, axis=1)
+    first = jnp.concatenate([jnp.ones((p, 1), bool), ids[:, 1:] != ids[:, :-1]], axis=1)
+    keep = first & (ids >= 0)
+    return jnp.where(keep, ids, -1), jnp.where(keep, view, -1)
+
+
+# --------------------------------------------------------------------------------------------
+# 4. greedy selection
+
+
+class GreedyResult(NamedTuple):
+    """Output of `greedy_select`; arrays have the static `max_steps` length, padded.
+
+    chosen: (S,) int32 position index per step, -1 after the last step.
+    gain: (S,) int32 unseen voxels the step's position newly sees.
+    metric: (S,) float32 gain / max(distance, min_distance_m).
+    distance: (S,) float32 metres from the previous position (the start for step 0).
+    view_gain: (S, V) int32 newly seen voxels per view, attributing each voxel to the
+        lowest view of the position that sees it.
+    n_steps: int32 scalar; overflow: bool, the budget ran out with gain left.
+    marked: (n_voxels,) bool, the voxels predicted seen after the last step.
+    """
+
+    chosen: jax.Array
+    gain: jax.Array
+    metric: jax.Array
+    distance: jax.Array
+    view_gain: jax.Array
+    n_steps: jax.Array
+    overflow: jax.Array
+    marked: jax.Array
+
+
+@functools.partial(jax.jit, static_argnames=("n_voxels", "n_views", "max_steps", "keepout"))
+def greedy_select(ids, view_of, positions, start, center, radius, min_gain, min_distance, *,
+                  n_voxels: int, n_views: int, max_steps: int, keepout: bool = False):
+    """Greedy next-best-view selection over padded per-position voxel ids.
+
+    ids: (P, K) int32 distinct flat voxel ids per position (-1 = padding), ids < n_voxels.
+    view_of: (P, K) int32 view index of each id (-1 for padding).
+    positions: (P, 2+) float, metres; start: (2+,) float, metres, the rover's position.
+    center (2,), radius: the keep-out disk, used when `keepout` (else straight distances).
+    min_gain: int, stop when no position newly sees this many voxels.
+    min_distance: float, metres, the distance floor of the metric.
+    Returns a `GreedyResult`.
+    """
+    p, _ = ids.shape
+    pos = jnp.asarray(positions, jnp.float32)[:, :2]
+    safe = jnp.where(ids >= 0, ids, n_voxels)  # padding points at an always-marked slot
+    vsafe = jnp.where(view_of >= 0, view_of, 0)
+    marked0 = jnp.zeros(n_voxels + 1, bool).at[n_voxels].set(True)
+
+    def gains(marked):
+        return jnp.sum(~marked[safe], axis=1, dtype=jnp.int32)
+
+    def dists(cur):
+        if keepout:
+            return paths.path_lengths_from(cur, pos, center, radius)
+        return jnp.linalg.norm(pos - cur, axis=1)
+
+    def cond(state):
+        step, _, _, done, _ = state
+        return (step < max_steps) & ~done
+
+    def body(state):
+        step, marked, cur, _, rec = state
+        g = gains(marked)
+        d = dists(cur)
+        metric = g / jnp.maximum(d, min_distance)
+        metric = jnp.where(g >= min_gain, metric, -jnp.inf)
+        best = jnp.argmax(metric)
+        ok = g[best] >= min_gain
+        new = ~marked[safe[best]]
+        view_gain = jnp.zeros(n_views, jnp.int32).at[vsafe[best]].add(new.astype(jnp.int32))
+        marked = marked.at[safe[best]].set(marked[safe[best]] | ok)
+        rec = (
+            rec[0].at[step].set(jnp.where(ok, best, -1).astype(jnp.int32)),
+            rec[1].at[step].set(jnp.where(ok, g[best], 0)),
+            rec[2].at[step].set(jnp.where(ok, metric[best], 0.0)),
+            rec[3].at[step].set(jnp.where(ok, d[best], 0.0)),
+            rec[4].at[step].set(jnp.where(ok, view_gain, 0)),
+        )
+        cur = jnp.where(ok, pos[best], cur)
+        return step + ok.astype(jnp.int32), marked, cur, ~ok, rec
+
+    rec0 = (
+        jnp.full(max_steps, -1, jnp.int32),
+        jnp.zeros(max_steps, jnp.int32),
+        jnp.zeros(max_steps, jnp.float32),
+        jnp.zeros(max_steps, jnp.float32),
+        jnp.zeros((max_steps, n_views), jnp.int32),
+    )
+    state = (jnp.int32(0), marked0, jnp.asarray(start, jnp.float32)[:2], jnp.bool_(p == 0),
+             rec0)
+    step, marked, _, _, rec = jax.lax.while_loop(cond, body, state)
+    overflow = (step >= max_steps) & (jnp.max(gains(marked), initial=0) >= min_gain)
+    return GreedyResult(rec[0], rec[1], rec[2], rec[3], rec[4], step, overflow,
+                        marked[:n_voxels])
+
+
+# --------------------------------------------------------------------------------------------
+# 5. the driver
+
+
+class RoverPlan(NamedTuple):
+    """An informed rover plan (host values; `views` is a `sensors.Pose`).
+
+    waypoints: (n, 3) float32 chosen sensor positions in visiting order, metres.
+    views: `sensors.Pose` (m,) the views to capture, grouped by waypoint in visiting order.
+    view_waypoint: (m,) int32 index into `waypoints` of each view.
+    start: (3,) float32 the start position (the landing site), metres.
+    path: (k, 2) float64 route polyline start -> waypoints, metres (for plots).
+    path_length_m: float, the route length along the keep-out-aware legs.
+    greedy_path_length_m: float, the same route in greedy (unreordered) order.
+    records: dict of (steps,) numpy arrays per greedy step, in greedy order:
+        "position" (index into candidates), "gain", "metric", "distance_m".
+    candidates: (P, 3) float32 candidate positions; n_candidate_views: int.
+    predicted_seen: int, voxels predicted newly seen by the plan.
+    overflow: bool, the greedy budget ran out with gain left.
+    timings: dict of stage seconds.
+    """
+
+    waypoints: np.ndarray
+    views: object
+    view_waypoint: np.ndarray
+    start: np.ndarray
+    path: np.ndarray
+    path_length_m: float
+    greedy_path_length_m: float
+    records: dict
+    candidates: np.ndarray
+    n_candidate_views: int
+    predicted_seen: int
+    overflow: bool
+    timings: dict
+
+
+def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | None = None,
+                     *, spec=None) -> RoverPlan:
+    """Plan rover waypoints and views that fill the holes of a prior voxel model.
+
+    model: (nx, ny, nz) uint8 voxel states (UNSEEN / EMPTY / OCCUPIED), e.g. the lander's.
+    grid: its `VoxelGrid`; scene: the `Scene` (target bounds, pit, terrain height).
+    start: (2,) or (3,) float, metres, where the rover starts (the landing site).
+    cfg: `PlannerConfig`; spec: the rover lidar (default `sensors.ROVER_LIDAR`); scoring uses
+    it subsampled to `cfg.score_resolution` rays per side.
+    Returns a `RoverPlan`.
+    """
+    from skylight_jax import sensors
+
+    cfg = PlannerConfig() if cfg is None else cfg
+    spec = sensors.ROVER_LIDAR if spec is None else spec
+    model = jnp.asarray(model)
+    if model.shape != tuple(grid.shape):
+        raise ValueError(f"model must have the grid's shape {grid.shape}, got {model.shape}")
+    start = np.asarray(start, np.float32).reshape(-1)
+    if start.shape[0] not in (2, 3) or not np.all(np.isfinite(start)):
+        raise ValueError(f"start must be 2 or 3 finite numbers, got {start!r}")
+    if start.shape[0] == 2:
+        z = float(np.asarray(scene.terrain_height(start[None].astype(np.float64)))[0])
+        start = np.array([start[0], start[1], z + cfg.mast_height_m], np.float32)
+    timings = {}
+    t0 = time.perf_counter()
+    cand = candidate_positions(scene, cfg)
+    p, v = cand.shape[0], cfg.n_views
+    center = np.asarray(scene.pit_center, np.float32)[:2]
+    radius = np.float32(paths.keepout_radius(float(scene.pit_radius), cfg.keepout_width_m))
+    poses = candidate_poses(cand, cfg)
+    flat_poses = jax.tree_util.tree_map(lambda x: x.reshape((p * v,) + x.shape[2:]), poses)
+    sspec = scoring_spec(spec, cfg)
+    view_ids = score_views(model, flat_poses, grid=grid, spec=sspec, gain=cfg.gain,
+                           depth=cfg.depth, chunk_size=cfg.chunk_size)
+    view_ids.block_until_ready()
+    timings["score_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ids, view_of = position_voxel_ids(view_ids.reshape(p, v, -1))
+    res = greedy_select(ids, view_of, cand, start, center, radius, cfg.min_gain,
+                        cfg.min_distance_m, n_voxels=grid.size, n_views=v,
+                        max_steps=cfg.max_steps, keepout=cfg.distance == "keepout")
+    res = jax.tree_util.tree_map(np.asarray, res)
+    timings["greedy_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    n = int(res.n_steps)
+    chosen = res.chosen[:n]
+    # Reorder by greedy nearest neighbour from the start, along keep-out-aware paths.
+    pts = np.concatenate([start[None], cand[chosen]])
+    dmat = np.asarray(paths.pairwise_path_lengths(pts[:, :2], center, radius))
+    order = paths.nearest_neighbour_order(dmat, 0)[1:] - 1
+    waypoints = cand[chosen[order]]
+    view_gain = res.view_gain[:n][order]
+    keep = view_gain > 0 if cfg.views == "seeing" else np.ones_like(view_gain, bool)
+    wp_idx, view_idx = np.nonzero(keep)
+    pos_idx = chosen[order][wp_idx]
+    views = jax.tree_util.tree_map(lambda x: x[pos_idx, view_idx], poses)
+    route = np.concatenate([start[None], waypoints])
+    greedy_route = np.concatenate([start[None], cand[chosen]])
+    plan = RoverPlan(
+        waypoints=waypoints,
+        views=views,
+        view_waypoint=wp_idx.astype(np.int32),
+        start=start,
+        path=paths.route_polyline(route, center, float(radius)),
+        path_length_m=paths.route_length(route, center, float(radius)),
+        greedy_path_length_m=paths.route_length(greedy_route, center, float(radius)),
+        records={
+            "position": chosen,
+            "gain": res.gain[:n],
+            "metric": res.metric[:n],
+            "distance_m": res.distance[:n],
+        },
+        candidates=cand,
+        n_candidate_views=p * v,
+        predicted_seen=int(res.marked.sum()),
+        overflow=bool(res.overflow),
+        timings=timings,
+    )
+    timings["route_s"] = time.perf_counter() - t0
+    return plan
