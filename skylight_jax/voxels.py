@@ -1,0 +1,741 @@
+"""Voxel states, ONE ray-voxel traversal kernel, carving, visibility prediction and coverage.
+
+Paper section 3.3: the point cloud is binned into a voxel array (voxels holding a point are
+OCCUPIED, all others UNSEEN); rays from each sensor pose then mark every voxel they pass through
+before they reach an OCCUPIED voxel as EMPTY (seen), using the Amanatides-Woo traversal. The
+planner predicts what a candidate view would see with the same kernel and another reduction.
+Section 4.1: percent coverage is the share of ground-truth voxels that are also OCCUPIED in the
+model.
+
+The traversal
+-------------
+`traverse` walks ONE segment ``origin + t * direction, 0 <= t <= t_max`` through a static
+`VoxelGrid` and feeds each voxel it passes through, in order, to a pluggable reduction
+``reduce(carry, visit) -> (carry, stop)``. It is lifted to batches with `jax.vmap` and chunked
+with `lax.map` in `traverse_batch`. Carving (`carve`) and visibility prediction
+(`visible_unseen`) are two reductions over this one kernel.
+
+Definition of "the voxels a segment passes through": with the half-open voxels of `VoxelGrid`,
+the voxels in which the segment spends a positive length. Consequences, all tested against an
+exact slab-clipping reference:
+
+* Tie-breaking: when the segment crosses two or three voxel faces at the same ``t`` (it passes
+  exactly through a voxel edge or corner), every tied axis steps at once (a diagonal step). The
+  voxels that the segment only touches at that edge or corner have zero length in them and are
+  not visited. (Classic Amanatides-Woo picks one axis and visits one of them.)
+* A segment lying in a voxel face plane belongs to the voxel on the upper side of that plane
+  (half-open boxes: ``lower <= x < upper``).
+* A segment of zero length (``t_max <= 0`` or a zero direction) visits no voxel; a segment that
+  only touches the grid's boundary visits none either.
+* A segment starting or ending outside the grid is clipped to the grid box first.
+
+Face crossings are computed from the ray origin as ``t_k = (k - g0) / dg`` in grid units (one
+rounding, no accumulated increments), and the clipping, the starting voxel and every step use
+this one monotone function, so the walk is self-consistent in float32 and exact ties compare
+equal.
+
+Step budget: ``max_steps`` (static) bounds the loop; the default ``nx + ny + nz`` exceeds the
+``nx + ny + nz - 2`` voxels that any straight segment can visit inside the grid, so the default
+never overflows. A smaller budget can; every batched function returns or checks the flag.
+
+Writes without contention losses
+--------------------------------
+Carving emits the visited voxel ids of each ray into a fixed ``(chunk, max_steps)`` int32 buffer
+(padding: out of range), then scatters ``True`` into one bool "visited" mask per chunk and
+finally takes ``max(model, EMPTY)`` where visited. Every write of the scatter stores the same
+value, so duplicates and races are harmless on any backend (no atomics, no read-modify-write),
+the result is exact and independent of ray order and chunk size, and the buffer stays bounded
+(``chunk_size * max_steps * 4`` bytes) for millions of rays. The state order
+``UNSEEN < EMPTY < OCCUPIED`` makes merging models an elementwise max.
+
+Jittable cores take the static grid and traced arrays (`carve_jit`, `visible_unseen`,
+`occupancy`, `traverse_batch`); the host wrappers (`carve`, `merge`) validate concrete inputs
+(NaN, shapes) and raise ValueError before any JAX work. Inside `jit`/`vmap` the checks on
+traced values are skipped.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from skylight_jax.grid import VoxelGrid
+
+__all__ = [
+    "UNSEEN",
+    "EMPTY",
+    "OCCUPIED",
+    "VoxelGrid",
+    "Visit",
+    "traverse",
+    "traverse_batch",
+    "ray_voxels",
+    "occupancy",
+    "carve",
+    "carve_jit",
+    "visible_unseen",
+    "merge",
+    "coverage",
+    "region_masks",
+    "coverage_by_region",
+    "precision",
+    "dilate",
+    "default_max_steps",
+    "default_chunk_size",
+]
+
+UNSEEN = 0
+EMPTY = 1
+OCCUPIED = 2
+
+_STATE_DTYPE = jnp.uint8
+# The buffer of emitted voxel ids per carving chunk is chunk_size * max_steps int32 values;
+# keep it near 64 MiB so that millions of rays carve in bounded memory.
+_BUFFER_BYTES = 64 * 2**20
+
+
+class Visit(NamedTuple):
+    """One voxel visited by `traverse`, as passed to a reduction.
+
+    step: () int32, 0-based position of the voxel along the ray.
+    voxel: () int32, flat C-order voxel id (``grid.flat``).
+    ijk: (3,) int32, voxel indices.
+    t_enter, t_exit: () float32, the ray parameter where the segment enters and leaves the
+        voxel (units of ``direction``; clipped to the segment).
+    state: () uint8, ``model[ijk]`` when `traverse` got a model, else UNSEEN.
+    """
+
+    step: jax.Array
+    voxel: jax.Array
+    ijk: jax.Array
+    t_enter: jax.Array
+    t_exit: jax.Array
+    state: jax.Array
+
+
+Reduce = Callable[[Any, Visit], tuple[Any, jax.Array]]
+
+
+def default_max_steps(grid: VoxelGrid) -> int:
+    """Static step budget that no straight segment in `grid` can exceed: nx + ny + nz."""
+    return int(sum(grid.shape))
+
+
+def default_chunk_size(grid: VoxelGrid, max_steps: int | None = None) -> int:
+    """Rays per chunk so that the carving id buffer stays near 64 MiB (a power of two)."""
+    steps = default_max_steps(grid) if max_steps is None else int(max_steps)
+    c = max(256, min(1 << 16, _BUFFER_BYTES // (4 * max(steps, 1))))
+    return 1 << (int(c).bit_length() - 1)
+
+
+def _is_traced(*xs) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
+
+
+# --------------------------------------------------------------------------------------------
+# The single-ray kernel
+# --------------------------------------------------------------------------------------------
+
+
+def traverse(
+    grid: VoxelGrid,
+    origin,
+    direction,
+    t_max,
+    reduce: Reduce,
+    carry0,
+    *,
+    model=None,
+    max_steps: int | None = None,
+):
+    """Walk one segment through the grid, voxel by voxel, folding `reduce` over the visits.
+
+    grid: static VoxelGrid.
+    origin: (3,) float, metres.
+    direction: (3,) float, metres per unit of t (need not be unit length).
+    t_max: () float, the segment is ``origin + t * direction`` for ``0 <= t <= t_max``.
+    reduce: ``reduce(carry, visit: Visit) -> (carry, stop)``; `stop` () bool ends the walk
+        after this voxel. It is called for the visited voxels in order along the ray.
+    carry0: pytree, the initial carry.
+    model: optional (nx, ny, nz) uint8 voxel states, looked up into ``visit.state``.
+    max_steps: static int, the most voxels visited (default `default_max_steps(grid)`).
+
+    Returns (carry, overflow): the final carry and a () bool that is True when the budget ran
+    out before the segment ended or `reduce` stopped (the walk is then incomplete).
+
+    Jittable and vmappable (see `traverse_batch`); tie-breaking and edge cases are described in
+    the module docstring.
+    """
+    steps = default_max_steps(grid) if max_steps is None else int(max_steps)
+    if steps < 1:
+        raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+    f32 = jnp.float32
+    shape_i = jnp.asarray(grid.shape, jnp.int32)
+    shape_f = shape_i.astype(f32)
+    lower = jnp.asarray(grid.origin, f32)
+    origin = jnp.asarray(origin, f32)
+    direction = jnp.asarray(direction, f32)
+    t_max = jnp.asarray(t_max, f32)
+    model_flat = None if model is None else jnp.ravel(model)
+
+    # Grid units: voxel faces at integer coordinates.
+    g0 = (origin - lower) / grid.voxel_size
+    dg = direction / grid.voxel_size
+    pos = dg > 0
+    neg = dg < 0
+    moving = pos | neg
+    safe_dg = jnp.where(moving, dg, 1.0)
+    step_i = jnp.where(pos, 1, jnp.where(neg, -1, 0)).astype(jnp.int32)
+
+    def t_face(k):
+        # The one crossing-time function everything below uses (monotone in k per axis).
+        return jnp.where(moving, (k - g0) / safe_dg, jnp.inf)
+
+    inside_slab = (g0 >= 0) & (g0 < shape_f)
+    t_in = jnp.where(moving, t_face(jnp.where(pos, 0.0, shape_f)),
+                     jnp.where(inside_slab, -jnp.inf, jnp.inf))
+    t_out = jnp.where(moving, t_face(jnp.where(pos, shape_f, 0.0)),
+                      jnp.where(inside_slab, jnp.inf, -jnp.inf))
+    t0 = jnp.maximum(jnp.max(t_in), 0.0)
+    t1 = jnp.minimum(jnp.min(t_out), t_max)
+    active = (t0 < t1) & (t_max > 0) & jnp.any(moving)
+
+    # Starting voxel: the one in which the segment spends positive length right after t0,
+    # made consistent with t_face by a +-1 correction of the floor estimate.
+    t0_safe = jnp.where(active, t0, 0.0)
+    est = jnp.floor(g0 + jnp.where(moving, t0_safe * dg, 0.0))
+    exit_face = jnp.where(pos, est + 1.0, est)
+    est = est + jnp.where(moving & (t_face(exit_face) <= t0_safe), step_i, 0).astype(f32)
+    entry_face = jnp.where(pos, est, est + 1.0)
+    est = est - jnp.where(moving & (t_face(entry_face) > t0_safe), step_i, 0).astype(f32)
+    ijk0 = jnp.clip(est, 0.0, shape_f - 1.0).astype(jnp.int32)
+    face0 = jnp.where(pos, ijk0 + 1, ijk0).astype(f32)
+    t_next0 = t_face(face0)
+
+    def cond(s):
+        _, _, _, t, n, _, stopped = s
+        return active & ~stopped & (t < t1) & (n < steps)
+
+    def body(s):
+        ijk, face, t_next, t, n, carry, _ = s
+        voxel = grid.flat(ijk)
+        t_exit = jnp.minimum(jnp.min(t_next), t1)
+        if model_flat is None:
+            state = jnp.zeros((), _STATE_DTYPE)
+        else:
+            state = model_flat[voxel]
+        carry, stop = reduce(carry, Visit(n, voxel, ijk, t, t_exit, state))
+        t_min = jnp.min(t_next)
+        advance = moving & (t_next == t_min)
+        ijk = ijk + jnp.where(advance, step_i, 0)
+        face = face + jnp.where(advance, step_i, 0).astype(f32)
+        t_next = jnp.where(advance, t_face(face), t_next)
+        return ijk, face, t_next, t_min, n + 1, carry, jnp.asarray(stop, bool)
+
+    state0 = (ijk0, face0, t_next0, t0, jnp.int32(0), carry0, jnp.bool_(False))
+    _, _, _, t, _, carry, stopped = jax.lax.while_loop(cond, body, state0)
+    overflow = active & ~stopped & (t < t1)
+    return carry, overflow
+
+
+def traverse_batch(
+    grid: VoxelGrid,
+    origins,
+    directions,
+    t_max,
+    reduce: Reduce,
+    carry0,
+    *,
+    model=None,
+    max_steps: int | None = None,
+    chunk_size: int | None = None,
+):
+    """`traverse` lifted over rays with vmap and chunked with `lax.map`.
+
+    origins, directions: (n, 3) float, metres; t_max: () or (n,) float.
+    carry0: the initial carry of every ray (the same pytree for all).
+    chunk_size: static, rays per vmapped chunk (None: all at once).
+
+    Returns (carry, overflow): the carry pytree with a leading (n,) axis and (n,) bool.
+    """
+    origins = jnp.asarray(origins, jnp.float32)
+    directions = jnp.asarray(directions, jnp.float32)
+    n = origins.shape[0]
+    t_max = jnp.broadcast_to(jnp.asarray(t_max, jnp.float32), (n,))
+
+    def one(o, d, tm):
+        return traverse(grid, o, d, tm, reduce, carry0, model=model, max_steps=max_steps)
+
+    batched = jax.vmap(one)
+    if chunk_size is None or n <= chunk_size:
+        return batched(origins, directions, t_max)
+    n_chunks = -(-n // chunk_size)
+    pad = n_chunks * chunk_size - n
+    # Padding rays have t_max = 0: they visit nothing.
+    o = jnp.pad(origins, ((0, pad), (0, 0))).reshape(n_chunks, chunk_size, 3)
+    d = jnp.pad(directions, ((0, pad), (0, 0))).reshape(n_chunks, chunk_size, 3)
+    tm = jnp.pad(t_max, (0, pad)).reshape(n_chunks, chunk_size)
+    out = jax.lax.map(lambda xs: batched(*xs), (o, d, tm))
+    return jax.tree_util.tree_map(lambda x: x.reshape((n_chunks * chunk_size,) + x.shape[2:])[:n],
+                                  out)
+
+
+# --------------------------------------------------------------------------------------------
+# Reductions
+# --------------------------------------------------------------------------------------------
+
+
+def _emit_until_occupied(buf, visit: Visit):
+    """Carving: record every voxel up to (not including) the first OCCUPIED one."""
+    hit = visit.state == OCCUPIED
+    buf = buf.at[visit.step].set(jnp.where(hit, -1, visit.voxel))
+    return buf, hit
+
+
+def _emit_all(buf, visit: Visit):
+    return buf.at[visit.step].set(visit.voxel), jnp.bool_(False)
+
+
+def _first_non_empty_unseen(best, visit: Visit):
+    """Paper's gain: the first voxel that is not EMPTY, reported only if it is UNSEEN."""
+    stop = visit.state != EMPTY
+    found = jnp.where(visit.state == UNSEEN, visit.voxel, -1)
+    return jnp.where(stop, found, best), stop
+
+
+def _first_unseen_until_occupied(carry, visit: Visit):
+    """Depth gain: collect UNSEEN voxels in order, passing through them, until OCCUPIED."""
+    ids, count = carry
+    unseen = visit.state == UNSEEN
+    ids = ids.at[count].set(jnp.where(unseen, visit.voxel, ids[count]))
+    count = count + unseen.astype(jnp.int32)
+    stop = (visit.state == OCCUPIED) | (count >= ids.shape[0])
+    return (ids, count), stop
+
+
+def ray_voxels(grid: VoxelGrid, origin, direction, t_max=1.0, *, max_steps: int | None = None):
+    """The voxels one segment passes through, in order (a convenience over `traverse`).
+
+    Returns (ids, count, overflow): ids (max_steps,) int32 flat ids, -1 after the first
+    `count`; count () int32; overflow () bool.
+    """
+    steps = default_max_steps(grid) if max_steps is None else int(max_steps)
+    buf0 = jnp.full((steps,), -1, jnp.int32)
+    ids, overflow = traverse(grid, origin, direction, t_max, _emit_all, buf0, max_steps=steps)
+    return ids, jnp.sum(ids >= 0).astype(jnp.int32), overflow
+
+
+# --------------------------------------------------------------------------------------------
+# Occupancy and carving
+# --------------------------------------------------------------------------------------------
+
+
+def _point_ids(grid: VoxelGrid, points, valid):
+    """(n,) int32 flat ids of points, grid.size where invalid or outside (drop in scatters)."""
+    points = jnp.asarray(points, jnp.float32)
+    rel = (points - jnp.asarray(grid.origin, jnp.float32)) / grid.voxel_size
+    # Check the range in floats, before the cast, so huge coordinates cannot wrap around.
+    inside = jnp.all((rel >= 0) & (rel < jnp.asarray(grid.shape, jnp.float32)), axis=-1)
+    ijk = jnp.floor(jnp.where(inside[:, None], rel, 0.0)).astype(jnp.int32)
+    ok = inside if valid is None else inside & jnp.asarray(valid, bool)
+    return jnp.where(ok, grid.flat(ijk), grid.size)
+
+
+@functools.partial(jax.jit, static_argnames=("grid",))
+def _occupancy(grid: VoxelGrid, points, valid):
+    ids = _point_ids(grid, points, valid)
+    hit = jnp.zeros(grid.size, bool).at[ids].set(True, mode="drop")
+    return jnp.where(hit, OCCUPIED, UNSEEN).astype(_STATE_DTYPE).reshape(grid.shape)
+
+
+def occupancy(grid: VoxelGrid, points, valid=None):
+    """Bin points into the grid: voxels holding at least one point are OCCUPIED.
+
+    grid: VoxelGrid. points: (n, 3) float, metres (points outside the grid are ignored).
+    valid: optional (n,) bool, rays whose point is used.
+    Returns (nx, ny, nz) uint8, OCCUPIED or UNSEEN. Jittable (grid static).
+    """
+    if not _is_traced(points, valid):
+        points = _check_points("points", points)
+        if valid is not None:
+            valid = _check_valid(valid, points.shape[0])
+    if valid is None:
+        valid = jnp.ones(jnp.shape(points)[:1], bool)
+    return _occupancy(grid, points, valid)
+
+
+def _carve_impl(grid, origins, points, model, valid, miss_directions, miss_range, max_steps,
+                chunk_size):
+    steps = default_max_steps(grid) if max_steps is None else int(max_steps)
+    chunk = default_chunk_size(grid, steps) if chunk_size is None else int(chunk_size)
+    origins = jnp.asarray(origins, jnp.float32)
+    points = jnp.asarray(points, jnp.float32)
+    valid = jnp.asarray(valid, bool)
+    n = origins.shape[0]
+    occ = _occupancy(grid, points, valid)
+    occ = occ if model is None else jnp.maximum(jnp.asarray(model, _STATE_DTYPE), occ)
+
+    directions = points - origins
+    t_max = valid.astype(jnp.float32)
+    if miss_directions is not None:
+        # Rays with no return carve up to the sensor range along their direction.
+        miss_d = jnp.asarray(miss_directions, jnp.float32)
+        miss_d = miss_d / jnp.maximum(jnp.linalg.norm(miss_d, axis=-1, keepdims=True), 1e-30)
+        directions = jnp.where(valid[:, None], directions,
+                               miss_d * jnp.asarray(miss_range, jnp.float32))
+        t_max = jnp.ones_like(t_max)
+
+    chunk = min(chunk, max(n, 1))
+    n_chunks = max(1, -(-n // chunk))
+    pad = n_chunks * chunk - n
+    o = jnp.pad(origins, ((0, pad), (0, 0))).reshape(n_chunks, chunk, 3)
+    d = jnp.pad(directions, ((0, pad), (0, 0))).reshape(n_chunks, chunk, 3)
+    tm = jnp.pad(t_max, (0, pad)).reshape(n_chunks, chunk)
+    buf0 = jnp.full((steps,), -1, jnp.int32)
+    occ_flat = occ.reshape(-1)
+
+    def one(o1, d1, t1):
+        return traverse(grid, o1, d1, t1, _emit_until_occupied, buf0, model=occ_flat,
+                        max_steps=steps)
+
+    def chunk_step(carry, xs):
+        visited, overflow = carry
+        ids, ovf = jax.vmap(one)(*xs)
+        ids = jnp.where(ids >= 0, ids, grid.size).reshape(-1)
+        visited = visited.at[ids].set(True, mode="drop")
+        return (visited, overflow | jnp.any(ovf)), None
+
+    init = (jnp.zeros(grid.size, bool), jnp.bool_(False))
+    (visited, overflow), _ = jax.lax.scan(chunk_step, init, (o, d, tm))
+    carved = jnp.where(visited, jnp.maximum(occ_flat, EMPTY), occ_flat).astype(_STATE_DTYPE)
+    return carved.reshape(grid.shape), overflow
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "max_steps", "chunk_size"))
+def carve_jit(grid: VoxelGrid, origins, points, model=None, valid=None, miss_directions=None,
+              miss_range=None, *, max_steps: int | None = None, chunk_size: int | None = None):
+    """Jittable carving core (no input checks): returns (model, overflow).
+
+    Same arguments as `carve` (valid must be given or None for all rays); `overflow` () bool is
+    True when some ray ran out of the `max_steps` budget. Vmappable over a leading batch axis of
+    the array arguments.
+    """
+    if valid is None:
+        valid = jnp.ones(jnp.shape(origins)[:1], bool)
+    return _carve_impl(grid, origins, points, model, valid, miss_directions, miss_range,
+                       max_steps, chunk_size)
+
+
+def carve(grid: VoxelGrid, origins, points, model=None, valid=None, *, miss_directions=None,
+          miss_range=None, max_steps: int | None = None, chunk_size: int | None = None):
+    """Bin the points as OCCUPIED (on top of `model`), then carve each ray's free space.
+
+    Each ray walks from its origin toward its point and marks the voxels it passes through
+    EMPTY until the first OCCUPIED voxel (paper section 3.3). Rays are clipped to the grid: an
+    origin outside the grid starts carving where the ray enters it, a point outside the grid
+    carves until the ray leaves it.
+
+    grid: VoxelGrid. origins, points: (n, 3) float, metres.
+    model: optional (nx, ny, nz) uint8 prior states (kept where higher: states only grow).
+    valid: optional (n,) bool; invalid rays add no point and carve nothing unless
+        `miss_directions` and `miss_range` are given: then they carve up to `miss_range`
+        metres along `miss_directions` ((n, 3), any length). Off by default, as in the paper.
+    max_steps, chunk_size: static budgets (defaults: `default_max_steps`,
+        `default_chunk_size`); results do not depend on chunk_size.
+
+    Returns (nx, ny, nz) uint8 states. Documented results: an empty batch returns the model
+    (or an all-UNSEEN grid); a ray whose point equals its origin carves nothing.
+    Raises ValueError on NaN/inf coordinates or mismatched shapes, RuntimeError if a ray
+    overflowed a user-given `max_steps` (the default cannot overflow). Under jit/vmap the
+    checks on traced values are skipped: use `carve_jit` there to get the overflow flag.
+    """
+    traced = _is_traced(origins, points, model, valid, miss_directions, miss_range)
+    if not traced:
+        origins = _check_points("origins", origins)
+        points = _check_points("points", points)
+        if origins.shape != points.shape:
+            raise ValueError(f"origins and points must have the same shape (n, 3), got "
+                             f"{origins.shape} and {points.shape}")
+        n = origins.shape[0]
+        valid = np.ones((n,), bool) if valid is None else _check_valid(valid, n)
+        if model is not None and tuple(np.shape(model)) != grid.shape:
+            raise ValueError(f"model must have the grid shape {grid.shape}, got "
+                             f"{tuple(np.shape(model))}")
+        if (miss_directions is None) != (miss_range is None):
+            raise ValueError("miss_directions and miss_range must be given together")
+        if miss_directions is not None:
+            miss_directions = _check_points("miss_directions", miss_directions)
+            if miss_directions.shape != origins.shape:
+                raise ValueError(f"miss_directions must have shape {origins.shape}, got "
+                                 f"{miss_directions.shape}")
+            r = np.asarray(miss_range, np.float64)
+            if not (np.all(np.isfinite(r)) and np.all(r >= 0)):
+                raise ValueError(f"miss_range must be finite and >= 0, got {miss_range!r}")
+        _check_budgets(max_steps, chunk_size)
+        if n == 0:
+            if model is None:
+                return jnp.zeros(grid.shape, _STATE_DTYPE)
+            return jnp.asarray(model, _STATE_DTYPE)
+    elif valid is None:
+        valid = jnp.ones(jnp.shape(origins)[:1], bool)
+    out, overflow = carve_jit(grid, origins, points, model, valid, miss_directions, miss_range,
+                              max_steps=max_steps, chunk_size=chunk_size)
+    if not traced and bool(overflow):
+        raise RuntimeError(f"carve: a ray needed more than max_steps={max_steps} voxel steps; "
+                           f"use the default budget {default_max_steps(grid)}")
+    return out
+
+
+def merge(grid: VoxelGrid, *sources, model=None, max_steps: int | None = None,
+          chunk_size: int | None = None):
+    """Merge scans from several sources (lander + rover) into one model.
+
+    The union of all sources' points is binned first, then every ray of every source is
+    carved against it, so the result does not depend on the order of sources or rays (a
+    point seen only by the rover still stops the lander's rays).
+
+    sources: each a `Scan` (anything with ``origins``, ``points``, ``valid`` arrays, any
+        leading batch axes, e.g. from ``scan_many``) or a tuple ``(origins, points[, valid])``.
+    model: optional prior states, as in `carve`.
+    Returns (nx, ny, nz) uint8.
+    """
+    if not sources:
+        raise ValueError("merge needs at least one source, got none")
+    origins, points, valid = [], [], []
+    for k, src in enumerate(sources):
+        if hasattr(src, "origins") and hasattr(src, "points"):
+            o, p, v = src.origins, src.points, getattr(src, "valid", None)
+        elif isinstance(src, tuple | list) and len(src) in (2, 3):
+            o, p = src[0], src[1]
+            v = src[2] if len(src) == 3 else None
+        else:
+            raise ValueError(f"merge source {k} must be a Scan or (origins, points[, valid]), "
+                             f"got {type(src).__name__}")
+        o = np.asarray(o, np.float32).reshape(-1, 3)
+        p = np.asarray(p, np.float32).reshape(-1, 3)
+        v = np.ones(o.shape[0], bool) if v is None else np.asarray(v, bool).reshape(-1)
+        origins.append(o)
+        points.append(p)
+        valid.append(v)
+    return carve(grid, np.concatenate(origins), np.concatenate(points), model=model,
+                 valid=np.concatenate(valid), max_steps=max_steps, chunk_size=chunk_size)
+
+
+# --------------------------------------------------------------------------------------------
+# Visibility prediction (the planner's reduction)
+# --------------------------------------------------------------------------------------------
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "gain", "depth", "max_steps", "chunk_size"))
+def _visible_unseen(model, grid, origins, directions, max_range, gain, depth, max_steps,
+                    chunk_size):
+    directions = jnp.asarray(directions, jnp.float32)
+    norm = jnp.linalg.norm(directions, axis=-1, keepdims=True)
+    # Zero directions stay zero (a zero-length segment: no voxel).
+    unit = directions / jnp.where(norm > 0, norm, 1.0)
+    model = jnp.asarray(model, _STATE_DTYPE)
+    if gain == "first":
+        ids, overflow = traverse_batch(grid, origins, unit, max_range, _first_non_empty_unseen,
+                                       jnp.int32(-1), model=model, max_steps=max_steps,
+                                       chunk_size=chunk_size)
+    else:
+        carry0 = (jnp.full((depth,), -1, jnp.int32), jnp.int32(0))
+        (ids, _), overflow = traverse_batch(grid, origins, unit, max_range,
+                                            _first_unseen_until_occupied, carry0, model=model,
+                                            max_steps=max_steps, chunk_size=chunk_size)
+    return ids, overflow
+
+
+def visible_unseen(model, grid: VoxelGrid, origins, directions, max_range, *, gain="first",
+                   depth: int = 1, max_steps: int | None = None, chunk_size: int | None = None,
+                   return_overflow: bool = False):
+    """Predict which UNSEEN voxels a bundle of rays would see (the planner's gain).
+
+    model: (nx, ny, nz) uint8 states. grid: static VoxelGrid.
+    origins: (n, 3) float, metres; directions: (n, 3) float (normalized here);
+    max_range: () or (n,) float, metres (inf: to the grid's edge).
+    gain: "first" (the paper): per ray, the id of the first voxel that is not EMPTY if it is
+        UNSEEN, else -1; shape (n,). "depth": the first `depth` UNSEEN voxels along the ray,
+        passing through UNSEEN ones and stopping at the first OCCUPIED; shape (n, depth), -1
+        padded.
+    max_steps, chunk_size: static budgets; the default budget cannot overflow.
+    return_overflow: also return the (n,) bool overflow flags.
+
+    Returns int32 flat voxel ids (-1: none) [, overflow]. Jittable and vmappable (grid, gain,
+    depth, max_steps, chunk_size and return_overflow static); ids are not deduplicated.
+    """
+    if gain not in ("first", "depth"):
+        raise ValueError(f"gain must be 'first' or 'depth', got {gain!r}")
+    if not (isinstance(depth, int | np.integer) and depth >= 1):
+        raise ValueError(f"depth must be an integer >= 1, got {depth!r}")
+    _check_budgets(max_steps, chunk_size)
+    if tuple(np.shape(model)) != grid.shape:
+        raise ValueError(f"model must have the grid shape {grid.shape}, got "
+                         f"{tuple(np.shape(model))}")
+    if np.ndim(origins) != 2 or np.shape(origins)[-1] != 3 or \
+            np.shape(directions) != np.shape(origins):
+        raise ValueError(f"origins and directions must both be (n, 3), got {np.shape(origins)} "
+                         f"and {np.shape(directions)}")
+    if not _is_traced(origins, directions, max_range):
+        _check_points("origins", origins)
+        _check_points("directions", directions)
+        r = np.asarray(max_range, np.float64)
+        if np.any(np.isnan(r)) or np.any(r < 0):
+            raise ValueError(f"max_range must be >= 0 (inf allowed), got {max_range!r}")
+    ids, overflow = _visible_unseen(model, grid, origins, directions, max_range, gain,
+                                    int(depth), max_steps, chunk_size)
+    return (ids, overflow) if return_overflow else ids
+
+
+# --------------------------------------------------------------------------------------------
+# Coverage, regions, precision
+# --------------------------------------------------------------------------------------------
+
+
+def _to_float(x):
+    return x if _is_traced(x) else float(x)
+
+
+def _ratio(num, den):
+    den_f = jnp.asarray(den, jnp.float32)
+    return jnp.where(den_f > 0, jnp.asarray(num, jnp.float32) / jnp.maximum(den_f, 1.0),
+                     jnp.nan)
+
+
+def coverage(model, truth, region=None):
+    """Percent coverage as a fraction (paper section 4.1).
+
+    The share of voxels filled in the ground truth that are also filled (OCCUPIED) in the
+    model: ``|OCCUPIED & truth & region| / |truth & region|``.
+
+    model: (nx, ny, nz) uint8 states; truth: (nx, ny, nz) bool; region: optional bool mask.
+    Returns a float in [0, 1]; nan when the truth has no voxel in the region.
+    """
+    model = jnp.asarray(model)
+    truth = jnp.asarray(truth, bool)
+    if model.shape != truth.shape:
+        raise ValueError(f"model and truth must have the same shape, got {model.shape} and "
+                         f"{truth.shape}")
+    if region is not None:
+        region = jnp.asarray(region, bool)
+        if region.shape != truth.shape:
+            raise ValueError(f"region must have shape {truth.shape}, got {region.shape}")
+        truth = truth & region
+    hit = jnp.sum(truth & (model == OCCUPIED))
+    return _to_float(_ratio(hit, jnp.sum(truth)))
+
+
+def region_masks(grid: VoxelGrid, pit_radius: float, pit_depth: float,
+                 keepout_width: float = 7.5, pit_center=(0.0, 0.0), *, undercut: float = 0.0,
+                 floor_fraction: float = 0.8, wall_top: float = -1.0) -> dict[str, np.ndarray]:
+    """Boolean masks that partition the grid into the paper's regions of interest.
+
+    Classified by voxel centre, with r the horizontal distance from the pit centre and z the
+    height (terrain near z = 0), in this order (each voxel gets the first that applies):
+
+    * ``pit_floor``: r < pit_radius + undercut and z < -floor_fraction * pit_depth;
+    * ``pit_wall``: r < pit_radius + undercut + voxel_size and z < wall_top (the rest of the
+      inside of the pit below the lip; one voxel of margin holds the wall's voxels);
+    * ``rim``: r < pit_radius + keepout_width (the keep-out ring and the lip above wall_top);
+    * ``terrain``: everything else.
+
+    pit_radius, pit_depth, keepout_width (section 4.4: 7.5 m), undercut: metres.
+    Returns dict name -> (nx, ny, nz) bool numpy arrays; every voxel is in exactly one.
+    """
+    for name, v, lo in (("pit_radius", pit_radius, 0.0), ("pit_depth", pit_depth, 0.0)):
+        if not (np.isfinite(v) and v > lo):
+            raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+    for name, v in (("keepout_width", keepout_width), ("undercut", undercut)):
+        if not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+    if not (0.0 < floor_fraction < 1.0):
+        raise ValueError(f"floor_fraction must be in (0, 1), got {floor_fraction!r}")
+    cx, cy = (float(c) for c in pit_center)
+    x = grid.centers(0)[:, None, None]
+    y = grid.centers(1)[None, :, None]
+    z = grid.centers(2)[None, None, :]
+    r = np.broadcast_to(np.hypot(x - cx, y - cy), grid.shape)
+    z = np.broadcast_to(z, grid.shape)
+    floor = (r < pit_radius + undercut) & (z < -floor_fraction * pit_depth)
+    wall = (r < pit_radius + undercut + grid.voxel_size) & (z < wall_top) & ~floor
+    rim = (r < pit_radius + keepout_width) & ~floor & ~wall
+    terrain = ~(floor | wall | rim)
+    return {"pit_floor": floor, "pit_wall": wall, "rim": rim, "terrain": terrain}
+
+
+def coverage_by_region(model, truth, masks: dict) -> dict[str, float]:
+    """Coverage per region: dict name -> float (nan where the truth has no voxel), plus "all"."""
+    out = {name: coverage(model, truth, mask) for name, mask in masks.items()}
+    out["all"] = coverage(model, truth)
+    return out
+
+
+def dilate(mask, radius: int = 1):
+    """Dilate a (nx, ny, nz) bool mask by a (2r+1)^3 cube (Chebyshev distance <= radius)."""
+    if not (isinstance(radius, int | np.integer) and radius >= 0):
+        raise ValueError(f"radius must be an integer >= 0, got {radius!r}")
+    m = jnp.asarray(mask, bool)
+    for axis in range(3):
+        # The cube is separable: three 1D max filters.
+        acc = m
+        n = m.shape[axis]
+        for s in range(1, min(int(radius), n - 1) + 1):
+            pad = [(0, 0)] * 3
+            pad[axis] = (s, 0)
+            lo = jax.lax.slice_in_dim(jnp.pad(m, pad), 0, n, axis=axis)
+            pad[axis] = (0, s)
+            hi = jax.lax.slice_in_dim(jnp.pad(m, pad), s, n + s, axis=axis)
+            acc = acc | lo | hi
+        m = acc
+    return m
+
+
+def precision(model, truth, tolerance: int = 1):
+    """Share of OCCUPIED model voxels within `tolerance` voxels (Chebyshev) of a truth voxel.
+
+    1 - precision is the share of spurious OCCUPIED voxels (noise, misregistration).
+    Returns a float in [0, 1]; nan when the model has no OCCUPIED voxel.
+    """
+    model = jnp.asarray(model)
+    truth = jnp.asarray(truth, bool)
+    if model.shape != truth.shape:
+        raise ValueError(f"model and truth must have the same shape, got {model.shape} and "
+                         f"{truth.shape}")
+    occ = model == OCCUPIED
+    near = dilate(truth, tolerance)
+    return _to_float(_ratio(jnp.sum(occ & near), jnp.sum(occ)))
+
+
+# --------------------------------------------------------------------------------------------
+# Host-side input checks
+# --------------------------------------------------------------------------------------------
+
+
+def _check_points(name: str, x) -> np.ndarray:
+    a = np.asarray(x)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (n, 3), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        bad = int(np.sum(~np.isfinite(a)))
+        raise ValueError(f"{name} must be finite (no NaN or inf), got {bad} non-finite values")
+    return a.astype(np.float32, copy=False)
+
+
+def _check_valid(valid, n: int) -> np.ndarray:
+    v = np.asarray(valid)
+    if v.shape != (n,):
+        raise ValueError(f"valid must have shape ({n},), got {v.shape}")
+    return v.astype(bool, copy=False)
+
+
+def _check_budgets(max_steps, chunk_size) -> None:
+    if max_steps is not None and not (isinstance(max_steps, int | np.integer) and max_steps >= 1):
+        raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+    if chunk_size is not None and not (isinstance(chunk_size, int | np.integer)
+                                       and chunk_size >= 1):
+        raise ValueError(f"chunk_size must be an integer >= 1, got {chunk_size!r}")
