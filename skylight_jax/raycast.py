@@ -1,0 +1,667 @@
+"""Batched ray-triangle intersection: a host-built wide BVH and a pure-JAX traversal kernel.
+
+Two halves, kept apart:
+
+* `build_bvh` (host, numpy): sorts the triangles along a Morton curve of their centroids,
+  cuts the sorted list into leaves of `width` triangles and groups `width` consecutive nodes
+  into a parent, level by level, until one root is left. Every step is a vectorized numpy
+  pass, so 2.9 million triangles build in a few seconds. All leaves sit at the same depth.
+* `cast_rays` (jittable with the JAX backend): one ray's traversal is a `lax.while_loop`
+  over a small fixed-size stack, near child first; it is lifted with `vmap` over a chunk of
+  rays and `lax.map` runs the chunks one after the other, so memory stays bounded.
+
+Node records are "unified": every node is a ``(width, 9)`` float32 block. For an inner node
+row j holds child j's box (``lo (3), hi (3)``, then 3 unused floats); for a leaf row j holds
+triangle j's three vertices. One gather per traversal step therefore fetches everything the
+step needs, and the step evaluates both the slab test and the triangle test on the fetched
+block (selecting by node kind), which is what a vectorized CPU or GPU wants.
+
+The triangle test is the watertight algorithm of Woop, Benthin and Wald (JCGT 2013): vertices
+are transformed into a per-ray sheared frame and tested with 2D edge functions, so two
+triangles sharing an edge evaluate that edge with the same floating-point operations on the
+same numbers, with opposite signs: no ray slips through a shared edge or vertex.
+
+Conventions (docs/DESIGN.md): a miss is ``t = inf`` and ``triangle = -1``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import weakref
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["Bvh", "RayHits", "build_bvh", "cast_rays", "default_chunk_size", "bvh_triangles"]
+
+# Boxes are grown by this fraction of the scene extent so that float rounding in the slab test
+# never culls a box whose triangle the (exact-on-edges) triangle test would hit.
+_BOX_PAD_REL = 2e-6
+# Directions' zero components are replaced by this (signed) value before inverting, so that
+# slab products are finite: |lo - o| * 1 / _TINY stays far below float32's max.
+_TINY = 1e-20
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["nodes", "child", "tri_ids", "face_normals"],
+    meta_fields=["width", "depth", "n_faces"],
+)
+@dataclasses.dataclass(frozen=True)
+class Bvh:
+    """A wide bounding volume hierarchy over a triangle mesh (a pytree of jax arrays).
+
+    nodes: (n_nodes, width, 9) float32, metres. Inner node: row j = child j's box
+        ``(lo_x, lo_y, lo_z, hi_x, hi_y, hi_z, 0, 0, 0)``, empty children have
+        ``lo = +inf, hi = -inf``. Leaf: row j = triangle j's vertices ``(v0, v1, v2)``, padding
+        triangles are all zero (degenerate, never hit). Node 0 is the root; nodes are stored
+        level by level.
+    child: (n_nodes,) int32. Inner node: index of its first child (the children are
+        contiguous). Leaf: ``-1 - leaf_index``; its triangle slots are
+        ``leaf_index * width + j``.
+    tri_ids: (n_leaves * width,) int32, the input face index of each triangle slot, -1 for
+        padding.
+    face_normals: (n_faces,) x 3 float32, unit normals of the input faces (right-hand rule on
+        the face's vertex order; zero for degenerate faces).
+    width: static int, the branching factor and the triangles per leaf.
+    depth: static int, the number of inner levels above the leaves (0 when the root is a
+        leaf).
+    n_faces: static int, the number of input faces.
+    """
+
+    nodes: jax.Array
+    child: jax.Array
+    tri_ids: jax.Array
+    face_normals: jax.Array
+    width: int
+    depth: int
+    n_faces: int
+
+    @property
+    def stack_size(self) -> int:
+        """Traversal stack entries that can never overflow: at most ``width - 1`` pushes per
+        inner level on the current path (near-first descent), plus one."""
+        return self.depth * (self.width - 1) + 1
+
+    @property
+    def n_nodes(self) -> int:
+        return int(self.nodes.shape[0])
+
+
+class RayHits(NamedTuple):
+    """First hits of a batch of rays.
+
+    t: (n,) float32, the ray parameter of the hit: ``point = origin + t * direction``, so a
+        distance in metres when the direction is a unit vector (in units of ``|direction|``
+        otherwise). ``inf`` on a miss.
+    triangle: (n,) int32, the index of the hit face in the mesh given to `build_bvh`, -1 on a
+        miss.
+    point: (n, 3) float32, metres, ``origin + t * direction`` for hits and the origin itself
+        for misses (never NaN or inf).
+    """
+
+    t: jax.Array
+    triangle: jax.Array
+    point: jax.Array
+
+
+# --------------------------------------------------------------------------------------------
+# Host-side build (numpy)
+# --------------------------------------------------------------------------------------------
+
+
+def _spread_bits_21(x: np.ndarray) -> np.ndarray:
+    """Insert two zero bits between each of the low 21 bits of x (uint64), for 3D Morton."""
+    x = x.astype(np.uint64) & np.uint64(0x1FFFFF)
+    x = (x | (x << np.uint64(32))) & np.uint64(0x1F00000000FFFF)
+    x = (x | (x << np.uint64(16))) & np.uint64(0x1F0000FF0000FF)
+    x = (x | (x << np.uint64(8))) & np.uint64(0x100F00F00F00F00F)
+    x = (x | (x << np.uint64(4))) & np.uint64(0x10C30C30C30C30C3)
+    x = (x | (x << np.uint64(2))) & np.uint64(0x1249249249249249)
+    return x
+
+
+def _morton_order(centroids: np.ndarray) -> np.ndarray:
+    """Indices sorting points (n, 3) along a 63-bit Morton curve of their bounding cube."""
+    lo = centroids.min(axis=0)
+    extent = float(np.max(centroids.max(axis=0) - lo))
+    scale = (2**21 - 1) / extent if extent > 0 else 0.0
+    q = np.clip(((centroids - lo) * scale).astype(np.int64), 0, 2**21 - 1)
+    code = (
+        (_spread_bits_21(q[:, 0]) << np.uint64(2))
+        | (_spread_bits_21(q[:, 1]) << np.uint64(1))
+        | _spread_bits_21(q[:, 2])
+    )
+    return np.argsort(code, kind="stable")
+
+
+def build_bvh(vertices, faces, *, width: int = 4) -> Bvh:
+    """Build a wide BVH over a triangle mesh (host, numpy; returns jax arrays).
+
+    vertices: (n_vertices, 3) float, metres, finite.
+    faces: (n_faces, 3) int, vertex indices, n_faces >= 1.
+    width: branching factor and triangles per leaf, 2 <= width <= 16 (4 measured fastest on
+        the CPU; see experiments/bench_raycast.py).
+
+    Returns a `Bvh` whose arrays live on the default device. Degenerate faces are kept (they
+    are never hit) so that face indices are preserved.
+    """
+    if not isinstance(width, int) or not 2 <= width <= 16:
+        raise ValueError(f"build_bvh.width must be an integer in [2, 16], got {width!r}")
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces)
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise ValueError(f"build_bvh.vertices must have shape (n, 3), got {vertices.shape}")
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] < 1:
+        raise ValueError(f"build_bvh.faces must have shape (n >= 1, 3), got {faces.shape}")
+    if not np.issubdtype(faces.dtype, np.integer):
+        raise ValueError(f"build_bvh.faces must be integers, got dtype {faces.dtype}")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise ValueError(
+            f"build_bvh.faces must index vertices in [0, {len(vertices) - 1}], "
+            f"got [{faces.min()}, {faces.max()}]"
+        )
+    if not np.all(np.isfinite(vertices)):
+        raise ValueError("build_bvh.vertices must be finite, got NaN or inf")
+
+    n_faces = faces.shape[0]
+    tri64 = vertices[faces]  # (n_faces, 3, 3)
+    tri = tri64.astype(np.float32)
+    normals = np.cross(tri64[:, 1] - tri64[:, 0], tri64[:, 2] - tri64[:, 0])
+    norm = np.linalg.norm(normals, axis=1, keepdims=True)
+    normals = np.where(norm > 0, normals / np.where(norm > 0, norm, 1.0), 0.0)
+
+    order = _morton_order(tri64.mean(axis=1))
+    n_leaves = -(-n_faces // width)
+    n_slots = n_leaves * width
+    tri_ids = np.full(n_slots, -1, dtype=np.int32)
+    tri_ids[:n_faces] = order
+    leaf_tris = np.zeros((n_slots, 3, 3), dtype=np.float32)
+    leaf_tris[:n_faces] = tri[order]
+
+    # Leaf boxes from the (float32) vertices, padding slots excluded.
+    pad = _BOX_PAD_REL * float(np.max(np.abs(vertices))) + 1e-6
+    valid = (tri_ids >= 0)[:, None, None]
+    lo = np.where(valid, leaf_tris, np.inf).min(axis=1).reshape(n_leaves, width, 3).min(axis=1)
+    hi = np.where(valid, leaf_tris, -np.inf).max(axis=1).reshape(n_leaves, width, 3).max(axis=1)
+    lo = lo.astype(np.float64) - pad
+    hi = hi.astype(np.float64) + pad
+
+    # Group levels bottom-up: level_boxes[k] are the boxes of the nodes on level k (from the
+    # leaves up); the parents' records hold their children's boxes.
+    levels = [(lo, hi)]
+    while len(levels[-1][0]) > 1:
+        clo, chi = levels[-1]
+        n = len(clo)
+        n_par = -(-n // width)
+        plo = np.full((n_par * width, 3), np.inf)
+        phi = np.full((n_par * width, 3), -np.inf)
+        plo[:n], phi[:n] = clo, chi
+        levels.append(
+            (plo.reshape(n_par, width, 3).min(axis=1), phi.reshape(n_par, width, 3).max(axis=1))
+        )
+    depth = len(levels) - 1
+    # Top-down level sizes and offsets (root first).
+    sizes = [len(levels[depth - k][0]) for k in range(depth + 1)]
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    n_nodes = int(offsets[-1])
+
+    nodes = np.zeros((n_nodes, width, 9), dtype=np.float32)
+    child = np.zeros(n_nodes, dtype=np.int32)
+    for k in range(depth):  # inner levels, top-down
+        n = sizes[k]
+        clo, chi = levels[depth - k - 1]
+        nc = len(clo)
+        rec_lo = np.full((n * width, 3), np.inf)
+        rec_hi = np.full((n * width, 3), -np.inf)
+        rec_lo[:nc], rec_hi[:nc] = clo, chi
+        block = nodes[offsets[k] : offsets[k + 1]]
+        # Round outward so the float32 box still contains the float64 one.
+        block[:, :, 0:3] = np.nextafter(rec_lo.astype(np.float32), np.float32(-np.inf)).reshape(
+            n, width, 3
+        )
+        block[:, :, 3:6] = np.nextafter(rec_hi.astype(np.float32), np.float32(np.inf)).reshape(
+            n, width, 3
+        )
+        child[offsets[k] : offsets[k + 1]] = offsets[k + 1] + np.arange(n) * width
+    nodes[offsets[depth] :] = leaf_tris.reshape(n_leaves, width, 9)
+    child[offsets[depth] :] = -1 - np.arange(n_leaves)
+
+    return Bvh(
+        nodes=jnp.asarray(nodes),
+        child=jnp.asarray(child),
+        tri_ids=jnp.asarray(tri_ids),
+        face_normals=jnp.asarray(normals.astype(np.float32)),
+        width=width,
+        depth=depth,
+        n_faces=n_faces,
+    )
+
+
+def bvh_triangles(bvh: Bvh) -> np.ndarray:
+    """(n_faces, 3, 3) float32, metres: the triangles of the input faces, in input order (host).
+
+    Read back from the BVH's leaves, so it is exactly what the kernel intersects.
+    """
+    w = bvh.width
+    leaves = np.asarray(bvh.nodes[bvh.n_nodes - (len(bvh.tri_ids) // w) :]).reshape(-1, 3, 3)
+    ids = np.asarray(bvh.tri_ids)
+    out = np.zeros((bvh.n_faces, 3, 3), dtype=np.float32)
+    keep = ids >= 0
+    out[ids[keep]] = leaves[keep]
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Single-ray kernel (pure JAX)
+# --------------------------------------------------------------------------------------------
+
+
+class _Ray(NamedTuple):
+    """Per-ray constants: origin, direction, inverse direction and the watertight shear."""
+
+    o: jax.Array  # (3,)
+    inv: jax.Array  # (3,)
+    mx: jax.Array  # (3,) rows of the shear: x' = mx . (v - o), ...
+    my: jax.Array
+    mz: jax.Array
+
+
+def _prepare_ray(o, d) -> _Ray:
+    """Per-ray constants of the slab test and of the Woop-Benthin-Wald shear (one ray)."""
+    ad = jnp.abs(d)
+    kz = jnp.argmax(ad)
+    kx = (kz + 1) % 3
+    ky = (kx + 1) % 3
+    eye = jnp.eye(3, dtype=d.dtype)
+    dz = d[kz]
+    dz_safe = jnp.where(dz == 0, 1.0, dz)
+    sx, sy, sz = d[kx] / dz_safe, d[ky] / dz_safe, 1.0 / dz_safe
+    d_safe = jnp.where(ad < _TINY, jnp.where(d < 0, -_TINY, _TINY), d)
+    return _Ray(
+        o=o,
+        inv=1.0 / d_safe,
+        mx=eye[kx] - sx * eye[kz],
+        my=eye[ky] - sy * eye[kz],
+        mz=sz * eye[kz],
+    )
+
+
+def _dot3(a, m):
+    """a: (..., 3), m: (3,) -> (...,), written out so every vertex gets the same operations."""
+    return a[..., 0] * m[0] + a[..., 1] * m[1] + a[..., 2] * m[2]
+
+
+def _ray_triangles(ray: _Ray, tris):
+    """Watertight ray-triangle test of one ray against k triangles.
+
+    tris: (k, 9) float32 vertices (v0, v1, v2). Returns t (k,) float32 (inf where missed),
+    the ray parameter.
+    """
+    a = tris[:, 0:3] - ray.o
+    b = tris[:, 3:6] - ray.o
+    c = tris[:, 6:9] - ray.o
+    ax, ay, az = _dot3(a, ray.mx), _dot3(a, ray.my), _dot3(a, ray.mz)
+    bx, by, bz = _dot3(b, ray.mx), _dot3(b, ray.my), _dot3(b, ray.mz)
+    cx, cy, cz = _dot3(c, ray.mx), _dot3(c, ray.my), _dot3(c, ray.mz)
+    u = cx * by - cy * bx
+    v = ax * cy - ay * cx
+    w = bx * ay - by * ax
+    neg = (u < 0) | (v < 0) | (w < 0)
+    pos = (u > 0) | (v > 0) | (w > 0)
+    det = u + v + w
+    ok = ~(neg & pos) & (det != 0)
+    tt = (u * az + v * bz + w * cz) / jnp.where(det == 0, 1.0, det)
+    return jnp.where(ok & (tt > 0), tt, jnp.inf)
+
+
+def _ray_boxes(ray: _Ray, boxes):
+    """Slab test of one ray against k boxes (k, 6) = (lo, hi). Returns (t_enter (k,), hit (k,))
+    with t_enter clamped at 0; empty boxes (lo = inf, hi = -inf) never hit."""
+    lo, hi = boxes[:, 0:3], boxes[:, 3:6]
+    pos = ray.inv >= 0
+    near = jnp.where(pos, lo, hi)
+    far = jnp.where(pos, hi, lo)
+    tn = jnp.max((near - ray.o) * ray.inv, axis=-1)
+    tf = jnp.min((far - ray.o) * ray.inv, axis=-1)
+    tn = jnp.maximum(tn, 0.0)
+    return tn, tn <= tf * (1.0 + 4e-7)
+
+
+class _State(NamedTuple):
+    node: jax.Array  # () int32, the node to visit next, -1 when done
+    sp: jax.Array  # () int32, stack entries in use
+    stack: jax.Array  # (S,) int32 pending nodes
+    stack_t: jax.Array  # (S,) float32, their entry distances
+    t: jax.Array  # () float32, nearest hit so far (starts at the range limit)
+    slot: jax.Array  # () int32, triangle slot of that hit, -1 for none
+
+
+def _init_state(bvh: Bvh, ray_ok, t_limit) -> _State:
+    s = bvh.stack_size
+    return _State(
+        node=jnp.where(ray_ok, 0, -1).astype(jnp.int32),
+        sp=jnp.int32(0),
+        stack=jnp.zeros((s,), jnp.int32),
+        stack_t=jnp.full((s,), jnp.inf, jnp.float32),
+        t=t_limit.astype(jnp.float32),
+        slot=jnp.int32(-1),
+    )
+
+
+def _step(bvh: Bvh, ray: _Ray, st: _State) -> _State:
+    """Visit one node: test its triangles (leaf) or child boxes (inner), descend near-first."""
+    w = bvh.width
+    s = bvh.stack_size
+    node = jnp.maximum(st.node, 0)
+    rec = bvh.nodes[node]  # (w, 9): the one gather of the step
+    c = bvh.child[node]
+    leaf = c < 0
+
+    # Leaf: nearest triangle of the block.
+    tt = jnp.where(leaf, _ray_triangles(ray, rec), jnp.inf)
+    j = jnp.argmin(tt)
+    better = tt[j] < st.t
+    t = jnp.where(better, tt[j], st.t)
+    slot = jnp.where(better, (-1 - c) * w + j.astype(jnp.int32), st.slot)
+
+    # Inner node: children whose boxes are entered before the current nearest hit.
+    tn, bhit = _ray_boxes(ray, rec[:, 0:6])
+    bhit = bhit & ~leaf & (tn < t)
+    key = jnp.where(bhit, tn, jnp.inf)
+    idx = jnp.arange(w)
+    # rank[j] = number of hit children strictly before j in (distance, index) order.
+    before = (key[None, :] < key[:, None]) | (
+        (key[None, :] == key[:, None]) & (idx[None, :] < idx[:, None])
+    )
+    rank = jnp.sum(before & bhit[None, :], axis=1)
+    nhit = jnp.sum(bhit).astype(jnp.int32)
+    j0 = jnp.argmin(key)
+    # Push the hit children other than the nearest, farthest deepest, next-nearest on top.
+    push = bhit & (rank >= 1)
+    pos = st.sp + nhit - 1 - rank
+    lanes = jnp.arange(s)
+    onehot = (lanes[:, None] == pos[None, :]) & push[None, :]  # (s, w)
+    written = jnp.any(onehot, axis=1)
+    stack = jnp.where(written, jnp.sum(jnp.where(onehot, c + idx, 0), axis=1), st.stack)
+    stack_t = jnp.where(written, jnp.sum(jnp.where(onehot, tn[None, :], 0.0), axis=1), st.stack_t)
+    sp_push = st.sp + jnp.maximum(nhit - 1, 0)
+
+    # Nothing to descend into: pop the topmost pending node still nearer than the best hit
+    # (entries above it are culled by the hit found meanwhile).
+    live = (lanes < st.sp) & (stack_t < t)
+    top = jnp.max(jnp.where(live, lanes, -1))
+    popped = jnp.sum(jnp.where(lanes == top, stack, 0))
+    descend = nhit > 0
+    next_node = jnp.where(descend, c + j0.astype(jnp.int32), jnp.where(top >= 0, popped, -1))
+    sp = jnp.where(descend, sp_push, jnp.maximum(top, 0))
+    return _State(next_node.astype(jnp.int32), sp.astype(jnp.int32), stack, stack_t, t, slot)
+
+
+def _cast_one(bvh: Bvh, o, d, t_limit):
+    """Trace one ray. o, d: (3,) float32; t_limit: () float32 ray-parameter limit.
+
+    Returns (t, triangle, point) for that ray; a non-finite origin or direction or a zero
+    direction is a miss.
+    """
+    ray_ok = jnp.all(jnp.isfinite(o)) & jnp.all(jnp.isfinite(d)) & jnp.any(d != 0)
+    ray_ok = ray_ok & (t_limit > 0)
+    o_safe = jnp.where(ray_ok, o, 0.0)
+    d_safe = jnp.where(ray_ok, d, jnp.array([0.0, 0.0, 1.0], d.dtype))
+    ray = _prepare_ray(o_safe, d_safe)
+    st = jax.lax.while_loop(
+        lambda st: st.node >= 0,
+        lambda st: _step(bvh, ray, st),
+        _init_state(bvh, ray_ok, t_limit),
+    )
+    hit = st.slot >= 0
+    t = jnp.where(hit, st.t, jnp.inf)
+    tri = jnp.where(hit, bvh.tri_ids[jnp.maximum(st.slot, 0)], -1)
+    point = jnp.where(hit, o_safe + jnp.where(hit, st.t, 0.0) * d_safe, o)
+    point = jnp.where(jnp.isfinite(point), point, 0.0)
+    return t, tri, point
+
+
+_cast_batch = jax.vmap(_cast_one, in_axes=(None, 0, 0, 0))
+
+
+def _cast_chunked(bvh: Bvh, origins, directions, t_limit, chunk_size: int) -> RayHits:
+    """Chunked cast of (n, 3) rays with a per-ray parameter limit (n,); pure JAX."""
+    n = origins.shape[0]
+    n_chunks = -(-n // chunk_size)
+    pad = n_chunks * chunk_size - n
+    o = jnp.pad(origins, ((0, pad), (0, 0)))
+    d = jnp.pad(directions, ((0, pad), (0, 0)))  # zero direction: a miss, cheap
+    tl = jnp.pad(t_limit, (0, pad))
+    shaped = (
+        o.reshape(n_chunks, chunk_size, 3),
+        d.reshape(n_chunks, chunk_size, 3),
+        tl.reshape(n_chunks, chunk_size),
+    )
+    t, tri, point = jax.lax.map(lambda x: _cast_batch(bvh, *x), shaped)
+    return RayHits(
+        t=t.reshape(-1)[:n], triangle=tri.reshape(-1)[:n], point=point.reshape(-1, 3)[:n]
+    )
+
+
+def _t_limit(directions, max_range):
+    """Ray-parameter limit per ray for a range limit in metres."""
+    norm = jnp.linalg.norm(directions, axis=-1)
+    return jnp.where(norm > 0, max_range / jnp.where(norm > 0, norm, 1.0), 0.0)
+
+
+@functools.partial(jax.jit, static_argnames=("chunk_size",))
+def _cast_jit(bvh, origins, directions, max_range, chunk_size):
+    return _cast_chunked(bvh, origins, directions, _t_limit(directions, max_range), chunk_size)
+
+
+def default_chunk_size(backend: str | None = None) -> int:
+    """Rays per vmapped chunk: large on accelerators, cache-sized on the CPU (measured in
+    experiments/bench_raycast.py)."""
+    platform = backend or jax.default_backend()
+    return 4096 if platform == "cpu" else 1 << 18
+
+
+# --------------------------------------------------------------------------------------------
+# Embree backend (host)
+# --------------------------------------------------------------------------------------------
+
+_EMBREE_CACHE: dict[int, tuple] = {}
+
+
+def embree_available() -> bool:
+    """Whether the optional embreex package (Embree through trimesh) can be imported."""
+    try:
+        import embreex  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _embree_scene(bvh: Bvh):
+    """(scene, shift, triangles) for this BVH, built once and cached by the BVH's identity."""
+    key = id(bvh.nodes)
+    hit = _EMBREE_CACHE.get(key)
+    if hit is not None and hit[0]() is bvh.nodes:
+        return hit[1:]
+    from embreex import mesh_construction, rtcore_scene
+
+    tris = bvh_triangles(bvh)  # (n_faces, 3, 3) float32, input order
+    # Embree works in float32: move the scene next to the origin as trimesh does.
+    shift = tris.reshape(-1, 3).astype(np.float64).min(axis=0)
+    scene = rtcore_scene.EmbreeScene()
+    verts = (tris.reshape(-1, 3).astype(np.float64) - shift).astype(np.float32)
+    mesh_construction.TriangleMesh(
+        scene, verts, np.arange(len(verts), dtype=np.int32).reshape(-1, 3)
+    )
+    if len(_EMBREE_CACHE) >= 4:
+        _EMBREE_CACHE.clear()
+    _EMBREE_CACHE[key] = (weakref.ref(bvh.nodes), scene, shift, tris)
+    return scene, shift, tris
+
+
+def _woop_numpy(o, d, tris):
+    """The kernel's watertight test in numpy float32, one triangle per ray.
+
+    o, d: (n, 3) float32; tris: (n, 3, 3) float32. Returns t (n,) float32, inf where missed.
+    """
+    o = o.astype(np.float32)
+    d = d.astype(np.float32)
+    n = len(o)
+    rows = np.arange(n)
+    kz = np.argmax(np.abs(d), axis=1)
+    kx = (kz + 1) % 3
+    ky = (kx + 1) % 3
+    dz = d[rows, kz]
+    dz = np.where(dz == 0, np.float32(1), dz)
+    eye = np.eye(3, dtype=np.float32)
+    mx = eye[kx] - (d[rows, kx] / dz)[:, None] * eye[kz]
+    my = eye[ky] - (d[rows, ky] / dz)[:, None] * eye[kz]
+    mz = (np.float32(1) / dz)[:, None] * eye[kz]
+
+    def dot(a, m):
+        return a[:, 0] * m[:, 0] + a[:, 1] * m[:, 1] + a[:, 2] * m[:, 2]
+
+    a, b, c = tris[:, 0] - o, tris[:, 1] - o, tris[:, 2] - o
+    ax, ay, az = dot(a, mx), dot(a, my), dot(a, mz)
+    bx, by, bz = dot(b, mx), dot(b, my), dot(b, mz)
+    cx, cy, cz = dot(c, mx), dot(c, my), dot(c, mz)
+    u = cx * by - cy * bx
+    v = ax * cy - ay * cx
+    w = bx * ay - by * ax
+    neg = (u < 0) | (v < 0) | (w < 0)
+    pos = (u > 0) | (v > 0) | (w > 0)
+    det = u + v + w
+    ok = ~(neg & pos) & (det != 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tt = (u * az + v * bz + w * cz) / np.where(det == 0, np.float32(1), det)
+    return np.where(ok & (tt > 0), tt, np.float32(np.inf)).astype(np.float32)
+
+
+def _cast_embree(bvh: Bvh, origins, directions, max_range) -> RayHits:
+    """Embree first hits, with t and point recomputed by the kernel's float32 arithmetic."""
+    scene, shift, tris = _embree_scene(bvh)
+    o = np.asarray(origins, dtype=np.float32)
+    d = np.asarray(directions, dtype=np.float32)
+    n = len(o)
+    norm = np.linalg.norm(d.astype(np.float64), axis=1)
+    ok = np.all(np.isfinite(o), axis=1) & np.all(np.isfinite(d), axis=1) & (norm > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_lim = np.where(ok, max_range / np.where(norm > 0, norm, 1.0), 0.0)
+    ok &= t_lim > 0
+    t = np.full(n, np.inf, dtype=np.float32)
+    tri = np.full(n, -1, dtype=np.int32)
+    idx = np.nonzero(ok)[0]
+    if len(idx):
+        oo = (o[idx].astype(np.float64) - shift).astype(np.float32)
+        res = scene.run(
+            oo,
+            d[idx],
+            dists=np.minimum(t_lim[idx], 1e37).astype(np.float32),
+            output=1,
+        )
+        prim = np.asarray(res["primID"], dtype=np.int64)
+        tfar = np.asarray(res["tfar"], dtype=np.float32)
+        hit = prim >= 0
+        hi = idx[hit]
+        # Same arithmetic as the JAX kernel, on the original (unshifted) coordinates.
+        th = _woop_numpy(o[hi], d[hi], tris[prim[hit]])
+        # Embree may accept a ray the watertight test puts on the other side of an edge;
+        # keep its distance then.
+        th = np.where(np.isfinite(th), th, tfar[hit])
+        keep = th < t_lim[hi]
+        t[hi[keep]] = th[keep]
+        tri[hi[keep]] = prim[hit][keep]
+    hit = tri >= 0
+    point = np.where(hit[:, None], o + np.where(hit, t, 0)[:, None] * d, o)
+    point = np.where(np.isfinite(point), point, np.float32(0))
+    return RayHits(t=jnp.asarray(t), triangle=jnp.asarray(tri), point=jnp.asarray(point))
+
+
+# --------------------------------------------------------------------------------------------
+# Public entry
+# --------------------------------------------------------------------------------------------
+
+
+def resolve_backend(backend: str) -> str:
+    """'jax' | 'embree' | 'auto' -> 'jax' or 'embree' (auto: jax on accelerators, Embree on
+    the CPU when embreex is installed)."""
+    if backend not in ("jax", "embree", "auto"):
+        raise ValueError(f"backend must be one of 'jax', 'embree', 'auto', got {backend!r}")
+    if backend == "auto":
+        return "embree" if jax.default_backend() == "cpu" and embree_available() else "jax"
+    if backend == "embree" and not embree_available():
+        raise ValueError("backend='embree' needs the embreex package (pip install embreex)")
+    return backend
+
+
+def _check_max_range(max_range) -> float:
+    try:
+        value = float(max_range)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"max_range must be a number > 0 (inf allowed), got {max_range!r}"
+        ) from None
+    if math.isnan(value) or value <= 0:
+        raise ValueError(f"max_range must be a number > 0 (inf allowed), got {max_range!r}")
+    return value
+
+
+def cast_rays(
+    bvh: Bvh,
+    origins,
+    directions,
+    max_range=math.inf,
+    *,
+    backend: str = "auto",
+    chunk_size: int | None = None,
+) -> RayHits:
+    """First hit of each ray against the mesh of `bvh`.
+
+    origins: (n, 3) float32, metres.
+    directions: (n, 3) float32, any non-zero length; t is measured in units of
+        ``|direction|`` (metres for unit directions).
+    max_range: metres (a distance, whatever ``|direction|``), > 0; hits farther than it are
+        misses.
+    backend: 'jax' (the reference kernel; jittable), 'embree' (host, needs embreex) or
+        'auto' (Embree on the CPU when installed, else jax). Both give the same `RayHits`.
+    chunk_size: rays per vmapped chunk for the jax backend (default `default_chunk_size()`).
+
+    A ray with a non-finite origin or direction, or a zero direction, is a miss.
+    Returns `RayHits` of jax arrays.
+    """
+    if not isinstance(bvh, Bvh):
+        raise ValueError(f"cast_rays.bvh must be a Bvh from build_bvh, got {type(bvh).__name__}")
+    o_shape, d_shape = np.shape(origins), np.shape(directions)
+    if len(o_shape) != 2 or o_shape[-1] != 3:
+        raise ValueError(f"cast_rays.origins must have shape (n, 3), got {o_shape}")
+    if d_shape != o_shape:
+        raise ValueError(
+            f"cast_rays.directions must have the shape of origins {o_shape}, got {d_shape}"
+        )
+    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ValueError(f"cast_rays.chunk_size must be an integer >= 1, got {chunk_size!r}")
+    value = _check_max_range(max_range)
+    backend = resolve_backend(backend)
+    n = o_shape[0]
+    if n == 0:
+        return RayHits(
+            t=jnp.zeros((0,), jnp.float32),
+            triangle=jnp.zeros((0,), jnp.int32),
+            point=jnp.zeros((0, 3), jnp.float32),
+        )
+    if backend == "embree":
+        return _cast_embree(bvh, origins, directions, value)
+    chunk = chunk_size or default_chunk_size()
+    chunk = min(chunk, n)
+    return _cast_jit(
+        bvh,
+        jnp.asarray(origins, jnp.float32),
+        jnp.asarray(directions, jnp.float32),
+        jnp.float32(value),
+        chunk,
+    )
