@@ -1,0 +1,515 @@
+"""Mission geometry: the lander's flyover and the rover's naive full-coverage path.
+
+Paper section 4.3 (lander) and section 4.4 (naive rover). Both are host-side (numpy) builders
+of pose schedules: they run once per scenario, have data-dependent lengths (a path has as
+many frames as the area needs) and feed the jitted scanners in `sensors`.
+
+Frame: x east, y north, z up, metres; angles in radians inside, degrees in config fields
+named ``*_deg``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from skylight_jax import paths
+
+__all__ = [
+    "LanderConfig",
+    "LanderMission",
+    "lander_flyover",
+    "NaiveRoverConfig",
+    "NaiveRoverMission",
+    "RoverFootprint",
+    "rover_footprint",
+    "naive_rover_path",
+    "PHASE_GLIDE",
+    "PHASE_VERTICAL",
+    "FRAME_LANE",
+    "FRAME_LANE_FILL",
+    "FRAME_RING",
+    "FRAME_FAR_WALL",
+]
+
+PHASE_GLIDE = 0
+PHASE_VERTICAL = 1
+FRAME_LANE = 0
+FRAME_LANE_FILL = 1
+FRAME_RING = 2
+FRAME_FAR_WALL = 3
+
+
+def _check(cls, name, value, lo=None, hi=None, lo_open=False, integer=False):
+    kind = "an integer" if integer else "a finite number"
+    ok = isinstance(value, int) if integer else (
+        isinstance(value, int | float) and math.isfinite(value))
+    if ok and lo is not None:
+        ok = value > lo if lo_open else value >= lo
+    if ok and hi is not None:
+        ok = value <= hi
+    if not ok:
+        rng = []
+        if lo is not None:
+            rng.append(f"{'>' if lo_open else '>='} {lo}")
+        if hi is not None:
+            rng.append(f"<= {hi}")
+        raise ValueError(f"{cls}.{name} must be {kind} {' and '.join(rng)}, got {value!r}")
+
+
+def _pose(position, pan, tilt):
+    """A `sensors.Pose` (radians) from numpy arrays."""
+    import jax.numpy as jnp
+
+    from skylight_jax import sensors
+
+    pan = np.asarray(pan, np.float32)
+    return sensors.Pose(jnp.asarray(position, jnp.float32), jnp.asarray(pan),
+                        jnp.asarray(tilt, jnp.float32), jnp.zeros_like(jnp.asarray(pan)))
+
+
+def _boresight(pan, tilt):
+    """(..., 3) unit boresight of pan/tilt in radians (docs/DESIGN.md convention)."""
+    return np.stack([np.cos(tilt) * np.cos(pan), np.cos(tilt) * np.sin(pan), np.sin(tilt)], -1)
+
+
+# --------------------------------------------------------------------------------------------
+# Lander
+
+
+@dataclasses.dataclass(frozen=True)
+class LanderConfig:
+    """Lander flyover: trajectory, pointing schedule and frame rate.
+
+    The paper fixes the glide (section 4.3: ~7.5 m/s along track, ~3.5 m/s down), the
+    straight ground track across the pit centre, the final vertical descent and the
+    no-backward-views rule. It leaves open, and these defaults assume:
+
+    start_altitude_m: 500 m above the landing site (section 3.2: "the final 500 m of
+        descent" is the part of interest).
+    heading_deg: ground track direction, degrees counter-clockwise from +x (east).
+    landing_offset_m: the landing site lies this far beyond the pit centre along track, so
+        the lander does not land inside the 100 m target area being modelled.
+    hover_altitude_m: altitude above the landing site at which the lander zeros its forward
+        velocity (it then descends vertically, section 4.3); with the glide slope this puts
+        the lander about 100 m above the pit as it passes it.
+    scan_start_m: scanning starts this far (along track) before the pit centre; further out
+        the pit is seen at long range and grazing incidence.
+    final_altitude_m: the last frame is taken at this altitude during the vertical descent
+        (plume and dust hide the ground below it).
+    frame_rate_hz: lidar/camera frames per second (flash lidars run at 1-30 Hz; 1 Hz keeps
+        the data volume of a real descent).
+    raster_n, raster_half_width_m: an n x n raster of aim points spanning +-half width around
+        the pit centre (covers the pit and the 100 m target area).
+    landing_raster_n, landing_half_width_m: the same over the landing zone.
+    Pointing: frame k aims at the k-th (cyclically) of the aim points that lie ahead of the
+    lander (along track); if the boresight would still point backward it is projected onto
+    the cross-track plane, so no view ever looks backward (section 4.3).
+    """
+
+    start_altitude_m: float = 500.0  # section 3.2
+    along_track_speed_mps: float = 7.5  # section 4.3
+    descent_speed_mps: float = 3.5  # section 4.3
+    heading_deg: float = 0.0
+    landing_offset_m: float = 90.0
+    hover_altitude_m: float = 60.0
+    scan_start_m: float = 300.0
+    final_altitude_m: float = 10.0
+    frame_rate_hz: float = 1.0
+    raster_n: int = 3
+    raster_half_width_m: float = 35.0
+    landing_raster_n: int = 2
+    landing_half_width_m: float = 15.0
+
+    def __post_init__(self):
+        c = "LanderConfig"
+        _check(c, "start_altitude_m", self.start_altitude_m, 0.0, lo_open=True)
+        _check(c, "along_track_speed_mps", self.along_track_speed_mps, 0.0, lo_open=True)
+        _check(c, "descent_speed_mps", self.descent_speed_mps, 0.0, lo_open=True)
+        _check(c, "heading_deg", self.heading_deg, -360.0, 360.0)
+        _check(c, "landing_offset_m", self.landing_offset_m, 0.0)
+        _check(c, "hover_altitude_m", self.hover_altitude_m, 0.0, self.start_altitude_m,
+               lo_open=True)
+        _check(c, "scan_start_m", self.scan_start_m, 0.0)
+        _check(c, "final_altitude_m", self.final_altitude_m, 0.0, self.hover_altitude_m)
+        _check(c, "frame_rate_hz", self.frame_rate_hz, 0.0, 1000.0, lo_open=True)
+        _check(c, "raster_n", self.raster_n, 1, integer=True)
+        _check(c, "raster_half_width_m", self.raster_half_width_m, 0.0)
+        _check(c, "landing_raster_n", self.landing_raster_n, 0, integer=True)
+        _check(c, "landing_half_width_m", self.landing_half_width_m, 0.0)
+
+
+class LanderMission(NamedTuple):
+    """The lander's frames (host arrays; `poses` is a `sensors.Pose` of shape (m,)).
+
+    poses: sensor poses, radians. times_s: (m,) seconds since the trajectory start.
+    phase: (m,) int32, PHASE_GLIDE or PHASE_VERTICAL. aims: (m, 3) aim points, metres.
+    boresight: (m, 3) unit boresights. track: (k, 3) the trajectory vertices (start, end of
+    the glide, touchdown), metres. landing_site: (3,) on the ground, metres.
+    heading: (2,) unit along-track direction.
+    """
+
+    poses: object
+    times_s: np.ndarray
+    phase: np.ndarray
+    aims: np.ndarray
+    boresight: np.ndarray
+    track: np.ndarray
+    landing_site: np.ndarray
+    heading: np.ndarray
+
+
+def _raster(center, half, n):
+    if n <= 0:
+        return np.zeros((0, 2))
+    off = np.linspace(-half, half, n) if n > 1 else np.zeros(1)
+    gx, gy = np.meshgrid(off, off, indexing="ij")
+    # Serpentine order so consecutive aims are neighbours.
+    gy[1::2] = gy[1::2, ::-1]
+    return np.asarray(center, np.float64)[:2] + np.stack([gx, gy], -1).reshape(-1, 2)
+
+
+def lander_flyover(scene, cfg: LanderConfig | None = None) -> LanderMission:
+    """Poses of the lander's flash lidar / camera over the final descent (section 4.3).
+
+    scene: a `Scene` (pit_center, terrain_height). Returns a `LanderMission`.
+    Altitudes are above the landing site's terrain height (the glide is inertial).
+    """
+    cfg = LanderConfig() if cfg is None else cfg
+    c = np.asarray(scene.pit_center, np.float64)[:2]
+    hd = math.radians(cfg.heading_deg)
+    u = np.array([math.cos(hd), math.sin(hd)])
+    land_xy = c + cfg.landing_offset_m * u
+    z_ref = float(np.asarray(scene.terrain_height(land_xy[None]))[0])
+    v, w = cfg.along_track_speed_mps, cfg.descent_speed_mps
+    # Along-track coordinate s (0 at the pit centre) and altitude h on the glide.
+    glide_time = (cfg.start_altitude_m - cfg.hover_altitude_m) / w
+    s0 = cfg.landing_offset_m - glide_time * v
+    vertical_time = (cfg.hover_altitude_m - cfg.final_altitude_m) / w
+    t_scan0 = max(0.0, (-cfg.scan_start_m - s0) / v)
+    dt = 1.0 / cfg.frame_rate_hz
+    times = np.arange(t_scan0, glide_time + vertical_time + 1e-9, dt)
+    glide = times <= glide_time
+    s = np.where(glide, s0 + v * times, cfg.landing_offset_m)
+    h = np.where(glide, cfg.start_altitude_m - w * times,
+                 cfg.hover_altitude_m - w * (times - glide_time))
+    xy = c + s[:, None] * u
+    pos = np.concatenate([xy, (z_ref + h)[:, None]], axis=1)
+
+    aims_xy = np.concatenate([
+        _raster(c, cfg.raster_half_width_m, cfg.raster_n),
+        _raster(land_xy, cfg.landing_half_width_m, cfg.landing_raster_n),
+    ])
+    aims_z = np.full(len(aims_xy), z_ref)
+    aims3 = np.concatenate([aims_xy, aims_z[:, None]], axis=1)
+    aim_s = (aims_xy - c) @ u
+    chosen = np.empty((len(times), 3))
+    for k in range(len(times)):
+        ahead = np.nonzero(aim_s >= s[k])[0]
+        if ahead.size == 0:  # nothing ahead (vertical descent): the landing site
+            chosen[k] = np.array([land_xy[0], land_xy[1], z_ref])
+        else:
+            chosen[k] = aims3[ahead[k % ahead.size]]
+    f = chosen - pos
+    u3 = np.array([u[0], u[1], 0.0])
+    along = f @ u3
+    f = np.where((along < 0)[:, None], f - along[:, None] * u3, f)  # never backward
+    norm = np.linalg.norm(f, axis=1, keepdims=True)
+    f = np.where(norm > 1e-9, f / np.maximum(norm, 1e-12), np.array([0.0, 0.0, -1.0]))
+    tilt = np.arcsin(np.clip(f[:, 2], -1, 1))
+    pan = np.where(np.hypot(f[:, 0], f[:, 1]) > 1e-9, np.arctan2(f[:, 1], f[:, 0]), hd)
+    track = np.array([
+        [*(c + s0 * u), z_ref + cfg.start_altitude_m],
+        [*land_xy, z_ref + cfg.hover_altitude_m],
+        [*land_xy, z_ref],
+    ])
+    return LanderMission(
+        poses=_pose(pos, pan, tilt),
+        times_s=times,
+        phase=np.where(glide, PHASE_GLIDE, PHASE_VERTICAL).astype(np.int32),
+        aims=chosen,
+        boresight=_boresight(pan, tilt),
+        track=track,
+        landing_site=np.array([land_xy[0], land_xy[1], z_ref]),
+        heading=u,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Naive rover
+
+
+@dataclasses.dataclass(frozen=True)
+class NaiveRoverConfig:
+    """Naive full-coverage rover path (section 4.4).
+
+    mast_height_m: sensor height above the terrain (assumption: 1.5 m).
+    desired_resolution_m: the ground sample spacing wanted at the far edge of each frame,
+        metres (assumption: the 0.5 m model voxel, section 4.1); sets the sensor tilt.
+    overlap_along, overlap_between: fractional overlap of frames along a lane and between
+        neighbouring lanes (assumption: 10 %).
+    keepout_width_m: keep-out ring beyond the rim (section 4.4: 7.5 m).
+    wall_overlap: overlap of consecutive far-wall frames around the rim (assumption: 10 %).
+    lanes_along: "y" (lanes run north-south, stepping east-west) or "x".
+    """
+
+    mast_height_m: float = 1.5
+    desired_resolution_m: float = 0.5
+    overlap_along: float = 0.1
+    overlap_between: float = 0.1
+    keepout_width_m: float = 7.5  # section 4.4
+    wall_overlap: float = 0.1
+    lanes_along: str = "y"
+
+    def __post_init__(self):
+        c = "NaiveRoverConfig"
+        _check(c, "mast_height_m", self.mast_height_m, 0.0, lo_open=True)
+        _check(c, "desired_resolution_m", self.desired_resolution_m, 0.0, lo_open=True)
+        for name in ("overlap_along", "overlap_between", "wall_overlap"):
+            _check(c, name, getattr(self, name), 0.0, 0.9)
+        _check(c, "keepout_width_m", self.keepout_width_m, 0.0)
+        if self.lanes_along not in ("x", "y"):
+            raise ValueError(f"{c}.lanes_along must be 'x' or 'y', got {self.lanes_along!r}")
+
+
+class RoverFootprint(NamedTuple):
+    """Ground footprint of a forward-looking frame on flat ground (section 4.4 geometry).
+
+    tilt: boresight elevation, radians (< 0). near_m, far_m: ground range of the image's
+    bottom and top rows. rect_near_m: the near edge of the largest rectangle inside the
+    trapezoid; rect_width_m, rect_length_m: that rectangle (across x along), metres.
+    """
+
+    tilt: float
+    near_m: float
+    far_m: float
+    rect_near_m: float
+    rect_width_m: float
+    rect_length_m: float
+
+
+def _fov_res(spec):
+    res = spec.resolution
+    res = res[0] if isinstance(res, tuple | list) else res
+    return math.radians(float(spec.fov_deg)), int(res)
+
+
+def rover_footprint(spec, mast_height_m: float, desired_resolution_m: float) -> RoverFootprint:
+    """The tilt that gives `desired_resolution_m` at the frame's far edge, and its footprint.
+
+    Along-range ground spacing of one pixel at depression b is h * delta / sin(b)^2 for
+    pixel pitch delta = fov / resolution; the top row is put where that equals the desired
+    resolution. A pinhole image row meets flat ground in a line across the heading, so the
+    footprint is a trapezoid with half width tan(fov/2) (D cos t - h sin t) at ground range D.
+    """
+    fov, res = _fov_res(spec)
+    h = float(mast_height_m)
+    delta = fov / res
+    ratio = h * delta / float(desired_resolution_m)
+    if ratio >= 1.0:
+        raise ValueError(f"NaiveRoverConfig.desired_resolution_m must be > {h * delta:.3g} "
+                         f"for this mast and lidar, got {desired_resolution_m!r}")
+    b_top = math.asin(math.sqrt(ratio))
+    if b_top + fov >= math.pi / 2:
+        raise ValueError(f"NaiveRoverConfig.desired_resolution_m is too coarse: the frame "
+                         f"would look past nadir, got {desired_resolution_m!r}")
+    tilt = -(b_top + fov / 2)
+    far = h / math.tan(b_top)
+    near = h / math.tan(b_top + fov)
+    ct, st, tf = math.cos(tilt), math.sin(tilt), math.tan(fov / 2)
+    d1 = min(max(far / 2 + h * st / (2 * ct), near), far)
+    width = 2 * tf * (d1 * ct - h * st)
+    return RoverFootprint(tilt, near, far, d1, width, far - d1)
+
+
+class NaiveRoverMission(NamedTuple):
+    """The naive rover's frames and path (host arrays; `poses` is a `sensors.Pose` (m,)).
+
+    kind: (m,) int32 per frame: FRAME_LANE, FRAME_LANE_FILL (looking back at the strip just
+        behind the keep-out disk), FRAME_RING (aiming inward at the keep-out ring),
+        FRAME_FAR_WALL (a stop on the rim circle scanning the opposite wall).
+    stops: (k, 3) rover sensor positions in driving order (each frame's position, plus the
+        start), metres. path: (q, 2) polyline of the route. path_length_m: its length along
+        keep-out-aware legs. footprint: the `RoverFootprint`. ring_radius_m: the circle.
+    """
+
+    poses: object
+    kind: np.ndarray
+    stops: np.ndarray
+    path: np.ndarray
+    path_length_m: float
+    footprint: RoverFootprint
+    ring_radius_m: float
+
+
+def _even(lo, hi, length, step):
+    """Starts of intervals of `length` covering [lo, hi], at most `step` apart."""
+    span = hi - lo - length
+    if span <= 0:
+        return np.array([lo + span / 2])
+    n = math.ceil(span / step - 1e-9) + 1
+    return lo + np.linspace(0.0, span, n)
+
+
+def _far_wall_half_angle(ring_r, pit_r, half_fov):
+    """Half the angle (about the pit centre) of the far wall a centred frame sees."""
+    # Ray from (-ring_r, 0) at half_fov to the axis; far intersection with the cylinder.
+    dx, dy = math.cos(half_fov), math.sin(half_fov)
+    b = -2 * ring_r * dx
+    cc = ring_r * ring_r - pit_r * pit_r
+    s = (-b + math.sqrt(b * b - 4 * cc)) / 2
+    return math.atan2(s * dy, -ring_r + s * dx)
+
+
+def naive_rover_path(scene, spec, start, cfg: NaiveRoverConfig | None = None
+                     ) -> NaiveRoverMission:
+    """The naive full-coverage rover path of section 4.4.
+
+    scene: a `Scene` (pit_center, pit_radius, target_bounds, terrain_height).
+    spec: the rover lidar (`sensors.ROVER_LIDAR`: fov_deg, resolution).
+    start: (2,) or (3,) the landing site, metres.
+
+    Zig-zag lanes tile the target area with the footprint rectangle at the set overlaps,
+    each frame looking along the lane. Frames whose rover position would fall in the
+    keep-out disk are dropped; the rover skirts the disk (tangent-arc-tangent) and, where a
+    lane resumes behind the disk, first looks back at the strip behind it. When a lane
+    first meets the disk the rover circles the pit on a ring just outside the keep-out
+    disk, aiming inward at the keep-out ring, and stops to scan the opposite wall; the
+    stops are spaced by the far-wall arc one frame sees (cylindrical pit), and where the
+    far-wall pixel spacing exceeds the desired resolution several sub-pixel-offset frames
+    are taken. Then it resumes the zig-zag.
+    """
+    cfg = NaiveRoverConfig() if cfg is None else cfg
+    fp = rover_footprint(spec, cfg.mast_height_m, cfg.desired_resolution_m)
+    fov, res = _fov_res(spec)
+    c = np.asarray(scene.pit_center, np.float64)[:2]
+    r_pit = float(scene.pit_radius)
+    r_keep = paths.keepout_radius(r_pit, cfg.keepout_width_m)
+    (xmin, ymin), (xmax, ymax) = scene.target_bounds
+    start = np.asarray(start, np.float64).reshape(-1)[:2]
+    # Work in lane coordinates (a = across lanes, b = along lanes).
+    swap = cfg.lanes_along == "x"
+    a_lo, a_hi, b_lo, b_hi = (ymin, ymax, xmin, xmax) if swap else (xmin, xmax, ymin, ymax)
+
+    def to_xy(a, b):
+        return np.array([b, a]) if swap else np.array([a, b])
+
+    lane_a = _even(a_lo, a_hi, fp.rect_width_m, fp.rect_width_m * (1 - cfg.overlap_between))
+    lane_a = lane_a + fp.rect_width_m / 2
+    starts_b = _even(b_lo, b_hi, fp.rect_length_m, fp.rect_length_m * (1 - cfg.overlap_along))
+    # Rover positions along a lane heading +b: the rectangle starts rect_near ahead.
+    fwd_b = starts_b - fp.rect_near_m
+    step_b = fp.rect_length_m * (1 - cfg.overlap_along)
+    start_ab = start[::-1] if swap else start
+    if abs(start_ab[0] - lane_a[0]) > abs(start_ab[0] - lane_a[-1]):
+        lane_a = lane_a[::-1]
+    first_up = abs(start_ab[1] - fwd_b[0]) <= abs(start_ab[1] - fwd_b[-1])
+    ca, cb = (c[1], c[0]) if swap else (c[0], c[1])
+    # The ring: chords between consecutive ring positions must stay outside the disk.
+    n_ring_min = 64
+    ring_r = r_keep / math.cos(math.pi / n_ring_min) + 1e-3
+
+    frames = []  # (xy, pan, tilt, kind)
+    ring_done = False
+
+    def heading_pan(sign):
+        ang = math.pi / 2 if sign > 0 else -math.pi / 2
+        if swap:  # lanes along x: +b is +x
+            ang = 0.0 if sign > 0 else math.pi
+        return ang
+
+    def ring_frames(entry_xy):
+        out = []
+        theta0 = math.atan2(entry_xy[1] - c[1], entry_xy[0] - c[0])
+        # Inward frames: the footprint rectangle's angular width at its near edge.
+        ang_in = 2 * math.atan2(fp.rect_width_m / 2, max(ring_r - fp.rect_near_m, 1e-6))
+        n_in = max(n_ring_min, math.ceil(2 * math.pi / (ang_in * (1 - cfg.overlap_along))))
+        # Far-wall stops: spacing from the far-wall arc one frame sees.
+        phi = _far_wall_half_angle(ring_r, r_pit, fov / 2)
+        n_wall = max(1, math.ceil(2 * math.pi / (2 * phi * (1 - cfg.wall_overlap))))
+        # Elevations: from the far rim down to the deepest wall point seen over the near rim.
+        top = -math.atan2(cfg.mast_height_m, ring_r + r_pit)
+        bottom = -math.atan2(cfg.mast_height_m, max(ring_r - r_pit, 1e-6))
+        span = top - bottom
+        n_tilt = max(1, math.ceil(span / (fov * (1 - cfg.wall_overlap))))
+        tilts = top - (np.arange(n_tilt) + 0.5) * span / n_tilt
+        far_range = ring_r + r_pit
+        n_sub = max(1, math.ceil(far_range * fov / res / cfg.desired_resolution_m))
+        sub = (np.arange(n_sub) - (n_sub - 1) / 2) * (fov / res) / n_sub
+        wall_every = max(1, n_in // n_wall)
+        for i in range(n_in + 1):
+            th = theta0 + 2 * math.pi * i / n_in
+            xy = c + ring_r * np.array([math.cos(th), math.sin(th)])
+            inward = th + math.pi
+            if i < n_in:
+                out.append((xy, inward, fp.tilt, FRAME_RING))
+            if i < n_in and i % wall_every == 0:
+                for t in tilts:
+                    for dp in sub:
+                        for dt in sub:
+                            out.append((xy, inward + dp, t + dt, FRAME_FAR_WALL))
+            if i == n_in:
+                out.append((xy, inward, fp.tilt, -1))  # back at the entry: a stop only
+        return out
+
+    up = first_up
+    for a in lane_a:
+        sign = 1 if up else -1
+        bs = fwd_b if up else (b_lo + b_hi) - fwd_b  # mirror for lanes heading -b
+        pan = heading_pan(sign)
+        outside = np.hypot(a - ca, bs - cb) >= ring_r
+        if outside.all():
+            frames.extend((to_xy(a, b), pan, fp.tilt, FRAME_LANE) for b in bs)
+            up = not up
+            continue
+        db = math.sqrt(max(ring_r**2 - (a - ca) ** 2, 0.0))
+        entry_b, exit_b = cb - sign * db, cb + sign * db
+        before = [b for b in bs[outside] if sign * (b - cb) < 0]
+        after = [b for b in bs[outside] if sign * (b - cb) > 0]
+        frames.extend((to_xy(a, b), pan, fp.tilt, FRAME_LANE) for b in before)
+        if not ring_done:
+            # The pattern meets the keep-out edge for the first time: circle the pit.
+            frames.extend(ring_frames(to_xy(a, entry_b)))
+            ring_done = True
+        # Behind the disk the forward frames only cover from rect_near ahead of the first
+        # of them: look back over that strip from positions stepping out from the exit.
+        cover_to = (after[0] if after else exit_b) + sign * fp.rect_near_m
+        seg = [(b, pan, FRAME_LANE) for b in after]
+        q = exit_b
+        while True:
+            seg.append((q, pan + math.pi, FRAME_LANE_FILL))
+            if sign * (q - sign * fp.rect_near_m - cover_to) >= 0:
+                break
+            q += sign * step_b
+        seg.sort(key=lambda e: sign * e[0])
+        frames.extend((to_xy(a, b), p, fp.tilt, kind) for b, p, kind in seg)
+        up = not up
+
+    stops_xy = np.array([f[0] for f in frames])
+    keep = np.array([f[3] >= 0 for f in frames])
+    # Fill frames are placed by stepping; drop any that fell inside the keep-out ring.
+    ok = np.hypot(*(stops_xy - c).T) >= r_keep * (1 - 1e-6)
+    keep &= ok
+    route_xy = np.concatenate([start[None], stops_xy[ok]])
+    # Collapse repeated stops (several frames at one position) for the route.
+    dup = np.concatenate([[False], np.all(np.abs(np.diff(route_xy, axis=0)) < 1e-9, axis=1)])
+    route_xy = route_xy[~dup]
+    z = np.asarray(scene.terrain_height(route_xy), np.float64) + cfg.mast_height_m
+    fxy = stops_xy[keep]
+    fz = np.asarray(scene.terrain_height(fxy), np.float64) + cfg.mast_height_m
+    pans = np.array([f[1] for f in frames])[keep]
+    tilts = np.array([f[2] for f in frames])[keep]
+    kinds = np.array([f[3] for f in frames], np.int32)[keep]
+    pans = (pans + math.pi) % (2 * math.pi) - math.pi
+    return NaiveRoverMission(
+        poses=_pose(np.concatenate([fxy, fz[:, None]], 1), pans, tilts),
+        kind=kinds,
+        stops=np.concatenate([route_xy, z[:, None]], 1),
+        path=paths.route_polyline(route_xy, c, r_keep),
+        path_length_m=paths.route_length(route_xy, c, r_keep),
+        footprint=fp,
+        ring_radius_m=ring_r,
+    )
