@@ -14,9 +14,10 @@ import dataclasses
 import math
 from typing import NamedTuple
 
+import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax import paths
+from skylight_jax import paths, sensors
 
 __all__ = [
     "LanderConfig",
@@ -62,10 +63,6 @@ def _check(cls, name, value, lo=None, hi=None, lo_open=False, integer=False):
 
 def _pose(position, pan, tilt):
     """A `sensors.Pose` (radians) from numpy arrays."""
-    import jax.numpy as jnp
-
-    from skylight_jax import sensors
-
     pan = np.asarray(pan, np.float32)
     return sensors.Pose(jnp.asarray(position, jnp.float32), jnp.asarray(pan),
                         jnp.asarray(tilt, jnp.float32), jnp.zeros_like(jnp.asarray(pan)))

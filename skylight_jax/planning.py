@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax import paths
+from skylight_jax import paths, sensors, voxels
 from skylight_jax.grid import VoxelGrid
 
 __all__ = [
@@ -173,8 +173,6 @@ def candidate_poses(positions, cfg: PlannerConfig):
     positions: (P, 3) float, metres. Returns a `sensors.Pose` with leading shape (P, V),
     view v = pan index (v // n_tilts), tilt index (v % n_tilts).
     """
-    from skylight_jax import sensors
-
     positions = np.asarray(positions, np.float32)
     pans = np.arange(cfg.n_pans) * (360.0 / cfg.n_pans)
     tilts = np.asarray(cfg.tilts_deg)
@@ -197,12 +195,15 @@ def scoring_spec(spec, cfg: PlannerConfig):
 # 2. the scoring kernel
 
 
+def _bundle(pose, spec):
+    """Origins and unit directions of ONE view's rays: two (n_rays, 3) float32 arrays."""
+    dirs = sensors.ray_directions(pose, spec)
+    return jnp.broadcast_to(pose.position, dirs.shape), dirs
+
+
 def _view_ids(model, pose, *, grid, spec, gain, depth):
     """Flat ids of the unseen voxels ONE view would see: (n_rays * depth,) int32, -1 = none."""
-    from skylight_jax import sensors, voxels
-
-    dirs = sensors.ray_directions(pose, spec)
-    origins = jnp.broadcast_to(pose.position, dirs.shape)
+    origins, dirs = _bundle(pose, spec)
     ids = voxels.visible_unseen(model, grid, origins, dirs, spec.max_range, gain=gain,
                                 depth=depth)
     return ids.reshape(-1)
@@ -216,18 +217,25 @@ def score_views(model, poses, *, grid: VoxelGrid, spec, gain: str = "first", dep
     model: (nx, ny, nz) uint8 voxel states; poses: `sensors.Pose` with leading shape (n,).
     spec: the (subsampled) lidar spec whose rays are cast; gain/depth: see `PlannerConfig`.
     Returns (n, n_rays * depth) int32 flat voxel ids, -1 where a ray sees nothing new.
-    The views are vmapped in chunks of `chunk_size` under `lax.map`, so memory is bounded
-    and the result does not depend on `chunk_size`.
+    The ray bundles of `chunk_size` views (vmapped) go through `voxels.visible_unseen` as
+    one batch per `lax.map` step, so memory is bounded and the result does not depend on
+    `chunk_size`.
     """
     n = poses.pan.shape[0]
-    c = min(chunk_size, n)
+    c = max(1, min(chunk_size, n))
     n_chunks = -(-n // c)
     pad = n_chunks * c - n
     padded = jax.tree_util.tree_map(
         lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x, poses)
     chunks = jax.tree_util.tree_map(lambda x: x.reshape((n_chunks, c) + x.shape[1:]), padded)
-    one = functools.partial(_view_ids, grid=grid, spec=spec, gain=gain, depth=depth)
-    out = jax.lax.map(lambda ch: jax.vmap(one, in_axes=(None, 0))(model, ch), chunks)
+
+    def one_chunk(ch):
+        origins, dirs = jax.vmap(_bundle, in_axes=(0, None))(ch, spec)  # (c, n_rays, 3)
+        ids = voxels.visible_unseen(model, grid, origins.reshape(-1, 3), dirs.reshape(-1, 3),
+                                    spec.max_range, gain=gain, depth=depth)
+        return ids.reshape(c, -1)
+
+    out = jax.lax.map(one_chunk, chunks)
     return out.reshape((n_chunks * c,) + out.shape[2:])[:n]
 
 
@@ -419,8 +427,6 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
     it subsampled to `cfg.score_resolution` rays per side.
     Returns a `RoverPlan`.
     """
-    from skylight_jax import sensors
-
     cfg = PlannerConfig() if cfg is None else cfg
     spec = sensors.ROVER_LIDAR if spec is None else spec
     model = jnp.asarray(model)

@@ -117,3 +117,136 @@ def test_config_validation():
     with pytest.raises(ValueError, match="PlannerConfig.tilts_deg"):
         planning.PlannerConfig(tilts_deg=(-100.0,))
     assert planning.PlannerConfig().n_views == 16
+
+
+# ------------------------------------------------------------------ scoring on a voxel model
+
+from types import SimpleNamespace  # noqa: E402
+
+import jax  # noqa: E402
+
+from skylight_jax import sensors, voxels  # noqa: E402
+from skylight_jax.grid import VoxelGrid  # noqa: E402
+
+GRID = VoxelGrid((-20.0, -20.0, -2.0), 0.5, (80, 80, 10))
+SPEC = sensors.LidarSpec(fov_deg=45.0, resolution=128, max_range=40.0)
+CFG = planning.PlannerConfig(score_resolution=24, chunk_size=16, keepout_width_m=1.0)
+
+
+def _flat_model():
+    """Flat ground at z in [-0.5, 0): OCCUPIED; EMPTY above it; UNSEEN below."""
+    m = np.zeros(GRID.shape, np.uint8)
+    k0 = int(np.floor((-0.25 - GRID.origin[2]) / GRID.voxel_size))
+    m[:, :, k0] = voxels.OCCUPIED
+    m[:, :, k0 + 1:] = voxels.EMPTY
+    return m, k0
+
+
+def _scene():
+    return SimpleNamespace(pit_center=np.zeros(2), pit_radius=2.0,
+                           target_bounds=((-20.0, -20.0), (20.0, 20.0)),
+                           terrain_height=lambda xy: np.zeros(np.shape(xy)[:-1]))
+
+
+@pytest.fixture(scope="module")
+def patch_model():
+    m, k0 = _flat_model()
+    i, j = GRID.index(np.array([9.6, 6.1, -0.25]))[:2]
+    m[i, j, k0] = voxels.UNSEEN  # one unseen patch: a single ground voxel
+    return m, int(GRID.flat(np.array([i, j, k0])))
+
+
+def test_first_position_is_the_nearest_that_sees_the_patch(patch_model):
+    model, pid = patch_model
+    scene = _scene()
+    start = np.array([-18.0, -18.0, 1.5], np.float32)
+    plan = planning.plan_rover_views(model, GRID, scene, start, CFG, spec=SPEC)
+    # Which candidates see the patch (score_views equals a Python loop over views: tested
+    # below).
+    cand = planning.candidate_poses(plan.candidates, CFG)
+    sspec = planning.scoring_spec(SPEC, CFG)
+    p, v = cand.pan.shape
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((p * v,) + x.shape[2:]), cand)
+    ids = np.asarray(planning.score_views(model, flat, grid=GRID, spec=sspec)).reshape(p, -1)
+    sees = (ids == pid).any(axis=1)
+    assert 1 <= sees.sum() < p  # some, not all, candidates see the patch
+    d = np.linalg.norm(plan.candidates[:, :2] - start[:2], axis=1)
+    nearest = np.flatnonzero(sees)[np.argmin(d[sees])]
+    assert plan.records["position"][0] == nearest
+    # One voxel, one waypoint: greedy stops once nothing unseen is visible.
+    assert len(plan.waypoints) == 1 and plan.predicted_seen == 1
+    np.testing.assert_allclose(plan.waypoints[0], plan.candidates[nearest])
+    # The kept views see it: the patch centre projects inside one of them (pinhole check).
+    f, r, u = (np.asarray(a, np.float64) for a in sensors.pose_axes(plan.views))
+    vec = GRID.voxel_centers(GRID.unflat(np.array(pid))) - np.asarray(plan.views.position)
+    z = np.sum(vec * f, -1)
+    half = np.tan(np.radians(22.5))
+    inside = (z > 0) & (np.abs(np.sum(vec * r, -1)) <= half * z) & \
+        (np.abs(np.sum(vec * u, -1)) <= half * z)
+    assert inside.any()
+    assert plan.path_length_m == pytest.approx(d[nearest], rel=1e-4)
+
+
+def test_nothing_unseen_nothing_planned():
+    model, _ = _flat_model()
+    plan = planning.plan_rover_views(model, GRID, _scene(), np.array([-18.0, -18.0]), CFG,
+                                     spec=SPEC)
+    assert len(plan.waypoints) == 0 and plan.path_length_m == 0.0 and not plan.overflow
+
+
+@pytest.fixture(scope="module")
+def holes_model():
+    m, k0 = _flat_model()
+    rng = np.random.default_rng(0)
+    holes = rng.random(GRID.shape[:2]) < 0.3
+    m[:, :, k0][holes] = voxels.UNSEEN
+    m[:30, 50:, k0 + 1:k0 + 4] = voxels.UNSEEN  # an unseen block above the ground
+    return m
+
+
+@pytest.fixture(scope="module")
+def some_views():
+    pos = np.array([[-15.0, 5.0, 1.5], [12.0, -14.0, 1.5], [3.0, 16.0, 1.5]], np.float32)
+    poses = planning.candidate_poses(pos, CFG)
+    return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:])[::2], poses)
+
+
+def test_vectorized_scores_equal_a_python_loop_over_views(holes_model, some_views):
+    sspec = planning.scoring_spec(SPEC, CFG)
+    vec = np.asarray(planning.score_views(holes_model, some_views, grid=GRID, spec=sspec,
+                                          chunk_size=5))
+    loop = planning.score_views_loop(holes_model, some_views, grid=GRID, spec=sspec)
+    np.testing.assert_array_equal(vec, loop)
+    assert (vec >= 0).sum() > 100  # the views do see unseen voxels
+    other = np.asarray(planning.score_views(holes_model, some_views, grid=GRID, spec=sspec,
+                                            chunk_size=64))
+    np.testing.assert_array_equal(other, vec)  # chunk-size invariance
+
+
+def test_depth_gain_extends_the_first_gain(holes_model, some_views):
+    sspec = planning.scoring_spec(SPEC, CFG)
+    first = np.asarray(planning.score_views(holes_model, some_views, grid=GRID, spec=sspec))
+    deep = np.asarray(planning.score_views(holes_model, some_views, grid=GRID, spec=sspec,
+                                           gain="depth", depth=3)).reshape(first.shape[0],
+                                                                           -1, 3)
+    hit = first >= 0
+    np.testing.assert_array_equal(deep[..., 0][hit], first[hit])
+    assert (deep >= 0).sum() > (first >= 0).sum()  # it sees through unseen voxels
+    loop = planning.score_views_loop(holes_model, some_views, grid=GRID, spec=sspec,
+                                     gain="depth", depth=3)
+    np.testing.assert_array_equal(deep.reshape(loop.shape), loop)
+
+
+def test_plan_on_holes_is_consistent(holes_model):
+    plan = planning.plan_rover_views(holes_model, GRID, _scene(), np.array([-18.0, -18.0]),
+                                     CFG, spec=SPEC)
+    n = len(plan.waypoints)
+    assert n >= 2 and not plan.overflow
+    g = plan.records["gain"]
+    assert np.all(g >= CFG.min_gain) and g.sum() == plan.predicted_seen
+    np.testing.assert_allclose(plan.records["metric"],
+                               g / np.maximum(plan.records["distance_m"], 1.0), rtol=1e-5)
+    # Every waypoint has at least one kept view; the reordered route is no longer than the
+    # greedy order's here, and it is measured along keep-out-aware legs.
+    assert set(plan.view_waypoint.tolist()) == set(range(n))
+    assert plan.path_length_m <= plan.greedy_path_length_m + 1e-3
