@@ -104,3 +104,244 @@ def _sweep_figure(rows, key, path):
               for name in ("lander", "rover", "combined")}
     return plots.sweep_plot([xs[i] for i in order], series, path, xlabel=key,
                             title=f"Coverage against {key}")
+
+
+# --------------------------------------------------------------------------- sensitivity
+
+# Shape-preserving parameters of the vmapped batch: name -> (low, high, unit, meaning).
+BATCH_PARAMS = {
+    "range_std": (0.0, 100.0, "m", "constant LIDAR range noise (std)"),
+    "range_frac": (0.0, 1.0, "", "range-proportional LIDAR noise (std / range)"),
+    "dropout": (0.0, 0.999, "", "probability a LIDAR return is lost"),
+    "pointing_std_deg": (0.0, 30.0, "deg", "random pan/tilt error per frame (std)"),
+    "pan_offset_deg": (-30.0, 30.0, "deg", "systematic pan bias of every frame"),
+    "tilt_offset_deg": (-30.0, 30.0, "deg", "systematic tilt bias of every frame"),
+    "lander_pos_std": (0.0, 100.0, "m", "lander position error per frame (std)"),
+    "lander_att_std_deg": (0.0, 30.0, "deg", "lander attitude error per frame (std)"),
+    "seed": (0, 2**31 - 1, "", "random seed of the member"),
+}
+
+
+def batch_params(n: int, **values) -> dict[str, np.ndarray]:
+    """A full parameter batch of `n` members: zeros, then the given columns (scalars or (n,)).
+
+    Raises ValueError naming a parameter that is unknown or out of its range.
+    """
+    if not (isinstance(n, int) and n >= 1):
+        raise ValueError(f"batch size must be an integer >= 1, got {n!r}")
+    out = {}
+    for name, (lo, hi, _, _) in BATCH_PARAMS.items():
+        v = np.broadcast_to(np.asarray(values.pop(name, 0), np.float64), (n,))
+        if not np.all(np.isfinite(v)) or np.any(v < lo) or np.any(v > hi):
+            raise ValueError(f"sensitivity parameter {name} must be in [{lo}, {hi}], got "
+                             f"{v.min()}..{v.max()}")
+        out[name] = v.astype(np.int32 if name == "seed" else np.float32)
+    if values:
+        raise ValueError(f"unknown sensitivity parameter {sorted(values)[0]!r}; allowed: "
+                         f"{', '.join(BATCH_PARAMS)}")
+    return out
+
+
+def _observe(params, key, bvh, poses, spec, scan_fn, *, lander: bool):
+    """Simulate one source's frames with pointing/pose errors and LIDAR noise; the model
+    places every return along the *commanded* ray (the error the robot does not know)."""
+    import jax
+    import jax.numpy as jnp
+
+    from skylight_jax import noise, sensors
+
+    k_point, k_pose, k_lidar = jax.random.split(key, 3)
+    actual = poses._replace(pan=poses.pan + jnp.deg2rad(params["pan_offset_deg"]),
+                            tilt=poses.tilt + jnp.deg2rad(params["tilt_offset_deg"]))
+    actual = noise.perturb_pointing(k_point, actual, jnp.deg2rad(params["pointing_std_deg"]))
+    if lander:
+        actual = noise.lander_pose_error(k_pose, actual, params["lander_pos_std"],
+                                         jnp.deg2rad(params["lander_att_std_deg"]))
+    scans = jax.lax.map(lambda p: scan_fn(bvh, p), actual)  # frame by frame, rays vectorized
+    commanded = jax.vmap(sensors.ray_directions, in_axes=(0, None))(poses, spec)
+    rng = jnp.where(scans.valid, scans.range, 0.0)
+    origins = jnp.broadcast_to(poses.position[:, None, :], commanded.shape)
+    points = origins + commanded * rng[..., None]
+    keys = jax.random.split(k_lidar, poses.pan.shape[0])
+    points, valid = jax.vmap(noise.apply_lidar_noise, in_axes=(0, 0, 0, 0, None, None, None))(
+        keys, origins, points, scans.valid, params["range_std"], params["range_frac"],
+        params["dropout"])
+    return points.reshape(-1, 3), valid.reshape(-1)
+
+
+_MEMBER_FNS: dict = {}
+
+
+def member_fn(grid, lander_spec, rover_spec):
+    """The single-member sensitivity function for static (grid, specs), cached.
+
+    ``f(params, bvh, truth, near_truth, lander_poses, rover_poses, informed_poses)`` ->
+    dict of () float32: coverage of the lander, naive-rover and combined (lander + informed)
+    models, and their false-occupied rates (occupied voxels not within one voxel of the
+    truth). Pure JAX: vmap it over a batch of `params` (see `batch_params`).
+    """
+    key = (grid, lander_spec, rover_spec)
+    if key in _MEMBER_FNS:
+        return _MEMBER_FNS[key]
+
+    import dataclasses as dc
+
+    import jax
+    import jax.numpy as jnp
+
+    from skylight_jax import sensors, voxels
+
+    # noise is applied by _observe with traced magnitudes; the scanners are noise-free
+    clean = {"range_noise_std": 0.0, "dropout": 0.0}
+    scan_l = sensors.make_scanner(dc.replace(lander_spec, **clean))
+    scan_r = sensors.make_scanner(dc.replace(rover_spec, **clean))
+
+    def stats(occ, truth, near_truth):
+        occupied = occ == voxels.OCCUPIED
+        cov = jnp.sum(occupied & truth) / jnp.maximum(jnp.sum(truth), 1)
+        false = jnp.sum(occupied & ~near_truth) / jnp.maximum(jnp.sum(occupied), 1)
+        return cov.astype(jnp.float32), false.astype(jnp.float32)
+
+    def f(params, bvh, truth, near_truth, lander_poses, rover_poses, informed_poses):
+        k_l, k_r, k_i = jax.random.split(jax.random.PRNGKey(params["seed"]), 3)
+        occ_l = voxels.occupancy(grid, *_observe(params, k_l, bvh, lander_poses, lander_spec,
+                                                 scan_l, lander=True))
+        occ_r = voxels.occupancy(grid, *_observe(params, k_r, bvh, rover_poses, rover_spec,
+                                                 scan_r, lander=False))
+        occ_i = voxels.occupancy(grid, *_observe(params, k_i, bvh, informed_poses, rover_spec,
+                                                 scan_r, lander=False))
+        out = {}
+        for name, occ in (("lander", occ_l), ("rover", occ_r),
+                          ("combined", jnp.maximum(occ_l, occ_i))):
+            out[f"{name}_coverage"], out[f"{name}_false_occupied"] = stats(
+                occ, truth, near_truth)
+        return out
+
+    _MEMBER_FNS[key] = f
+    return f
+
+
+_BATCH_FNS: dict = {}
+
+
+def _batch_fn(f):
+    import jax
+
+    if f not in _BATCH_FNS:
+        _BATCH_FNS[f] = jax.vmap(f, in_axes=(0, None, None, None, None, None, None))
+    return _BATCH_FNS[f]
+
+
+def sensitivity_inputs(results):
+    """The static inputs of a sensitivity batch, taken from a run's `Results` artifacts."""
+    import jax.numpy as jnp
+
+    from skylight_jax import voxels
+
+    art = results.artifacts
+    if not art:
+        raise ValueError("sensitivity needs a Results from experiment.run (with artifacts)")
+
+    def pose(p):
+        return type(p)(*(jnp.asarray(np.asarray(x), jnp.float32) for x in p))
+
+    truth = np.asarray(art["truth"], bool)
+    near = np.asarray(voxels.dilate(truth, 1), bool)
+    return {
+        "grid": art["grid"], "lander_spec": results.config.lander_lidar,
+        "rover_spec": results.config.rover_lidar,
+        "arrays": (art["bvh"], jnp.asarray(truth), jnp.asarray(near),
+                   pose(art["lander"].mission.poses), pose(art["rover"].mission.poses),
+                   pose(art["plan"].views)),
+    }
+
+
+def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=True):
+    """Evaluate a batch of error settings on a run's planned poses: one vmapped jitted call.
+
+    results: `experiment.run` output (its scene, BVH, truth and the lander, naive-rover and
+    informed-rover poses are reused; nothing is re-planned). params: `batch_params(...)`.
+    sharded: shard the batch over every device (`parallel.sharded_map`); False runs it on one.
+    Returns dict name -> (b,) numpy float32 (see `member_fn`).
+    """
+    from skylight_jax import parallel
+
+    inp = sensitivity_inputs(results)
+    f = member_fn(inp["grid"], inp["lander_spec"], inp["rover_spec"])
+    if sharded:
+        return parallel.sharded_map(_batch_fn(f), params, mesh=mesh, static=inp["arrays"])
+    import jax
+
+    out = parallel._jitted(_batch_fn(f))(jax.tree_util.tree_map(np.asarray, params),
+                                         *inp["arrays"])
+    return jax.tree_util.tree_map(np.asarray, out)
+
+
+def sensitivity_cli(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=True,
+                    overwrite=False):
+    """``skylight-jax sensitivity``: the base run, then every grid point x seed as one batch."""
+    from skylight_jax import experiment, plots
+
+    for name in grid:
+        if name not in BATCH_PARAMS:
+            raise ConfigError(f"unknown sensitivity parameter {name!r}; allowed: "
+                              f"{', '.join(BATCH_PARAMS)}")
+    if not (isinstance(seeds, int) and seeds >= 1):
+        raise ConfigError(f"--seeds must be an integer >= 1, got {seeds!r}")
+    points = _grid_points(grid)
+    cols = {k: [] for k in grid}
+    seed_col = []
+    for assign in points:
+        for s in range(seeds):
+            for k, v in assign.items():
+                try:
+                    cols[k].append(float(v))
+                except ValueError:
+                    raise ConfigError(f"{k} values must be numbers, got {v!r}") from None
+            seed_col.append(s)
+    if "seed" not in cols:
+        cols["seed"] = seed_col
+    try:
+        params = batch_params(len(seed_col), **{k: np.asarray(v) for k, v in cols.items()})
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    io.check_output_dir(out, overwrite)
+    import time
+
+    base = experiment.run(cfg, progress=progress)
+    t0 = time.perf_counter()
+    res = sensitivity(base, params)
+    wall = time.perf_counter() - t0
+    keys = list(grid)
+    head = keys + ["seeds", "lander cov %", "rover cov %", "combined cov %",
+                   "combined false-occ %"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    summary = []
+    for i, assign in enumerate(points):
+        sl = slice(i * seeds, (i + 1) * seeds)
+        row = {k: float(assign[k]) for k in keys}
+        for m in res:
+            row[m] = float(np.mean(res[m][sl]))
+        summary.append(row)
+        lines.append("| " + " | ".join([assign[k] for k in keys] + [str(seeds)] + [
+            f"{100 * row[m]:.1f}" for m in ("lander_coverage", "rover_coverage",
+                                            "combined_coverage", "combined_false_occupied")])
+            + " |")
+    table = "\n".join(lines)
+    table += (f"\n\n{len(seed_col)} members in one vmapped call over "
+              f"{len(__import__('jax').devices())} device(s): {wall:.1f} s")
+    with io.staged_dir(out, overwrite=overwrite) as stage:
+        io.write_json(stage / "sensitivity.json", {
+            "grid": grid, "seeds": seeds, "members": {k: v.tolist() for k, v in res.items()},
+            "params": {k: v.tolist() for k, v in params.items()}, "summary": summary,
+            "batch_wall_s": wall, "base": base.summary})
+        io.write_atomic(stage / "table.md", table + "\n")
+        xk = keys[0]
+        xs = [r[xk] for r in summary]
+        order = np.argsort(xs)
+        plots.sweep_plot([xs[i] for i in order], {
+            m.replace("_", " "): [summary[i][m] for i in order]
+            for m in ("lander_coverage", "rover_coverage", "combined_coverage")},
+            stage / "figures" / "sensitivity.png", xlabel=xk,
+            title=f"Coverage against {xk} (vmapped batch of {len(seed_col)})")
+    return table
