@@ -269,6 +269,7 @@ class _Ray(NamedTuple):
     mx: jax.Array  # (3,) rows of the shear: x' = mx . (v - o), ...
     my: jax.Array
     mz: jax.Array
+    one: jax.Array  # () 1.0 the compiler cannot see through (see _ray_triangles)
 
 
 def _prepare_ray(o, d) -> _Ray:
@@ -288,6 +289,8 @@ def _prepare_ray(o, d) -> _Ray:
         mx=eye[kx] - sx * eye[kz],
         my=eye[ky] - sy * eye[kz],
         mz=sz * eye[kz],
+        # Always 1 (o was made finite by the caller), but not a compile-time constant.
+        one=jnp.where(jnp.isnan(o[0]), 2.0, 1.0).astype(d.dtype),
     )
 
 
@@ -308,9 +311,15 @@ def _ray_triangles(ray: _Ray, tris):
     ax, ay, az = _dot3(a, ray.mx), _dot3(a, ray.my), _dot3(a, ray.mz)
     bx, by, bz = _dot3(b, ray.mx), _dot3(b, ray.my), _dot3(b, ray.mz)
     cx, cy, cz = _dot3(c, ray.mx), _dot3(c, ray.my), _dot3(c, ray.mz)
-    u = cx * by - cy * bx
-    v = ax * cy - ay * cx
-    w = bx * ay - by * ax
+    # Watertightness needs each edge function to be the exact negation of the same edge's
+    # function in the neighbouring triangle, i.e. round(round(p) - round(q)). XLA contracts
+    # p - q into a fused multiply-add, which rounds only one product and breaks the symmetry
+    # (rays slipped through vertices in tests). Scaling both rounded products by a runtime 1
+    # makes any contraction fma(round(p), 1, -round(q)), which is exact again.
+    one = ray.one
+    u = (cx * by) * one - (cy * bx) * one
+    v = (ax * cy) * one - (ay * cx) * one
+    w = (bx * ay) * one - (by * ax) * one
     neg = (u < 0) | (v < 0) | (w < 0)
     pos = (u > 0) | (v > 0) | (w > 0)
     det = u + v + w
