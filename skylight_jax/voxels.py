@@ -138,8 +138,155 @@ def _is_traced(*xs) -> bool:
 
 
 # --------------------------------------------------------------------------------------------
-# The single-ray kernel
+# The traversal kernel: one ray's DDA state, its start and its step
 # --------------------------------------------------------------------------------------------
+
+
+class RayWalk(NamedTuple):
+    """The DDA state of ONE ray (batched with vmap: every field gains a leading axis).
+
+    ijk: (3,) int32, the current voxel. face: (3,) float32, the next face crossed per axis
+    (grid units). t_next: (3,) float32, the ray parameter at that face (inf: never).
+    t: () float32, where the ray entered the current voxel. t_end: () float32, where the
+    clipped segment ends (``t >= t_end``: finished). g0, dg: (3,) float32, origin and
+    direction in grid units (dg = 1 on axes the ray does not move along). moving: (3,) bool.
+    n: () int32, voxels visited so far. stopped: () bool, a reduction asked to stop.
+    """
+
+    ijk: jax.Array
+    face: jax.Array
+    t_next: jax.Array
+    t: jax.Array
+    t_end: jax.Array
+    g0: jax.Array
+    dg: jax.Array
+    moving: jax.Array
+    n: jax.Array
+    stopped: jax.Array
+
+
+def _t_face(w_g0, w_dg, moving, k):
+    # The one crossing-time function that clipping, the start voxel and every step use: one
+    # rounding from the origin (no accumulated increments), monotone in k, so exact ties
+    # (edges, corners) compare equal.
+    return jnp.where(moving, (k - w_g0) / w_dg, jnp.inf)
+
+
+def ray_start(grid: VoxelGrid, origin, direction, t_max) -> RayWalk:
+    """Clip one segment ``origin + t * direction, 0 <= t <= t_max`` to the grid; its start.
+
+    origin: (3,) float, metres; direction: (3,) float, metres per unit t; t_max: () float.
+    Returns the RayWalk positioned on the first voxel (finished at once when the segment has
+    zero length or misses the grid).
+    """
+    f32 = jnp.float32
+    shape_f = jnp.asarray(grid.shape, f32)
+    g0 = (jnp.asarray(origin, f32) - jnp.asarray(grid.origin, f32)) / grid.voxel_size
+    dg = jnp.asarray(direction, f32) / grid.voxel_size
+    t_max = jnp.asarray(t_max, f32)
+    pos = dg > 0
+    moving = pos | (dg < 0)
+    dg = jnp.where(moving, dg, 1.0)
+    step = jnp.where(moving, jnp.where(pos, 1.0, -1.0), 0.0)
+    t_face = functools.partial(_t_face, g0, dg, moving)
+
+    inside_slab = (g0 >= 0) & (g0 < shape_f)
+    t_in = jnp.where(moving, t_face(jnp.where(pos, 0.0, shape_f)),
+                     jnp.where(inside_slab, -jnp.inf, jnp.inf))
+    t_out = jnp.where(moving, t_face(jnp.where(pos, shape_f, 0.0)),
+                      jnp.where(inside_slab, jnp.inf, -jnp.inf))
+    t0 = jnp.maximum(jnp.max(t_in), 0.0)
+    t1 = jnp.minimum(jnp.min(t_out), t_max)
+    active = (t0 < t1) & (t_max > 0) & jnp.any(moving)
+    t0 = jnp.where(active, t0, 0.0)
+
+    # Starting voxel: the one in which the segment spends positive length right after t0;
+    # a +-1 correction makes the floor estimate agree with t_face.
+    est = jnp.floor(g0 + jnp.where(moving, t0 * dg, 0.0))
+    est = est + jnp.where(t_face(jnp.where(pos, est + 1.0, est)) <= t0, step, 0.0)
+    est = est - jnp.where(t_face(jnp.where(pos, est, est + 1.0)) > t0, step, 0.0)
+    est = jnp.clip(est, 0.0, shape_f - 1.0)
+    face = jnp.where(pos, est + 1.0, est)
+    return RayWalk(ijk=est.astype(jnp.int32), face=face, t_next=t_face(face), t=t0,
+                   t_end=jnp.where(active, t1, t0), g0=g0, dg=dg, moving=moving,
+                   n=jnp.int32(0), stopped=jnp.bool_(False))
+
+
+def ray_live(w: RayWalk, max_steps: int):
+    """() bool: the ray has a voxel to visit (not finished, not stopped, within budget)."""
+    return ~w.stopped & (w.t < w.t_end) & (w.n < max_steps)
+
+
+def ray_overflow(w: RayWalk):
+    """() bool: the budget ran out before the segment ended or a reduction stopped it."""
+    return ~w.stopped & (w.t < w.t_end)
+
+
+def ray_visit(grid: VoxelGrid, w: RayWalk, model_flat=None) -> Visit:
+    """The Visit record of the current voxel of one ray."""
+    voxel = grid.flat(w.ijk)
+    state = (jnp.zeros((), _STATE_DTYPE) if model_flat is None
+             else model_flat[voxel].astype(_STATE_DTYPE))
+    t_exit = jnp.minimum(jnp.min(w.t_next), w.t_end)
+    return Visit(w.n, voxel, w.ijk, w.t, t_exit, state)
+
+
+def ray_advance(w: RayWalk, stop) -> RayWalk:
+    """Step one ray into its next voxel; every axis whose face is crossed first steps (ties:
+    a diagonal step through the edge or corner)."""
+    t_min = jnp.min(w.t_next)
+    cross = w.moving & (w.t_next == t_min)
+    step = jnp.where(w.dg > 0, 1, -1).astype(jnp.int32)
+    ijk = w.ijk + jnp.where(cross, step, 0)
+    face = w.face + jnp.where(cross, step, 0).astype(jnp.float32)
+    t_next = jnp.where(cross, _t_face(w.g0, w.dg, w.moving, face), w.t_next)
+    return w._replace(ijk=ijk, face=face, t_next=t_next, t=t_min, n=w.n + 1,
+                      stopped=w.stopped | jnp.asarray(stop, bool))
+
+
+def ray_length_estimate(w: RayWalk):
+    """() float32: voxels the clipped segment crosses (its L1 length in voxels + 1)."""
+    return (w.t_end - w.t) * jnp.sum(jnp.where(w.moving, jnp.abs(w.dg), 0.0)) + 1.0
+
+
+def _walk(grid: VoxelGrid, walks: RayWalk, reduce_batch, carry, model_flat, max_steps: int):
+    """THE loop: step a batch of rays (leading axis) in lockstep until all are finished.
+
+    reduce_batch(carry, visits, live) -> (carry, stop): `visits` is a batched Visit, `live`
+    (c,) bool marks the rays that really visit a voxel this step; `stop` (c,) bool.
+    Returns (walks, carry).
+    """
+    visit = jax.vmap(ray_visit, in_axes=(None, 0, None))
+    advance = jax.vmap(ray_advance)
+    live_of = jax.vmap(ray_live, in_axes=(0, None))
+
+    def cond(s):
+        return jnp.any(live_of(s[0], max_steps))
+
+    def body(s):
+        w, carry = s
+        live = live_of(w, max_steps)
+        carry, stop = reduce_batch(carry, visit(grid, w, model_flat), live)
+        moved = advance(w, stop & live)
+        w = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(live.reshape(live.shape + (1,) * (a.ndim - 1)), a, b),
+            moved, w)
+        return w, carry
+
+    return jax.lax.while_loop(cond, body, (walks, carry))
+
+
+def _lift(reduce: Reduce):
+    """A per-ray reduction as a batched one: vmapped, and frozen on rays that are not live."""
+
+    def reduce_batch(carry, visits, live):
+        new, stop = jax.vmap(reduce)(carry, visits)
+        carry = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(live.reshape(live.shape + (1,) * (a.ndim - 1)), a, b),
+            new, carry)
+        return carry, jnp.asarray(stop, bool) & live
+
+    return reduce_batch
 
 
 def traverse(
@@ -168,79 +315,43 @@ def traverse(
     Returns (carry, overflow): the final carry and a () bool that is True when the budget ran
     out before the segment ended or `reduce` stopped (the walk is then incomplete).
 
-    Jittable and vmappable (see `traverse_batch`); tie-breaking and edge cases are described in
-    the module docstring.
+    Jittable and vmappable; `traverse_batch` is the chunked batch form. Tie-breaking and edge
+    cases are described in the module docstring.
     """
+    steps = _steps(grid, max_steps)
+    model_flat = None if model is None else jnp.ravel(model)
+    w = jax.tree_util.tree_map(lambda x: x[None], ray_start(grid, origin, direction, t_max))
+    carry = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], carry0)
+    w, carry = _walk(grid, w, _lift(reduce), carry, model_flat, steps)
+    return jax.tree_util.tree_map(lambda x: x[0], carry), ray_overflow(
+        jax.tree_util.tree_map(lambda x: x[0], w))
+
+
+def _steps(grid: VoxelGrid, max_steps) -> int:
     steps = default_max_steps(grid) if max_steps is None else int(max_steps)
     if steps < 1:
         raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
-    f32 = jnp.float32
-    shape_i = jnp.asarray(grid.shape, jnp.int32)
-    shape_f = shape_i.astype(f32)
-    lower = jnp.asarray(grid.origin, f32)
-    origin = jnp.asarray(origin, f32)
-    direction = jnp.asarray(direction, f32)
-    t_max = jnp.asarray(t_max, f32)
-    model_flat = None if model is None else jnp.ravel(model)
+    return steps
 
-    # Grid units: voxel faces at integer coordinates.
-    g0 = (origin - lower) / grid.voxel_size
-    dg = direction / grid.voxel_size
-    pos = dg > 0
-    neg = dg < 0
-    moving = pos | neg
-    safe_dg = jnp.where(moving, dg, 1.0)
-    step_i = jnp.where(pos, 1, jnp.where(neg, -1, 0)).astype(jnp.int32)
 
-    def t_face(k):
-        # The one crossing-time function everything below uses (monotone in k per axis).
-        return jnp.where(moving, (k - g0) / safe_dg, jnp.inf)
+def _sorted_chunks(walks: RayWalk, chunk: int):
+    """Sort rays by estimated length (so lockstep chunks do similar work) and split them into
+    (n_chunks, chunk) blocks; padding rays are finished. Returns (blocks, order)."""
+    n = walks.t.shape[0]
+    order = jnp.argsort(jax.vmap(ray_length_estimate)(walks))
+    walks = jax.tree_util.tree_map(lambda x: x[order], walks)
+    n_chunks = max(1, -(-n // chunk))
+    pad = n_chunks * chunk - n
 
-    inside_slab = (g0 >= 0) & (g0 < shape_f)
-    t_in = jnp.where(moving, t_face(jnp.where(pos, 0.0, shape_f)),
-                     jnp.where(inside_slab, -jnp.inf, jnp.inf))
-    t_out = jnp.where(moving, t_face(jnp.where(pos, shape_f, 0.0)),
-                      jnp.where(inside_slab, jnp.inf, -jnp.inf))
-    t0 = jnp.maximum(jnp.max(t_in), 0.0)
-    t1 = jnp.minimum(jnp.min(t_out), t_max)
-    active = (t0 < t1) & (t_max > 0) & jnp.any(moving)
+    def block(x):
+        x = jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)]) if pad else x
+        return x.reshape((n_chunks, chunk) + x.shape[1:])
 
-    # Starting voxel: the one in which the segment spends positive length right after t0,
-    # made consistent with t_face by a +-1 correction of the floor estimate.
-    t0_safe = jnp.where(active, t0, 0.0)
-    est = jnp.floor(g0 + jnp.where(moving, t0_safe * dg, 0.0))
-    exit_face = jnp.where(pos, est + 1.0, est)
-    est = est + jnp.where(moving & (t_face(exit_face) <= t0_safe), step_i, 0).astype(f32)
-    entry_face = jnp.where(pos, est, est + 1.0)
-    est = est - jnp.where(moving & (t_face(entry_face) > t0_safe), step_i, 0).astype(f32)
-    ijk0 = jnp.clip(est, 0.0, shape_f - 1.0).astype(jnp.int32)
-    face0 = jnp.where(pos, ijk0 + 1, ijk0).astype(f32)
-    t_next0 = t_face(face0)
-
-    def cond(s):
-        _, _, _, t, n, _, stopped = s
-        return active & ~stopped & (t < t1) & (n < steps)
-
-    def body(s):
-        ijk, face, t_next, t, n, carry, _ = s
-        voxel = grid.flat(ijk)
-        t_exit = jnp.minimum(jnp.min(t_next), t1)
-        if model_flat is None:
-            state = jnp.zeros((), _STATE_DTYPE)
-        else:
-            state = model_flat[voxel]
-        carry, stop = reduce(carry, Visit(n, voxel, ijk, t, t_exit, state))
-        t_min = jnp.min(t_next)
-        advance = moving & (t_next == t_min)
-        ijk = ijk + jnp.where(advance, step_i, 0)
-        face = face + jnp.where(advance, step_i, 0).astype(f32)
-        t_next = jnp.where(advance, t_face(face), t_next)
-        return ijk, face, t_next, t_min, n + 1, carry, jnp.asarray(stop, bool)
-
-    state0 = (ijk0, face0, t_next0, t0, jnp.int32(0), carry0, jnp.bool_(False))
-    _, _, _, t, _, carry, stopped = jax.lax.while_loop(cond, body, state0)
-    overflow = active & ~stopped & (t < t1)
-    return carry, overflow
+    blocks = jax.tree_util.tree_map(block, walks)
+    if pad:  # padding rays: copies of the shortest ray, marked finished
+        keep = (jnp.arange(n_chunks * chunk) < n).reshape(n_chunks, chunk)
+        blocks = blocks._replace(t_end=jnp.where(keep, blocks.t_end, blocks.t))
+    return blocks, order
 
 
 def traverse_batch(
@@ -255,34 +366,37 @@ def traverse_batch(
     max_steps: int | None = None,
     chunk_size: int | None = None,
 ):
-    """`traverse` lifted over rays with vmap and chunked with `lax.map`.
+    """`traverse` over a batch of rays: vmapped kernel, chunked with `lax.map`.
 
     origins, directions: (n, 3) float, metres; t_max: () or (n,) float.
     carry0: the initial carry of every ray (the same pytree for all).
-    chunk_size: static, rays per vmapped chunk (None: all at once).
+    chunk_size: static, rays stepped in lockstep per chunk (None: `default_chunk_size`).
+    Rays are sorted by length before chunking (chunks then finish together) and the results
+    put back in input order, so results do not depend on chunk_size.
 
     Returns (carry, overflow): the carry pytree with a leading (n,) axis and (n,) bool.
     """
+    steps = _steps(grid, max_steps)
     origins = jnp.asarray(origins, jnp.float32)
     directions = jnp.asarray(directions, jnp.float32)
     n = origins.shape[0]
     t_max = jnp.broadcast_to(jnp.asarray(t_max, jnp.float32), (n,))
+    chunk = min(default_chunk_size(grid) if chunk_size is None else int(chunk_size), max(n, 1))
+    model_flat = None if model is None else jnp.ravel(model)
+    walks = jax.vmap(ray_start, in_axes=(None, 0, 0, 0))(grid, origins, directions, t_max)
+    blocks, order = _sorted_chunks(walks, chunk)
+    carry_block = jax.tree_util.tree_map(
+        lambda x: jnp.broadcast_to(jnp.asarray(x), (chunk,) + jnp.shape(x)), carry0)
+    reduce_batch = _lift(reduce)
 
-    def one(o, d, tm):
-        return traverse(grid, o, d, tm, reduce, carry0, model=model, max_steps=max_steps)
+    def one_chunk(w):
+        w, carry = _walk(grid, w, reduce_batch, carry_block, model_flat, steps)
+        return carry, jax.vmap(ray_overflow)(w)
 
-    batched = jax.vmap(one)
-    if chunk_size is None or n <= chunk_size:
-        return batched(origins, directions, t_max)
-    n_chunks = -(-n // chunk_size)
-    pad = n_chunks * chunk_size - n
-    # Padding rays have t_max = 0: they visit nothing.
-    o = jnp.pad(origins, ((0, pad), (0, 0))).reshape(n_chunks, chunk_size, 3)
-    d = jnp.pad(directions, ((0, pad), (0, 0))).reshape(n_chunks, chunk_size, 3)
-    tm = jnp.pad(t_max, (0, pad)).reshape(n_chunks, chunk_size)
-    out = jax.lax.map(lambda xs: batched(*xs), (o, d, tm))
-    return jax.tree_util.tree_map(lambda x: x.reshape((n_chunks * chunk_size,) + x.shape[2:])[:n],
-                                  out)
+    carry, overflow = jax.lax.map(one_chunk, blocks)
+    inverse = jnp.zeros_like(order).at[order].set(jnp.arange(n, dtype=order.dtype))
+    return jax.tree_util.tree_map(
+        lambda x: x.reshape((-1,) + x.shape[2:])[:n][inverse], (carry, overflow))
 
 
 # --------------------------------------------------------------------------------------------
@@ -290,11 +404,20 @@ def traverse_batch(
 # --------------------------------------------------------------------------------------------
 
 
-def _emit_until_occupied(buf, visit: Visit):
-    """Carving: record every voxel up to (not including) the first OCCUPIED one."""
-    hit = visit.state == OCCUPIED
-    buf = buf.at[visit.step].set(jnp.where(hit, -1, visit.voxel))
-    return buf, hit
+def _carve_reduce(grid: VoxelGrid):
+    """Carving, a batched reduction over ONE shared bool mask of visited voxels.
+
+    Every live ray marks its voxel until (not including) its first OCCUPIED voxel. All writes
+    store True, so duplicate ids within a step and across rays cannot lose or corrupt updates
+    on any backend (no atomics, no read-modify-write), and the result is order independent.
+    """
+
+    def reduce_batch(visited, visits: Visit, live):
+        hit = visits.state == OCCUPIED
+        ids = jnp.where(live & ~hit, visits.voxel, grid.size)
+        return visited.at[ids].set(True, mode="drop"), hit
+
+    return reduce_batch
 
 
 def _emit_all(buf, visit: Visit):
@@ -391,27 +514,17 @@ def _carve_impl(grid, origins, points, model, valid, miss_directions, miss_range
         t_max = jnp.ones_like(t_max)
 
     chunk = min(chunk, max(n, 1))
-    n_chunks = max(1, -(-n // chunk))
-    pad = n_chunks * chunk - n
-    o = jnp.pad(origins, ((0, pad), (0, 0))).reshape(n_chunks, chunk, 3)
-    d = jnp.pad(directions, ((0, pad), (0, 0))).reshape(n_chunks, chunk, 3)
-    tm = jnp.pad(t_max, (0, pad)).reshape(n_chunks, chunk)
-    buf0 = jnp.full((steps,), -1, jnp.int32)
     occ_flat = occ.reshape(-1)
+    walks = jax.vmap(ray_start, in_axes=(None, 0, 0, 0))(grid, origins, directions, t_max)
+    blocks, _ = _sorted_chunks(walks, chunk)
 
-    def one(o1, d1, t1):
-        return traverse(grid, o1, d1, t1, _emit_until_occupied, buf0, model=occ_flat,
-                        max_steps=steps)
-
-    def chunk_step(carry, xs):
+    def chunk_step(carry, w):
         visited, overflow = carry
-        ids, ovf = jax.vmap(one)(*xs)
-        ids = jnp.where(ids >= 0, ids, grid.size).reshape(-1)
-        visited = visited.at[ids].set(True, mode="drop")
-        return (visited, overflow | jnp.any(ovf)), None
+        w, visited = _walk(grid, w, _carve_reduce(grid), visited, occ_flat, steps)
+        return (visited, overflow | jnp.any(jax.vmap(ray_overflow)(w))), None
 
     init = (jnp.zeros(grid.size, bool), jnp.bool_(False))
-    (visited, overflow), _ = jax.lax.scan(chunk_step, init, (o, d, tm))
+    (visited, overflow), _ = jax.lax.scan(chunk_step, init, blocks)
     carved = jnp.where(visited, jnp.maximum(occ_flat, EMPTY), occ_flat).astype(_STATE_DTYPE)
     return carved.reshape(grid.shape), overflow
 

@@ -1,0 +1,270 @@
+"""Benchmark: JAX carving vs OctoMap's insertPointCloud on the same rays at 0.5 m.
+
+Prints, for a lander pass and a rover pass of the paper scene: rays/s and voxel steps/s of
+`voxels.carve` and of ``octomap.OcTree(0.5).insertPointCloud`` (one call per frame, the same
+rays), and their ratio; then carves a ~40 million-voxel grid (0.25 m over the target area and
+the pit) in a fresh subprocess and prints its peak RSS.
+
+Voxel steps are counted with the JAX traversal itself (a counting reduction over
+`voxels.traverse_batch`): the voxels each ray visits inside the grid until it stops at an
+OCCUPIED voxel. OctoMap has no bounded grid and walks every beam from the sensor, so for the
+lander (sensor hundreds of metres up) it does more steps than the clipped JAX walk; both its
+own step count (estimated as the L1 length of each beam in voxels) and the rays/s of the same
+rays are printed so the comparison can be read either way.
+
+Rays come from `scene.make_scene` + `sensors.scan_many` when those modules exist, otherwise
+from a synthetic scene (heightfield terrain with a 30 m radius, 40 m deep cylindrical pit, ray
+cast with Embree through trimesh).
+
+Usage: .venv/bin/python experiments/bench_carve.py [--frames-lander 24] [--frames-rover 16]
+       [--repeats 3] [--skip-big] [--big-only]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from skylight_jax import voxels
+from skylight_jax.grid import VoxelGrid
+
+PIT_RADIUS = 30.0  # section 4.1: 30 m radius, about 40 m deep, 100 m square target area
+PIT_DEPTH = 40.0
+TARGET = 100.0
+
+
+# --------------------------------------------------------------------------------------------
+# scene and rays
+
+
+def _synthetic_mesh(size=300.0, spacing=1.0):
+    """Heightfield terrain (gentle undulation) with a near-vertical cylindrical pit."""
+    import trimesh
+
+    n = int(size / spacing) + 1
+    xs = np.linspace(-size / 2, size / 2, n)
+    x, y = np.meshgrid(xs, xs, indexing="ij")
+    r = np.hypot(x, y)
+    z = 0.6 * np.sin(x / 17.0) * np.cos(y / 23.0)
+    wall = np.clip((r - PIT_RADIUS) / spacing, 0.0, 1.0)  # one cell wide wall
+    z = np.where(r < PIT_RADIUS + spacing, -PIT_DEPTH + wall * (PIT_DEPTH + z), z)
+    verts = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                            np.stack([a, c, d], -1).reshape(-1, 3)])
+    return trimesh.Trimesh(verts, faces, process=False)
+
+
+def _frame_dirs(position, target, fov_deg, res):
+    f = target - position
+    f = f / np.linalg.norm(f)
+    right = np.cross(f, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, f)
+    half = np.tan(np.radians(fov_deg) / 2)
+    u = np.linspace(-half, half, res)
+    uu, vv = np.meshgrid(u, u[::-1])
+    d = f + uu[..., None] * right + vv[..., None] * up
+    return (d / np.linalg.norm(d, axis=-1, keepdims=True)).reshape(-1, 3)
+
+
+def _synthetic_passes(n_lander, n_rover, res=128):
+    """Lander frames along a glide slope over the pit, rover frames around the keep-out ring."""
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    mesh = _synthetic_mesh()
+    caster = RayMeshIntersector(mesh)
+    rng = np.random.default_rng(0)
+
+    def cast(position, dirs, max_range):
+        origins = np.broadcast_to(position, dirs.shape).astype(np.float64)
+        locs, ray_idx, _ = caster.intersects_location(origins, dirs, multiple_hits=False)
+        points = origins.copy()
+        valid = np.zeros(len(dirs), bool)
+        dist = np.linalg.norm(locs - origins[ray_idx], axis=1)
+        ok = dist <= max_range
+        points[ray_idx[ok]] = locs[ok]
+        valid[ray_idx[ok]] = True
+        return origins.astype(np.float32), points.astype(np.float32), valid
+
+    lander = []
+    for k in range(n_lander):  # section 4.3: glide from ~450 m to ~150 m, looking forward/sides
+        s = k / max(n_lander - 1, 1)
+        pos = np.array([-500.0 + 420.0 * s, 0.0, 450.0 - 300.0 * s])
+        target = np.array([*rng.uniform(-35, 35, 2), -20.0 * rng.random()])
+        lander.append(cast(pos, _frame_dirs(pos, target, 15.0, res), 1000.0))
+    rover = []
+    for k in range(n_rover):  # section 4.4: 1.5 m mast on the keep-out ring, facing the pit
+        ang = 2 * np.pi * k / n_rover
+        pos = np.array([40.0 * np.cos(ang), 40.0 * np.sin(ang), 1.5])
+        target = np.array([-10.0 * np.cos(ang), -10.0 * np.sin(ang), -25.0])
+        rover.append(cast(pos, _frame_dirs(pos, target, 45.0, res), 200.0))
+    return lander, rover, "synthetic heightfield + cylindrical pit (Embree)"
+
+
+def _real_passes(n_lander, n_rover):
+    """Frames from the project's scene and sensor modules (lander flyover, naive rover path)."""
+    from skylight_jax import missions, raycast, scene, sensors
+
+    sc = scene.make_scene(scene.SceneConfig())
+    bvh = raycast.build_bvh(np.asarray(sc.mesh.vertices), np.asarray(sc.mesh.faces))
+    out = []
+    for poses, spec, n in ((missions.lander_poses(sc), sensors.LANDER_LIDAR, n_lander),
+                           (missions.naive_rover_poses(sc), sensors.ROVER_LIDAR, n_rover)):
+        m = poses.pan.shape[0]
+        sel = np.linspace(0, m - 1, min(n, m)).round().astype(int)
+        sub = jax.tree_util.tree_map(lambda x, s=sel: x[s], poses)
+        scan = sensors.scan_many(bvh, sub, spec)
+        out.append([(np.asarray(scan.origins[i]), np.asarray(scan.points[i]),
+                     np.asarray(scan.valid[i])) for i in range(len(sel))])
+    return out[0], out[1], "skylight_jax.scene + sensors.scan_many"
+
+
+def passes(n_lander, n_rover):
+    try:
+        return _real_passes(n_lander, n_rover)
+    except (ImportError, AttributeError) as err:
+        print(f"# scene/sensors/missions not usable ({err!r}); using the synthetic scene")
+        return _synthetic_passes(n_lander, n_rover)
+
+
+def target_grid(voxel_size):
+    """The target area (100 m square) and the pit, from below the floor to above the rim."""
+    half = TARGET / 2
+    return VoxelGrid.covering((-half, -half, -PIT_DEPTH - 2.0), (half, half, 6.0), voxel_size)
+
+
+# --------------------------------------------------------------------------------------------
+# measurements
+
+
+def _count_until_occupied(n, visit):
+    return n + 1, visit.state == voxels.OCCUPIED
+
+
+_count_jit = jax.jit(
+    lambda grid, o, d, occ: voxels.traverse_batch(grid, o, d, 1.0, _count_until_occupied,
+                                                  jnp.int32(0), model=occ, chunk_size=8192)[0],
+    static_argnums=0)
+
+
+def voxel_steps(grid, origins, points, valid):
+    """Voxels the carving walk visits (inside the grid, up to the first OCCUPIED voxel)."""
+    occ = voxels.occupancy(grid, points, valid)
+    d = np.where(valid[:, None], points - origins, 0.0).astype(np.float32)
+    return int(jnp.sum(_count_jit(grid, origins, d, occ)))
+
+
+def octomap_steps(origins, points, valid, voxel_size):
+    """OctoMap's own walk length: L1 beam length in voxels (it is not clipped to a grid)."""
+    d = np.abs(points[valid] - origins[valid]) / voxel_size
+    return int(np.sum(np.ceil(d)))
+
+
+def time_jax(grid, origins, points, valid, repeats):
+    voxels.carve(grid, origins, points, valid=valid).block_until_ready()  # compile
+    best = np.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        voxels.carve(grid, origins, points, valid=valid).block_until_ready()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def time_octomap(frames, voxel_size, repeats):
+    import octomap
+
+    best = np.inf
+    for _ in range(repeats):
+        tree = octomap.OcTree(voxel_size)
+        t = time.perf_counter()
+        for o, p, v in frames:
+            tree.insertPointCloud(p[v].astype(np.float64), o[0].astype(np.float64),
+                                  maxrange=-1.0)
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def bench_pass(name, frames, grid, repeats):
+    origins = np.concatenate([f[0] for f in frames])
+    points = np.concatenate([f[1] for f in frames])
+    valid = np.concatenate([f[2] for f in frames])
+    n = len(origins)
+    steps = voxel_steps(grid, origins, points, valid)
+    t_jax = time_jax(grid, origins, points, valid, repeats)
+    t_oct = time_octomap(frames, grid.voxel_size, repeats)
+    o_steps = octomap_steps(origins, points, valid, grid.voxel_size)
+    return dict(name=name, frames=len(frames), rays=n, valid=int(valid.sum()), steps=steps,
+                t_jax=t_jax, t_oct=t_oct, octomap_own_steps=o_steps)
+
+
+def big_grid_run(n_lander, n_rover):
+    """Carve both passes into the 0.25 m grid; returns a JSON line with time and peak RSS."""
+    lander, rover, source = passes(n_lander, n_rover)
+    frames = lander + rover
+    origins = np.concatenate([f[0] for f in frames])
+    points = np.concatenate([f[1] for f in frames])
+    valid = np.concatenate([f[2] for f in frames])
+    grid = target_grid(0.25)
+    t = time.perf_counter()
+    model = np.asarray(voxels.carve(grid, origins, points, valid=valid))
+    dt = time.perf_counter() - t
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB
+    counts = np.bincount(model.ravel(), minlength=3)
+    print(json.dumps(dict(shape=grid.shape, voxels=grid.size, rays=len(origins), seconds=dt,
+                          peak_rss_gib=rss, empty=int(counts[1]), occupied=int(counts[2]),
+                          chunk=voxels.default_chunk_size(grid), source=source)))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames-lander", type=int, default=24)
+    ap.add_argument("--frames-rover", type=int, default=16)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--skip-big", action="store_true")
+    ap.add_argument("--big-only", action="store_true")
+    args = ap.parse_args(argv)
+    if args.big_only:
+        big_grid_run(args.frames_lander, args.frames_rover)
+        return
+    print(f"# machine: {jax.devices()[0].platform}, {os.cpu_count()} cores "
+          f"(shared with other jobs: timings are noisy), jax {jax.__version__}")
+    lander, rover, source = passes(args.frames_lander, args.frames_rover)
+    grid = target_grid(0.5)
+    print(f"# rays from: {source}; grid {grid.shape} = {grid.size:,} voxels at 0.5 m; "
+          f"best of {args.repeats}")
+    hdr = (f"{'pass':8s} {'frames':>6s} {'rays':>8s} {'steps':>11s} {'jax s':>8s} "
+           f"{'jax rays/s':>11s} {'jax steps/s':>12s} {'octo s':>8s} {'octo rays/s':>11s} "
+           f"{'octo steps/s':>12s} {'ratio':>6s} {'octo own steps/s':>16s}")
+    print(hdr)
+    for name, frames in (("lander", lander), ("rover", rover)):
+        r = bench_pass(name, frames, grid, args.repeats)
+        print(f"{name:8s} {r['frames']:6d} {r['rays']:8d} {r['steps']:11,d} {r['t_jax']:8.3f} "
+              f"{r['rays'] / r['t_jax']:11.3g} {r['steps'] / r['t_jax']:12.3g} "
+              f"{r['t_oct']:8.3f} {r['rays'] / r['t_oct']:11.3g} "
+              f"{r['steps'] / r['t_oct']:12.3g} {r['t_oct'] / r['t_jax']:6.1f} "
+              f"{r['octomap_own_steps'] / r['t_oct']:16.3g}")
+    print("# ratio = OctoMap time / JAX time for the same rays (same steps/s basis); "
+          "'octo own steps/s' counts OctoMap's unclipped beams")
+    if not args.skip_big:
+        cmd = [sys.executable, __file__, "--big-only", "--frames-lander",
+               str(args.frames_lander), "--frames-rover", str(args.frames_rover)]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        big = json.loads(out.stdout.strip().splitlines()[-1])
+        print(f"# 0.25 m grid {tuple(big['shape'])} = {big['voxels'] / 1e6:.1f} M voxels, "
+              f"{big['rays']:,} rays: {big['seconds']:.2f} s (incl. compile), "
+              f"peak RSS {big['peak_rss_gib']:.2f} GiB (target <= 4 GiB), chunk {big['chunk']}")
+
+
+if __name__ == "__main__":
+    main()
