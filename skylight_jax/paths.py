@@ -47,68 +47,93 @@ def keepout_radius(pit_radius: float, keepout_width: float) -> float:
     return float(pit_radius) + float(keepout_width)
 
 
-def _safe_norm(v):
+def _xp(*xs):
+    """numpy for host inputs (float64 route measurements), jax.numpy otherwise (jit/vmap)."""
+    if all(isinstance(x, np.ndarray | np.generic | float | int) for x in xs):
+        return np
+    return jnp
+
+
+def _prep(xp, a, b, center, radius):
+    dt = np.float64 if xp is np else jnp.float32
+    a = xp.asarray(a, dt)[..., :2]
+    b = xp.asarray(b, dt)[..., :2]
+    c = xp.asarray(center, dt)[..., :2]
+    return a, b, c, xp.asarray(radius, dt)
+
+
+def _safe_norm(xp, v):
     """|v| over the last axis with a NaN-free gradient at 0."""
-    sq = jnp.sum(v * v, axis=-1)
+    sq = xp.sum(v * v, axis=-1)
     ok = sq > 0
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+    return xp.where(ok, xp.sqrt(xp.where(ok, sq, 1.0)), 0.0)
+
+
+def _hits(xp, a, b, c, r):
+    pa, ab = a - c, b - a
+    ab2 = xp.sum(ab * ab, axis=-1)
+    s = xp.clip(-xp.sum(pa * ab, axis=-1) / xp.where(ab2 > 0, ab2, 1.0), 0.0, 1.0)
+    closest = pa + s[..., None] * ab
+    # A relative tolerance so that a path that grazes the circle (the tangent segments of
+    # our own detours) is not reported as crossing it.
+    return _safe_norm(xp, closest) < r * (1.0 - 1e-5)
 
 
 def segment_hits_disk(a, b, center, radius):
     """Whether the segment a-b passes through the open disk.
 
-    a, b: (2,) float, metres; center: (2,) float, metres; radius: float, metres.
-    Returns a bool scalar (jax). Touching the circle tangentially does not count.
+    a, b: (..., 2) float, metres; center: (2,) float, metres; radius: float, metres.
+    Returns bool (...,): numpy for numpy inputs, jax otherwise. Touching the circle
+    tangentially does not count.
     """
-    a = jnp.asarray(a, jnp.float32)[..., :2]
-    b = jnp.asarray(b, jnp.float32)[..., :2]
-    c = jnp.asarray(center, jnp.float32)[..., :2]
-    pa, ab = a - c, b - a
-    ab2 = jnp.sum(ab * ab, axis=-1)
-    s = jnp.clip(-jnp.sum(pa * ab, axis=-1) / jnp.where(ab2 > 0, ab2, 1.0), 0.0, 1.0)
-    closest = pa + s[..., None] * ab
-    # A relative tolerance so that a path that grazes the circle (the tangent segments of
-    # our own detours) is not reported as crossing it.
-    return _safe_norm(closest) < radius * (1.0 - 1e-5)
+    xp = _xp(a, b, center, radius)
+    return _hits(xp, *_prep(xp, a, b, center, radius))
 
 
 def path_length(a, b, center, radius):
     """Length of the shortest path from a to b that stays outside the disk, metres.
 
-    a, b: (2,) or (3,) float, metres (z ignored); center: (2,) float; radius: float, metres.
-    Returns a float32 scalar. Points inside the disk are treated as if they were on its
-    circle (the tangent length is 0); the rover never stands there. Jittable and vmappable.
+    a, b: (..., 2) or (..., 3) float, metres (z ignored); center: (2,) float; radius: float,
+    metres. Returns (...,) float: float64 numpy for numpy inputs (host route measurement),
+    float32 jax otherwise (jittable and vmappable). Points inside the disk are treated as if
+    they were on its circle (the tangent length is 0); the rover never stands there.
     """
-    a = jnp.asarray(a, jnp.float32)[..., :2]
-    b = jnp.asarray(b, jnp.float32)[..., :2]
-    c = jnp.asarray(center, jnp.float32)[..., :2]
-    r = jnp.asarray(radius, jnp.float32)
+    xp = _xp(a, b, center, radius)
+    a, b, c, r = _prep(xp, a, b, center, radius)
     pa, pb = a - c, b - c
-    straight = _safe_norm(b - a)
-    da = jnp.maximum(_safe_norm(pa), r)
-    db = jnp.maximum(_safe_norm(pb), r)
+    straight = _safe_norm(xp, b - a)
+    da = xp.maximum(_safe_norm(xp, pa), r)
+    db = xp.maximum(_safe_norm(xp, pb), r)
     cross = pa[..., 0] * pb[..., 1] - pa[..., 1] * pb[..., 0]
-    dot = jnp.sum(pa * pb, axis=-1)
-    theta = jnp.arctan2(jnp.abs(cross), dot)  # angle between the radii, in [0, pi]
-    r_safe = jnp.where(r > 0, r, 1.0)
-    alpha_a = jnp.arccos(jnp.clip(r_safe / da, -1.0, 1.0))
-    alpha_b = jnp.arccos(jnp.clip(r_safe / db, -1.0, 1.0))
-    arc = jnp.maximum(theta - alpha_a - alpha_b, 0.0)
-    tangents = jnp.sqrt(jnp.maximum(da * da - r * r, 0.0)) + jnp.sqrt(
-        jnp.maximum(db * db - r * r, 0.0)
+    dot = xp.sum(pa * pb, axis=-1)
+    theta = xp.arctan2(xp.abs(cross), dot)  # angle between the radii, in [0, pi]
+    r_safe = xp.where(r > 0, r, 1.0)
+    alpha_a = xp.arccos(xp.clip(r_safe / da, -1.0, 1.0))
+    alpha_b = xp.arccos(xp.clip(r_safe / db, -1.0, 1.0))
+    arc = xp.maximum(theta - alpha_a - alpha_b, 0.0)
+    tangents = xp.sqrt(xp.maximum(da * da - r * r, 0.0)) + xp.sqrt(
+        xp.maximum(db * db - r * r, 0.0)
     )
     detour = tangents + r * arc
-    hits = segment_hits_disk(a, b, c, r) & (r > 0)
-    return jnp.where(hits, detour, straight)
+    hits = _hits(xp, a, b, c, r) & (r > 0)
+    return xp.where(hits, detour, straight)
 
 
 def path_lengths_from(a, points, center, radius):
-    """(n,) float32 keep-out path lengths from one point a (2,) to points (n, 2), metres."""
+    """(n,) keep-out path lengths from one point a (2,) to points (n, 2), metres.
+
+    numpy in, numpy out (float64); jax in (or under jit), float32 jax out.
+    """
+    if _xp(a, points, center, radius) is np:
+        return path_length(np.asarray(a)[None], points, center, radius)
     return jax.vmap(path_length, in_axes=(None, 0, None, None))(a, points, center, radius)
 
 
 def pairwise_path_lengths(points, center, radius):
-    """(n, n) float32 keep-out path lengths between all pairs of points (n, 2), metres."""
+    """(n, n) keep-out path lengths between all pairs of points (n, 2), metres (as above)."""
+    if _xp(points, center, radius) is np:
+        p = np.asarray(points)
+        return path_length(p[:, None], p[None], center, radius)
     return jax.vmap(path_lengths_from, in_axes=(0, None, None, None))(
         points, points, center, radius
     )
@@ -130,7 +155,7 @@ def path_polyline(a, b, center, radius: float, arc_step_m: float = 0.5) -> np.nd
     b = np.asarray(b, np.float64)[:2]
     c = np.asarray(center, np.float64)[:2]
     r = float(radius)
-    if r <= 0 or not bool(segment_hits_disk(a, b, c, r)):
+    if r <= 0 or not bool(_hits(np, a, b, c, r)):
         return np.stack([a, b])
     pa, pb = a - c, b - c
     da = max(float(np.hypot(*pa)), r)
@@ -175,15 +200,14 @@ def route_polyline(
 
 def route_length(waypoints, center, radius: float) -> float:
     """Exact keep-out path length through waypoints (m, 2+) in order, metres."""
-    wp = np.asarray(waypoints, np.float32)
+    wp = np.asarray(waypoints, np.float64)
     if wp.ndim != 2 or wp.shape[0] == 0:
         raise ValueError(f"waypoints must have shape (m, 2) with m >= 1, got {wp.shape}")
     if wp.shape[0] < 2:
         return 0.0
-    legs = jax.vmap(path_length, in_axes=(0, 0, None, None))(
-        wp[:-1, :2], wp[1:, :2], np.asarray(center, np.float32), np.float32(radius)
-    )
-    return float(np.sum(np.asarray(legs, np.float64)))
+    legs = path_length(wp[:-1, :2], wp[1:, :2], np.asarray(center, np.float64),
+                       np.float64(radius))
+    return float(np.sum(legs))
 
 
 def polyline_length(poly) -> float:

@@ -116,6 +116,10 @@ def test_pairwise_is_symmetric_and_matches_single_calls():
     mat = np.asarray(paths.pairwise_path_lengths(pts, CENTER, RADIUS))
     np.testing.assert_allclose(mat, mat.T, rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(np.diag(mat), 0, atol=1e-5)
+    # The host (numpy float64) and jax (float32) evaluations agree.
+    jmat = np.asarray(paths.pairwise_path_lengths(jax.numpy.asarray(pts), CENTER, RADIUS))
+    assert isinstance(mat, np.ndarray) and mat.dtype == np.float64
+    np.testing.assert_allclose(jmat, mat, rtol=1e-5, atol=1e-4)
     for i in range(len(pts)):
         for j in range(len(pts)):
             single = float(paths.path_length(pts[i], pts[j], CENTER, RADIUS))

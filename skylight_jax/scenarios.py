@@ -1,0 +1,307 @@
+"""The paper's three mission scenarios, end to end (section 4.1).
+
+1. `run_lander_only`: the lander's flyover scans alone (section 4.3, result 5.1).
+2. `run_rover_only`: the rover alone on the naive full-coverage path (4.4, result 5.2).
+3. `run_informed`: the lander flyover, then a rover whose waypoints and views are planned
+   from the holes of the lander model (3.3, 4.5, result 5.3); its scans are merged with the
+   lander's.
+
+Each takes ``(scene, bvh, grid, truth, cfg)`` and returns a `ScenarioResult` with the model,
+coverage (overall and by region), the rover path length and what the figures need. Stages
+are plain host-side calls into the jitted kernels of `sensors`, `voxels` and `planning`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from skylight_jax import missions, planning, sensors, voxels
+from skylight_jax.grid import VoxelGrid
+
+__all__ = [
+    "ScenarioConfig",
+    "ScenarioResult",
+    "scan_frames",
+    "run_lander_only",
+    "run_rover_only",
+    "run_informed",
+    "run_all",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class ScenarioConfig:
+    """Settings of all three scenarios (each part's defaults are the paper's).
+
+    lander, rover, planner: the mission configs. lander_lidar, rover_lidar: sensor specs
+    (section 4.3: 15 deg 128 x 128; 4.4: 45 deg 128 x 128). frames_per_call: frames cast per
+    `scan_many` call (bounds memory; the last call is padded, so it never recompiles).
+    backend: ray-casting backend for `sensors.scan_many`. keepout_width_m: the keep-out ring
+    used for the "rim" region of the coverage table. keep_scans: keep every frame's rays in
+    the result (for figures and for reusing case 1 in case 3; ~28 bytes a ray).
+    """
+
+    lander: missions.LanderConfig = missions.LanderConfig()
+    rover: missions.NaiveRoverConfig = missions.NaiveRoverConfig()
+    planner: planning.PlannerConfig = planning.PlannerConfig()
+    lander_lidar: sensors.LidarSpec = sensors.LANDER_LIDAR
+    rover_lidar: sensors.LidarSpec = sensors.ROVER_LIDAR
+    frames_per_call: int = 32
+    backend: str = "auto"
+    keep_scans: bool = True
+
+    def __post_init__(self):
+        checks = (("lander", missions.LanderConfig), ("rover", missions.NaiveRoverConfig),
+                  ("planner", planning.PlannerConfig), ("lander_lidar", sensors.LidarSpec),
+                  ("rover_lidar", sensors.LidarSpec))
+        for name, cls in checks:
+            if not isinstance(getattr(self, name), cls):
+                raise ValueError(f"ScenarioConfig.{name} must be a {cls.__name__}, got "
+                                 f"{type(getattr(self, name)).__name__}")
+        if not (isinstance(self.frames_per_call, int) and self.frames_per_call >= 1):
+            raise ValueError(f"ScenarioConfig.frames_per_call must be an integer >= 1, got "
+                             f"{self.frames_per_call!r}")
+        if self.backend not in ("auto", "jax", "embree"):
+            raise ValueError(f"ScenarioConfig.backend must be 'auto', 'jax' or 'embree', got "
+                             f"{self.backend!r}")
+        if self.rover.keepout_width_m != self.planner.keepout_width_m:
+            raise ValueError("ScenarioConfig.planner.keepout_width_m must equal "
+                             f"rover.keepout_width_m ({self.rover.keepout_width_m}), got "
+                             f"{self.planner.keepout_width_m}")
+
+    @classmethod
+    def small(cls, **overrides) -> ScenarioConfig:
+        """Settings scaled to `SceneConfig.small()` (60 m target area, 10 m pit) for tests.
+
+        The lander lands 45 m past the pit from a 150 m start; lidars are 32 x 32 (rover)
+        and 48 x 48 (lander) so a scenario runs in seconds on a CPU.
+        """
+        params = dict(
+            lander=missions.LanderConfig(start_altitude_m=150.0, landing_offset_m=45.0,
+                                         hover_altitude_m=25.0, scan_start_m=120.0,
+                                         final_altitude_m=8.0, raster_half_width_m=15.0,
+                                         landing_half_width_m=8.0),
+            rover=missions.NaiveRoverConfig(keepout_width_m=3.0, desired_resolution_m=1.0),
+            planner=planning.PlannerConfig(keepout_width_m=3.0, score_resolution=16,
+                                           grid_spacing_m=6.0),
+            lander_lidar=sensors.LidarSpec(fov_deg=15.0, resolution=48, max_range=1000.0),
+            rover_lidar=sensors.LidarSpec(fov_deg=45.0, resolution=32, max_range=60.0),
+        )
+        params.update(overrides)
+        return cls(**params)
+
+
+class ScenarioResult(NamedTuple):
+    """One scenario's outcome (host values).
+
+    name: "lander", "rover" or "informed". model: (nx, ny, nz) uint8 voxel states.
+    coverage: float, fraction of truth voxels OCCUPIED in the model (section 4.1).
+    coverage_by_region: dict region -> float (`voxels.region_masks` regions plus "all").
+    path_length_m: rover path length (0.0 for the lander alone).
+    poses: `sensors.Pose` (m,) of every frame taken (lander and rover frames for case 3).
+    source: (m,) int8, 0 for a lander frame, 1 for a rover frame.
+    path: (k, 2) rover route polyline (empty for the lander alone), metres.
+    waypoints: (n, 3) rover stops in order (empty for the lander alone), metres.
+    plan: `planning.RoverPlan` for case 3, else None. mission: the `missions` mission(s):
+        a dict with "lander" and/or "rover".
+    scans: (origins (r, 3), points (r, 3), valid (r,)) numpy arrays of every ray, frames in
+        the order of `poses`, or None unless keep_scans.
+    timings: dict of stage seconds.
+    """
+
+    name: str
+    model: np.ndarray
+    coverage: float
+    coverage_by_region: dict
+    path_length_m: float
+    poses: object
+    source: np.ndarray
+    path: np.ndarray
+    waypoints: np.ndarray
+    plan: object
+    mission: dict
+    scans: tuple | None
+    timings: dict
+
+    @property
+    def points(self) -> np.ndarray:
+        """(q, 3) float32 valid lidar returns, metres (empty without scans)."""
+        if self.scans is None:
+            return np.zeros((0, 3), np.float32)
+        return self.scans[1][self.scans[2]]
+
+
+def scan_frames(bvh, poses, spec: sensors.LidarSpec, *, frames_per_call: int = 32,
+                backend: str = "auto", key=None):
+    """Scan every pose, `frames_per_call` frames at a time.
+
+    poses: `sensors.Pose` (m,). Returns (origins (m*n, 3), points (m*n, 3), valid (m*n,))
+    numpy arrays, n = spec.n_rays. The last batch is padded with copies of its last pose so
+    every call has the same shape (no retrace).
+    """
+    m = int(np.shape(poses.pan)[0])
+    n = spec.n_rays
+    origins = np.empty((m * n, 3), np.float32)
+    points = np.empty((m * n, 3), np.float32)
+    valid = np.empty((m * n,), bool)
+    keys = None if key is None else jax.random.split(key, max(m, 1))
+    c = max(1, min(frames_per_call, m))
+    for s in range(0, m, c):
+        e = min(s + c, m)
+        idx = np.minimum(np.arange(s, s + c), e - 1)
+        batch = jax.tree_util.tree_map(lambda x, idx=idx: jnp.asarray(x)[idx], poses)
+        if keys is None:
+            out = sensors.scan_many(bvh, batch, spec, backend=backend)
+        else:
+            # Frame i always uses keys[i], whatever the batching.
+            frames = [sensors.scan(bvh, jax.tree_util.tree_map(lambda x, i=i: x[i], batch),
+                                   spec, keys[idx[i]], backend=backend) for i in range(e - s)]
+            out = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *frames)
+        k = e - s
+        origins[s * n:e * n] = np.asarray(out.origins[:k]).reshape(-1, 3)
+        points[s * n:e * n] = np.asarray(out.points[:k]).reshape(-1, 3)
+        valid[s * n:e * n] = np.asarray(out.valid[:k]).reshape(-1)
+    return origins, points, valid
+
+
+def _region_masks(scene, grid: VoxelGrid, keepout_width: float):
+    undercut = float(getattr(getattr(scene, "config", None), "pit_undercut", 0.0) or 0.0)
+    return voxels.region_masks(grid, float(scene.pit_radius), float(scene.pit_depth),
+                               keepout_width, tuple(np.asarray(scene.pit_center)[:2]),
+                               undercut=undercut)
+
+
+def _finish(name, scene, grid, truth, cfg, sources, poses, source_ids, *, path, waypoints,
+            path_length, plan, mission, timings):
+    t0 = time.perf_counter()
+    model = np.asarray(voxels.merge(grid, *sources))
+    timings["carve_s"] = time.perf_counter() - t0
+    masks = _region_masks(scene, grid, cfg.rover.keepout_width_m)
+    by_region = voxels.coverage_by_region(model, truth, masks)
+    scans = None
+    if cfg.keep_scans:
+        scans = sources[0] if len(sources) == 1 else tuple(
+            np.concatenate([src[i] for src in sources]) for i in range(3))
+    return ScenarioResult(
+        name=name, model=model, coverage=float(by_region["all"]),
+        coverage_by_region={k: float(v) for k, v in by_region.items()},
+        path_length_m=float(path_length), poses=poses, source=source_ids,
+        path=path, waypoints=waypoints, plan=plan, mission=mission, scans=scans,
+        timings=timings)
+
+
+def _cat_poses(*poses):
+    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate([jnp.asarray(x) for x in xs]),
+                                  *poses)
+
+
+def _check_inputs(grid, truth):
+    if not isinstance(grid, VoxelGrid):
+        raise ValueError(f"grid must be a VoxelGrid, got {type(grid).__name__}")
+    if tuple(np.shape(truth)) != grid.shape:
+        raise ValueError(f"truth must have the grid shape {grid.shape}, got {np.shape(truth)}")
+
+
+def _lander_scans(scene, bvh, cfg, key, timings):
+    t0 = time.perf_counter()
+    mission = missions.lander_flyover(scene, cfg.lander)
+    scans = scan_frames(bvh, mission.poses, cfg.lander_lidar,
+                        frames_per_call=cfg.frames_per_call, backend=cfg.backend, key=key)
+    timings["lander_scan_s"] = time.perf_counter() - t0
+    return mission, scans
+
+
+def run_lander_only(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None = None,
+                    *, key=None) -> ScenarioResult:
+    """Case 1: the model from the lander's flyover scans alone."""
+    cfg = ScenarioConfig() if cfg is None else cfg
+    _check_inputs(grid, truth)
+    timings = {}
+    mission, scans = _lander_scans(scene, bvh, cfg, key, timings)
+    m = int(np.shape(mission.poses.pan)[0])
+    return _finish("lander", scene, grid, truth, cfg, [scans], mission.poses,
+                   np.zeros(m, np.int8), path=np.zeros((0, 2)), waypoints=np.zeros((0, 3)),
+                   path_length=0.0, plan=None, mission={"lander": mission}, timings=timings)
+
+
+def run_rover_only(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None = None,
+                   *, key=None, start=None) -> ScenarioResult:
+    """Case 2: the rover alone on the naive coverage path from the landing site.
+
+    start: (2,) the rover's start; default the lander's landing site of `cfg.lander`.
+    """
+    cfg = ScenarioConfig() if cfg is None else cfg
+    _check_inputs(grid, truth)
+    timings = {}
+    t0 = time.perf_counter()
+    if start is None:
+        start = missions.lander_flyover(scene, cfg.lander).landing_site[:2]
+    mission = missions.naive_rover_path(scene, cfg.rover_lidar, start, cfg.rover)
+    timings["path_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    scans = scan_frames(bvh, mission.poses, cfg.rover_lidar,
+                        frames_per_call=cfg.frames_per_call, backend=cfg.backend, key=key)
+    timings["rover_scan_s"] = time.perf_counter() - t0
+    m = int(np.shape(mission.poses.pan)[0])
+    return _finish("rover", scene, grid, truth, cfg, [scans], mission.poses,
+                   np.ones(m, np.int8), path=mission.path, waypoints=mission.stops,
+                   path_length=mission.path_length_m, plan=None, mission={"rover": mission},
+                   timings=timings)
+
+
+def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None = None,
+                 *, key=None, lander: ScenarioResult | None = None) -> ScenarioResult:
+    """Case 3: plan the rover from the case-1 model, scan the plan, merge with the lander.
+
+    lander: a case-1 result to reuse (its model plans the rover; its frames are rescanned
+    only if it kept no scans). Default: run case 1 first.
+    """
+    cfg = ScenarioConfig() if cfg is None else cfg
+    _check_inputs(grid, truth)
+    k_lander, k_rover = (None, None) if key is None else tuple(jax.random.split(key))
+    timings = {}
+    if lander is None:
+        lander = run_lander_only(scene, bvh, grid, truth, cfg, key=k_lander)
+    lmission = lander.mission["lander"]
+    t0 = time.perf_counter()
+    if lander.scans is not None:
+        lscans = lander.scans
+    else:
+        lscans = scan_frames(bvh, lmission.poses, cfg.lander_lidar,
+                             frames_per_call=cfg.frames_per_call, backend=cfg.backend,
+                             key=k_lander)
+    timings["lander_scan_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    plan = planning.plan_rover_views(lander.model, grid, scene, lmission.landing_site[:2],
+                                     cfg.planner, spec=cfg.rover_lidar)
+    timings["plan_s"] = time.perf_counter() - t0
+    timings.update({f"plan_{k}": v for k, v in plan.timings.items()})
+    t0 = time.perf_counter()
+    rscans = scan_frames(bvh, plan.views, cfg.rover_lidar,
+                         frames_per_call=cfg.frames_per_call, backend=cfg.backend, key=k_rover)
+    timings["rover_scan_s"] = time.perf_counter() - t0
+    ml = int(np.shape(lmission.poses.pan)[0])
+    mr = int(np.shape(plan.views.pan)[0])
+    poses = _cat_poses(lmission.poses, plan.views) if mr else lmission.poses
+    source = np.concatenate([np.zeros(ml, np.int8), np.ones(mr, np.int8)])
+    waypoints = np.concatenate([plan.start[None], plan.waypoints])
+    return _finish("informed", scene, grid, truth, cfg, [lscans, rscans], poses, source,
+                   path=plan.path, waypoints=waypoints, path_length=plan.path_length_m,
+                   plan=plan, mission={"lander": lmission}, timings=timings)
+
+
+def run_all(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None = None, *,
+            key=None) -> dict[str, ScenarioResult]:
+    """All three cases; case 3 reuses case 1. Returns {"lander", "rover", "informed"}."""
+    cfg = ScenarioConfig() if cfg is None else cfg
+    k1, k2, k3 = (None, None, None) if key is None else tuple(jax.random.split(key, 3))
+    lander = run_lander_only(scene, bvh, grid, truth, cfg, key=k1)
+    rover = run_rover_only(scene, bvh, grid, truth, cfg, key=k2)
+    informed = run_informed(scene, bvh, grid, truth, cfg, key=k3, lander=lander)
+    return {"lander": lander, "rover": rover, "informed": informed}
