@@ -16,6 +16,11 @@ of the whole mesh are the outer border of the terrain square):
   rim by `pit_undercut` (an overhanging ceiling), the floor is a heightfield disc with a
   rubble mound (a talus cone of collapsed ceiling), and zipper strips join the wall's top ring
   to the terrain's cut boundary and the wall's bottom ring to the floor's boundary.
+- optionally (`far_spacing`), the terrain outside a centred square of side `fine_size` is
+  meshed on every k-th post only; the coarse cells along the seam are fan-triangulated
+  through the fine posts on their shared edge, so there are no T-junctions (no cracks). The
+  heightfield itself (`Scene.terrain`) stays at full resolution everywhere, so in the far
+  field the mesh is a coarser interpolation of it (sub-post craters and rocks alias there);
 - craters and rocks are stamped into the terrain heightfield (they are not separate meshes);
   rocks are snapped to lattice posts so that every rock raises at least one post by its
   height, even rocks smaller than the spacing.
@@ -94,6 +99,11 @@ class SceneConfig:
     rock_height_ratio: float = 0.5  # rock height / diameter
     dem_path: str | None = None  # optional base terrain: .npy or GeoTIFF (.tif/.tiff)
     dem_spacing: float | None = None  # post spacing of a .npy DEM (metres)
+    # Optional coarse far field: outside a centred square of side `fine_size` (default twice
+    # the target area) the terrain is meshed every `far_spacing` metres (rounded to a whole
+    # multiple of the fine spacing). None: uniform `spacing` everywhere (the default).
+    far_spacing: float | None = None
+    fine_size: float | None = None
 
     def __post_init__(self):
         c = "SceneConfig."
@@ -128,8 +138,9 @@ class SceneConfig:
         _finite(c + "roughness_hurst", self.roughness_hurst, lo=0, lo_open=True, hi=1)
         _finite(c + "crater_a", self.crater_a, lo=0, hi=1)
         dmin = _finite(c + "crater_d_min", self.crater_d_min, lo=0, lo_open=True)
-        # The crater keep-out disc (pit + ejecta) must leave room on the terrain.
-        dmax_hi = (ts / 2 - r - u - 2 * sp) / (CRATER_EXTENT / 2) / 1.5
+        # The largest crater's keep-out disc (pit + ejecta) must leave room on the terrain:
+        # a radius of at most 1.2 half-sides leaves ~5 % of the square free.
+        dmax_hi = (1.2 * ts / 2 - r - u - 2 * sp) / (CRATER_EXTENT / 2)
         _finite(c + "crater_d_max", self.crater_d_max, lo=dmin, lo_open=True, hi=dmax_hi)
         ratio = tuple(self.crater_depth_ratio)
         if len(ratio) != 2:
@@ -156,6 +167,10 @@ class SceneConfig:
                 _finite(c + "dem_spacing", self.dem_spacing, lo=0, lo_open=True)
         if self.dem_spacing is not None:
             _finite(c + "dem_spacing", self.dem_spacing, lo=0, lo_open=True)
+        if self.far_spacing is not None:
+            _finite(c + "far_spacing", self.far_spacing, lo=sp, hi=tg / 4)
+        if self.fine_size is not None:
+            _finite(c + "fine_size", self.fine_size, lo=tg, hi=ts)
 
     @classmethod
     def small(cls, **overrides) -> SceneConfig:
@@ -167,9 +182,34 @@ class SceneConfig:
         return cls(**params)
 
     @property
+    def lattice(self) -> tuple[int, float, int, int]:
+        """The terrain lattice: (n, h, k, f).
+
+        Posts sit at ``(i - n) * h`` for i in [0, 2 n] along x and y (symmetric about the pit,
+        ``h <= spacing``). The far field uses every k-th post (k = 1 without `far_spacing`);
+        the full-resolution square spans posts [n - f, n + f] (f = n without `far_spacing`).
+        """
+        half = self.terrain_size / 2
+        if self.far_spacing is None:
+            n = math.ceil(half / self.spacing - 1e-9)
+            return n, half / n, 1, n
+        k = max(1, round(self.far_spacing / self.spacing))
+        n = k * math.ceil(half / (k * self.spacing) - 1e-9)
+        h = half / n
+        fine_half = (2 * self.target_size if self.fine_size is None else self.fine_size) / 2
+        f = min(n, k * math.ceil(min(fine_half, half) / (k * h) - 1e-9))
+        return n, h, k, f
+
+    @property
     def lattice_spacing(self) -> float:
-        """The actual post spacing h <= spacing of the symmetric terrain lattice (metres)."""
-        return self.terrain_size / (2 * math.ceil(self.terrain_size / (2 * self.spacing) - 1e-9))
+        """The fine post spacing h <= spacing of the symmetric terrain lattice (metres)."""
+        return self.lattice[1]
+
+    @property
+    def far_lattice_spacing(self) -> float:
+        """The far-field post spacing k h (metres); equal to `lattice_spacing` if uniform."""
+        _, h, k, _ = self.lattice
+        return k * h
 
     @property
     def floor_radius(self) -> float:
@@ -234,7 +274,9 @@ class Scene:
 
         xy: (..., 2) float, metres. Returns (...,) float64 metres, bilinear in the terrain
         lattice, clamped at the terrain border. Inside the rim it returns the surface the pit
-        was cut from (not the floor): use `heightmap` for the top-visible surface.
+        was cut from (not the floor): use `heightmap` for the top-visible surface. With a
+        coarse far field it samples the full-resolution heightfield, which the far-field mesh
+        matches at its posts only.
         """
         xy = np.asarray(xy, dtype=np.float64)
         if xy.shape[-1:] != (2,):
@@ -545,6 +587,62 @@ def _wall_radius(cfg: SceneConfig, s):
     return cfg.pit_radius + cfg.pit_undercut * _smoothstep(np.asarray(s) / cfg.undercut_lip)
 
 
+def _far_faces(n_post: int, n: int, k: int, f: int) -> np.ndarray:
+    """Triangles of the coarse far field around the fine square, free of T-junctions.
+
+    Posts are ids ``iy * n_post + ix`` of the full fine lattice; the far field uses every
+    k-th post and the fine square spans posts [n - f, n + f]. Coarse cells that share an edge
+    with the fine square have that edge's k - 1 intermediate fine posts on their boundary and
+    are fan-triangulated (k + 1 triangles) from a corner off that edge, so the seam shares
+    every edge on both sides; other coarse cells get two triangles. Returns (m, 3) int64, CCW
+    seen from +z.
+    """
+    if f == n:  # the fine square is the whole terrain
+        return np.zeros((0, 3), np.int64)
+    nc = (n_post - 1) // k  # coarse cells per side
+    lo_c, hi_c = (n - f) // k, (n + f) // k  # the fine square in coarse cells: [lo_c, hi_c)
+    cy, cx = np.mgrid[0:nc, 0:nc]
+    in_fine = (cx >= lo_c) & (cx < hi_c) & (cy >= lo_c) & (cy < hi_c)
+    inside_x, inside_y = (cx >= lo_c) & (cx < hi_c), (cy >= lo_c) & (cy < hi_c)
+    side = ~in_fine & ((inside_x & ((cy == lo_c - 1) | (cy == hi_c))) |
+                       (inside_y & ((cx == lo_c - 1) | (cx == hi_c))))
+    plain = ~in_fine & ~side
+    v00 = (cy[plain] * k) * n_post + cx[plain] * k
+    v10, v01 = v00 + k, v00 + k * n_post
+    v11 = v01 + k
+    faces = [np.stack([v00, v10, v11], -1), np.stack([v00, v11, v01], -1)]
+
+    def post(ix, iy):
+        return iy * n_post + ix
+
+    steps = np.arange(k + 1)
+    a = np.arange(lo_c, hi_c) * k  # first fine post index of each side cell along the seam
+    lo_p, hi_p = n - f, n + f
+    # Each side: the fan vertex, then the cell's boundary CCW ending along the shared edge.
+    polys = []
+    # Below the square (shared edge = the cell's top): fan from bottom-left.
+    bl = post(a, lo_p - k)
+    top = post(a[:, None] + k - steps[None, :], lo_p)  # top edge right to left
+    polys.append(np.column_stack([bl, post(a + k, lo_p - k), top]))
+    # Above (shared edge = the cell's bottom): fan from top-right.
+    tr = post(a + k, hi_p + k)
+    bottom = post(a[:, None] + steps[None, :], hi_p)  # bottom edge left to right
+    polys.append(np.column_stack([tr, post(a, hi_p + k), bottom]))
+    # Left (shared edge = the cell's right): fan from top-left.
+    tl = post(lo_p - k, a + k)
+    right = post(lo_p, a[:, None] + steps[None, :])  # right edge bottom to top
+    polys.append(np.column_stack([tl, post(lo_p - k, a), right]))
+    # Right (shared edge = the cell's left): fan from bottom-right.
+    br = post(hi_p + k, a)
+    left = post(hi_p, a[:, None] + k - steps[None, :])  # left edge top to bottom
+    polys.append(np.column_stack([br, post(hi_p + k, a + k), left]))
+    for poly in polys:
+        fan = np.stack([np.broadcast_to(poly[:, :1], (len(poly), k + 1)), poly[:, 1:-1],
+                        poly[:, 2:]], -1)
+        faces.append(fan.reshape(-1, 3))
+    return np.concatenate(faces)
+
+
 # ----------------------------------------------------------------------------- the builder
 
 
@@ -557,9 +655,8 @@ def make_scene(cfg: SceneConfig | None = None) -> Scene:
     rng_fractal, rng_craters, rng_rocks, rng_pit, rng_wall, rng_floor = (
         np.random.default_rng(s) for s in np.random.SeedSequence(cfg.seed).spawn(6))
 
-    h = cfg.lattice_spacing
+    n_half, h, k_far, f_fine = cfg.lattice
     half = cfg.terrain_size / 2
-    n_half = int(round(half / h))
     coords = (np.arange(2 * n_half + 1) - n_half) * h
     n_post = coords.size
 
@@ -592,7 +689,10 @@ def make_scene(cfg: SceneConfig | None = None) -> Scene:
     r_cut = cfg.pit_radius + 0.75 * h
     near = r_post < r_cut
     removed = near[:-1, :-1] | near[:-1, 1:] | near[1:, :-1] | near[1:, 1:]
-    t_faces = _grid_faces(~removed)
+    fine = np.zeros_like(removed)
+    fine[n_half - f_fine:n_half + f_fine, n_half - f_fine:n_half + f_fine] = True
+    t_faces = np.concatenate([_grid_faces(fine & ~removed),
+                              _far_faces(n_post, n_half, k_far, f_fine)])
     gx, gy = np.meshgrid(coords, coords)
     t_verts = np.column_stack([gx.ravel(), gy.ravel(), z.ravel()])
     rim_loop = _boundary_posts(removed)

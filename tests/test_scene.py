@@ -90,7 +90,13 @@ def test_small_preset_is_small_and_fast(small):
 # ----------------------------------------------------------------------------- topology
 
 
-@pytest.mark.parametrize("which", ["small", "small_undercut"])
+@pytest.fixture(scope="module")
+def far():
+    """A coarse far field: 3 m posts outside the central 72 m square of 1 m posts."""
+    return make_scene(SceneConfig.small(far_spacing=3.0, fine_size=70.0))
+
+
+@pytest.mark.parametrize("which", ["small", "small_undercut", "far"])
 def test_mesh_is_crack_free_and_consistently_wound(which, request):
     """The only open edges are the terrain border; every inner edge is used once each way."""
     scene = request.getfixturevalue(which)
@@ -101,7 +107,7 @@ def test_mesh_is_crack_free_and_consistently_wound(which, request):
     open_xy = mesh.vertices[uniq[count == 1]][:, :, :2]
     half = scene.config.terrain_size / 2
     assert np.allclose(np.abs(open_xy).max(axis=-1), half)
-    n_border = 4 * round(scene.config.terrain_size / scene.config.lattice_spacing)
+    n_border = 4 * round(scene.config.terrain_size / scene.config.far_lattice_spacing)
     assert (count == 1).sum() == n_border
     _, directed = np.unique(mesh.edges, axis=0, return_counts=True)
     assert directed.max() == 1  # consistent winding
@@ -109,7 +115,7 @@ def test_mesh_is_crack_free_and_consistently_wound(which, request):
     assert len(np.unique(mesh.faces)) == len(mesh.vertices)  # no unreferenced vertices
 
 
-@pytest.mark.parametrize("which", ["small", "small_undercut"])
+@pytest.mark.parametrize("which", ["small", "small_undercut", "far"])
 def test_orientation_and_join_strips(which, request):
     """Terrain, floor and both join strips face up in plan view; the wall faces the axis."""
     mesh = request.getfixturevalue(which).mesh
@@ -154,6 +160,41 @@ def test_mesh_spacing(pit_scene):
     wall = mesh.triangles[p["wall"]]
     edge = np.linalg.norm(wall[:, [1, 2, 0]] - wall, axis=-1)
     assert np.median(edge) < 1.5 * h and edge.max() < 2.5 * h
+
+
+def test_far_field(far, small):
+    """Coarse posts outside the fine square, fine posts inside, no crack along the seam."""
+    cfg = far.config
+    n, h, k, f = cfg.lattice
+    assert (h, k, f) == (1.0, 3, 36) and cfg.far_lattice_spacing == 3.0
+    assert len(far.mesh.faces) < 0.6 * len(small.mesh.faces)
+    tri = far.mesh.triangles[parts(far.mesh)["terrain"]]
+    plan = np.linalg.norm(tri[:, [1, 2, 0], :2] - tri[:, :, :2], axis=-1).max(axis=1)
+    centre = np.abs(tri[:, :, :2]).max(axis=(1, 2))
+    assert plan[centre <= f * h].max() <= h * math.sqrt(2) + 1e-9
+    assert plan[centre > f * h + k * h].min() >= k * h - 1e-9
+    # Every mesh vertex lies on the terrain heightfield (the far field samples its posts).
+    v = far.mesh.vertices[np.unique(far.mesh.faces[parts(far.mesh)["terrain"]])]
+    np.testing.assert_allclose(far.terrain_height(v[:, :2]), v[:, 2], atol=1e-9)
+    # Vertical rays on a jittered grid over the seam band all hit.
+    rng = np.random.default_rng(3)
+    g = np.arange(-f * h - 4, f * h + 4, 0.11)
+    xy = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2) + rng.uniform(-0.04, 0.04, (g.size ** 2, 2))
+    xy = xy[np.abs(np.abs(xy).max(axis=1) - f * h) < 3.5]
+    z, _ = first_hits(far.mesh, *down(xy))
+    assert len(xy) > 20_000 and np.isfinite(z).all()
+    # The fine square keeps the same pit and terrain as the uniform scene of the same seed.
+    np.testing.assert_array_equal(far.craters, small.craters)
+
+
+def test_far_field_config():
+    assert SceneConfig().far_spacing is None and SceneConfig().lattice[2] == 1
+    with pytest.raises(ValueError, match="far_spacing"):
+        SceneConfig(far_spacing=0.1)
+    with pytest.raises(ValueError, match="fine_size"):
+        SceneConfig(far_spacing=2.0, fine_size=50.0)  # smaller than the target area
+    cfg = SceneConfig(far_spacing=2.2)
+    assert cfg.lattice_spacing <= cfg.spacing and cfg.far_lattice_spacing == pytest.approx(2.0)
 
 
 # ----------------------------------------------------------------------------- pit geometry
