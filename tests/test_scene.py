@@ -24,9 +24,11 @@ def small_undercut():
     return make_scene(SceneConfig.small(pit_undercut=4.0))
 
 
-@pytest.fixture(scope="module", params=[0.0, 15.0], ids=["vertical", "undercut15"])
+@pytest.fixture(scope="module", params=[
+    SceneConfig(**PIT), SceneConfig(pit_undercut=15.0, **PIT),
+    SceneConfig.small(pit_undercut=4.0, seed=7)], ids=["vertical", "undercut15", "small4"])
 def pit_scene(request):
-    return make_scene(SceneConfig(pit_undercut=request.param, **PIT))
+    return make_scene(request.param)
 
 
 def first_hits(mesh, origins, directions):
@@ -273,6 +275,23 @@ def test_undercut_hides_wall_from_vertical_rays(pit_scene):
     assert not reached[under].any()
     # The overhang is real: the floor extends beyond the opening by the undercut.
     assert pit_scene.floor_radius == pytest.approx(cfg.pit_radius + cfg.pit_undercut)
+
+
+def test_overhang_stays_below_the_terrain(pit_scene, small_undercut):
+    """The receding wall (the cave ceiling) never pokes through the ground above it."""
+    check_overhang(pit_scene)
+    check_overhang(small_undercut)
+
+
+def check_overhang(scene):
+    mesh = scene.mesh
+    v = mesh.vertices[np.unique(mesh.faces[parts(mesh)["wall"]])]
+    under = np.hypot(v[:, 0], v[:, 1]) > scene.pit_radius + 0.3
+    if scene.config.pit_undercut == 0:
+        assert not under.any()
+        return
+    clearance = scene.terrain_height(v[under, :2]) - v[under, 2]
+    assert clearance.min() > 0.1
 
 
 # ----------------------------------------------------------------------------- statistics
