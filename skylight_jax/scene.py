@@ -38,6 +38,20 @@ import pathlib
 import numpy as np
 import trimesh
 
+__all__ = [
+    "SceneConfig",
+    "Scene",
+    "Heightfield",
+    "make_scene",
+    "load_dem",
+    "draw_craters",
+    "draw_rocks",
+    "crater_profile",
+    "crater_count_mean",
+    "fractal_field",
+    "CRATER_EXTENT",
+]
+
 # Radius, in crater radii, at which a crater's ejecta blanket has decayed to zero.
 CRATER_EXTENT = 2.5
 # Largest number of lattice posts a scene may have (memory guard: ~1 GB of mesh arrays).

@@ -26,6 +26,15 @@ import numpy as np
 
 from skylight_jax.grid import VoxelGrid
 
+__all__ = [
+    "default_grid",
+    "voxelize_surface",
+    "ground_truth",
+    "check_grid_covers_pit",
+    "triangle_box_overlap",
+    "SHIFT",
+]
+
 # Voxels are tested shifted down by SHIFT * voxel_size along each axis (see the module doc).
 SHIFT = 1e-6
 # Default number of (triangle, voxel) pairs tested per chunk (~100 MB of temporaries).
