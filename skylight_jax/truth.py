@@ -59,13 +59,18 @@ def default_grid(scene, voxel_size: float = 0.5, *, margin: int = DEFAULT_MARGIN
     if not (isinstance(margin, int) and margin >= 0):
         raise ValueError(f"margin must be an integer >= 0, got {margin!r}")
     (xmin, ymin), (xmax, ymax) = scene.target_bounds
-    tris = np.asarray(scene.mesh.triangles)
-    lo, hi = tris.min(axis=1), tris.max(axis=1)
-    meets = (hi[:, 0] >= xmin) & (lo[:, 0] <= xmax) & (hi[:, 1] >= ymin) & (lo[:, 1] <= ymax)
+    v = np.asarray(scene.mesh.vertices, dtype=np.float64)
+    faces = np.asarray(scene.mesh.faces)
+    # Plan-view outcodes: a triangle misses the target iff its three vertices share a bit.
+    codes = ((v[:, 0] < xmin).astype(np.uint8) | (v[:, 0] > xmax) << 1
+             | (v[:, 1] < ymin) << 2 | (v[:, 1] > ymax) << 3).astype(np.uint8)
+    fc = codes[faces]
+    meets = (fc[:, 0] & fc[:, 1] & fc[:, 2]) == 0
     if not meets.any():
         raise ValueError("scene.target_bounds must overlap the mesh, got no triangle inside")
-    z_lo = math.floor(lo[meets, 2].min() / voxel_size - margin) * voxel_size
-    z_hi = math.ceil(hi[meets, 2].max() / voxel_size + margin) * voxel_size
+    z = v[faces[meets], 2]
+    z_lo = math.floor(z.min() / voxel_size - margin) * voxel_size
+    z_hi = math.ceil(z.max() / voxel_size + margin) * voxel_size
     return VoxelGrid.covering((xmin, ymin, z_lo), (xmax, ymax, z_hi), float(voxel_size))
 
 
