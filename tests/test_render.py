@@ -1,0 +1,89 @@
+"""Lambertian renders with hard shadows against an analytic scene."""
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from skylight_jax import raycast, render, sensors
+
+CAM = sensors.CameraSpec(fov_deg=60.0, resolution=24)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """Ground z = 0 over [-50, 50]^2 and a plate at z = 20 over x in [2, 4], y in [-1, 1]."""
+    v = np.array([[-50, -50, 0], [50, -50, 0], [50, 50, 0], [-50, 50, 0]], float)
+    ground = trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], process=False)
+    pv = np.array([[2, -1, 20], [4, -1, 20], [4, 1, 20], [2, 1, 20]], float)
+    plate = trimesh.Trimesh(pv, [[0, 2, 1], [0, 3, 2]], process=False)  # facing down
+    mesh = trimesh.util.concatenate([ground, plate])
+    return raycast.build_bvh(mesh.vertices, mesh.faces)
+
+
+def ground_points(pose, spec):
+    d = np.asarray(sensors.ray_directions(pose, spec), np.float64)
+    o = np.asarray(pose.position, np.float64)
+    t = -o[2] / d[:, 2]
+    return o + t[:, None] * d
+
+
+def test_shadow_of_a_plate_under_a_zenith_sun(scene):
+    pose = sensors.make_pose([0.0, 0.0, 10.0], 0.0, -90.0)  # nadir, below the plate
+    img = render.render(scene, pose, CAM, [0.0, 0.0, 1.0], backend="jax")
+    assert img.shape == (24, 24) and img.dtype == np.float32
+    p = ground_points(pose, CAM)
+    inside = (p[:, 0] > 2) & (p[:, 0] < 4) & (np.abs(p[:, 1]) < 1)
+    margin = (
+        (np.abs(p[:, 0] - 2) < 0.3)
+        | (np.abs(p[:, 0] - 4) < 0.3)
+        | (np.abs(np.abs(p[:, 1]) - 1) < 0.3)
+    )
+    flat = img.ravel()
+    assert inside.sum() > 5
+    np.testing.assert_array_equal(flat[inside & ~margin], 0.0)
+    np.testing.assert_allclose(flat[~inside & ~margin], 1.0, atol=1e-6)
+
+
+def test_lambert_term_and_ambient(scene):
+    elev = 30.0
+    sun = render.sun_direction(180.0, elev)  # from the west, low: plate shadow falls east
+    np.testing.assert_allclose(np.linalg.norm(sun), 1.0, atol=1e-6)
+    pose = sensors.make_pose([-20.0, 10.0, 10.0], 0.0, -90.0)  # far from the plate's shadow
+    img = render.render(scene, pose, CAM, sun, backend="jax")
+    np.testing.assert_allclose(img, math.sin(math.radians(elev)), atol=1e-5)
+    lit = render.render(scene, pose, CAM, sun, ambient=0.2, backend="jax")
+    np.testing.assert_allclose(lit, 0.2 + 0.8 * math.sin(math.radians(elev)), atol=1e-5)
+    # The sun below the horizon: all dark, and sky pixels are black.
+    dark = render.render(scene, pose, CAM, [0.0, 0.0, -1.0], ambient=0.1, backend="jax")
+    np.testing.assert_allclose(dark, 0.1, atol=1e-6)
+    sky = render.render(scene, sensors.make_pose([0, 0, 1.0], 0.0, 60.0), CAM, sun, backend="jax")
+    assert np.all(sky == 0.0)
+
+
+def test_backends_agree_and_resolution_override(scene):
+    pose = sensors.make_pose([-10.0, 0.0, 5.0], 0.0, -20.0)
+    sun = render.sun_direction(150.0, 40.0)
+    a = render.render(scene, pose, CAM, sun, backend="jax")
+    b = render.render(scene, pose, CAM, sun, backend="embree")
+    assert np.mean(np.abs(a - b) < 1e-5) > 0.99
+    assert 0.0 <= a.min() and a.max() <= 1.0
+    small = render.render(
+        scene, pose, sensors.ROVER_CAMERA, sun, resolution=(12, 16), backend="embree"
+    )
+    assert small.shape == (12, 16)
+
+
+def test_bad_render_arguments(scene):
+    pose = sensors.make_pose([0.0, 0.0, 10.0], 0.0, -90.0)
+    with pytest.raises(ValueError, match="sun_dir"):
+        render.render(scene, pose, CAM, [0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="ambient"):
+        render.render(scene, pose, CAM, [0.0, 0.0, 1.0], ambient=1.0)
+    with pytest.raises(ValueError, match="normals"):
+        render.render(scene, pose, CAM, [0.0, 0.0, 1.0], normals=np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="spec"):
+        render.render(scene, pose, "camera", [0.0, 0.0, 1.0])
+    with pytest.raises(ValueError, match="elevation_deg"):
+        render.sun_direction(0.0, 95.0)
