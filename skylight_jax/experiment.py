@@ -44,7 +44,9 @@ class ExperimentConfig:
     voxel_size: metres, the model and ground-truth voxel (section 4.1: 0.5 m).
     backend: ray casting backend, "auto" (JAX on GPU, Embree on CPU when installed),
         "jax" or "embree"; outputs are the same either way.
-    seed: seed of the random keys (sensor noise, dropout); scene randomness is scene.seed.
+    frames_per_call: LIDAR frames cast per call (bounds memory).
+    seed: seed of the random keys of noisy sensors (LidarSpec.range_noise_std / dropout);
+        scene randomness is scene.seed. noisy_seed: pass keys even for noise-free sensors.
     figures, exports: write figures/ and models/ in the run directory.
     """
 
@@ -57,7 +59,9 @@ class ExperimentConfig:
     rover_lidar: LidarSpec = ROVER_LIDAR  # section 4.4
     planner: PlannerConfig = dataclasses.field(default_factory=PlannerConfig)
     backend: str = "auto"
+    frames_per_call: int = 32
     seed: int = 0
+    noisy_seed: bool = False
     figures: bool = True
     exports: bool = True
 
@@ -71,10 +75,16 @@ class ExperimentConfig:
                              f"{self.backend!r}")
         if not (isinstance(self.seed, int) and self.seed >= 0):
             raise ValueError(f"ExperimentConfig.seed must be an integer >= 0, got {self.seed!r}")
-        if self.rover.keepout_width_m != self.planner.keepout_width_m:
-            raise ValueError(
-                "rover.keepout_width_m and planner.keepout_width_m must be equal (one keep-out "
-                f"zone), got {self.rover.keepout_width_m} and {self.planner.keepout_width_m}")
+        self.scenario  # noqa: B018 -- validates the combination (one keep-out zone, ...)
+
+    @property
+    def scenario(self):
+        """The `scenarios.ScenarioConfig` of this experiment."""
+        from skylight_jax.scenarios import ScenarioConfig
+
+        return ScenarioConfig(lander=self.lander, rover=self.rover, planner=self.planner,
+                              lander_lidar=self.lander_lidar, rover_lidar=self.rover_lidar,
+                              frames_per_call=self.frames_per_call, backend=self.backend)
 
 
 def _quick() -> ExperimentConfig:
@@ -91,11 +101,23 @@ def _quick() -> ExperimentConfig:
     )
 
 
-PRESETS = {"paper": ExperimentConfig, "quick": _quick}
+def _small() -> ExperimentConfig:
+    """A 120 m scene with a 10 m pit: seconds per stage; for tests and notebooks."""
+    from skylight_jax.scenarios import ScenarioConfig
+
+    sc = ScenarioConfig.small()
+    return ExperimentConfig(
+        name="small", scene=SceneConfig.small(), voxel_size=1.0, lander=sc.lander,
+        lander_lidar=sc.lander_lidar, rover=sc.rover, rover_lidar=sc.rover_lidar,
+        planner=sc.planner)
+
+
+PRESETS = {"paper": ExperimentConfig, "quick": _quick, "small": _small}
 
 
 def preset(name: str) -> ExperimentConfig:
-    """A named preset: ``paper`` (the paper's parameters) or ``quick`` (coarser, minutes)."""
+    """A named preset: ``paper`` (the paper's parameters), ``quick`` (the same pipeline,
+    coarser: minutes on a laptop CPU) or ``small`` (a 10 m pit, for tests and notebooks)."""
     if name not in PRESETS:
         raise _config.ConfigError(
             f"unknown preset {name!r}; allowed: {', '.join(sorted(PRESETS))}")
@@ -253,35 +275,40 @@ class _Stages:
             self._bar.close()
 
 
-STAGES = ("scene", "truth", "bvh", "lander", "rover", "plan", "informed", "evaluate")
+STAGES = ("scene", "truth", "bvh", "lander", "rover", "informed", "evaluate")
 
 
 def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
     """Runs the three scenarios of the paper for `cfg`; returns `Results`."""
+    import jax
+
     from skylight_jax import raycast, scenarios, truth
     from skylight_jax.scene import make_scene
 
     t_start = time.perf_counter()
+    scfg = cfg.scenario
+    noisy = cfg.lander_lidar.noisy or cfg.rover_lidar.noisy or cfg.noisy_seed
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), 3) if noisy else (None,) * 3
     st = _Stages(STAGES, progress)
     try:
         scene = st("scene", make_scene, cfg.scene)
         grid, gt = st("truth", truth.ground_truth, scene, voxel_size=cfg.voxel_size)
         bvh = st("bvh", raycast.build_bvh, scene.mesh.vertices, scene.mesh.faces)
-        ctx = scenarios.Context(scene=scene, bvh=bvh, grid=grid, truth=gt,
-                                keepout_width_m=cfg.rover.keepout_width_m,
-                                backend=cfg.backend)
-        lander = st("lander", scenarios.lander_scenario, ctx, cfg.lander, cfg.lander_lidar)
-        rover = st("rover", scenarios.naive_rover_scenario, ctx, cfg.rover, cfg.rover_lidar,
-                   start=lander.landing_site)
-        plan = st("plan", scenarios.plan_from_model, ctx, lander.model, cfg.planner,
-                  cfg.rover_lidar, start=lander.landing_site)
-        combined = st("informed", scenarios.informed_scenario, ctx, lander, plan,
-                      cfg.rover_lidar)
-        evaluation = st("evaluate", scenarios.evaluate, ctx, lander, rover, combined)
+        lander = st("lander", scenarios.run_lander_only, scene, bvh, grid, gt, scfg,
+                    key=keys[0])
+        landing = lander.mission["lander"].landing_site[:2]
+        rover = st("rover", scenarios.run_rover_only, scene, bvh, grid, gt, scfg,
+                   key=keys[1], start=landing)
+        informed = st("informed", scenarios.run_informed, scene, bvh, grid, gt, scfg,
+                      key=keys[2], lander=lander)
+        evaluation = st("evaluate", evaluate, scene, grid, gt, cfg, lander, rover, informed)
     finally:
         st.close()
     timings = dict(st.timings)
     timings["total"] = time.perf_counter() - t_start
+    for name, res in (("lander", lander), ("rover", rover), ("informed", informed)):
+        for k, v in res.timings.items():
+            timings[f"{name}.{k}"] = v
     summary = {
         "config": config_dict(cfg),
         "scenarios": evaluation["scenarios"],
@@ -296,8 +323,89 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
         "meta": {"date": datetime.date.today().isoformat(), "machine": machine()},
     }
     artifacts = {"scene": scene, "grid": grid, "truth": gt, "bvh": bvh, "lander": lander,
-                 "rover": rover, "plan": plan, "combined": combined}
+                 "rover": rover, "combined": informed, "plan": informed.plan}
     return Results(config=cfg, summary=summary, artifacts=artifacts)
+
+
+def _cumulative_length(start, positions, center, radius) -> np.ndarray:
+    """(m,) keep-out-aware distance driven from `start` to each of `positions` in order."""
+    from skylight_jax import paths
+
+    pts = np.concatenate([np.asarray(start, np.float64)[None, :2],
+                          np.asarray(positions, np.float64)[:, :2]])
+    legs = paths.path_length(pts[:-1], pts[1:], np.asarray(center, np.float64), float(radius))
+    return np.cumsum(legs)
+
+
+def coverage_curve(grid, truth, points, valid, frame_of_ray, lengths):
+    """Coverage after each frame of a traverse, from the frames' returns alone.
+
+    Carving only ever adds EMPTY voxels, so a prefix's coverage is the share of truth voxels
+    holding a return of one of its frames: each truth voxel's first frame is found once, and
+    the curve is a cumulative count (no re-carving per prefix).
+    points: (r, 3) metres; valid: (r,) bool; frame_of_ray: (r,) int, the traverse frame of
+    each ray, or -1 for rays already in the model at the start (the lander's, for case 3).
+    lengths: (m,) metres driven at each of the m traverse frames.
+    Returns (length_m (m + 1,), coverage (m + 1,)): the first entry is the start.
+    """
+    truth = np.asarray(truth, bool).reshape(-1)
+    ijk = grid.index(np.asarray(points, np.float32))
+    ok = np.asarray(valid, bool) & grid.inside(ijk)
+    ids = grid.flat(ijk[ok]).astype(np.int64)
+    step = np.asarray(frame_of_ray, np.int64)[ok] + 1  # 0: in the model at the start
+    never = np.iinfo(np.int64).max
+    first = np.full(grid.size, never)
+    np.minimum.at(first, ids, step)
+    m = len(lengths)
+    counts = np.cumsum(np.bincount(first[truth & (first < never)], minlength=m + 1)[: m + 1])
+    cov = counts / max(int(truth.sum()), 1)
+    return np.concatenate([[0.0], np.asarray(lengths, np.float64)]), cov
+
+
+def evaluate(scene, grid, truth, cfg: ExperimentConfig, lander, rover, informed) -> dict:
+    """The results table's numbers, coverage curves and the plan record (JSON-ready)."""
+    from skylight_jax import paths
+
+    radius = paths.keepout_radius(scene.pit_radius, cfg.rover.keepout_width_m)
+    center = np.asarray(scene.pit_center, np.float64)
+    landing = lander.mission["lander"].landing_site
+    scen = {}
+    for key, res in (("lander", lander), ("rover", rover), ("combined", informed)):
+        occupied = np.asarray(res.model) == 2
+        scen[key] = {"coverage": res.coverage, "coverage_by_region": res.coverage_by_region,
+                     "occupied_voxels": int(occupied.sum()),
+                     "frames": int(np.shape(res.poses.pan)[0])}
+        if key != "lander":
+            scen[key]["path_length_m"] = res.path_length_m
+    scen["combined"]["rover_frames"] = int(np.sum(informed.source == 1))
+    scen["combined"]["waypoints"] = int(len(informed.plan.waypoints))
+    curves = {}
+    if rover.scans is not None and informed.scans is not None:
+        n_r = cfg.rover_lidar.n_rays
+        rpos = np.asarray(rover.poses.position)
+        o, p, v = rover.scans
+        lengths, cov = coverage_curve(grid, truth, p, v, np.arange(len(v)) // n_r,
+                                      _cumulative_length(landing, rpos, center, radius))
+        curves["naive"] = {"length_m": lengths, "coverage": cov}
+        ipos = np.asarray(informed.plan.views.position).reshape(-1, 3)
+        o, p, v = informed.scans
+        n_lander_rays = int(np.sum(informed.source == 0)) * cfg.lander_lidar.n_rays
+        frame = np.concatenate([np.full(n_lander_rays, -1),
+                                np.arange(len(v) - n_lander_rays) // n_r])
+        lengths, cov = coverage_curve(grid, truth, p, v, frame,
+                                      _cumulative_length(landing, ipos, center, radius))
+        curves["informed"] = {"length_m": lengths, "coverage": cov}
+    plan = informed.plan
+    plan_summary = {
+        "waypoints": np.asarray(plan.waypoints).tolist(),
+        "views": int(np.shape(plan.views.pan)[0]),
+        "candidates": int(len(plan.candidates)), "candidate_views": int(plan.n_candidate_views),
+        "predicted_seen_voxels": int(plan.predicted_seen), "overflow": bool(plan.overflow),
+        "path_length_m": float(plan.path_length_m),
+        "greedy_order_path_length_m": float(plan.greedy_path_length_m),
+        "records": {k: np.asarray(v).tolist() for k, v in plan.records.items()},
+    }
+    return {"scenarios": scen, "curves": curves, "plan": plan_summary}
 
 
 def write_run(results: Results, out, *, overwrite: bool = False) -> pathlib.Path:
@@ -339,10 +447,11 @@ def write_figures(results: Results, fdir) -> list[pathlib.Path]:
     xs, ys, z = scene.heightmap(spacing=max(1.0, scene.config.spacing))
     out.append(plots.scene_top_view(
         xs, ys, z, scene.target_bounds, scene.pit_radius, fdir / "fig3_scene_top.png",
-        keepout_width=cfg.rover.keepout_width_m, landing_site=np.asarray(lander.landing_site)))
-    views = rover.mission.poses
+        keepout_width=cfg.rover.keepout_width_m,
+        landing_site=np.asarray(lander.mission["lander"].landing_site)))
+    naive = rover.mission["rover"]
     out.append(plots.path_over_model(
-        rover.model, grid, rover.mission.path, np.asarray(views.position)[:, :2],
+        rover.model, grid, naive.path, np.asarray(naive.poses.position)[:, :2],
         fdir / "fig6_naive_path.png",
         title=f"Naive rover path ({rover.path_length_m:.0f} m) over the rover model",
         pit_radius=scene.pit_radius, keepout_width=cfg.rover.keepout_width_m))
@@ -376,9 +485,10 @@ def write_figures(results: Results, fdir) -> list[pathlib.Path]:
     img = render.render(bvh, pose, ROVER_CAMERA, sun, resolution=400, backend=cfg.backend)
     out.append(plots.image(img, fdir / "fig5_rover_view.png",
                            title="Rover's-eye view of the skylight edge (Lambertian, shadows)"))
-    poses = lander.mission.poses
-    i = int(np.argmin(np.linalg.norm(np.asarray(lander.mission.aims)[:, :2], axis=1)
-                      + 1e-3 * np.arange(len(lander.mission.aims))))
+    lmission = lander.mission["lander"]
+    poses = lmission.poses
+    i = int(np.argmin(np.linalg.norm(np.asarray(lmission.aims)[:, :2], axis=1)
+                      + 1e-3 * np.arange(len(lmission.aims))))
     pose = type(poses)(*(np.asarray(f)[i] for f in poses))
     img = render.render(bvh, pose, LANDER_CAMERA, sun, resolution=400, backend=cfg.backend)
     out.append(plots.image(img, fdir / "lander_view.png",

@@ -39,6 +39,12 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def write_atomic(path: str | os.PathLike, data: bytes | str) -> pathlib.Path:
     """Writes a file through a temporary sibling and `os.replace`, so readers never see half."""
     path = pathlib.Path(path)
@@ -50,6 +56,7 @@ def write_atomic(path: str | os.PathLike, data: bytes | str) -> pathlib.Path:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644 & ~_umask())  # mkstemp makes 0600; outputs are meant to be shared
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -88,6 +95,7 @@ def staged_dir(out: str | os.PathLike, overwrite: bool = False):
     out = check_output_dir(out, overwrite)
     out.parent.mkdir(parents=True, exist_ok=True)
     stage = pathlib.Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.staging-"))
+    os.chmod(stage, 0o755 & ~_umask())
     try:
         yield stage
     except BaseException:

@@ -1,0 +1,114 @@
+"""The runner end to end on a tiny scene: results schema, run directory, figures, curves."""
+
+import json
+
+import numpy as np
+import pytest
+
+from skylight_jax import experiment
+from skylight_jax.config import ConfigError
+
+TINY = ["lander_lidar.resolution=24", "rover_lidar.resolution=16",
+        "planner.grid_spacing_m=12", "lander.frame_rate_hz=0.5"]
+
+
+def tiny_config(*extra):
+    cfg = experiment.preset("small")
+    for s in TINY + list(extra):
+        cfg = experiment.apply_set(cfg, s)
+    return cfg
+
+
+@pytest.fixture(scope="session")
+def tiny_results():
+    return experiment.run(tiny_config(), progress=False)
+
+
+@pytest.fixture(scope="session")
+def tiny_run_dir(tiny_results, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    experiment.write_run(tiny_results, out)
+    return out
+
+
+def test_results_schema(tiny_run_dir):
+    res = json.loads((tiny_run_dir / "results.json").read_text())
+    sc = res["scenarios"]
+    for name in ("lander", "rover", "combined"):
+        assert 0.0 <= sc[name]["coverage"] <= 1.0
+    for name in ("rover", "combined"):
+        assert sc[name]["path_length_m"] > 0
+    assert {"scene", "truth", "bvh", "lander", "rover", "informed", "total"} <= set(
+        res["timings_s"])
+    assert res["versions"]["jax"]
+    assert json.loads((tiny_run_dir / "config.json").read_text())["name"] == "small"
+
+
+def test_run_dir_has_table_figures_models(tiny_run_dir):
+    table = (tiny_run_dir / "table.md").read_text()
+    assert "46%" in table and "2152" in table  # the paper's numbers beside ours
+    figs = {p.name for p in (tiny_run_dir / "figures").glob("*.png")}
+    assert {"fig3_scene_top.png", "fig5_rover_view.png", "fig6_naive_path.png",
+            "fig7_planned_path.png", "fig8_point_clouds.png", "coverage_vs_path.png",
+            "lander_view.png"} <= figs
+    for f in (tiny_run_dir / "figures").glob("*.png"):
+        assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f.stat().st_size > 5000
+    for name in ("lander", "rover", "combined", "truth"):
+        assert (tiny_run_dir / "models" / f"{name}.npz").is_file()
+    assert not list(tiny_run_dir.parent.glob(".tiny.*")), "staging directory left behind"
+
+
+def test_results_round_trip(tiny_results, tiny_run_dir):
+    loaded = experiment.Results.load(tiny_run_dir)
+    assert loaded.config == tiny_results.config
+    assert loaded.scenarios["combined"]["coverage"] == pytest.approx(
+        tiny_results.scenarios["combined"]["coverage"])
+    np.testing.assert_array_equal(loaded.artifacts["model_combined"],
+                                  np.asarray(tiny_results.artifacts["combined"].model))
+    again = experiment.Results.from_json(tiny_results.to_json())
+    assert again.summary["scenarios"] == json.loads(tiny_results.to_json())["scenarios"]
+
+
+def test_coverage_curves_end_at_the_scenario_coverage(tiny_results):
+    s = tiny_results.summary
+    for curve, scen in (("naive", "rover"), ("informed", "combined")):
+        c = s["curves"][curve]
+        cov = np.asarray(c["coverage"])
+        assert np.all(np.diff(cov) >= 0) and np.all(np.diff(c["length_m"]) >= -1e-9)
+        assert cov[-1] == pytest.approx(s["scenarios"][scen]["coverage"], abs=1e-9)
+    # case 3 starts from the lander model's coverage before the rover drives
+    assert s["curves"]["informed"]["coverage"][0] == pytest.approx(
+        s["scenarios"]["lander"]["coverage"], abs=1e-9)
+
+
+def test_coverage_curve_against_prefix_occupancy(tiny_results):
+    """The first-frame bookkeeping equals binning each prefix's points from scratch."""
+    from skylight_jax import voxels
+
+    art = tiny_results.artifacts
+    grid, truth, rover = art["grid"], art["truth"], art["rover"]
+    o, p, v = rover.scans
+    n = tiny_results.config.rover_lidar.n_rays
+    m = len(v) // n
+    lengths = np.arange(1, m + 1, dtype=float)
+    _, cov = experiment.coverage_curve(grid, truth, p, v, np.arange(len(v)) // n, lengths)
+    for k in (1, m // 2, m):
+        occ = np.asarray(voxels.occupancy(grid, p[:k * n], v[:k * n]))
+        assert cov[k] == pytest.approx(voxels.coverage(occ, truth), abs=1e-12)
+
+
+def test_same_config_same_results(tiny_results):
+    again = experiment.run(tiny_config(), progress=False)
+    for name in ("lander", "rover", "combined"):
+        assert again.scenarios[name]["coverage"] == tiny_results.scenarios[name]["coverage"]
+
+
+def test_presets_and_errors():
+    assert experiment.preset("paper") == experiment.ExperimentConfig()
+    assert experiment.preset("quick").voxel_size == 1.0
+    with pytest.raises(ConfigError, match="unknown preset 'fast'; allowed: paper, quick"):
+        experiment.preset("fast")
+    with pytest.raises(ValueError, match="voxel_size must be in"):
+        experiment.apply_set(experiment.preset("paper"), "voxel_size=0")
+    with pytest.raises(ValueError, match="keepout_width_m"):
+        experiment.apply_set(experiment.preset("paper"), "rover.keepout_width_m=3")
