@@ -542,8 +542,9 @@ def _zipper(inner, inner_xy, outer, outer_xy) -> np.ndarray:
     same polar angle; inner_xy, outer_xy: their (a, 2), (b, 2) horizontal positions (metres).
     Each step adds one triangle that advances one loop by one vertex (so every loop edge is
     used exactly once: the strip shares its edges with the surfaces on either side and
-    leaves no crack). Of the two candidate triangles, those wound clockwise in plan view are
-    refused and the shorter new diagonal wins. When every triangle is counter-clockwise the
+    leaves no crack). The loop whose next vertex comes first in polar angle advances, unless
+    its triangle would be wound clockwise in plan view and the other one would not (at the
+    steps of a staircase boundary). When every triangle is counter-clockwise the
     strip covers the region between the loops exactly once (a degree argument), which the
     tests check. Returns (a + b, 3) int64 ids, wound CCW seen from +z.
     """
@@ -552,6 +553,10 @@ def _zipper(inner, inner_xy, outer, outer_xy) -> np.ndarray:
     po_xy = np.concatenate([outer_xy, outer_xy[:1]])
     ii = np.concatenate([inner, inner[:1]])
     oo = np.concatenate([outer, outer[:1]])
+    # Unwrapped polar angles, so that both loops advance in step around the origin.
+    ang_i = np.unwrap(np.arctan2(pi_xy[:, 1], pi_xy[:, 0]))
+    ang_o = np.unwrap(np.arctan2(po_xy[:, 1], po_xy[:, 0]))
+    ang_o += 2 * np.pi * np.round((ang_i[0] - ang_o[0]) / (2 * np.pi))
 
     def ccw(p, q, r):
         return (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0])
@@ -559,19 +564,18 @@ def _zipper(inner, inner_xy, outer, outer_xy) -> np.ndarray:
     tris = np.empty((a + b, 3), np.int64)
     i = j = 0
     for n in range(a + b):
-        can_i, can_o = i < a, j < b
-        if can_i and can_o:
+        if i < a and j < b:
+            # Advance the loop whose next vertex comes first in angle, unless that triangle
+            # would be clockwise in plan view (at staircase steps) and the other is not.
+            step_inner = ang_i[i + 1] <= ang_o[j + 1]
             ok_i = ccw(pi_xy[i], po_xy[j], pi_xy[i + 1]) > 0
             ok_o = ccw(po_xy[j], po_xy[j + 1], pi_xy[i]) > 0
-            if ok_i == ok_o:
-                # Both valid (or, defensively, neither): the shorter diagonal.
-                d_i = np.sum((pi_xy[i + 1] - po_xy[j]) ** 2)
-                d_o = np.sum((po_xy[j + 1] - pi_xy[i]) ** 2)
-                step_inner = d_i <= d_o
-            else:
-                step_inner = ok_i
+            if step_inner and not ok_i and ok_o:
+                step_inner = False
+            elif not step_inner and not ok_o and ok_i:
+                step_inner = True
         else:
-            step_inner = can_i
+            step_inner = i < a
         if step_inner:
             tris[n] = (ii[i], oo[j], ii[i + 1])
             i += 1
@@ -759,6 +763,11 @@ def make_scene(cfg: SceneConfig | None = None) -> Scene:
     join_bottom = _zipper(fl_ids + off_f, f_verts[fl_ids, :2], bottom_ring,
                           w_verts[w_id[-1], :2])
     verts = np.concatenate([t_verts, w_verts, f_verts])
+    for name, strip in (("rim", join_top), ("floor", join_bottom)):
+        xy = verts[strip][:, :, :2]
+        e1, e2 = xy[:, 1] - xy[:, 0], xy[:, 2] - xy[:, 0]
+        if np.any(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] <= 0):  # internal invariant
+            raise RuntimeError(f"the {name} join strip folded over; please report this config")
     faces = np.concatenate([t_faces, w_faces + off_w, join_top, f_faces + off_f, join_bottom])
     used = np.zeros(verts.shape[0], bool)
     used[faces.ravel()] = True

@@ -131,6 +131,28 @@ def test_orientation_and_join_strips(which, request):
     assert radial.max() < 0
 
 
+@pytest.mark.parametrize("params", [
+    # Awkward ratios found by fuzzing: coarse spacing against a small pit, deep undercuts.
+    dict(terrain_size=28.7, spacing=1.27, target_size=19.5, pit_radius=5.12, pit_depth=57.7,
+         pit_undercut=3.4, seed=49, crater_d_max=4.4),
+    dict(terrain_size=110.0, spacing=3.6, target_size=71.6, pit_radius=18.2, pit_depth=49.1,
+         pit_undercut=8.4, seed=51, crater_d_max=20.0, far_spacing=7.2),
+    dict(terrain_size=40.0, spacing=0.3, target_size=30.0, pit_radius=6.0, pit_depth=5.0,
+         pit_undercut=5.5, undercut_lip=0.1, seed=2, crater_d_max=5.0, rock_d_max=1.0),
+])
+def test_awkward_configs_stay_crack_free(params):
+    scene = make_scene(SceneConfig(**params))
+    mesh = scene.mesh
+    uniq, count = np.unique(np.sort(mesh.edges, axis=1), axis=0, return_counts=True)
+    assert count.max() == 2
+    assert np.allclose(np.abs(mesh.vertices[uniq[count == 1]][:, :, :2]).max(axis=-1),
+                       scene.config.terrain_size / 2)
+    assert np.unique(mesh.edges, axis=0, return_counts=True)[1].max() == 1
+    p = parts(mesh)
+    for name in ("terrain", "rim_join", "floor", "floor_join"):
+        assert mesh.face_normals[p[name], 2].min() > 0, name
+
+
 def test_zipper_strip_area_equals_annulus():
     """The zipper covers the annulus between two loops exactly (plan-view areas)."""
     th_in = np.linspace(-np.pi, np.pi, 40, endpoint=False)
