@@ -80,6 +80,12 @@ class PlannerConfig:
     max_steps: static budget of greedy steps (the loop's fixed output size); hitting it with
         gain left sets `overflow`.
     chunk_size: views scored per `lax.map` step (bounds memory; results do not depend on it).
+    ray_chunk: rays the voxel traversal steps in lockstep (performance only; 4096 was the
+        fastest of 256-4096 on a 2-core CPU).
+    ring_spacing_m: beyond the paper: also offer candidates on a circle just outside the
+        keep-out disk, this far apart along it, metres (0 = off, the paper's grid only). The
+        grid's cells nearest the disk lie up to a cell beyond its edge, from where less of
+        the far wall shows over the near rim.
     """
 
     grid_spacing_m: float = 5.0  # section 4.5
@@ -96,6 +102,8 @@ class PlannerConfig:
     views: str = "seeing"
     max_steps: int = 256
     chunk_size: int = 64
+    ray_chunk: int = 4096
+    ring_spacing_m: float = 0.0
 
     def __post_init__(self):
         object.__setattr__(self, "tilts_deg", tuple(float(t) for t in self.tilts_deg))
@@ -103,7 +111,9 @@ class PlannerConfig:
         _positive("PlannerConfig.min_distance_m", self.min_distance_m)
         _nonneg("PlannerConfig.mast_height_m", self.mast_height_m)
         _nonneg("PlannerConfig.keepout_width_m", self.keepout_width_m)
-        for name in ("n_pans", "score_resolution", "max_steps", "chunk_size", "depth"):
+        _nonneg("PlannerConfig.ring_spacing_m", self.ring_spacing_m)
+        for name in ("n_pans", "score_resolution", "max_steps", "chunk_size", "depth",
+                     "ray_chunk"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
                 raise ValueError(f"PlannerConfig.{name} must be an integer >= 1, got {value!r}")
@@ -149,7 +159,8 @@ def candidate_positions(scene, cfg: PlannerConfig) -> np.ndarray:
 
     The grid has `cfg.grid_spacing_m` squares centred in the target area
     (`scene.target_bounds`); positions with r < pit_radius + keepout_width from the pit
-    centre are dropped. z is the terrain height plus the mast height.
+    centre are dropped. With `cfg.ring_spacing_m` > 0, positions on a circle just outside
+    the keep-out disk follow the grid's. z is the terrain height plus the mast height.
     Returns (P, 3) float32, metres.
     """
     (xmin, ymin), (xmax, ymax) = scene.target_bounds
@@ -163,6 +174,14 @@ def candidate_positions(scene, cfg: PlannerConfig) -> np.ndarray:
     center = np.asarray(scene.pit_center, np.float64)[:2]
     r_keep = paths.keepout_radius(float(scene.pit_radius), cfg.keepout_width_m)
     xy = xy[np.linalg.norm(xy - center, axis=1) >= r_keep]
+    if cfg.ring_spacing_m > 0:
+        r_ring = r_keep * (1 + 1e-4)
+        n = max(3, math.ceil(2 * math.pi * r_ring / cfg.ring_spacing_m))
+        ang = 2 * math.pi * np.arange(n) / n
+        ring = center + r_ring * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        inside = ((ring[:, 0] >= xmin) & (ring[:, 0] <= xmax) & (ring[:, 1] >= ymin)
+                  & (ring[:, 1] <= ymax))
+        xy = np.concatenate([xy, ring[inside]])
     z = np.asarray(scene.terrain_height(xy), np.float64) + cfg.mast_height_m
     return np.concatenate([xy, z[:, None]], axis=1).astype(np.float32)
 
@@ -209,9 +228,10 @@ def _view_ids(model, pose, *, grid, spec, gain, depth):
     return ids.reshape(-1)
 
 
-@functools.partial(jax.jit, static_argnames=("grid", "spec", "gain", "depth", "chunk_size"))
+@functools.partial(jax.jit, static_argnames=("grid", "spec", "gain", "depth", "chunk_size",
+                                             "ray_chunk"))
 def score_views(model, poses, *, grid: VoxelGrid, spec, gain: str = "first", depth: int = 1,
-                chunk_size: int = 64):
+                chunk_size: int = 64, ray_chunk: int | None = None):
     """Newly visible voxel ids for a batch of views, all at once.
 
     model: (nx, ny, nz) uint8 voxel states; poses: `sensors.Pose` with leading shape (n,).
@@ -219,7 +239,8 @@ def score_views(model, poses, *, grid: VoxelGrid, spec, gain: str = "first", dep
     Returns (n, n_rays * depth) int32 flat voxel ids, -1 where a ray sees nothing new.
     The ray bundles of `chunk_size` views (vmapped) go through `voxels.visible_unseen` as
     one batch per `lax.map` step, so memory is bounded and the result does not depend on
-    `chunk_size`.
+    `chunk_size`. ray_chunk: rays the traversal steps in lockstep (`voxels.visible_unseen`'s
+    chunk_size; None: its default); also a pure performance knob.
     """
     n = poses.pan.shape[0]
     c = max(1, min(chunk_size, n))
@@ -232,7 +253,8 @@ def score_views(model, poses, *, grid: VoxelGrid, spec, gain: str = "first", dep
     def one_chunk(ch):
         origins, dirs = jax.vmap(_bundle, in_axes=(0, None))(ch, spec)  # (c, n_rays, 3)
         ids = voxels.visible_unseen(model, grid, origins.reshape(-1, 3), dirs.reshape(-1, 3),
-                                    spec.max_range, gain=gain, depth=depth)
+                                    spec.max_range, gain=gain, depth=depth,
+                                    chunk_size=ray_chunk)
         return ids.reshape(c, -1)
 
     out = jax.lax.map(one_chunk, chunks)
@@ -448,7 +470,8 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
     flat_poses = jax.tree_util.tree_map(lambda x: x.reshape((p * v,) + x.shape[2:]), poses)
     sspec = scoring_spec(spec, cfg)
     view_ids = score_views(model, flat_poses, grid=grid, spec=sspec, gain=cfg.gain,
-                           depth=cfg.depth, chunk_size=cfg.chunk_size)
+                           depth=cfg.depth, chunk_size=cfg.chunk_size,
+                           ray_chunk=cfg.ray_chunk)
     view_ids.block_until_ready()
     timings["score_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()

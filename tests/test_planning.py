@@ -250,3 +250,27 @@ def test_plan_on_holes_is_consistent(holes_model):
     # greedy order's here, and it is measured along keep-out-aware legs.
     assert set(plan.view_waypoint.tolist()) == set(range(n))
     assert plan.path_length_m <= plan.greedy_path_length_m + 1e-3
+
+
+def test_candidate_grid_excludes_the_keepout_disk():
+    scene = SimpleNamespace(pit_center=np.zeros(2), pit_radius=30.0,
+                            target_bounds=((-50.0, -50.0), (50.0, 50.0)),
+                            terrain_height=lambda xy: np.full(np.shape(xy)[:-1], 2.0))
+    cfg = planning.PlannerConfig()
+    cand = planning.candidate_positions(scene, cfg)
+    # Brute force: the 5 m cell centres of the 100 m square outside r = 37.5 m.
+    g = np.arange(-47.5, 50, 5.0)
+    ref = np.array([(x, y) for x in g for y in g if np.hypot(x, y) >= 37.5])
+    np.testing.assert_allclose(np.sort(cand[:, :2], axis=0), np.sort(ref, axis=0))
+    np.testing.assert_allclose(cand[:, 2], 3.5)  # terrain + mast
+    ring = planning.candidate_positions(scene, planning.PlannerConfig(ring_spacing_m=5.0))
+    extra = ring[len(cand):, :2]
+    assert len(extra) == int(np.ceil(2 * np.pi * 37.5 / 5.0))
+    np.testing.assert_allclose(np.hypot(*extra.T), 37.5, rtol=1e-3)
+    assert np.hypot(*extra.T).min() >= 37.5
+    poses = planning.candidate_poses(cand[:2], cfg)
+    assert poses.pan.shape == (2, 16)
+    np.testing.assert_allclose(np.degrees(np.asarray(poses.pan[0, ::2])), np.arange(8) * 45.0,
+                               atol=1e-4)
+    np.testing.assert_allclose(np.degrees(np.asarray(poses.tilt[0, :2])), [-10.0, -30.0],
+                               atol=1e-4)
