@@ -283,6 +283,14 @@ class Scene:
     terrain: Heightfield
     floor: Heightfield
 
+    @property
+    def parts(self) -> dict[str, slice]:
+        """Face index ranges of the mesh parts: terrain, wall, rim_join, floor, floor_join."""
+        counts = self.mesh.metadata["skylight_jax"]["parts"]
+        ends = np.cumsum(list(counts.values()))
+        return {k: slice(int(e - c), int(e)) for (k, c), e in zip(counts.items(), ends,
+                                                                    strict=True)}
+
     def terrain_height(self, xy) -> np.ndarray:
         """z of the terrain surface (the ground outside the pit) at horizontal points.
 

@@ -436,6 +436,8 @@ def test_same_seed_same_mesh_other_seed_differs():
 
 def test_scene_metadata(small):
     cfg = small.config
+    assert small.parts == parts(small.mesh)
+    assert small.parts["floor_join"].stop == len(small.mesh.faces)
     np.testing.assert_array_equal(small.pit_center, [0.0, 0.0])
     assert small.pit_radius == cfg.pit_radius and small.pit_depth == cfg.pit_depth
     t = cfg.target_size / 2
