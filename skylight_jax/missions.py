@@ -102,6 +102,9 @@ class LanderConfig:
     raster_n, raster_half_width_m: an n x n raster of aim points spanning +-half width around
         the pit centre (covers the pit and the 100 m target area).
     landing_raster_n, landing_half_width_m: the same over the landing zone.
+    pit_aim_depth_m: aim points inside the pit rim are put this far below the rim (the
+        lander knows the pit's depth roughly from orbital images), so views of the pit
+        centre on its floor and lower walls rather than on the rim plane.
     Pointing: frame k aims at the k-th (cyclically) of the aim points that lie ahead of the
     lander (along track); if the boresight would still point backward it is projected onto
     the cross-track plane, so no view ever looks backward (section 4.3).
@@ -120,9 +123,11 @@ class LanderConfig:
     raster_half_width_m: float = 35.0
     landing_raster_n: int = 2
     landing_half_width_m: float = 15.0
+    pit_aim_depth_m: float = 0.0
 
     def __post_init__(self):
         c = "LanderConfig"
+        _check(c, "pit_aim_depth_m", self.pit_aim_depth_m, 0.0)
         _check(c, "start_altitude_m", self.start_altitude_m, 0.0, lo_open=True)
         _check(c, "along_track_speed_mps", self.along_track_speed_mps, 0.0, lo_open=True)
         _check(c, "descent_speed_mps", self.descent_speed_mps, 0.0, lo_open=True)
@@ -200,7 +205,8 @@ def lander_flyover(scene, cfg: LanderConfig | None = None) -> LanderMission:
         _raster(c, cfg.raster_half_width_m, cfg.raster_n),
         _raster(land_xy, cfg.landing_half_width_m, cfg.landing_raster_n),
     ])
-    aims_z = np.full(len(aims_xy), z_ref)
+    in_pit = np.hypot(*(aims_xy - c).T) < float(scene.pit_radius)
+    aims_z = np.where(in_pit, z_ref - cfg.pit_aim_depth_m, z_ref)
     aims3 = np.concatenate([aims_xy, aims_z[:, None]], axis=1)
     aim_s = (aims_xy - c) @ u
     chosen = np.empty((len(times), 3))

@@ -87,17 +87,23 @@ def test_lander_trajectory_follows_the_glide_then_descends_vertically():
     assert m.landing_site[0] == pytest.approx(cfg.landing_offset_m)
 
 
-def test_lander_points_at_the_pit_and_the_landing_zone():
+@pytest.mark.parametrize("aim_depth", [0.0, 20.0])
+def test_lander_points_at_the_pit_and_the_landing_zone(aim_depth):
     scene = _flat_scene()
-    m = missions.lander_flyover(scene, missions.LanderConfig())
+    m = missions.lander_flyover(scene, missions.LanderConfig(pit_aim_depth_m=aim_depth))
     pos = np.asarray(m.poses.position, np.float64)
-    f = m.boresight
-    s = -pos[:, 2] / f[:, 2]  # boresight hits the flat ground
-    ground = pos[:, :2] + s[:, None] * f[:, :2]
-    near_pit = np.hypot(*ground.T) < 50
-    near_landing = np.hypot(*(ground - m.landing_site[:2]).T) < 25
+    near_pit = np.hypot(*m.aims[:, :2].T) < 50
+    near_landing = np.hypot(*(m.aims[:, :2] - m.landing_site[:2]).T) < 25
     assert np.all(near_pit | near_landing)
     assert near_pit.sum() >= 20 and near_landing.sum() >= 10
+    in_pit = np.hypot(*m.aims[:, :2].T) < scene.pit_radius
+    np.testing.assert_allclose(m.aims[in_pit, 2], -aim_depth)
+    # Where the aim is ahead, the boresight points straight at it.
+    to_aim = m.aims - pos
+    ahead = to_aim[:, 0] >= 0
+    unit = to_aim / np.linalg.norm(to_aim, axis=1, keepdims=True)
+    np.testing.assert_allclose(m.boresight[ahead], unit[ahead], atol=1e-5)
+    assert ahead.mean() > 0.8
 
 
 def test_lander_config_validation():
