@@ -104,7 +104,8 @@ class LanderConfig:
     landing_raster_n, landing_half_width_m: the same over the landing zone.
     pit_aim_depth_m: aim points inside the pit rim are put this far below the rim (the
         lander knows the pit's depth roughly from orbital images), so views of the pit
-        centre on its floor and lower walls rather than on the rim plane.
+        centre on its floor and lower walls rather than on the rim plane (assumption: half
+        the 40 m depth; +1 % lander coverage over aiming at the rim plane).
     Pointing: frame k aims at the k-th (cyclically) of the aim points that lie ahead of the
     lander (along track); if the boresight would still point backward it is projected onto
     the cross-track plane, so no view ever looks backward (section 4.3).
@@ -123,7 +124,7 @@ class LanderConfig:
     raster_half_width_m: float = 35.0
     landing_raster_n: int = 2
     landing_half_width_m: float = 15.0
-    pit_aim_depth_m: float = 0.0
+    pit_aim_depth_m: float = 20.0
 
     def __post_init__(self):
         c = "LanderConfig"

@@ -86,7 +86,7 @@ class ScenarioConfig:
             lander=missions.LanderConfig(start_altitude_m=150.0, landing_offset_m=45.0,
                                          hover_altitude_m=25.0, scan_start_m=120.0,
                                          final_altitude_m=8.0, raster_half_width_m=15.0,
-                                         landing_half_width_m=8.0),
+                                         landing_half_width_m=8.0, pit_aim_depth_m=6.0),
             rover=missions.NaiveRoverConfig(keepout_width_m=3.0, desired_resolution_m=1.0),
             planner=planning.PlannerConfig(keepout_width_m=3.0, score_resolution=16,
                                            grid_spacing_m=6.0),

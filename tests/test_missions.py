@@ -211,3 +211,34 @@ def test_naive_config_validation():
     with pytest.raises(ValueError, match="desired_resolution_m"):
         missions.naive_rover_path(_flat_scene(), sensors.ROVER_LIDAR, np.zeros(2),
                                   missions.NaiveRoverConfig(desired_resolution_m=0.001))
+
+
+def test_far_wall_resolution_adds_subpixel_frames():
+    scene = _flat_scene()
+    spec = sensors.ROVER_LIDAR
+    fine = missions.naive_rover_path(scene, spec, np.array([90.0, 0.0]),
+                                     missions.NaiveRoverConfig(desired_resolution_m=0.2))
+    coarse = missions.naive_rover_path(scene, spec, np.array([90.0, 0.0]))
+    wall_f = np.flatnonzero(fine.kind == missions.FRAME_FAR_WALL)
+    wall_c = np.flatnonzero(coarse.kind == missions.FRAME_FAR_WALL)
+    pos = np.asarray(fine.poses.position)[wall_f]
+    stops = np.unique(np.round(pos[:, :2], 4), axis=0)
+    # Far wall ~67.5 m away: 67.5 m * (45 deg / 128) = 0.41 m > 0.2 m, so 3 x 3 frames a stop
+    # (0.5 m desired: 1 frame).
+    assert len(wall_f) == 9 * len(stops)
+    assert len(wall_c) == len(np.unique(np.round(np.asarray(coarse.poses.position)[wall_c, :2],
+                                                 4), axis=0))
+    pans = np.asarray(fine.poses.pan)[wall_f[:9]]
+    pitch = np.radians(45.0) / 128
+    assert np.ptp(pans) < pitch and np.ptp(pans) > 0
+
+
+def test_naive_lanes_along_x_stay_out_and_cover():
+    scene = _flat_scene()
+    cfg = missions.NaiveRoverConfig(lanes_along="x")
+    m = missions.naive_rover_path(scene, sensors.ROVER_LIDAR, np.array([0.0, 90.0]), cfg)
+    assert np.all(_segments_clear(m.path[:-1], m.path[1:], np.zeros(2), 37.5))
+    g = np.arange(-49.5, 50, 1.0)
+    xy = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    out = xy[np.hypot(*xy.T) >= 37.5]
+    assert _seen_by(m.poses, sensors.ROVER_LIDAR, np.c_[out, np.zeros(len(out))]).mean() >= 0.995
