@@ -223,7 +223,7 @@ def big_grid_run(n_lander, n_rover):
     counts = np.bincount(model.ravel(), minlength=3)
     print(json.dumps(dict(shape=grid.shape, voxels=grid.size, rays=len(origins), seconds=dt,
                           peak_rss_gib=rss, empty=int(counts[1]), occupied=int(counts[2]),
-                          chunk=voxels.default_chunk_size(grid), source=source)))
+                          chunk=voxels.default_chunk_size(), source=source)))
 
 
 def main(argv=None):

@@ -40,13 +40,21 @@ never overflows. A smaller budget can; every batched function returns or checks 
 
 Writes without contention losses
 --------------------------------
-Carving emits the visited voxel ids of each ray into a fixed ``(chunk, max_steps)`` int32 buffer
-(padding: out of range), then scatters ``True`` into one bool "visited" mask per chunk and
-finally takes ``max(model, EMPTY)`` where visited. Every write of the scatter stores the same
-value, so duplicates and races are harmless on any backend (no atomics, no read-modify-write),
-the result is exact and independent of ray order and chunk size, and the buffer stays bounded
-(``chunk_size * max_steps * 4`` bytes) for millions of rays. The state order
-``UNSEEN < EMPTY < OCCUPIED`` makes merging models an elementwise max.
+The kernel is written for ONE ray (`ray_start`, `ray_visit`, `ray_advance`: exact DDA state,
+one voxel per step) and lifted with vmap; `_walk` is the one loop, stepping a chunk of rays in
+lockstep until all are finished. Rays are sorted by their clipped length first, so the rays of
+a chunk finish together (measured: ~75-95 % of lockstep steps are useful, vs 30-50 % unsorted).
+Per-ray reductions (`traverse`, `visible_unseen`) keep a small carry per ray. Carving instead
+shares ONE bool "visited" mask across all rays: at every step each live ray writes ``True`` at
+its voxel id (rays that do not carve write a spare slot), and at the end
+``model = max(model, EMPTY)`` where visited. Every write stores the same value, so duplicate
+ids within a step and across rays cannot lose or corrupt updates on any backend (no atomics, no
+read-modify-write of a shared counter), the result is exact and independent of ray order and
+chunk size, and memory is the mask plus a few hundred bytes per ray in flight (no
+``(rays, max_steps)`` id buffer, which measured 10-40x slower on CPU because the buffer is
+re-written per step). Indices are always in bounds thanks to the spare slot, which lets the
+scatter be ``promise_in_bounds`` (on XLA:CPU ~10x faster than ``mode="drop"``, measured). The
+state order ``UNSEEN < EMPTY < OCCUPIED`` makes merging models an elementwise max.
 
 Jittable cores take the static grid and traced arrays (`carve_jit`, `visible_unseen`,
 `occupancy`, `traverse_batch`); the host wrappers (`carve`, `merge`) validate concrete inputs
@@ -94,9 +102,13 @@ EMPTY = 1
 OCCUPIED = 2
 
 _STATE_DTYPE = jnp.uint8
-# The buffer of emitted voxel ids per carving chunk is chunk_size * max_steps int32 values;
-# keep it near 64 MiB so that millions of rays carve in bounded memory.
-_BUFFER_BYTES = 64 * 2**20
+_UNROLL = 1
+# Rays stepped in lockstep per chunk. A chunk runs until its longest ray ends (rays are sorted
+# by length first), so small chunks waste fewer steps; CPUs want the per-step state of a chunk
+# in cache, GPUs want enough rays in flight to fill the device. Measured on a 2-core CPU:
+# 512-2048 are within noise of each other, 32768 is 5-10x slower.
+_CHUNK_CPU = 1024
+_CHUNK_ACCELERATOR = 32768
 
 
 class Visit(NamedTuple):
@@ -126,11 +138,13 @@ def default_max_steps(grid: VoxelGrid) -> int:
     return int(sum(grid.shape))
 
 
-def default_chunk_size(grid: VoxelGrid, max_steps: int | None = None) -> int:
-    """Rays per chunk so that the carving id buffer stays near 64 MiB (a power of two)."""
-    steps = default_max_steps(grid) if max_steps is None else int(max_steps)
-    c = max(256, min(1 << 16, _BUFFER_BYTES // (4 * max(steps, 1))))
-    return 1 << (int(c).bit_length() - 1)
+def default_chunk_size(backend: str | None = None) -> int:
+    """Rays per lockstep chunk for `backend` (default: JAX's default backend).
+
+    Memory per chunk is a few hundred bytes per ray (the DDA state), independent of the grid.
+    """
+    backend = jax.default_backend() if backend is None else backend
+    return _CHUNK_CPU if backend == "cpu" else _CHUNK_ACCELERATOR
 
 
 def _is_traced(*xs) -> bool:
@@ -226,22 +240,29 @@ def ray_visit(grid: VoxelGrid, w: RayWalk, model_flat=None) -> Visit:
     """The Visit record of the current voxel of one ray."""
     voxel = grid.flat(w.ijk)
     state = (jnp.zeros((), _STATE_DTYPE) if model_flat is None
-             else model_flat[voxel].astype(_STATE_DTYPE))
+             else model_flat.at[voxel].get(mode="clip").astype(_STATE_DTYPE))
     t_exit = jnp.minimum(jnp.min(w.t_next), w.t_end)
     return Visit(w.n, voxel, w.ijk, w.t, t_exit, state)
 
 
-def ray_advance(w: RayWalk, stop) -> RayWalk:
+def ray_advance(w: RayWalk, stop, live=True) -> RayWalk:
     """Step one ray into its next voxel; every axis whose face is crossed first steps (ties:
-    a diagonal step through the edge or corner)."""
+    a diagonal step through the edge or corner).
+
+    stop: () bool, a reduction ended the walk at the current voxel. live: () bool, whether the
+    ray really visited its voxel; a ray that is not live keeps its t, n and stopped (the other
+    fields may move on: they are not read again once the ray is not live).
+    """
     t_min = jnp.min(w.t_next)
     cross = w.moving & (w.t_next == t_min)
     step = jnp.where(w.dg > 0, 1, -1).astype(jnp.int32)
     ijk = w.ijk + jnp.where(cross, step, 0)
     face = w.face + jnp.where(cross, step, 0).astype(jnp.float32)
     t_next = jnp.where(cross, _t_face(w.g0, w.dg, w.moving, face), w.t_next)
-    return w._replace(ijk=ijk, face=face, t_next=t_next, t=t_min, n=w.n + 1,
-                      stopped=w.stopped | jnp.asarray(stop, bool))
+    live = jnp.asarray(live, bool)
+    return w._replace(ijk=ijk, face=face, t_next=t_next, t=jnp.where(live, t_min, w.t),
+                      n=w.n + live.astype(jnp.int32),
+                      stopped=w.stopped | (jnp.asarray(stop, bool) & live))
 
 
 def ray_length_estimate(w: RayWalk):
@@ -249,31 +270,45 @@ def ray_length_estimate(w: RayWalk):
     return (w.t_end - w.t) * jnp.sum(jnp.where(w.moving, jnp.abs(w.dg), 0.0)) + 1.0
 
 
-def _walk(grid: VoxelGrid, walks: RayWalk, reduce_batch, carry, model_flat, max_steps: int):
+def _walk(grid: VoxelGrid, walks: RayWalk, reduce_batch, carry, model_flat, max_steps: int,
+          unroll: int = _UNROLL):
     """THE loop: step a batch of rays (leading axis) in lockstep until all are finished.
 
     reduce_batch(carry, visits, live) -> (carry, stop): `visits` is a batched Visit, `live`
     (c,) bool marks the rays that really visit a voxel this step; `stop` (c,) bool.
     Returns (walks, carry).
     """
-    visit = jax.vmap(ray_visit, in_axes=(None, 0, None))
-    advance = jax.vmap(ray_advance)
-    live_of = jax.vmap(ray_live, in_axes=(0, None))
+    # Inside the loop the per-axis fields are laid out (3, c), rays along the minor axis, so
+    # that every per-axis operation is a contiguous vector operation over rays.
+    visit = jax.vmap(ray_visit, in_axes=(None, _SOA, None))
+    advance = jax.vmap(ray_advance, in_axes=(_SOA, 0, 0), out_axes=_SOA)
+    live_of = jax.vmap(ray_live, in_axes=(_SOA, None))
 
     def cond(s):
         return jnp.any(live_of(s[0], max_steps))
 
     def body(s):
         w, carry = s
-        live = live_of(w, max_steps)
-        carry, stop = reduce_batch(carry, visit(grid, w, model_flat), live)
-        moved = advance(w, stop & live)
-        w = jax.tree_util.tree_map(
-            lambda a, b: jnp.where(live.reshape(live.shape + (1,) * (a.ndim - 1)), a, b),
-            moved, w)
+        # `unroll` steps per loop iteration: fewer loop-condition checks and kernel launches.
+        for _ in range(unroll):
+            live = live_of(w, max_steps)
+            carry, stop = reduce_batch(carry, visit(grid, w, model_flat), live)
+            w = advance(w, stop, live)
         return w, carry
 
-    return jax.lax.while_loop(cond, body, (walks, carry))
+    w, carry = jax.lax.while_loop(cond, body, (_move_axes(walks, 0, _SOA), carry))
+    return _move_axes(w, _SOA, 0), carry
+
+
+def _move_axes(w: RayWalk, src, dst) -> RayWalk:
+    src = RayWalk(*([src] * len(RayWalk._fields))) if isinstance(src, int) else src
+    dst = RayWalk(*([dst] * len(RayWalk._fields))) if isinstance(dst, int) else dst
+    return RayWalk(*(x if x.ndim < 2 else jnp.moveaxis(x, a, b)
+                     for x, a, b in zip(w, src, dst, strict=True)))
+
+
+# vmap axes of a batched RayWalk inside `_walk`: per-axis (3,) fields batched on axis 1.
+_SOA = RayWalk(ijk=1, face=1, t_next=1, t=0, t_end=0, g0=1, dg=1, moving=1, n=0, stopped=0)
 
 
 def _lift(reduce: Reduce):
@@ -381,7 +416,7 @@ def traverse_batch(
     directions = jnp.asarray(directions, jnp.float32)
     n = origins.shape[0]
     t_max = jnp.broadcast_to(jnp.asarray(t_max, jnp.float32), (n,))
-    chunk = min(default_chunk_size(grid) if chunk_size is None else int(chunk_size), max(n, 1))
+    chunk = min(default_chunk_size() if chunk_size is None else int(chunk_size), max(n, 1))
     model_flat = None if model is None else jnp.ravel(model)
     walks = jax.vmap(ray_start, in_axes=(None, 0, 0, 0))(grid, origins, directions, t_max)
     blocks, order = _sorted_chunks(walks, chunk)
@@ -415,7 +450,7 @@ def _carve_reduce(grid: VoxelGrid):
     def reduce_batch(visited, visits: Visit, live):
         hit = visits.state == OCCUPIED
         ids = jnp.where(live & ~hit, visits.voxel, grid.size)
-        return visited.at[ids].set(True, mode="drop"), hit
+        return visited.at[ids].set(True, mode="promise_in_bounds"), hit
 
     return reduce_batch
 
@@ -472,8 +507,15 @@ def _point_ids(grid: VoxelGrid, points, valid):
 @functools.partial(jax.jit, static_argnames=("grid",))
 def _occupancy(grid: VoxelGrid, points, valid):
     ids = _point_ids(grid, points, valid)
-    hit = jnp.zeros(grid.size, bool).at[ids].set(True, mode="drop")
+    hit = _mark(grid.size, ids)
     return jnp.where(hit, OCCUPIED, UNSEEN).astype(_STATE_DTYPE).reshape(grid.shape)
+
+
+def _mark(size: int, ids):
+    """(size,) bool, True at ids; ids == size are dropped. The mask has one spare slot that
+    takes the dropped writes, so every index is in bounds: on XLA:CPU a scatter promised in
+    bounds is ~10x faster than one with mode="drop" (measured)."""
+    return jnp.zeros(size + 1, bool).at[ids].set(True, mode="promise_in_bounds")[:size]
 
 
 def occupancy(grid: VoxelGrid, points, valid=None):
@@ -495,7 +537,7 @@ def occupancy(grid: VoxelGrid, points, valid=None):
 def _carve_impl(grid, origins, points, model, valid, miss_directions, miss_range, max_steps,
                 chunk_size):
     steps = default_max_steps(grid) if max_steps is None else int(max_steps)
-    chunk = default_chunk_size(grid, steps) if chunk_size is None else int(chunk_size)
+    chunk = default_chunk_size() if chunk_size is None else int(chunk_size)
     origins = jnp.asarray(origins, jnp.float32)
     points = jnp.asarray(points, jnp.float32)
     valid = jnp.asarray(valid, bool)
@@ -523,8 +565,10 @@ def _carve_impl(grid, origins, points, model, valid, miss_directions, miss_range
         w, visited = _walk(grid, w, _carve_reduce(grid), visited, occ_flat, steps)
         return (visited, overflow | jnp.any(jax.vmap(ray_overflow)(w))), None
 
-    init = (jnp.zeros(grid.size, bool), jnp.bool_(False))
+    # One spare slot takes the writes of rays that do not carve this step (see `_mark`).
+    init = (jnp.zeros(grid.size + 1, bool), jnp.bool_(False))
     (visited, overflow), _ = jax.lax.scan(chunk_step, init, blocks)
+    visited = visited[: grid.size]
     carved = jnp.where(visited, jnp.maximum(occ_flat, EMPTY), occ_flat).astype(_STATE_DTYPE)
     return carved.reshape(grid.shape), overflow
 
@@ -792,7 +836,11 @@ def dilate(mask, radius: int = 1):
     """Dilate a (nx, ny, nz) bool mask by a (2r+1)^3 cube (Chebyshev distance <= radius)."""
     if not (isinstance(radius, int | np.integer) and radius >= 0):
         raise ValueError(f"radius must be an integer >= 0, got {radius!r}")
-    m = jnp.asarray(mask, bool)
+    return _dilate(jnp.asarray(mask, bool), int(radius))
+
+
+@functools.partial(jax.jit, static_argnames=("radius",))
+def _dilate(m, radius: int):
     for axis in range(3):
         # The cube is separable: three 1D max filters.
         acc = m

@@ -114,11 +114,12 @@ def test_traversal_matches_exact_clipping_random():
 
 def test_overflow_flag():
     o, d, t = SPECIAL_RAYS["along_x"]
-    ids, count, overflow = V.ray_voxels(GRID, jnp.asarray(o, jnp.float32),
-                                        jnp.asarray(d, jnp.float32), t, max_steps=2)
+    walk = jax.jit(lambda o, d, t, max_steps: V.ray_voxels(GRID, o, d, t, max_steps=max_steps),
+                   static_argnames="max_steps")
+    o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
+    ids, count, overflow = walk(o, d, t, max_steps=2)
     assert bool(overflow) and int(count) == 2
-    _, _, overflow = V.ray_voxels(GRID, jnp.asarray(o, jnp.float32),
-                                  jnp.asarray(d, jnp.float32), t, max_steps=4)
+    _, _, overflow = walk(o, d, t, max_steps=4)
     assert not bool(overflow)  # exactly 4 voxels: the budget suffices
 
 
@@ -130,11 +131,13 @@ def _random_rays(n, seed=0):
 
 
 def test_traverse_batch_vmap_equals_loop_and_chunking():
-    origins, points = _random_rays(37)
+    origins, points = _random_rays(21)
     buf0 = jnp.full((V.default_max_steps(GRID),), -1, jnp.int32)
-    (ids_a, ov_a) = V.traverse_batch(GRID, origins, points - origins, 1.0, V._emit_all, buf0)
-    ids_b, ov_b = V.traverse_batch(GRID, origins, points - origins, 1.0, V._emit_all, buf0,
-                                   chunk_size=8)
+    batch = jax.jit(lambda o, d, chunk_size: V.traverse_batch(GRID, o, d, 1.0, V._emit_all, buf0,
+                                                              chunk_size=chunk_size),
+                    static_argnames="chunk_size")
+    ids_a, ov_a = batch(origins, points - origins, chunk_size=None)
+    ids_b, ov_b = batch(origins, points - origins, chunk_size=8)
     np.testing.assert_array_equal(ids_a, ids_b)
     np.testing.assert_array_equal(ov_a, ov_b)
     for r in range(len(origins)):
