@@ -351,14 +351,14 @@ class RegistrationConfig:
         guess and `converged` is False).
     """
 
-    max_points: int = 4096
+    max_points: int = 2048
     max_dist: float = 1.0
-    huber_delta: float = 0.1
+    huber_delta: float = 0.2
     max_outer: int = 30
-    inner_steps: int = 6
+    inner_steps: int = 10
     memory_size: int = 6
-    tol_trans: float = 1e-4
-    tol_rot_deg: float = 1e-3
+    tol_trans: float = 5e-4
+    tol_rot_deg: float = 5e-3
     min_inliers: int = 50
 
     def __post_init__(self):
