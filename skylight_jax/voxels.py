@@ -73,13 +73,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from skylight_jax.grid import VoxelGrid
+from skylight_jax.truth import default_grid, voxelize_surface
 
 __all__ = [
     "UNSEEN",
     "EMPTY",
     "OCCUPIED",
     "VoxelGrid",
+    "default_grid",
+    "voxelize_surface",
     "Visit",
+    "RayWalk",
+    "ray_start",
+    "ray_visit",
+    "ray_advance",
     "traverse",
     "traverse_batch",
     "ray_voxels",
