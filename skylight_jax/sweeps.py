@@ -176,9 +176,10 @@ def member_fn(grid, lander_spec, rover_spec):
     """The single-member sensitivity function for static (grid, specs), cached.
 
     ``f(params, bvh, truth, near_truth, lander_poses, rover_poses, informed_poses)`` ->
-    dict of () float32: coverage of the lander, naive-rover and combined (lander + informed)
-    models, and their false-occupied rates (occupied voxels not within one voxel of the
-    truth). Pure JAX: vmap it over a batch of `params` (see `batch_params`).
+    ``{"lander" | "rover" | "combined": {"covered", "occupied", "false_occupied"}}`` of ()
+    int32 voxel counts: truth voxels OCCUPIED in the model, OCCUPIED voxels, and OCCUPIED
+    voxels not within one voxel of the truth. Pure JAX: vmap it over a batch of `params`
+    (see `batch_params`); `sensitivity` turns the counts into rates.
     """
     key = (grid, lander_spec, rover_spec)
     if key in _MEMBER_FNS:
@@ -197,10 +198,11 @@ def member_fn(grid, lander_spec, rover_spec):
     scan_r = sensors.make_scanner(dc.replace(rover_spec, **clean))
 
     def stats(occ, truth, near_truth):
+        # integer counts: exact whatever the sharding; ratios are taken on the host
         occupied = occ == voxels.OCCUPIED
-        cov = jnp.sum(occupied & truth) / jnp.maximum(jnp.sum(truth), 1)
-        false = jnp.sum(occupied & ~near_truth) / jnp.maximum(jnp.sum(occupied), 1)
-        return cov.astype(jnp.float32), false.astype(jnp.float32)
+        return {"covered": jnp.sum(occupied & truth, dtype=jnp.int32),
+                "occupied": jnp.sum(occupied, dtype=jnp.int32),
+                "false_occupied": jnp.sum(occupied & ~near_truth, dtype=jnp.int32)}
 
     def f(params, bvh, truth, near_truth, lander_poses, rover_poses, informed_poses):
         k_l, k_r, k_i = jax.random.split(jax.random.PRNGKey(params["seed"]), 3)
@@ -210,12 +212,8 @@ def member_fn(grid, lander_spec, rover_spec):
                                                  scan_r, lander=False))
         occ_i = voxels.occupancy(grid, *_observe(params, k_i, bvh, informed_poses, rover_spec,
                                                  scan_r, lander=False))
-        out = {}
-        for name, occ in (("lander", occ_l), ("rover", occ_r),
-                          ("combined", jnp.maximum(occ_l, occ_i))):
-            out[f"{name}_coverage"], out[f"{name}_false_occupied"] = stats(
-                occ, truth, near_truth)
-        return out
+        return {name: stats(occ, truth, near_truth) for name, occ in (
+            ("lander", occ_l), ("rover", occ_r), ("combined", jnp.maximum(occ_l, occ_i)))}
 
     _MEMBER_FNS[key] = f
     return f
@@ -232,8 +230,20 @@ def _batch_fn(f):
     return _BATCH_FNS[f]
 
 
-def sensitivity_inputs(results):
-    """The static inputs of a sensitivity batch, taken from a run's `Results` artifacts."""
+def _thin(pose, max_frames):
+    m = int(np.shape(pose.pan)[0])
+    if max_frames is None or m <= max_frames:
+        return pose
+    idx = np.unique(np.linspace(0, m - 1, max_frames).round().astype(int))
+    return type(pose)(*(np.asarray(x)[idx] for x in pose))
+
+
+def sensitivity_inputs(results, max_frames: int | None = None):
+    """The static inputs of a sensitivity batch, taken from a run's `Results` artifacts.
+
+    max_frames: keep at most this many frames of each source, evenly spaced along it (a
+    cheaper, coarser study; None keeps every frame).
+    """
     import jax.numpy as jnp
 
     from skylight_jax import voxels
@@ -242,7 +252,11 @@ def sensitivity_inputs(results):
     if not art:
         raise ValueError("sensitivity needs a Results from experiment.run (with artifacts)")
 
+    if max_frames is not None and not (isinstance(max_frames, int) and max_frames >= 1):
+        raise ValueError(f"max_frames must be an integer >= 1 or None, got {max_frames!r}")
+
     def pose(p):
+        p = _thin(p, max_frames)
         return type(p)(*(jnp.asarray(np.asarray(x), jnp.float32) for x in p))
 
     truth = np.asarray(art["truth"], bool)
@@ -251,30 +265,43 @@ def sensitivity_inputs(results):
         "grid": art["grid"], "lander_spec": results.config.lander_lidar,
         "rover_spec": results.config.rover_lidar,
         "arrays": (art["bvh"], jnp.asarray(truth), jnp.asarray(near),
-                   pose(art["lander"].mission.poses), pose(art["rover"].mission.poses),
+                   pose(art["lander"].mission["lander"].poses),
+                   pose(art["rover"].mission["rover"].poses),
                    pose(art["plan"].views)),
     }
 
 
-def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=True):
+def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=True,
+                max_frames: int | None = None):
     """Evaluate a batch of error settings on a run's planned poses: one vmapped jitted call.
 
     results: `experiment.run` output (its scene, BVH, truth and the lander, naive-rover and
     informed-rover poses are reused; nothing is re-planned). params: `batch_params(...)`.
     sharded: shard the batch over every device (`parallel.sharded_map`); False runs it on one.
-    Returns dict name -> (b,) numpy float32 (see `member_fn`).
+    max_frames: see `sensitivity_inputs`.
+    Returns dict of (b,) numpy arrays: ``<case>_coverage`` and ``<case>_false_occupied``
+    (float64 fractions) and ``<case>_occupied`` (voxel counts), case in lander, rover,
+    combined.
     """
     from skylight_jax import parallel
 
-    inp = sensitivity_inputs(results)
+    inp = sensitivity_inputs(results, max_frames)
     f = member_fn(inp["grid"], inp["lander_spec"], inp["rover_spec"])
     if sharded:
-        return parallel.sharded_map(_batch_fn(f), params, mesh=mesh, static=inp["arrays"])
-    import jax
+        counts = parallel.sharded_map(_batch_fn(f), params, mesh=mesh, static=inp["arrays"])
+    else:
+        import jax
 
-    out = parallel._jitted(_batch_fn(f))(jax.tree_util.tree_map(np.asarray, params),
-                                         *inp["arrays"])
-    return jax.tree_util.tree_map(np.asarray, out)
+        counts = parallel._jitted(_batch_fn(f))(jax.tree_util.tree_map(np.asarray, params),
+                                                *inp["arrays"])
+        counts = jax.tree_util.tree_map(np.asarray, counts)
+    n_truth = int(np.asarray(results.artifacts["truth"]).sum())
+    out = {}
+    for name, c in counts.items():
+        out[f"{name}_coverage"] = c["covered"] / max(n_truth, 1)
+        out[f"{name}_false_occupied"] = c["false_occupied"] / np.maximum(c["occupied"], 1)
+        out[f"{name}_occupied"] = c["occupied"]
+    return out
 
 
 def sensitivity_cli(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=True,

@@ -4,24 +4,10 @@ import json
 
 import numpy as np
 import pytest
+from conftest import tiny_config
 
 from skylight_jax import experiment
 from skylight_jax.config import ConfigError
-
-TINY = ["lander_lidar.resolution=24", "rover_lidar.resolution=16",
-        "planner.grid_spacing_m=12", "lander.frame_rate_hz=0.5"]
-
-
-def tiny_config(*extra):
-    cfg = experiment.preset("small")
-    for s in TINY + list(extra):
-        cfg = experiment.apply_set(cfg, s)
-    return cfg
-
-
-@pytest.fixture(scope="session")
-def tiny_results():
-    return experiment.run(tiny_config(), progress=False)
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,64 @@
+"""The vmapped sensitivity batch: zero noise reproduces the run, sharded == unsharded,
+noise lowers coverage, parameters are validated."""
+
+import numpy as np
+import pytest
+
+from skylight_jax import sweeps
+
+FRAMES = 12  # frames per source: a coarse study keeps the test quick
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return sweeps.batch_params(4, range_std=[0.0, 0.0, 0.3, 0.0],
+                               tilt_offset_deg=[0.0, 0.0, 0.0, 3.0], seed=[0, 1, 0, 0])
+
+
+@pytest.fixture(scope="module")
+def sharded(tiny_results, batch):
+    return sweeps.sensitivity(tiny_results, batch, sharded=True, max_frames=FRAMES)
+
+
+def test_zero_noise_member_reproduces_the_scans(tiny_results, sharded):
+    from skylight_jax import scenarios, voxels
+
+    art = tiny_results.artifacts
+    cfg = tiny_results.config
+    lander = sweeps._thin(art["lander"].mission["lander"].poses, FRAMES)
+    _, p, v = scenarios.scan_frames(art["bvh"], lander, cfg.lander_lidar, backend="jax")
+    occ = voxels.occupancy(art["grid"], p, v)
+    covered = int(((np.asarray(occ) == voxels.OCCUPIED) & art["truth"]).sum())
+    assert sharded["lander_coverage"][0] * art["truth"].sum() == pytest.approx(covered, abs=1e-6)
+    assert sharded["lander_occupied"][0] == int((np.asarray(occ) == voxels.OCCUPIED).sum())
+    # no noise: the seed does not matter
+    assert sharded["combined_coverage"][0] == sharded["combined_coverage"][1]
+
+
+def test_sharded_equals_unsharded(tiny_results, batch, sharded):
+    import jax
+
+    assert len(jax.devices()) == 2
+    single = sweeps.sensitivity(tiny_results, batch, sharded=False, max_frames=FRAMES)
+    for k in sharded:
+        np.testing.assert_array_equal(sharded[k], single[k])
+
+
+def test_errors_reduce_accuracy(sharded):
+    # range noise (0.3 m, under the 1 m voxel) scatters returns into more voxels, all still
+    # within a voxel of the surface
+    assert sharded["combined_occupied"][2] > sharded["combined_occupied"][0]
+    assert sharded["combined_false_occupied"][0] == 0.0
+    # a 3 deg tilt bias misplaces the lander's returns by metres: most are off the surface,
+    # and the coverage collapses
+    assert sharded["lander_false_occupied"][3] > 0.3
+    assert sharded["lander_coverage"][3] < 0.5 * sharded["lander_coverage"][0]
+
+
+def test_batch_params_validation():
+    p = sweeps.batch_params(3, dropout=0.1)
+    assert set(p) == set(sweeps.BATCH_PARAMS) and p["dropout"].shape == (3,)
+    with pytest.raises(ValueError, match="dropout must be in"):
+        sweeps.batch_params(2, dropout=1.5)
+    with pytest.raises(ValueError, match="unknown sensitivity parameter 'noise'"):
+        sweeps.batch_params(2, noise=0.1)
