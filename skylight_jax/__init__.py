@@ -1,3 +1,77 @@
-"""skylight_jax: lander flyover + rover reconnaissance of planetary point features in JAX."""
+"""skylight_jax: lander flyover + rover reconnaissance of planetary point features in JAX.
+
+The pipeline, one module per stage (see docs/DESIGN.md):
+
+    scene -> truth -> raycast/sensors -> voxels -> missions/planning -> scenarios -> experiment
+
+Frame: x east, y north, z up, metres, the pit centre at x = y = 0. Angles are radians inside
+and degrees at the config edge (fields named ``*_deg``).
+"""
 
 __version__ = "0.1.0"
+
+from skylight_jax.experiment import ExperimentConfig, Results, preset, run, write_run
+from skylight_jax.grid import VoxelGrid
+from skylight_jax.missions import (
+    LanderConfig,
+    NaiveRoverConfig,
+    lander_flyover,
+    naive_rover_path,
+)
+from skylight_jax.planning import PlannerConfig, RoverPlan, plan_rover_views
+from skylight_jax.raycast import Bvh, RayHits, build_bvh, cast_rays
+from skylight_jax.scenarios import (
+    ScenarioConfig,
+    ScenarioResult,
+    run_all,
+    run_informed,
+    run_lander_only,
+    run_rover_only,
+)
+from skylight_jax.scene import Scene, SceneConfig, make_scene
+from skylight_jax.sensors import (
+    LANDER_CAMERA,
+    LANDER_LIDAR,
+    ROVER_CAMERA,
+    ROVER_LIDAR,
+    CameraSpec,
+    LidarSpec,
+    Pose,
+    Scan,
+    make_pose,
+    make_scanner,
+    ray_directions,
+    scan,
+    scan_many,
+)
+from skylight_jax.sweeps import batch_params, sensitivity
+from skylight_jax.truth import default_grid, ground_truth, voxelize_surface
+from skylight_jax.voxels import (
+    EMPTY,
+    OCCUPIED,
+    UNSEEN,
+    carve,
+    coverage,
+    coverage_by_region,
+    merge,
+    occupancy,
+    precision,
+    region_masks,
+    visible_unseen,
+)
+
+__all__ = [
+    "CameraSpec", "LidarSpec", "LANDER_CAMERA", "LANDER_LIDAR", "ROVER_CAMERA", "ROVER_LIDAR",
+    "Pose", "Scan", "make_pose", "make_scanner", "ray_directions", "scan", "scan_many",
+    "Bvh", "RayHits", "build_bvh", "cast_rays",
+    "Scene", "SceneConfig", "make_scene",
+    "VoxelGrid", "default_grid", "ground_truth", "voxelize_surface",
+    "UNSEEN", "EMPTY", "OCCUPIED", "occupancy", "carve", "merge", "visible_unseen",
+    "coverage", "coverage_by_region", "region_masks", "precision",
+    "LanderConfig", "NaiveRoverConfig", "lander_flyover", "naive_rover_path",
+    "PlannerConfig", "RoverPlan", "plan_rover_views",
+    "ScenarioConfig", "ScenarioResult", "run_all", "run_lander_only", "run_rover_only",
+    "run_informed",
+    "ExperimentConfig", "Results", "preset", "run", "write_run",
+    "batch_params", "sensitivity",
+]
