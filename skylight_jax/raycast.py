@@ -328,17 +328,33 @@ def _ray_triangles(ray: _Ray, tris):
     return jnp.where(ok & (tt > 0), tt, jnp.inf)
 
 
-def _ray_boxes(ray: _Ray, boxes):
-    """Slab test of one ray against k boxes (k, 6) = (lo, hi). Returns (t_enter (k,), hit (k,))
-    with t_enter clamped at 0; empty boxes (lo = inf, hi = -inf) never hit."""
-    lo, hi = boxes[:, 0:3], boxes[:, 3:6]
-    pos = ray.inv >= 0
-    near = jnp.where(pos, lo, hi)
-    far = jnp.where(pos, hi, lo)
-    tn = jnp.max((near - ray.o) * ray.inv, axis=-1)
-    tf = jnp.min((far - ray.o) * ray.inv, axis=-1)
+def _ray_boxes(ray: _Ray, rec):
+    """Slab test of one ray against the k boxes of an inner-node record (k, >= 6).
+
+    Returns (t_enter (k,), hit (k,)), t_enter clamped at 0; empty boxes (lo = inf, hi = -inf)
+    never hit. Written per axis with elementwise max/min: XLA on the CPU runs small
+    reductions (``max(axis=-1)`` over 3) an order of magnitude slower than this.
+    """
+    tn = tf = None
+    for ax in range(3):
+        lo, hi = rec[:, ax], rec[:, 3 + ax]
+        pos = ray.inv[ax] >= 0
+        a = (jnp.where(pos, lo, hi) - ray.o[ax]) * ray.inv[ax]
+        b = (jnp.where(pos, hi, lo) - ray.o[ax]) * ray.inv[ax]
+        tn = a if tn is None else jnp.maximum(tn, a)
+        tf = b if tf is None else jnp.minimum(tf, b)
     tn = jnp.maximum(tn, 0.0)
     return tn, tn <= tf * (1.0 + 4e-7)
+
+
+def _min_index(values):
+    """(min, first index of the min) of a short Python list of scalars, unrolled."""
+    best, j = values[0], jnp.int32(0)
+    for k in range(1, len(values)):
+        better = values[k] < best
+        best = jnp.where(better, values[k], best)
+        j = jnp.where(better, jnp.int32(k), j)
+    return best, j
 
 
 class _State(NamedTuple):
@@ -357,104 +373,179 @@ def _init_state(bvh: Bvh, ray_ok, t_limit) -> _State:
         sp=jnp.int32(0),
         stack=jnp.zeros((s,), jnp.int32),
         stack_t=jnp.full((s,), jnp.inf, jnp.float32),
-        t=t_limit.astype(jnp.float32),
+        t=jnp.asarray(t_limit, jnp.float32),
         slot=jnp.int32(-1),
     )
 
 
 def _step(bvh: Bvh, ray: _Ray, st: _State) -> _State:
-    """Visit one node: test its triangles (leaf) or child boxes (inner), descend near-first."""
+    """Visit one node: test its triangles (leaf) or child boxes (inner), descend near-first.
+
+    A finished ray (node -1) is left unchanged, so several steps can run per loop iteration.
+    Small fixed-size loops (over the width, the stack) are unrolled into elementwise ops.
+    """
     w = bvh.width
     s = bvh.stack_size
+    active = st.node >= 0
     node = jnp.maximum(st.node, 0)
     rec = bvh.nodes[node]  # (w, 9): the one gather of the step
     c = bvh.child[node]
     leaf = c < 0
 
     # Leaf: nearest triangle of the block.
-    tt = jnp.where(leaf, _ray_triangles(ray, rec), jnp.inf)
-    j = jnp.argmin(tt)
-    better = tt[j] < st.t
-    t = jnp.where(better, tt[j], st.t)
-    slot = jnp.where(better, (-1 - c) * w + j.astype(jnp.int32), st.slot)
+    tt = _ray_triangles(ray, rec)
+    tmin, j = _min_index([tt[k] for k in range(w)])
+    better = active & leaf & (tmin < st.t)
+    t = jnp.where(better, tmin, st.t)
+    slot = jnp.where(better, (-1 - c) * w + j, st.slot)
 
     # Inner node: children whose boxes are entered before the current nearest hit.
-    tn, bhit = _ray_boxes(ray, rec[:, 0:6])
+    tn, bhit = _ray_boxes(ray, rec)
     bhit = bhit & ~leaf & (tn < t)
-    key = jnp.where(bhit, tn, jnp.inf)
-    idx = jnp.arange(w)
-    # rank[j] = number of hit children strictly before j in (distance, index) order.
-    before = (key[None, :] < key[:, None]) | (
-        (key[None, :] == key[:, None]) & (idx[None, :] < idx[:, None])
-    )
-    rank = jnp.sum(before & bhit[None, :], axis=1)
-    nhit = jnp.sum(bhit).astype(jnp.int32)
-    j0 = jnp.argmin(key)
-    # Push the hit children other than the nearest, farthest deepest, next-nearest on top.
-    push = bhit & (rank >= 1)
-    pos = st.sp + nhit - 1 - rank
-    lanes = jnp.arange(s)
-    onehot = (lanes[:, None] == pos[None, :]) & push[None, :]  # (s, w)
-    written = jnp.any(onehot, axis=1)
-    stack = jnp.where(written, jnp.sum(jnp.where(onehot, c + idx, 0), axis=1), st.stack)
-    stack_t = jnp.where(written, jnp.sum(jnp.where(onehot, tn[None, :], 0.0), axis=1), st.stack_t)
+    hit = [bhit[k] for k in range(w)]
+    key = [jnp.where(hit[k], tn[k], jnp.inf) for k in range(w)]
+    # rank[k] = hit children before k in (distance, index) order; the nearest has rank 0.
+    rank = []
+    for k in range(w):
+        r = jnp.int32(0)
+        for m in range(w):
+            if m != k:
+                before = (key[m] <= key[k]) if m < k else (key[m] < key[k])
+                r = r + (before & hit[m]).astype(jnp.int32)
+        rank.append(r)
+    nhit = sum(h.astype(jnp.int32) for h in hit)
+    _, j0 = _min_index(key)
+    # Push the hit children other than the nearest: farthest deepest, next-nearest on top.
+    lanes = jnp.arange(s, dtype=jnp.int32)
+    stack, stack_t = st.stack, st.stack_t
+    for k in range(w):
+        write = (lanes == st.sp + nhit - 1 - rank[k]) & hit[k] & (rank[k] >= 1)
+        stack = jnp.where(write, c + k, stack)
+        stack_t = jnp.where(write, key[k], stack_t)
     sp_push = st.sp + jnp.maximum(nhit - 1, 0)
 
     # Nothing to descend into: pop the topmost pending node still nearer than the best hit
     # (entries above it are culled by the hit found meanwhile).
     live = (lanes < st.sp) & (stack_t < t)
     top = jnp.max(jnp.where(live, lanes, -1))
-    popped = jnp.sum(jnp.where(lanes == top, stack, 0))
+    popped = stack[jnp.maximum(top, 0)]
     descend = nhit > 0
-    next_node = jnp.where(descend, c + j0.astype(jnp.int32), jnp.where(top >= 0, popped, -1))
+    next_node = jnp.where(descend, c + j0, jnp.where(top >= 0, popped, -1))
+    next_node = jnp.where(active, next_node, -1)
     sp = jnp.where(descend, sp_push, jnp.maximum(top, 0))
-    return _State(next_node.astype(jnp.int32), sp.astype(jnp.int32), stack, stack_t, t, slot)
+    return _State(
+        next_node.astype(jnp.int32), sp.astype(jnp.int32), stack, stack_t, t, slot.astype(jnp.int32)
+    )
+
+
+def _ray_ok(o, d, t_limit):
+    """Whether a ray is traceable: finite origin and direction, non-zero direction, limit > 0."""
+    return jnp.all(jnp.isfinite(o)) & jnp.all(jnp.isfinite(d)) & jnp.any(d != 0) & (t_limit > 0)
+
+
+def _sanitize(o, d, ok):
+    return jnp.where(ok, o, 0.0), jnp.where(ok, d, jnp.array([0.0, 0.0, 1.0], d.dtype))
+
+
+def _finish_hit(bvh: Bvh, o, d, t, slot):
+    """(t, triangle, point) of one ray from its final traversal state."""
+    hit = slot >= 0
+    t_out = jnp.where(hit, t, jnp.inf)
+    tri = jnp.where(hit, bvh.tri_ids[jnp.maximum(slot, 0)], -1)
+    point = jnp.where(hit, o + jnp.where(hit, t, 0.0) * d, o)
+    return t_out, tri, jnp.where(jnp.isfinite(point), point, 0.0)
 
 
 def _cast_one(bvh: Bvh, o, d, t_limit):
-    """Trace one ray. o, d: (3,) float32; t_limit: () float32 ray-parameter limit.
+    """Trace one ray to its end (the single-ray reference kernel).
 
-    Returns (t, triangle, point) for that ray; a non-finite origin or direction or a zero
-    direction is a miss.
+    o, d: (3,) float32; t_limit: () float32 ray-parameter limit. Returns (t, triangle, point);
+    a non-finite origin or direction or a zero direction is a miss.
     """
-    ray_ok = jnp.all(jnp.isfinite(o)) & jnp.all(jnp.isfinite(d)) & jnp.any(d != 0)
-    ray_ok = ray_ok & (t_limit > 0)
-    o_safe = jnp.where(ray_ok, o, 0.0)
-    d_safe = jnp.where(ray_ok, d, jnp.array([0.0, 0.0, 1.0], d.dtype))
+    ok = _ray_ok(o, d, t_limit)
+    o_safe, d_safe = _sanitize(o, d, ok)
     ray = _prepare_ray(o_safe, d_safe)
     st = jax.lax.while_loop(
-        lambda st: st.node >= 0,
-        lambda st: _step(bvh, ray, st),
-        _init_state(bvh, ray_ok, t_limit),
+        lambda st: st.node >= 0, lambda st: _step(bvh, ray, st), _init_state(bvh, ok, t_limit)
     )
-    hit = st.slot >= 0
-    t = jnp.where(hit, st.t, jnp.inf)
-    tri = jnp.where(hit, bvh.tri_ids[jnp.maximum(st.slot, 0)], -1)
-    point = jnp.where(hit, o_safe + jnp.where(hit, st.t, 0.0) * d_safe, o)
-    point = jnp.where(jnp.isfinite(point), point, 0.0)
-    return t, tri, point
+    t, tri, point = _finish_hit(bvh, o_safe, d_safe, st.t, st.slot)
+    return t, tri, jnp.where(ok, point, jnp.where(jnp.isfinite(o), o, 0.0))
 
 
-_cast_batch = jax.vmap(_cast_one, in_axes=(None, 0, 0, 0))
+def _cast_pool(bvh: Bvh, origins, directions, t_limit, lanes: int, steps_per_iter: int = 2):
+    """Trace n rays with a fixed pool of `lanes` vmapped traversals, refilled as rays finish.
 
+    A plain ``vmap`` of `_cast_one` over a chunk runs every lane until the chunk's slowest ray
+    is done (2-4x the mean step count on terrain frames). Here a lane that finishes writes its
+    result and takes the next unstarted ray (in order, so a frame's coherent rays stay
+    together), so all lanes stay busy until the queue runs dry. Memory is O(lanes) besides the
+    (n,) outputs; results do not depend on `lanes` or `steps_per_iter`.
 
-def _cast_chunked(bvh: Bvh, origins, directions, t_limit, chunk_size: int) -> RayHits:
-    """Chunked cast of (n, 3) rays with a per-ray parameter limit (n,); pure JAX."""
+    origins, directions: (n, 3) float32; t_limit: (n,) float32. Returns (t, slot) (n,).
+    """
     n = origins.shape[0]
-    n_chunks = -(-n // chunk_size)
-    pad = n_chunks * chunk_size - n
-    o = jnp.pad(origins, ((0, pad), (0, 0)))
-    d = jnp.pad(directions, ((0, pad), (0, 0)))  # zero direction: a miss, cheap
-    tl = jnp.pad(t_limit, (0, pad))
-    shaped = (
-        o.reshape(n_chunks, chunk_size, 3),
-        d.reshape(n_chunks, chunk_size, 3),
-        tl.reshape(n_chunks, chunk_size),
+
+    def start(i):
+        """Ray constants and initial state of ray i (i = -1: an idle lane)."""
+        ii = jnp.maximum(i, 0)
+        o, d, tl = origins[ii], directions[ii], t_limit[ii]
+        ok = (i >= 0) & _ray_ok(o, d, tl)
+        o, d = _sanitize(o, d, ok)
+        return _prepare_ray(o, d), _init_state(bvh, ok, tl)
+
+    start_v = jax.vmap(start)
+    step_v = jax.vmap(lambda ray, st: _step(bvh, ray, st))
+    rid0 = jnp.where(jnp.arange(lanes) < n, jnp.arange(lanes), -1).astype(jnp.int32)
+    ray0, st0 = start_v(rid0)
+
+    def body(carry):
+        rid, ray, st, queued, t_out, s_out = carry
+        for _ in range(steps_per_iter):
+            st = step_v(ray, st)
+        finished = st.node < 0
+        out = jnp.where(finished & (rid >= 0), rid, n)  # n: dropped
+        t_out = t_out.at[out].set(st.t, mode="drop")
+        s_out = s_out.at[out].set(st.slot, mode="drop")
+        fin = finished.astype(jnp.int32)
+        new_id = queued + jnp.cumsum(fin) - 1
+        new_id = jnp.where(finished & (new_id < n), new_id, -1)
+        new_ray, new_st = start_v(new_id)
+
+        def pick(a, b):
+            return jnp.where(finished.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
+
+        ray = jax.tree_util.tree_map(pick, new_ray, ray)
+        st = jax.tree_util.tree_map(pick, new_st, st)
+        rid = jnp.where(finished, new_id, rid)
+        return rid, ray, st, queued + jnp.sum(fin), t_out, s_out
+
+    carry = (
+        rid0,
+        ray0,
+        st0,
+        jnp.int32(min(lanes, n)),
+        jnp.full((n,), jnp.inf, jnp.float32),
+        jnp.full((n,), -1, jnp.int32),
     )
-    t, tri, point = jax.lax.map(lambda x: _cast_batch(bvh, *x), shaped)
-    return RayHits(
-        t=t.reshape(-1)[:n], triangle=tri.reshape(-1)[:n], point=point.reshape(-1, 3)[:n]
+    carry = jax.lax.while_loop(lambda c: jnp.any(c[0] >= 0), body, carry)
+    return carry[4], carry[5]
+
+
+def _cast_chunked(
+    bvh: Bvh, origins, directions, t_limit, chunk_size: int, steps_per_iter: int = 2
+) -> RayHits:
+    """Cast (n, 3) rays with a per-ray parameter limit (n,) through a pool of `chunk_size`
+    lanes; pure JAX."""
+    n = origins.shape[0]
+    lanes = min(chunk_size, n)
+    t, slot = _cast_pool(bvh, origins, directions, t_limit, lanes, steps_per_iter)
+    ok = jax.vmap(_ray_ok)(origins, directions, t_limit)
+    o_safe, d_safe = jax.vmap(_sanitize)(origins, directions, ok)
+    t, tri, point = jax.vmap(lambda o, d, tt, sl: _finish_hit(bvh, o, d, tt, sl))(
+        o_safe, d_safe, t, slot
     )
+    point = jnp.where(ok[:, None], point, jnp.where(jnp.isfinite(origins), origins, 0.0))
+    return RayHits(t=t, triangle=tri, point=point)
 
 
 def _t_limit(directions, max_range):
@@ -463,9 +554,10 @@ def _t_limit(directions, max_range):
     return jnp.where(norm > 0, max_range / jnp.where(norm > 0, norm, 1.0), 0.0)
 
 
-@functools.partial(jax.jit, static_argnames=("chunk_size",))
-def _cast_jit(bvh, origins, directions, max_range, chunk_size):
-    return _cast_chunked(bvh, origins, directions, _t_limit(directions, max_range), chunk_size)
+@functools.partial(jax.jit, static_argnames=("chunk_size", "steps_per_iter"))
+def _cast_jit(bvh, origins, directions, max_range, chunk_size, steps_per_iter=2):
+    t_limit = _t_limit(directions, max_range)
+    return _cast_chunked(bvh, origins, directions, t_limit, chunk_size, steps_per_iter)
 
 
 def default_chunk_size(backend: str | None = None) -> int:

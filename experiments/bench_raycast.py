@@ -1,0 +1,240 @@
+"""Ray-casting benchmark on the paper scene: JAX kernel vs Embree, in one run, same machine.
+
+Prints: BVH build time; JAX compile time (separately); JAX and Embree rays/s and their ratio
+on 64 lander + 64 rover frames of 128 x 128; agreement of the two (hit masks, t); peak RSS;
+and the time per ray when the triangle count is doubled (it should grow like a logarithm).
+
+    .venv/bin/python experiments/bench_raycast.py            # the issue's figures
+    .venv/bin/python experiments/bench_raycast.py --sweep    # + the design-variant table
+    .venv/bin/python experiments/bench_raycast.py --frames 8 --no-double   # quick look
+
+Design measurements (2-core CPU shared with other engineers' jobs, so timings are noisy; the
+ratios were measured within one process; 8 lander + 8 rover frames, paper scene):
+
+    | variant                                             | JAX rays/s | vs Embree |
+    |-----------------------------------------------------|-----------:|----------:|
+    | first try: vmap(while) per chunk, reductions in step |   1.4e4    |   ~1%     |
+    | per-axis slab test, unrolled argmin/rank/push        |   ~1.5x    |           |
+    | refilled lane pool (lanes take new rays as they end) |   3.3e4    |   ~5%     |
+    | pool, 2 or 4 steps per refill                        |   slower   |           |
+    | lanes 1024 / 4096 / 16384                            | 2.3 / 3.3 / 0.9 e4 |   |
+    | optimization_barrier around the two tests           |   no change |          |
+
+(`--sweep` reruns the width, lanes and pool-vs-chunk rows on the current machine.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import resource
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from skylight_jax import raycast, sensors
+from skylight_jax.scene import SceneConfig, make_scene
+
+
+def lander_poses(n: int, scene) -> sensors.Pose:
+    """A straight glide over the pit (paper 4.3: ~7.5 m/s along, 3.5 m/s down), the sensor
+    aimed at the pit centre, from 350 m before it to 50 m before it."""
+    s = np.linspace(0.0, 1.0, n)
+    x = -350.0 + 300.0 * s
+    z = 250.0 - 300.0 * s * 3.5 / 7.5
+    pos = np.stack([x, np.zeros(n) + 5.0, z], axis=1)
+    to_pit = np.array([0.0, 0.0, -scene.pit_depth / 2]) - pos
+    pan = np.degrees(np.arctan2(to_pit[:, 1], to_pit[:, 0]))
+    tilt = np.degrees(np.arctan2(to_pit[:, 2], np.hypot(to_pit[:, 0], to_pit[:, 1])))
+    return sensors.make_pose(pos, pan, tilt)
+
+
+def rover_poses(n: int, scene) -> sensors.Pose:
+    """A rover circling the pit at 45-60 m with its mast head 1.5 m up, looking inward and
+    outward in turn (paper 4.4), tilted 15 degrees down."""
+    a = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    r = scene.pit_radius + 15.0 + 15.0 * (np.arange(n) % 2)
+    xy = np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
+    z = scene.terrain_height(xy) + 1.5
+    pos = np.column_stack([xy, z])
+    pan = np.degrees(a) + 180.0 + 90.0 * (np.arange(n) % 4 == 3)
+    return sensors.make_pose(pos, pan, np.full(n, -15.0))
+
+
+def frame_rays(poses, spec):
+    d = sensors.ray_directions(poses, spec)  # (m, n, 3)
+    o = jnp.broadcast_to(poses.position[:, None, :], d.shape)
+    return np.asarray(o.reshape(-1, 3)), np.asarray(d.reshape(-1, 3))
+
+
+def timed(fn, repeats=1):
+    best = math.inf
+    out = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def run_jax(bvh, o, d, max_range, chunk, steps=1):
+    """(compile s, run s, hits) of the production JAX path for these rays."""
+    oj, dj = jnp.asarray(o), jnp.asarray(d)
+    t0 = time.perf_counter()
+    compiled = raycast._cast_jit.lower(
+        bvh, oj, dj, jnp.float32(max_range), chunk_size=chunk, steps_per_iter=steps
+    ).compile()
+    t_compile = time.perf_counter() - t0
+    t_run, hits = timed(lambda: compiled(bvh, oj, dj, jnp.float32(max_range)))
+    return t_compile, t_run, hits
+
+
+def run_embree(bvh, o, d, max_range):
+    raycast.cast_rays(bvh, o[:64], d[:64], max_range, backend="embree")  # build its scene
+    return timed(lambda: raycast.cast_rays(bvh, o, d, max_range, backend="embree").t, repeats=2)
+
+
+def agreement(a, b):
+    ha, hb = np.asarray(a.triangle) >= 0, np.asarray(b.triangle) >= 0
+    both = ha & hb
+    ta, tb = np.asarray(a.t)[both], np.asarray(b.t)[both]
+    ok_t = np.abs(ta - tb) <= 1e-4 * tb + 1e-4
+    return float(np.mean(ha == hb)), float(np.mean(ok_t)) if both.any() else 1.0
+
+
+def peak_rss_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def bench_scene(cfg, n_frames, chunk, label, width=4):
+    t0 = time.perf_counter()
+    scene = make_scene(cfg)
+    t_scene = time.perf_counter() - t0
+    mesh = scene.mesh
+    t0 = time.perf_counter()
+    bvh = raycast.build_bvh(mesh.vertices, mesh.faces, width=width)
+    jax.block_until_ready(bvh.nodes)
+    t_build = time.perf_counter() - t0
+    print(
+        f"[{label}] scene {len(mesh.faces):,} triangles (made in {t_scene:.1f} s); "
+        f"BVH build {t_build:.2f} s (width {bvh.width}, depth {bvh.depth}, "
+        f"{bvh.n_nodes:,} nodes)",
+        flush=True,
+    )
+    rows = {}
+    for name, spec, poses in (
+        ("lander", sensors.LANDER_LIDAR, lander_poses(n_frames, scene)),
+        ("rover", sensors.ROVER_LIDAR, rover_poses(n_frames, scene)),
+    ):
+        o, d = frame_rays(poses, spec)
+        t_compile, t_jax, hits_jax = run_jax(bvh, o, d, spec.max_range, chunk)
+        t_emb, _ = run_embree(bvh, o, d, spec.max_range)
+        hits_emb = raycast.cast_rays(bvh, o, d, spec.max_range, backend="embree")
+        mask_agree, t_agree = agreement(hits_jax, hits_emb)
+        n = len(o)
+        rows[name] = (n, t_compile, t_jax, t_emb)
+        print(
+            f"[{label}] {name:6s} {n_frames} frames x {spec.n_rays} rays = {n:,}: "
+            f"JAX compile {t_compile:.1f} s, JAX {n / t_jax:,.0f} rays/s, "
+            f"Embree {n / t_emb:,.0f} rays/s, JAX/Embree {t_emb / t_jax:.3f}; "
+            f"hit-mask agreement {100 * mask_agree:.3f}%, t within tol {100 * t_agree:.3f}%, "
+            f"hit fraction {np.mean(np.asarray(hits_emb.triangle) >= 0):.2f}",
+            flush=True,
+        )
+    n_all = sum(r[0] for r in rows.values())
+    t_jax_all = sum(r[2] for r in rows.values())
+    t_emb_all = sum(r[3] for r in rows.values())
+    print(
+        f"[{label}] all    {n_all:,} rays: JAX {n_all / t_jax_all:,.0f} rays/s, "
+        f"Embree {n_all / t_emb_all:,.0f} rays/s, ratio {t_emb_all / t_jax_all:.3f}; "
+        f"peak RSS {peak_rss_mb():,.0f} MB",
+        flush=True,
+    )
+    return len(mesh.faces), t_jax_all / n_all, t_emb_all / n_all, bvh, scene
+
+
+def sweep(bvh, scene, n_frames):
+    """The design-variant table on the current machine (a subset of frames)."""
+    poses = jax.tree_util.tree_map(
+        lambda a, b: jnp.concatenate([a, b]),
+        lander_poses(n_frames, scene),
+        rover_poses(n_frames, scene),
+    )
+    o, d = frame_rays(poses, sensors.ROVER_LIDAR)
+    oj, dj = jnp.asarray(o), jnp.asarray(d)
+    tl = jnp.full((len(o),), 200.0, jnp.float32)
+    t_emb, _ = run_embree(bvh, o, d, 200.0)
+    print(f"\nvariant table ({len(o):,} rays; Embree {len(o) / t_emb:,.0f} rays/s)")
+
+    def plain(chunk):
+        """lax.map over chunks of vmap(single-ray while loop): lanes wait for the slowest."""
+
+        @jax.jit
+        def f(oj, dj, tl):
+            k = len(o) // chunk
+            shaped = (oj.reshape(k, chunk, 3), dj.reshape(k, chunk, 3), tl.reshape(k, chunk))
+            return jax.lax.map(
+                lambda x: jax.vmap(raycast._cast_one, (None, 0, 0, 0))(bvh, *x), shaped
+            )[0]
+
+        return f
+
+    variants = {f"vmap(while) chunks of {c}": plain(c) for c in (1024, 4096)}
+    for lanes in (1024, 4096, 16384):
+        for steps in (1, 2):
+            variants[f"refilled pool, {lanes} lanes, {steps} step(s)/refill"] = jax.jit(
+                lambda oj, dj, tl, lanes=lanes, steps=steps: (
+                    raycast._cast_chunked(bvh, oj, dj, tl, lanes, steps).t
+                )
+            )
+    for name, f in variants.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(oj, dj, tl))
+        first = time.perf_counter() - t0
+        t, _ = timed(lambda f=f: f(oj, dj, tl))
+        print(
+            f"  {name:42s} compile+run {first:5.1f} s  {len(o) / t:9,.0f} rays/s  "
+            f"{t_emb / t:.3f} x Embree",
+            flush=True,
+        )
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--frames", type=int, default=64, help="lander and rover frames (each)")
+    p.add_argument("--chunk", type=int, default=None, help="JAX lanes (default per backend)")
+    p.add_argument("--no-double", action="store_true", help="skip the doubled-triangle run")
+    p.add_argument("--sweep", action="store_true", help="also print the design-variant table")
+    p.add_argument("--width", type=int, default=4, help="BVH width")
+    args = p.parse_args(argv)
+    if args.frames < 1:
+        print("--frames must be >= 1", file=sys.stderr)
+        return 2
+    chunk = args.chunk or raycast.default_chunk_size()
+    print(
+        f"jax {jax.__version__} on {jax.default_backend()} ({jax.devices()[0].device_kind}); "
+        f"lanes {chunk}",
+        flush=True,
+    )
+    base = SceneConfig()
+    n1, tj1, te1, bvh, scene = bench_scene(base, args.frames, chunk, "paper", args.width)
+    if args.sweep:
+        sweep(bvh, scene, max(2, args.frames // 8))
+    del bvh
+    if not args.no_double:
+        doubled = SceneConfig(spacing=base.spacing / math.sqrt(2.0))
+        n2, tj2, te2, _, _ = bench_scene(doubled, args.frames, chunk, "doubled", args.width)
+        print(
+            f"\ntriangles x{n2 / n1:.2f}: JAX time/ray x{tj2 / tj1:.2f}, "
+            f"Embree time/ray x{te2 / te1:.2f} (log2 growth would be "
+            f"x{math.log2(n2) / math.log2(n1):.2f}, linear x{n2 / n1:.2f})"
+        )
+    print(f"peak RSS {peak_rss_mb():,.0f} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
