@@ -113,21 +113,26 @@ def _synthetic_passes(n_lander, n_rover, res=128):
 
 
 def _real_passes(n_lander, n_rover):
-    """Frames from the project's scene and sensor modules (lander flyover, naive rover path)."""
-    from skylight_jax import missions, raycast, scene, sensors
+    """Frames of the paper scene: the lander flyover and the naive rover path (sections 4.3,
+    4.4), evenly subsampled, scanned with the project's lidar models."""
+    from skylight_jax import missions, raycast, scene, sensors, truth
 
     sc = scene.make_scene(scene.SceneConfig())
     bvh = raycast.build_bvh(np.asarray(sc.mesh.vertices), np.asarray(sc.mesh.faces))
+    lander = missions.lander_flyover(sc)
+    rover = missions.naive_rover_path(sc, sensors.ROVER_LIDAR, lander.landing_site[:2])
     out = []
-    for poses, spec, n in ((missions.lander_poses(sc), sensors.LANDER_LIDAR, n_lander),
-                           (missions.naive_rover_poses(sc), sensors.ROVER_LIDAR, n_rover)):
+    for poses, spec, n in ((lander.poses, sensors.LANDER_LIDAR, n_lander),
+                           (rover.poses, sensors.ROVER_LIDAR, n_rover)):
         m = poses.pan.shape[0]
-        sel = np.linspace(0, m - 1, min(n, m)).round().astype(int)
-        sub = jax.tree_util.tree_map(lambda x, s=sel: x[s], poses)
+        sel = np.unique(np.linspace(0, m - 1, min(n, m)).round().astype(int))
+        sub = jax.tree_util.tree_map(lambda x, s=sel: jnp.asarray(x)[s], poses)
         scan = sensors.scan_many(bvh, sub, spec)
-        out.append([(np.asarray(scan.origins[i]), np.asarray(scan.points[i]),
-                     np.asarray(scan.valid[i])) for i in range(len(sel))])
-    return out[0], out[1], "skylight_jax.scene + sensors.scan_many"
+        out.append([(np.asarray(scan.origins[i]).reshape(-1, 3),
+                     np.asarray(scan.points[i]).reshape(-1, 3),
+                     np.asarray(scan.valid[i]).reshape(-1)) for i in range(len(sel))])
+    grids = {v: truth.default_grid(sc, v) for v in (0.5, 0.25)}
+    return out[0], out[1], "skylight_jax scene + missions + sensors.scan_many", grids
 
 
 def passes(n_lander, n_rover):
@@ -135,7 +140,8 @@ def passes(n_lander, n_rover):
         return _real_passes(n_lander, n_rover)
     except (ImportError, AttributeError) as err:
         print(f"# scene/sensors/missions not usable ({err!r}); using the synthetic scene")
-        return _synthetic_passes(n_lander, n_rover)
+        lander, rover, source = _synthetic_passes(n_lander, n_rover)
+        return lander, rover, source, {v: target_grid(v) for v in (0.5, 0.25)}
 
 
 def target_grid(voxel_size):
@@ -210,12 +216,12 @@ def bench_pass(name, frames, grid, repeats):
 
 def big_grid_run(n_lander, n_rover):
     """Carve both passes into the 0.25 m grid; returns a JSON line with time and peak RSS."""
-    lander, rover, source = passes(n_lander, n_rover)
+    lander, rover, source, grids = passes(n_lander, n_rover)
     frames = lander + rover
     origins = np.concatenate([f[0] for f in frames])
     points = np.concatenate([f[1] for f in frames])
     valid = np.concatenate([f[2] for f in frames])
-    grid = target_grid(0.25)
+    grid = grids[0.25]
     t = time.perf_counter()
     model = np.asarray(voxels.carve(grid, origins, points, valid=valid))
     dt = time.perf_counter() - t
@@ -239,8 +245,8 @@ def main(argv=None):
         return
     print(f"# machine: {jax.devices()[0].platform}, {os.cpu_count()} cores "
           f"(shared with other jobs: timings are noisy), jax {jax.__version__}")
-    lander, rover, source = passes(args.frames_lander, args.frames_rover)
-    grid = target_grid(0.5)
+    lander, rover, source, grids = passes(args.frames_lander, args.frames_rover)
+    grid = grids[0.5]
     print(f"# rays from: {source}; grid {grid.shape} = {grid.size:,} voxels at 0.5 m; "
           f"best of {args.repeats}")
     hdr = (f"{'pass':8s} {'frames':>6s} {'rays':>8s} {'steps':>11s} {'jax s':>8s} "

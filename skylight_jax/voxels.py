@@ -376,24 +376,48 @@ def _steps(grid: VoxelGrid, max_steps) -> int:
     return steps
 
 
-def _sorted_chunks(walks: RayWalk, chunk: int):
-    """Sort rays by estimated length (so lockstep chunks do similar work) and split them into
-    (n_chunks, chunk) blocks; padding rays are finished. Returns (blocks, order)."""
-    n = walks.t.shape[0]
-    order = jnp.argsort(jax.vmap(ray_length_estimate)(walks))
-    walks = jax.tree_util.tree_map(lambda x: x[order], walks)
+def _length_order(est):
+    """A permutation of rays that groups similar estimated lengths (ascending).
+
+    One sort of packed uint32 keys ``(length << idx_bits) | index`` instead of an argsort: on
+    XLA:CPU a comparator sort over (key, index) pairs measured 3-5x slower. Rays are sorted in
+    blocks of up to 2^22 (only grouping matters), and lengths are clipped to what the spare
+    key bits hold (>= 1023 voxels).
+    """
+    n = est.shape[0]
+    idx_bits = min(22, max(1, (n - 1).bit_length()))
+    block = 1 << idx_bits
+    n_blocks = -(-n // block)
+    key_max = min((1 << (32 - idx_bits)) - 1, 1 << 16)
+    key = jnp.clip(jnp.ceil(est), 0, key_max).astype(jnp.uint32)
+    key = jnp.pad(key, (0, n_blocks * block - n), constant_values=key_max)  # padding sorts last
+    local = jnp.arange(block, dtype=jnp.uint32)
+    packed = jnp.sort((key.reshape(n_blocks, block) << idx_bits) | local, axis=-1)
+    order = (packed & (block - 1)).astype(jnp.int32) + (jnp.arange(n_blocks, dtype=jnp.int32)
+                                                        * block)[:, None]
+    return order.reshape(-1)[:n]
+
+
+def _sorted_chunks(grid: VoxelGrid, origins, directions, t_max, chunk: int):
+    """Start the rays, sorted by estimated length (so each lockstep chunk does similar work),
+    as (n_chunks, chunk) blocks of RayWalks; padding rays have t_max = 0 (finished at once).
+
+    Returns (blocks, order): ray ``order[i]`` of the input is ray i of the flattened blocks.
+    """
+    start = jax.vmap(ray_start, in_axes=(None, 0, 0, 0))
+    n = origins.shape[0]
+    order = _length_order(jax.vmap(ray_length_estimate)(start(grid, origins, directions, t_max)))
     n_chunks = max(1, -(-n // chunk))
     pad = n_chunks * chunk - n
 
     def block(x):
-        x = jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)]) if pad else x
-        return x.reshape((n_chunks, chunk) + x.shape[1:])
+        x = jnp.pad(x[order], ((0, pad),) + ((0, 0),) * (x.ndim - 1))
+        return x.reshape((n_chunks * chunk,) + x.shape[1:])
 
-    blocks = jax.tree_util.tree_map(block, walks)
-    if pad:  # padding rays: copies of the shortest ray, marked finished
-        keep = (jnp.arange(n_chunks * chunk) < n).reshape(n_chunks, chunk)
-        blocks = blocks._replace(t_end=jnp.where(keep, blocks.t_end, blocks.t))
-    return blocks, order
+    # Permute the 7 input floats per ray and start again, rather than gathering the RayWalk.
+    walks = start(grid, block(origins), block(directions), block(t_max))
+    return jax.tree_util.tree_map(lambda x: x.reshape((n_chunks, chunk) + x.shape[1:]),
+                                  walks), order
 
 
 def traverse_batch(
@@ -425,8 +449,7 @@ def traverse_batch(
     t_max = jnp.broadcast_to(jnp.asarray(t_max, jnp.float32), (n,))
     chunk = min(default_chunk_size() if chunk_size is None else int(chunk_size), max(n, 1))
     model_flat = None if model is None else jnp.ravel(model)
-    walks = jax.vmap(ray_start, in_axes=(None, 0, 0, 0))(grid, origins, directions, t_max)
-    blocks, order = _sorted_chunks(walks, chunk)
+    blocks, order = _sorted_chunks(grid, origins, directions, t_max, chunk)
     carry_block = jax.tree_util.tree_map(
         lambda x: jnp.broadcast_to(jnp.asarray(x), (chunk,) + jnp.shape(x)), carry0)
     reduce_batch = _lift(reduce)
@@ -564,8 +587,7 @@ def _carve_impl(grid, origins, points, model, valid, miss_directions, miss_range
 
     chunk = min(chunk, max(n, 1))
     occ_flat = occ.reshape(-1)
-    walks = jax.vmap(ray_start, in_axes=(None, 0, 0, 0))(grid, origins, directions, t_max)
-    blocks, _ = _sorted_chunks(walks, chunk)
+    blocks, _ = _sorted_chunks(grid, origins, directions, t_max, chunk)
 
     def chunk_step(carry, w):
         visited, overflow = carry
