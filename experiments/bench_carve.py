@@ -198,6 +198,8 @@ def time_octomap(frames, voxel_size, repeats):
             tree.insertPointCloud(p[v].astype(np.float64), o[0].astype(np.float64),
                                   maxrange=-1.0)
         best = min(best, time.perf_counter() - t)
+        if best > 20.0:  # the lander's long beams: one run is enough to time
+            break
     return best
 
 
@@ -221,7 +223,10 @@ def big_grid_run(n_lander, n_rover):
     origins = np.concatenate([f[0] for f in frames])
     points = np.concatenate([f[1] for f in frames])
     valid = np.concatenate([f[2] for f in frames])
-    grid = grids[0.25]
+    # The 0.25 m truth grid over the target area and the pit, extended upward to 40 M voxels.
+    g = grids[0.25]
+    nz = max(g.shape[2], -(-40_000_000 // (g.shape[0] * g.shape[1])))
+    grid = VoxelGrid(g.origin, g.voxel_size, (g.shape[0], g.shape[1], nz))
     t = time.perf_counter()
     model = np.asarray(voxels.carve(grid, origins, points, valid=valid))
     dt = time.perf_counter() - t

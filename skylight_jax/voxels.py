@@ -376,7 +376,7 @@ def _steps(grid: VoxelGrid, max_steps) -> int:
     return steps
 
 
-def _length_order(est):
+def _length_order(est, max_idx_bits: int = 22):
     """A permutation of rays that groups similar estimated lengths (ascending).
 
     One sort of packed uint32 keys ``(length << idx_bits) | index`` instead of an argsort: on
@@ -385,7 +385,7 @@ def _length_order(est):
     key bits hold (>= 1023 voxels).
     """
     n = est.shape[0]
-    idx_bits = min(22, max(1, (n - 1).bit_length()))
+    idx_bits = min(max_idx_bits, max(1, (n - 1).bit_length()))
     block = 1 << idx_bits
     n_blocks = -(-n // block)
     key_max = min((1 << (32 - idx_bits)) - 1, 1 << 16)

@@ -146,6 +146,18 @@ def test_traverse_batch_vmap_equals_loop_and_chunking():
         assert list(row[row >= 0]) == got
 
 
+@pytest.mark.parametrize("max_idx_bits", [22, 4])
+def test_length_order_is_a_grouping_permutation(max_idx_bits):
+    est = np.random.default_rng(4).gamma(2.0, 8.0, 203).astype(np.float32)
+    est[:5] = [0.0, 5000.0, 70000.0, 1.5, 1.5]
+    order = np.asarray(V._length_order(jnp.asarray(est), max_idx_bits=max_idx_bits))
+    assert sorted(order.tolist()) == list(range(len(est)))
+    key = np.ceil(est)
+    block = 1 << max_idx_bits if max_idx_bits < 8 else len(est)
+    for b in range(0, len(est), block):  # ascending lengths within each sort block
+        assert np.all(np.diff(key[order[b:b + block]]) >= 0)
+
+
 # --------------------------------------------------------------------------------------------
 # carving
 
