@@ -50,6 +50,10 @@ def _resolved_hints(cls) -> dict[str, Any]:
 
 def _coerce(path: str, value: Any, current: Any, hint: Any = None) -> Any:
     """Converts `value` (from JSON, TOML or a --set string) to the type of `current`."""
+    optional = current is None or _hint_allows_none(hint)
+    if optional and (value is None or (isinstance(value, str)
+                                       and value.strip().lower() in ("none", "null"))):
+        return None
     if dataclasses.is_dataclass(current):
         if not isinstance(value, dict):
             raise ConfigError(f"{path} must be a table of keys, got {value!r}")
@@ -86,14 +90,24 @@ def _coerce(path: str, value: Any, current: Any, hint: Any = None) -> Any:
         proto = current[0] if current else 0.0
         return tuple(_coerce(f"{path}[{i}]", v, proto) for i, v in enumerate(value))
     if current is None:
-        if isinstance(value, str) and value.strip().lower() in ("none", "null", ""):
-            return None
+        if _hint_allows_float(hint):
+            try:
+                return float(value)
+            except (TypeError, ValueError):
+                raise ConfigError(f"{path} must be a number or none, got {value!r}") from None
         return value
     if isinstance(current, str):
         if not isinstance(value, str):
             raise ConfigError(f"{path} must be a string, got {value!r}")
         return value
     return value
+
+
+def _hint_allows_none(hint) -> bool:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return type(None) in typing.get_args(hint)
+    return False
 
 
 def _hint_allows_float(hint) -> bool:

@@ -61,10 +61,11 @@ def test_coverage_curves_end_at_the_scenario_coverage(tiny_results):
         c = s["curves"][curve]
         cov = np.asarray(c["coverage"])
         assert np.all(np.diff(cov) >= 0) and np.all(np.diff(c["length_m"]) >= -1e-9)
-        assert cov[-1] == pytest.approx(s["scenarios"][scen]["coverage"], abs=1e-9)
+        # (the scenarios' coverage is a float32 ratio, the curve's a float64 one)
+        assert cov[-1] == pytest.approx(s["scenarios"][scen]["coverage"], abs=1e-6)
     # case 3 starts from the lander model's coverage before the rover drives
     assert s["curves"]["informed"]["coverage"][0] == pytest.approx(
-        s["scenarios"]["lander"]["coverage"], abs=1e-9)
+        s["scenarios"]["lander"]["coverage"], abs=1e-6)
 
 
 def test_coverage_curve_against_prefix_occupancy(tiny_results):
@@ -80,7 +81,7 @@ def test_coverage_curve_against_prefix_occupancy(tiny_results):
     _, cov = experiment.coverage_curve(grid, truth, p, v, np.arange(len(v)) // n, lengths)
     for k in (1, m // 2, m):
         occ = np.asarray(voxels.occupancy(grid, p[:k * n], v[:k * n]))
-        assert cov[k] == pytest.approx(voxels.coverage(occ, truth), abs=1e-12)
+        assert cov[k] == pytest.approx(voxels.coverage(occ, truth), abs=1e-6)
 
 
 def test_same_config_same_results(tiny_results):
