@@ -71,6 +71,10 @@ def _resolve(args):
 
 def _main(argv) -> int:
     args = _parser().parse_args(argv)
+    if args.command == "sensitivity":
+        from skylight_jax import parallel
+
+        parallel.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
     from skylight_jax import experiment, io, sweeps
 
     if args.command == "keys":
