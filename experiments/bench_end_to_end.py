@@ -1,0 +1,106 @@
+"""End-to-end timings: wall time per stage at the quick and paper presets, and a 64-member
+vmapped sensitivity batch in one call against 64 sequential calls of the same member.
+
+    python experiments/bench_end_to_end.py [--presets quick,paper] [--members 64]
+        [--batch-preset quick] [--max-frames N]
+
+Each preset runs twice in one process: the first run includes compilation, the second shows
+the steady state (compiled executables are cached at module level). Peak RSS is reported.
+The sequential peer is the same jitted single-member function called once per member (no
+re-planning, no scene rebuild): it isolates what vmap + sharding buy. For reference, the
+script also prints what 64 sequential *full runs* would cost at the measured per-run time.
+"""
+
+import argparse
+import resource
+import time
+
+import jax
+import numpy as np
+
+from skylight_jax import experiment, parallel, sweeps
+
+
+def rss_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def stage_table(presets):
+    rows, per_run = [], {}
+    for name in presets:
+        cfg = experiment.apply_set(experiment.preset(name), "figures=false")
+        cfg = experiment.apply_set(cfg, "exports=false")
+        for attempt in ("first (compiles)", "second (cached)"):
+            res = experiment.run(cfg, progress=False)
+            t = res.summary["timings_s"]
+            rows.append((name, attempt, t))
+            per_run[name] = (t["total"], res)
+            sc = res.scenarios
+            cov = {k: f"{100 * sc[k]['coverage']:.1f}%" for k in sc}
+            print(f"[{name} {attempt}] total {t['total']:.1f} s; coverage {cov}; "
+                  f"peak RSS {rss_mb():.0f} MB", flush=True)
+    stages = experiment.STAGES
+    print("\n| preset | run | " + " | ".join(stages) + " | total s |")
+    print("|---|---|" + "---|" * (len(stages) + 1))
+    for name, attempt, t in rows:
+        print(f"| {name} | {attempt} | " + " | ".join(f"{t[s]:.1f}" for s in stages)
+              + f" | {t['total']:.1f} |")
+    return per_run
+
+
+def batch_vs_sequential(res, members, max_frames, run_s):
+    params = sweeps.batch_params(members, range_std=np.linspace(0, 0.5, members),
+                                 seed=np.arange(members))
+    inp = sweeps.sensitivity_inputs(res, max_frames)
+    f = sweeps.member_fn(inp["grid"], inp["lander_spec"], inp["rover_spec"])
+    t0 = time.perf_counter()
+    sweeps.sensitivity(res, params, max_frames=max_frames)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    batch = sweeps.sensitivity(res, params, max_frames=max_frames)
+    batched = time.perf_counter() - t0
+    one = jax.jit(f)
+    member = jax.tree_util.tree_map(lambda x: x[0], params)
+    jax.block_until_ready(one(member, *inp["arrays"]))  # compile once
+    t0 = time.perf_counter()
+    seq = []
+    for i in range(members):
+        p = jax.tree_util.tree_map(lambda x, i=i: x[i], params)
+        seq.append(jax.block_until_ready(one(p, *inp["arrays"])))
+    sequential = time.perf_counter() - t0
+    seq_cov = np.array([int(s["combined"]["covered"]) for s in seq])
+    n_truth = int(np.asarray(res.artifacts["truth"]).sum())
+    same = np.array_equal(seq_cov, np.round(batch["combined_coverage"] * n_truth).astype(int))
+    print(f"\nSensitivity batch: {members} members, {len(jax.devices())} device(s) "
+          f"({jax.devices()[0].platform}), frames per source <= {max_frames or 'all'}")
+    print("| what | wall s | per member s | speed-up vs sequential calls |")
+    print("|---|---|---|---|")
+    print(f"| vmapped batch, first call (compiles) | {first:.1f} | {first / members:.2f} | |")
+    print(f"| vmapped batch, one jitted call | {batched:.1f} | {batched / members:.2f} | "
+          f"{sequential / batched:.1f} x |")
+    print(f"| {members} sequential jitted member calls | {sequential:.1f} | "
+          f"{sequential / members:.2f} | 1.0 x |")
+    print(f"| {members} sequential full runs (measured run x {members}) | "
+          f"{run_s * members:.0f} | {run_s:.1f} | {run_s * members / batched:.0f} x slower "
+          f"than the batch |")
+    print(f"batch == sequential (combined covered voxels): {same}; peak RSS {rss_mb():.0f} MB")
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--presets", default="quick,paper")
+    p.add_argument("--batch-preset", default="quick")
+    p.add_argument("--members", type=int, default=64)
+    p.add_argument("--max-frames", type=int, default=None)
+    a = p.parse_args()
+    parallel.init_distributed()
+    print(f"devices: {jax.devices()}; {experiment.machine()}")
+    per_run = stage_table([s for s in a.presets.split(",") if s])
+    if a.batch_preset not in per_run:
+        per_run.update(stage_table([a.batch_preset]))
+    run_s, res = per_run[a.batch_preset]
+    batch_vs_sequential(res, a.members, a.max_frames, run_s)
+
+
+if __name__ == "__main__":
+    main()
