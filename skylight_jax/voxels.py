@@ -112,10 +112,12 @@ _STATE_DTYPE = jnp.uint8
 _UNROLL = 1
 # Rays stepped in lockstep per chunk. A chunk runs until its longest ray ends (rays are sorted
 # by length first), so small chunks waste fewer steps; CPUs want the per-step state of a chunk
-# in cache, GPUs want enough rays in flight to fill the device. Measured on a 2-core CPU:
-# 512-2048 are within noise of each other, 32768 is 5-10x slower.
+# in cache, GPUs want enough rays in flight to fill the device and to amortize the ~10 kernel
+# launches of each loop step. Measured on a 2-core CPU: 512-4096 are within noise of each
+# other, 32768 is 5-10x slower. The accelerator value is a design choice (not measured here:
+# no GPU in this session); at ~100 bytes of walk state per ray it is ~13 MB per chunk.
 _CHUNK_CPU = 1024
-_CHUNK_ACCELERATOR = 32768
+_CHUNK_ACCELERATOR = 1 << 17
 
 
 class Visit(NamedTuple):
