@@ -123,6 +123,41 @@ def test_overflow_flag():
     assert not bool(overflow)  # exactly 4 voxels: the budget suffices
 
 
+def _clipped_length(o, d, t_max):
+    """Length (in units of t) of the segment inside the grid box, by float64 slab clipping."""
+    o, d = np.float64(np.float32(o)), np.float64(np.float32(d))
+    lo, hi = 0.0, float(np.float32(t_max))
+    for a in range(3):
+        if d[a] == 0:
+            if not GRID.lower[a] <= o[a] < GRID.upper[a]:
+                return 0.0
+            continue
+        t1, t2 = sorted(((GRID.lower[a] - o[a]) / d[a], (GRID.upper[a] - o[a]) / d[a]))
+        lo, hi = max(lo, t1), min(hi, t2)
+    return max(hi - lo, 0.0)
+
+
+def _sum_lengths(carry, visit):
+    total, steps = carry
+    return (total + (visit.t_exit - visit.t_enter), steps + 1), visit.voxel < 0
+
+
+_traverse_lengths = jax.jit(lambda o, d, t: V.traverse(GRID, o, d, t, _sum_lengths,
+                                                       (jnp.float32(0), jnp.int32(0))))
+
+
+def test_traverse_custom_reduction_spans_the_clipped_segment():
+    # A pluggable reduction: the visited voxels' [t_enter, t_exit] tile the clipped segment.
+    rng = np.random.default_rng(7)
+    for _ in range(25):
+        o = rng.uniform(-3, 3, 3).astype(np.float32)
+        d = rng.normal(size=3).astype(np.float32)
+        t = np.float32(rng.uniform(0.1, 6))
+        (total, steps), overflow = _traverse_lengths(o, d, t)
+        assert float(total) == pytest.approx(_clipped_length(o, d, t), abs=1e-5)
+        assert int(steps) == len(reference_voxels(GRID, o, d, t)) and not bool(overflow)
+
+
 def _random_rays(n, seed=0):
     rng = np.random.default_rng(seed)
     origins = rng.uniform(GRID.lower - 1, GRID.upper + 1, (n, 3)).astype(np.float32)
