@@ -70,8 +70,10 @@ def main(argv=None):
     p, v = cand.shape[0], cfg.planner.n_views
     flat = jax.tree_util.tree_map(lambda x: x.reshape((p * v,) + x.shape[2:]), poses)
     n_views = p * v
-    sub = jax.tree_util.tree_map(lambda x: x[:: max(1, n_views // args.loop_views)]
-                                 [: args.loop_views], flat)
+    # A random subset: a strided one can pick a single tilt (cheaper or dearer rays).
+    idx = np.sort(np.random.default_rng(0).choice(n_views, min(args.loop_views, n_views),
+                                                  replace=False))
+    sub = jax.tree_util.tree_map(lambda x: x[idx], flat)
     print(f"\n1. scoring {n_views} candidate views ({p} positions x {v}); loop baseline on "
           f"{int(sub.pan.shape[0])} of them")
     print(f"{'rays/view':>10} {'vectorized s':>13} {'views/s':>9} {'Mrays/s':>8} "
@@ -90,7 +92,6 @@ def main(argv=None):
         t = time.perf_counter()
         loop = planning.score_views_loop(model, sub, **kw)
         t_loop = time.perf_counter() - t
-        idx = np.arange(n_views)[:: max(1, n_views // args.loop_views)][: args.loop_views]
         same = bool(np.array_equal(np.asarray(ids)[idx], loop))
         vps, lps = n_views / t_vec, len(idx) / t_loop
         print(f"{res * res:>10} {t_vec:>13.2f} {vps:>9.0f} {vps * res * res / 1e6:>8.2f} "

@@ -80,8 +80,8 @@ class PlannerConfig:
     max_steps: static budget of greedy steps (the loop's fixed output size); hitting it with
         gain left sets `overflow`.
     chunk_size: views scored per `lax.map` step (bounds memory; results do not depend on it).
-    ray_chunk: rays the voxel traversal steps in lockstep (performance only; 4096 was the
-        fastest of 256-4096 on a 2-core CPU).
+    ray_chunk: rays the voxel traversal steps in lockstep (performance only; 1024 was the
+        fastest of 512-4096 on a 2-core CPU, with views grouped by tilt).
     ring_spacing_m: beyond the paper: also offer candidates on a circle just outside the
         keep-out disk, this far apart along it, metres (0 = off, the paper's grid only). The
         grid's cells nearest the disk lie up to a cell beyond its edge, from where less of
@@ -101,8 +101,8 @@ class PlannerConfig:
     distance: str = "straight"  # section 3.3
     views: str = "seeing"
     max_steps: int = 256
-    chunk_size: int = 64
-    ray_chunk: int = 4096
+    chunk_size: int = 128
+    ray_chunk: int = 1024
     ring_spacing_m: float = 0.0
 
     def __post_init__(self):
@@ -241,13 +241,18 @@ def score_views(model, poses, *, grid: VoxelGrid, spec, gain: str = "first", dep
     one batch per `lax.map` step, so memory is bounded and the result does not depend on
     `chunk_size`. ray_chunk: rays the traversal steps in lockstep (`voxels.visible_unseen`'s
     chunk_size; None: its default); also a pure performance knob.
+    Views are grouped by tilt before chunking (and put back in order after): rays of one
+    tilt end after similar numbers of voxel steps, so fewer lockstep steps are wasted.
     """
     n = poses.pan.shape[0]
     c = max(1, min(chunk_size, n))
     n_chunks = -(-n // c)
     pad = n_chunks * c - n
+    order = jnp.argsort(poses.tilt, stable=True)
+    inverse = jnp.zeros_like(order).at[order].set(jnp.arange(n, dtype=order.dtype))
+    grouped = jax.tree_util.tree_map(lambda x: x[order], poses)
     padded = jax.tree_util.tree_map(
-        lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x, poses)
+        lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x, grouped)
     chunks = jax.tree_util.tree_map(lambda x: x.reshape((n_chunks, c) + x.shape[1:]), padded)
 
     def one_chunk(ch):
@@ -258,7 +263,7 @@ def score_views(model, poses, *, grid: VoxelGrid, spec, gain: str = "first", dep
         return ids.reshape(c, -1)
 
     out = jax.lax.map(one_chunk, chunks)
-    return out.reshape((n_chunks * c,) + out.shape[2:])[:n]
+    return out.reshape((n_chunks * c,) + out.shape[2:])[:n][inverse]
 
 
 @functools.partial(jax.jit, static_argnames=("grid", "spec", "gain", "depth"))
