@@ -45,15 +45,17 @@ one voxel per step) and lifted with vmap; `_walk` is the one loop, stepping a ch
 lockstep until all are finished. Rays are sorted by their clipped length first, so the rays of
 a chunk finish together (measured: ~75-95 % of lockstep steps are useful, vs 30-50 % unsorted).
 Per-ray reductions (`traverse`, `visible_unseen`) keep a small carry per ray. Carving instead
-shares ONE bool "visited" mask across all rays: at every step each live ray writes ``True`` at
-its voxel id (rays that do not carve write a spare slot), and at the end
-``model = max(model, EMPTY)`` where visited. Every write stores the same value, so duplicate
-ids within a step and across rays cannot lose or corrupt updates on any backend (no atomics, no
-read-modify-write of a shared counter), the result is exact and independent of ray order and
-chunk size, and memory is the mask plus a few hundred bytes per ray in flight (no
-``(rays, max_steps)`` id buffer, which measured 10-40x slower on CPU because the buffer is
-re-written per step). Indices are always in bounds thanks to the spare slot, which lets the
-scatter be ``promise_in_bounds`` (on XLA:CPU ~10x faster than ``mode="drop"``, measured). The
+carves ONE shared flat model in place: at every step each live ray reads its voxel's state and,
+unless it is OCCUPIED (the ray stops there), writes EMPTY at that id; rays that do not write
+this step write a spare slot at the end of the array. Every write stores the same value and no
+write touches an OCCUPIED voxel, so the stops are those of the binned points alone, duplicate
+ids within a step and across rays cannot lose or corrupt updates on any backend (no atomics,
+no read-modify-write of a shared counter), and the result is exact and independent of ray
+order and chunk size. Memory is the model plus a few hundred bytes per ray in flight: no
+``(rays, max_steps)`` id buffer (measured 10-40x slower on CPU, the buffer being re-written
+per step) and no separate visited mask (reading and writing one array halved the walk time).
+Thanks to the spare slot every index is in bounds, so scatters and gathers are
+``promise_in_bounds`` (on XLA:CPU ~10x faster than ``mode="drop"``, measured). The
 state order ``UNSEEN < EMPTY < OCCUPIED`` makes merging models an elementwise max.
 
 Jittable cores take the static grid and traced arrays (`carve_jit`, `visible_unseen`,
@@ -413,7 +415,8 @@ def _sorted_chunks(grid: VoxelGrid, origins, directions, t_max, chunk: int):
     pad = n_chunks * chunk - n
 
     def block(x):
-        x = jnp.pad(x[order], ((0, pad),) + ((0, 0),) * (x.ndim - 1))
+        x = x.at[order].get(mode="promise_in_bounds")  # a permutation: in bounds
+        x = jnp.pad(x, ((0, pad),) + ((0, 0),) * (x.ndim - 1))
         return x.reshape((n_chunks * chunk,) + x.shape[1:])
 
     # Permute the 7 input floats per ray and start again, rather than gathering the RayWalk.
@@ -461,9 +464,11 @@ def traverse_batch(
         return carry, jax.vmap(ray_overflow)(w)
 
     carry, overflow = jax.lax.map(one_chunk, blocks)
-    inverse = jnp.zeros_like(order).at[order].set(jnp.arange(n, dtype=order.dtype))
+    inverse = jnp.zeros_like(order).at[order].set(jnp.arange(n, dtype=order.dtype),
+                                                  mode="promise_in_bounds")
     return jax.tree_util.tree_map(
-        lambda x: x.reshape((-1,) + x.shape[2:])[:n][inverse], (carry, overflow))
+        lambda x: x.reshape((-1,) + x.shape[2:])[:n].at[inverse].get(mode="promise_in_bounds"),
+        (carry, overflow))
 
 
 # --------------------------------------------------------------------------------------------
@@ -472,17 +477,21 @@ def traverse_batch(
 
 
 def _carve_reduce(grid: VoxelGrid):
-    """Carving, a batched reduction over ONE shared bool mask of visited voxels.
+    """Carving, a batched reduction over ONE shared model, updated in place.
 
-    Every live ray marks its voxel until (not including) its first OCCUPIED voxel. All writes
-    store True, so duplicate ids within a step and across rays cannot lose or corrupt updates
-    on any backend (no atomics, no read-modify-write), and the result is order independent.
+    The carry is the flat model with one spare slot, ``(size + 1,)`` uint8. Every live ray
+    reads its voxel's state and writes EMPTY there unless it is OCCUPIED (then the ray stops).
+    All writes store the same value EMPTY and never touch an OCCUPIED voxel, so reading the
+    model while it is being carved gives the same stops as reading the binned points alone,
+    duplicate ids within a step and across rays cannot lose or corrupt updates on any backend
+    (no atomics, no read-modify-write), and the result is independent of ray order. Rays that
+    do not write this step write the spare slot, so every index is in bounds.
     """
 
-    def reduce_batch(visited, visits: Visit, live):
-        hit = visits.state == OCCUPIED
+    def reduce_batch(model, visits: Visit, live):
+        hit = model.at[visits.voxel].get(mode="clip") == OCCUPIED
         ids = jnp.where(live & ~hit, visits.voxel, grid.size)
-        return visited.at[ids].set(True, mode="promise_in_bounds"), hit
+        return model.at[ids].set(jnp.uint8(EMPTY), mode="promise_in_bounds"), hit
 
     return reduce_batch
 
@@ -588,20 +597,17 @@ def _carve_impl(grid, origins, points, model, valid, miss_directions, miss_range
         t_max = jnp.ones_like(t_max)
 
     chunk = min(chunk, max(n, 1))
-    occ_flat = occ.reshape(-1)
     blocks, _ = _sorted_chunks(grid, origins, directions, t_max, chunk)
 
     def chunk_step(carry, w):
-        visited, overflow = carry
-        w, visited = _walk(grid, w, _carve_reduce(grid), visited, occ_flat, steps)
-        return (visited, overflow | jnp.any(jax.vmap(ray_overflow)(w))), None
+        model, overflow = carry
+        w, model = _walk(grid, w, _carve_reduce(grid), model, None, steps)
+        return (model, overflow | jnp.any(jax.vmap(ray_overflow)(w))), None
 
     # One spare slot takes the writes of rays that do not carve this step (see `_mark`).
-    init = (jnp.zeros(grid.size + 1, bool), jnp.bool_(False))
-    (visited, overflow), _ = jax.lax.scan(chunk_step, init, blocks)
-    visited = visited[: grid.size]
-    carved = jnp.where(visited, jnp.maximum(occ_flat, EMPTY), occ_flat).astype(_STATE_DTYPE)
-    return carved.reshape(grid.shape), overflow
+    init = (jnp.concatenate([occ.reshape(-1), jnp.zeros(1, _STATE_DTYPE)]), jnp.bool_(False))
+    (model, overflow), _ = jax.lax.scan(chunk_step, init, blocks)
+    return model[: grid.size].reshape(grid.shape), overflow
 
 
 @functools.partial(jax.jit, static_argnames=("grid", "max_steps", "chunk_size"))
