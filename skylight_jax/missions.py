@@ -491,6 +491,13 @@ def naive_rover_path(scene, spec, start, cfg: NaiveRoverConfig | None = None
         seg.sort(key=lambda e: sign * e[0])
         frames.extend((to_xy(a, b), p, fp.tilt, kind) for b, p, kind in seg)
         up = not up
+    if not ring_done:
+        # No lane crossed the keep-out disk (a pit small against the lane spacing): circle
+        # it at the end, entering the ring at the point nearest the last frame.
+        last = frames[-1][0] if frames else start
+        d = last - c
+        d = d / max(float(np.hypot(*d)), 1e-9)
+        frames.extend(ring_frames(c + ring_r * d))
 
     stops_xy = np.array([f[0] for f in frames])
     keep = np.array([f[3] >= 0 for f in frames])

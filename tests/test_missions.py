@@ -242,3 +242,19 @@ def test_naive_lanes_along_x_stay_out_and_cover():
     xy = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
     out = xy[np.hypot(*xy.T) >= 37.5]
     assert _seen_by(m.poses, sensors.ROVER_LIDAR, np.c_[out, np.zeros(len(out))]).mean() >= 0.995
+
+
+def test_small_pit_between_lanes_still_gets_its_rim_circle():
+    scene = _flat_scene(pit_radius=0.3)
+    cfg = missions.NaiveRoverConfig(keepout_width_m=0.2)
+    first = missions.naive_rover_path(scene, sensors.ROVER_LIDAR, np.array([90.0, 0.0]), cfg)
+    lane_x = np.asarray(first.poses.position)[first.kind == missions.FRAME_LANE, 0]
+    lanes = np.unique(np.round(lane_x, 3))
+    # Put the pit half-way between two lanes, so no lane meets its keep-out disk.
+    mid = lanes[np.searchsorted(lanes, 0.0)] - np.diff(lanes).min() / 2
+    scene.pit_center = np.array([mid, 0.0])
+    m = missions.naive_rover_path(scene, sensors.ROVER_LIDAR, np.array([90.0, 0.0]), cfg)
+    assert (m.kind == missions.FRAME_LANE_FILL).sum() == 0  # indeed no lane was split
+    assert (m.kind == missions.FRAME_RING).sum() >= 64
+    assert (m.kind == missions.FRAME_FAR_WALL).sum() >= 1
+    assert np.all(_segments_clear(m.path[:-1], m.path[1:], scene.pit_center, 0.5))
