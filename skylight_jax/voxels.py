@@ -111,7 +111,6 @@ EMPTY = 1
 OCCUPIED = 2
 
 _STATE_DTYPE = jnp.uint8
-_UNROLL = 1
 # Rays stepped in lockstep per chunk. A chunk runs until its longest ray ends (rays are sorted
 # by length first), so small chunks waste fewer steps; CPUs want the per-step state of a chunk
 # in cache, GPUs want enough rays in flight to fill the device and to amortize the ~10 kernel
@@ -281,8 +280,7 @@ def ray_length_estimate(w: RayWalk):
     return (w.t_end - w.t) * jnp.sum(jnp.where(w.moving, jnp.abs(w.dg), 0.0)) + 1.0
 
 
-def _walk(grid: VoxelGrid, walks: RayWalk, reduce_batch, carry, model_flat, max_steps: int,
-          unroll: int = _UNROLL):
+def _walk(grid: VoxelGrid, walks: RayWalk, reduce_batch, carry, model_flat, max_steps: int):
     """THE loop: step a batch of rays (leading axis) in lockstep until all are finished.
 
     reduce_batch(carry, visits, live) -> (carry, stop): `visits` is a batched Visit, `live`
@@ -300,12 +298,10 @@ def _walk(grid: VoxelGrid, walks: RayWalk, reduce_batch, carry, model_flat, max_
 
     def body(s):
         w, carry = s
-        # `unroll` steps per loop iteration: fewer loop-condition checks and kernel launches.
-        for _ in range(unroll):
-            live = live_of(w, max_steps)
-            carry, stop = reduce_batch(carry, visit(grid, w, model_flat), live)
-            w = advance(w, stop, live)
-        return w, carry
+        # One voxel per iteration: unrolling several steps per iteration measured no faster.
+        live = live_of(w, max_steps)
+        carry, stop = reduce_batch(carry, visit(grid, w, model_flat), live)
+        return advance(w, stop, live), carry
 
     w, carry = jax.lax.while_loop(cond, body, (_move_axes(walks, 0, _SOA), carry))
     return _move_axes(w, _SOA, 0), carry
