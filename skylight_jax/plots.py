@@ -138,19 +138,22 @@ def point_clouds(models: dict, grid, path, *, max_points=60000, seed=0):
     """
     rng = np.random.default_rng(seed)
     n = len(models)
-    fig, axes = plt.subplots(2, n, figsize=(5.2 * n, 9), squeeze=False)
+    fig, axes = plt.subplots(2, n, figsize=(5.2 * n, 8.5), squeeze=False,
+                             gridspec_kw={"height_ratios": [1, 1.6]})
     lo, hi = grid.lower, grid.upper
     for col, (name, model) in enumerate(models.items()):
         ijk = np.argwhere(np.asarray(model) == 2)
         if len(ijk) > max_points:
             ijk = ijk[rng.choice(len(ijk), max_points, replace=False)]
         pts = grid.origin + (ijk + 0.5) * grid.voxel_size
-        # side view: a vertical slab through the pit centre, looking north
-        slab = np.abs(pts[:, 1]) < 0.25 * (hi[1] - lo[1])
-        side = pts[slab]
+        # side view: a cross-section through the pit centre (a slab a few voxels thick
+        # along y, from all occupied voxels, not only the subsample), looking north
+        half = max(1.0, 2 * grid.voxel_size)
+        all_pts = grid.origin + (np.argwhere(np.asarray(model) == 2) + 0.5) * grid.voxel_size
+        side = all_pts[np.abs(all_pts[:, 1]) < half]
         ax = axes[0, col]
-        ax.scatter(side[:, 0], side[:, 2], s=0.3, c=side[:, 1], cmap="coolwarm")
-        ax.set_title(f"({chr(97 + col)}) {name}: side view")
+        ax.scatter(side[:, 0], side[:, 2], s=1.0, c="k")
+        ax.set_title(f"({chr(97 + col)}) {name}: cross-section |y| < {half:g} m")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("z (m)")
         ax.set_xlim(lo[0], hi[0])

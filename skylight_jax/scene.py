@@ -95,6 +95,19 @@ class SceneConfig:
     seed: int = 0
     # Fraction of the pit depth over which the undercut develops (smoothstep in depth).
     undercut_lip: float = 0.25
+    # A funnel: the terrain slopes down toward the rim over funnel_width = funnel_width_ratio *
+    # pit_radius metres outside it, dropping funnel_depth = funnel_depth_ratio * pit_depth
+    # metres to the lip of the vertical wall (z = -funnel_depth * t^2, t = 1 at the lip;
+    # lunar pits have such sloping outer walls above their steep ones).
+    # Assumption, not in the paper: its rover "densely covered" the walls (Fig. 8b, sec. 5.2)
+    # from 7.5 m beyond the rim, which a sharp-rimmed 40 m cylinder does not allow (the sight
+    # line over the lip reaches ~12 m down the far wall, 29 % of the wall coverage measured);
+    # 20 m x 5 m (for the paper's 30 m x 40 m pit) lets the rover see the far wall down to the
+    # floor but not the floor's centre, as the paper describes. A width ratio of 0 gives a
+    # sharp rim (the depth ratio is then ignored).
+    # pit_depth is still measured from the undisturbed terrain (z = 0) to the floor.
+    funnel_width_ratio: float = 2.0 / 3.0
+    funnel_depth_ratio: float = 0.125
     wall_roughness: float = 0.2  # rms radial roughness of the wall (metres)
     floor_roughness: float = 0.1  # rms roughness of the pit floor (metres)
     mound_height: float = 0.2  # rubble mound height as a fraction of pit_depth
@@ -144,6 +157,12 @@ class SceneConfig:
                 f"SceneConfig.spacing must be >= {ts / (2 * math.sqrt(_MAX_POSTS) / 2):.4g} "
                 f"for terrain_size {ts} (at most {_MAX_POSTS} posts), got {sp}")
         _finite(c + "undercut_lip", self.undercut_lip, lo=0, lo_open=True, hi=1)
+        fw = _finite(c + "funnel_width_ratio", self.funnel_width_ratio, lo=0, hi=2)
+        _finite(c + "funnel_depth_ratio", self.funnel_depth_ratio, lo=0, hi=0.5)
+        if r * (1 + fw) > ts / 2 - 4 * sp:
+            raise ValueError(
+                f"SceneConfig.funnel_width_ratio must be <= {(ts / 2 - 4 * sp) / r - 1:.3g} "
+                f"so the funnel fits the terrain, got {fw}")
         _finite(c + "wall_roughness", self.wall_roughness, lo=0, hi=sp)
         _finite(c + "floor_roughness", self.floor_roughness, lo=0, hi=d / 10)
         _finite(c + "mound_height", self.mound_height, lo=0, hi=0.5)
@@ -185,6 +204,16 @@ class SceneConfig:
             _finite(c + "far_spacing", self.far_spacing, lo=sp, hi=tg / 4)
         if self.fine_size is not None:
             _finite(c + "fine_size", self.fine_size, lo=tg, hi=ts)
+
+    @property
+    def funnel_width(self) -> float:
+        """metres: horizontal extent of the funnel outside the rim."""
+        return self.funnel_width_ratio * self.pit_radius
+
+    @property
+    def funnel_depth(self) -> float:
+        """metres: the drop from the undisturbed terrain to the lip of the wall."""
+        return self.funnel_depth_ratio * self.pit_depth if self.funnel_width_ratio > 0 else 0.0
 
     @classmethod
     def small(cls, **overrides) -> SceneConfig:
@@ -708,6 +737,12 @@ def make_scene(cfg: SceneConfig | None = None) -> Scene:
     rim_theta = np.linspace(-np.pi, np.pi, 1440, endpoint=False)
     z -= terrain.sample(cfg.pit_radius * np.cos(rim_theta),
                         cfg.pit_radius * np.sin(rim_theta)).mean()
+    if cfg.funnel_depth > 0:
+        # quadratic in the distance from the funnel's outer edge: flat where it meets the
+        # terrain, steepest (2 depth / width) at the lip
+        r_xy = np.hypot(coords[None, :], coords[:, None])
+        t = np.clip((cfg.pit_radius + cfg.funnel_width - r_xy) / cfg.funnel_width, 0.0, 1.0)
+        z -= cfg.funnel_depth * t * t
     z_floor = -cfg.pit_depth
 
     # --- terrain cells: drop every cell with a corner closer than r_cut to the pit axis

@@ -268,8 +268,9 @@ def test_pit_radius_and_depth_within_5_percent(pit_scene):
     fxy = fxy[np.hypot(fxy[:, 0], fxy[:, 1]) < 0.9 * cfg.pit_radius]
     zf, _ = first_hits(pit_scene.mesh, *down(fxy))
     th = np.linspace(0, 2 * np.pi, 360, endpoint=False)
+    # depth is measured from the undisturbed terrain, outside the funnel
     rim = pit_scene.terrain_height(np.column_stack([np.cos(th), np.sin(th)]) *
-                                   (cfg.floor_radius + 3.0)).mean()
+                                   (cfg.floor_radius + cfg.funnel_width + 3.0)).mean()
     depth = rim - zf.min()
     assert abs(depth - cfg.pit_depth) < 0.05 * cfg.pit_depth
     # The rubble mound rises off the floor, below the rim.
@@ -547,3 +548,24 @@ def test_dem_geotiff(tmp_path):
     s = make_scene(dem_cfg(path, dem_spacing=None))
     z = s.terrain_height(np.array([[-40.0, 0.0], [40.0, 0.0]]))
     assert z[1] - z[0] == pytest.approx(0.05 * 80, abs=0.1)  # 0.1 per 2 m post, eastwards
+
+
+def test_funnel_profile():
+    """The funnel drops funnel_depth to the lip; ratio 0 gives a sharp rim at z ~ 0."""
+    th = np.linspace(0, 2 * np.pi, 360, endpoint=False)
+    ring = np.column_stack([np.cos(th), np.sin(th)])
+    for ratio in (0.0, 2.0 / 3.0):
+        cfg = SceneConfig.small(funnel_width_ratio=ratio, roughness_rms=0.0, crater_a=0.0,
+                                rock_density=0.0)
+        scene = make_scene(cfg)
+        lip = scene.terrain_height(ring * (cfg.pit_radius + 0.01)).mean()
+        outside = scene.terrain_height(ring * (cfg.pit_radius + cfg.funnel_width + 2)).mean()
+        assert outside == pytest.approx(0.0, abs=0.05)
+        assert lip == pytest.approx(-cfg.funnel_depth, abs=0.1)
+        if ratio:
+            mid = scene.terrain_height(ring * (cfg.pit_radius + cfg.funnel_width / 2)).mean()
+            assert mid == pytest.approx(-cfg.funnel_depth / 4, abs=0.1)  # quadratic profile
+    with pytest.raises(ValueError, match="funnel_width_ratio must be"):
+        SceneConfig.small(funnel_width_ratio=5.0)
+    with pytest.raises(ValueError, match="funnel_depth_ratio"):
+        SceneConfig.small(funnel_depth_ratio=0.9)
