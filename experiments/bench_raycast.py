@@ -80,7 +80,7 @@ def timed(fn, repeats=1):
     return best, out
 
 
-def run_jax(bvh, o, d, max_range, chunk, steps=1):
+def run_jax(bvh, o, d, max_range, chunk, steps=8):
     """(compile s, run s, hits) of the production JAX path for these rays."""
     oj, dj = jnp.asarray(o), jnp.asarray(d)
     t0 = time.perf_counter()
@@ -184,7 +184,7 @@ def sweep(bvh, scene, n_frames):
 
     variants = {f"vmap(while) chunks of {c}": plain(c) for c in (1024, 4096)}
     for lanes in (1024, 4096, 16384):
-        for steps in (1, 2):
+        for steps in (1, 8):
             variants[f"refilled pool, {lanes} lanes, {steps} step(s)/refill"] = jax.jit(
                 lambda oj, dj, tl, lanes=lanes, steps=steps: (
                     raycast._cast_chunked(bvh, oj, dj, tl, lanes, steps).t

@@ -6,9 +6,11 @@ Two halves, kept apart:
   cuts the sorted list into leaves of `width` triangles and groups `width` consecutive nodes
   into a parent, level by level, until one root is left. Every step is a vectorized numpy
   pass, so 2.9 million triangles build in a few seconds. All leaves sit at the same depth.
-* `cast_rays` (jittable with the JAX backend): one ray's traversal is a `lax.while_loop`
-  over a small fixed-size stack, near child first; it is lifted with `vmap` over a chunk of
-  rays and `lax.map` runs the chunks one after the other, so memory stays bounded.
+* `cast_rays` (jittable with the JAX backend): one ray's traversal is a near-first descent
+  over a small fixed-size stack (`_step`, one node per step, `_cast_one` runs it to the end).
+  It is lifted with `vmap` over a pool of `chunk_size` lanes; a lane whose ray is done takes
+  the next ray of the queue (`_cast_pool`), so lanes do not idle waiting for the slowest ray
+  of a chunk and memory stays O(lanes) for millions of rays.
 
 Node records are "unified": every node is a ``(width, 9)`` float32 block. For an inner node
 row j holds child j's box (``lo (3), hi (3)``, then 3 unused floats); for a leaf row j holds
@@ -36,7 +38,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Bvh", "RayHits", "build_bvh", "cast_rays", "default_chunk_size", "bvh_triangles"]
+__all__ = [
+    "Bvh",
+    "RayHits",
+    "build_bvh",
+    "cast_rays",
+    "trace",
+    "default_chunk_size",
+    "bvh_triangles",
+    "embree_available",
+]
 
 # Boxes are grown by this fraction of the scene extent so that float rounding in the slab test
 # never culls a box whose triangle the (exact-on-edges) triangle test would hit.
@@ -419,9 +430,11 @@ def _step(bvh: Bvh, ray: _Ray, st: _State) -> _State:
     lanes = jnp.arange(s, dtype=jnp.int32)
     stack, stack_t = st.stack, st.stack_t
     for k in range(w):
-        write = (lanes == st.sp + nhit - 1 - rank[k]) & hit[k] & (rank[k] >= 1)
-        stack = jnp.where(write, c + k, stack)
-        stack_t = jnp.where(write, key[k], stack_t)
+        # One scattered write per child (an out-of-range index drops it): 2.3x faster on the
+        # CPU than selecting over all stack slots for each child.
+        pos = jnp.where(hit[k] & (rank[k] >= 1), st.sp + nhit - 1 - rank[k], s)
+        stack = stack.at[pos].set(c + k, mode="drop")
+        stack_t = stack_t.at[pos].set(key[k], mode="drop")
     sp_push = st.sp + jnp.maximum(nhit - 1, 0)
 
     # Nothing to descend into: pop the topmost pending node still nearer than the best hit
@@ -472,7 +485,7 @@ def _cast_one(bvh: Bvh, o, d, t_limit):
     return t, tri, jnp.where(ok, point, jnp.where(jnp.isfinite(o), o, 0.0))
 
 
-def _cast_pool(bvh: Bvh, origins, directions, t_limit, lanes: int, steps_per_iter: int = 2):
+def _cast_pool(bvh: Bvh, origins, directions, t_limit, lanes: int, steps_per_iter: int = 8):
     """Trace n rays with a fixed pool of `lanes` vmapped traversals, refilled as rays finish.
 
     A plain ``vmap`` of `_cast_one` over a chunk runs every lane until the chunk's slowest ray
@@ -484,14 +497,29 @@ def _cast_pool(bvh: Bvh, origins, directions, t_limit, lanes: int, steps_per_ite
     origins, directions: (n, 3) float32; t_limit: (n,) float32. Returns (t, slot) (n,).
     """
     n = origins.shape[0]
+    # Per-ray constants, computed once for all rays and packed in one (n, 17) table so that
+    # starting a ray in a lane is a single row gather: o, inv, mx, my, mz (3 each), one, limit.
+    ok = jax.vmap(_ray_ok)(origins, directions, t_limit)
+    o_s, d_s = jax.vmap(_sanitize)(origins, directions, ok)
+    rays = jax.vmap(_prepare_ray)(o_s, d_s)
+    table = jnp.concatenate(
+        [
+            rays.o,
+            rays.inv,
+            rays.mx,
+            rays.my,
+            rays.mz,
+            rays.one[:, None],
+            jnp.where(ok, t_limit, -1.0)[:, None],
+        ],
+        axis=1,
+    )
 
     def start(i):
         """Ray constants and initial state of ray i (i = -1: an idle lane)."""
-        ii = jnp.maximum(i, 0)
-        o, d, tl = origins[ii], directions[ii], t_limit[ii]
-        ok = (i >= 0) & _ray_ok(o, d, tl)
-        o, d = _sanitize(o, d, ok)
-        return _prepare_ray(o, d), _init_state(bvh, ok, tl)
+        row = table[jnp.maximum(i, 0)]
+        ray = _Ray(o=row[0:3], inv=row[3:6], mx=row[6:9], my=row[9:12], mz=row[12:15], one=row[15])
+        return ray, _init_state(bvh, (i >= 0) & (row[16] > 0), row[16])
 
     start_v = jax.vmap(start)
     step_v = jax.vmap(lambda ray, st: _step(bvh, ray, st))
@@ -500,8 +528,10 @@ def _cast_pool(bvh: Bvh, origins, directions, t_limit, lanes: int, steps_per_ite
 
     def body(carry):
         rid, ray, st, queued, t_out, s_out = carry
-        for _ in range(steps_per_iter):
+        if steps_per_iter == 1:
             st = step_v(ray, st)
+        else:
+            st = jax.lax.fori_loop(0, steps_per_iter, lambda _, s: step_v(ray, s), st)
         finished = st.node < 0
         out = jnp.where(finished & (rid >= 0), rid, n)  # n: dropped
         t_out = t_out.at[out].set(st.t, mode="drop")
@@ -515,7 +545,13 @@ def _cast_pool(bvh: Bvh, origins, directions, t_limit, lanes: int, steps_per_ite
             return jnp.where(finished.reshape((-1,) + (1,) * (a.ndim - 1)), a, b)
 
         ray = jax.tree_util.tree_map(pick, new_ray, ray)
-        st = jax.tree_util.tree_map(pick, new_st, st)
+        # The stack contents need no reset: entries at or above sp are never read.
+        st = st._replace(
+            node=pick(new_st.node, st.node),
+            sp=pick(new_st.sp, st.sp),
+            t=pick(new_st.t, st.t),
+            slot=pick(new_st.slot, st.slot),
+        )
         rid = jnp.where(finished, new_id, rid)
         return rid, ray, st, queued + jnp.sum(fin), t_out, s_out
 
@@ -532,7 +568,7 @@ def _cast_pool(bvh: Bvh, origins, directions, t_limit, lanes: int, steps_per_ite
 
 
 def _cast_chunked(
-    bvh: Bvh, origins, directions, t_limit, chunk_size: int, steps_per_iter: int = 2
+    bvh: Bvh, origins, directions, t_limit, chunk_size: int, steps_per_iter: int = 8
 ) -> RayHits:
     """Cast (n, 3) rays with a per-ray parameter limit (n,) through a pool of `chunk_size`
     lanes; pure JAX."""
@@ -555,9 +591,31 @@ def _t_limit(directions, max_range):
 
 
 @functools.partial(jax.jit, static_argnames=("chunk_size", "steps_per_iter"))
-def _cast_jit(bvh, origins, directions, max_range, chunk_size, steps_per_iter=2):
+def _cast_jit(bvh, origins, directions, max_range, chunk_size, steps_per_iter=8):
     t_limit = _t_limit(directions, max_range)
     return _cast_chunked(bvh, origins, directions, t_limit, chunk_size, steps_per_iter)
+
+
+def trace(
+    bvh: Bvh,
+    origins,
+    directions,
+    max_range=jnp.inf,
+    *,
+    chunk_size: int = 4096,
+    steps_per_refill: int = 8,
+) -> RayHits:
+    """The pure-JAX form of `cast_rays`: no host checks, jit- and vmap-friendly.
+
+    origins, directions: (n, 3) float32 (t in units of ``|direction|``); max_range: metres,
+    a scalar or (n,) array, may be traced. chunk_size (static): lanes of the refilled pool.
+    steps_per_refill (static): traversal steps between refills (a finished lane idles for at
+    most this many steps; fewer refills cost less). Results do not depend on either.
+    """
+    origins = jnp.asarray(origins, jnp.float32)
+    directions = jnp.asarray(directions, jnp.float32)
+    t_limit = _t_limit(directions, jnp.asarray(max_range, jnp.float32))
+    return _cast_chunked(bvh, origins, directions, t_limit, chunk_size, steps_per_refill)
 
 
 def default_chunk_size(backend: str | None = None) -> int:
@@ -758,11 +816,16 @@ def cast_rays(
     if backend == "embree":
         return _cast_embree(bvh, origins, directions, value)
     chunk = chunk_size or default_chunk_size()
-    chunk = min(chunk, n)
-    return _cast_jit(
-        bvh,
-        jnp.asarray(origins, jnp.float32),
-        jnp.asarray(directions, jnp.float32),
-        jnp.float32(value),
-        chunk,
-    )
+    # Bucket the ray count (next power of two, then whole multiples of the lanes) so that
+    # callers with varying n reuse a few compiled kernels; padding rays have a zero direction
+    # (a miss that costs one step).
+    n_pad = max(64, 1 << (n - 1).bit_length()) if n <= chunk else -(-n // chunk) * chunk
+    o = jnp.asarray(origins, jnp.float32)
+    d = jnp.asarray(directions, jnp.float32)
+    if n_pad != n:
+        o = jnp.pad(o, ((0, n_pad - n), (0, 0)))
+        d = jnp.pad(d, ((0, n_pad - n), (0, 0)))
+    hits = _cast_jit(bvh, o, d, jnp.float32(value), min(chunk, n_pad))
+    if n_pad != n:
+        hits = RayHits(t=hits.t[:n], triangle=hits.triangle[:n], point=hits.point[:n])
+    return hits

@@ -284,16 +284,10 @@ def make_scanner(spec: LidarSpec, *, chunk_size: int | None = None):
         _check_key(spec, key, "scan_fn")
         d = ray_directions(pose, spec)
         o = jnp.broadcast_to(pose.position, d.shape)
-        t_limit = raycast._t_limit(d, spec.max_range)
-        hits = raycast._cast_chunked(bvh, o, d, t_limit, chunk)
+        hits = raycast.trace(bvh, o, d, spec.max_range, chunk_size=chunk)
         return _finish(spec, pose.position, d, hits.t, key)
 
     return scan_fn
-
-
-@functools.lru_cache(maxsize=32)
-def _jitted_scanner(spec: LidarSpec):
-    return jax.jit(make_scanner(spec))
 
 
 @functools.partial(jax.jit, static_argnames=("spec",))
@@ -341,11 +335,11 @@ def scan(bvh, pose: Pose, spec: LidarSpec, key=None, *, backend: str = "auto") -
     _check_spec(spec, "scan")
     _check_pose(pose, "scan", batched=False)
     _check_key(spec, key, "scan")
-    if raycast.resolve_backend(backend) == "jax":
-        return _jitted_scanner(spec)(bvh, pose, key)
+    # Both backends share the chunked cast (compiled once per ray count, whatever the spec)
+    # and the same JAX noise and dropout code.
     one = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32)[None], pose)
     keys = None if key is None else jnp.asarray(key)[None]
-    out = _scan_frames(bvh, one, spec, keys, backend)
+    out = _scan_frames(bvh, one, spec, keys, raycast.resolve_backend(backend))
     return jax.tree_util.tree_map(lambda x: x[0], out)
 
 

@@ -94,22 +94,48 @@ MESHES = {
     "heightfield": lambda: heightfield(),
     "overhang": overhang,
 }
+# All test meshes live in one scene, 100 m apart along x, so that one BVH (one compiled
+# kernel) serves every test; rays are aimed at one object at a time.
+OFFSETS = {name: np.array([100.0 * i, 0.0, 0.0], np.float32) for i, name in enumerate(MESHES)}
+N_RAYS = 1024  # every JAX call in this file casts this many rays: one compile per BVH
 
 
 @pytest.fixture(scope="module")
-def built():
-    out = {}
+def zoo():
+    parts = []
     for name, make in MESHES.items():
         mesh = make()
-        out[name] = (mesh, build_bvh(mesh.vertices, mesh.faces))
-    return out
+        mesh.apply_translation(OFFSETS[name])
+        parts.append(mesh)
+    mesh = trimesh.util.concatenate(parts)
+    return mesh, build_bvh(mesh.vertices, mesh.faces)
+
+
+def cast(bvh, o, d, *args, **kw):
+    """cast_rays on exactly N_RAYS rays (padding with zero-direction rays, which miss)."""
+    n = len(o)
+    assert n <= N_RAYS
+    pad = ((0, N_RAYS - n), (0, 0))
+    o = np.pad(np.asarray(o, np.float32), pad)
+    d = np.pad(np.asarray(d, np.float32), pad)
+    hits = cast_rays(bvh, o, d, *args, **kw)
+    return raycast.RayHits(*(np.asarray(x)[:n] for x in hits))
 
 
 @pytest.fixture(scope="module")
 def rays():
     rng = np.random.default_rng(1)
-    o, d = random_rays(rng, 1024, 0.0, 4.0, 0.7)
+    o, d = random_rays(rng, N_RAYS, 0.0, 4.0, 0.7)
     return o, d
+
+
+def aimed(rays, name):
+    """The shared random rays moved to one object (looking down at the terrain-like ones)."""
+    o, d = rays
+    target = o + d
+    if name in ("heightfield", "overhang"):
+        o = o * np.float32(2) + np.float32([0, 0, 12])
+    return o + OFFSETS[name], target - o
 
 
 def assert_agree(t, tri, t_ref, tri_ref, min_agree=0.999):
@@ -122,72 +148,66 @@ def assert_agree(t, tri, t_ref, tri_ref, min_agree=0.999):
 
 
 @pytest.mark.parametrize("name", list(MESHES))
-def test_matches_brute_force_and_embree(built, rays, name):
-    mesh, bvh = built[name]
-    o, d = rays
-    if name in ("heightfield", "overhang"):  # look down at these
-        target = o + d
-        o = o * np.float32(2) + np.float32([0, 0, 12])
-        d = target - o
-    hits = cast_rays(bvh, o, d, backend="jax")
+def test_matches_brute_force_and_embree(zoo, rays, name):
+    mesh, bvh = zoo
+    o, d = aimed(rays, name)
+    hits = cast(bvh, o, d, backend="jax")
     t_bf, tri_bf = brute_force(mesh.triangles, o, d)
     assert_agree(hits.t, hits.triangle, t_bf, tri_bf)
     t_em, tri_em = embree_reference(mesh, o, d)
     assert_agree(hits.t, hits.triangle, t_em, tri_em)
-    assert np.mean(np.asarray(hits.triangle) >= 0) > 0.2  # the test is not all misses
-    hit = np.asarray(hits.triangle) >= 0
-    np.testing.assert_allclose(
-        np.asarray(hits.point)[hit], o[hit] + np.asarray(hits.t)[hit, None] * d[hit], atol=1e-4
-    )
-    np.testing.assert_array_equal(np.asarray(hits.point)[~hit], o[~hit])
+    assert np.mean(hits.triangle >= 0) > 0.2  # the test is not all misses
+    hit = hits.triangle >= 0
+    np.testing.assert_allclose(hits.point[hit], o[hit] + hits.t[hit, None] * d[hit], atol=1e-4)
+    np.testing.assert_array_equal(hits.point[~hit], o[~hit])
 
 
 @pytest.mark.parametrize("name", list(MESHES))
-def test_embree_backend_equals_jax(built, rays, name):
-    _, bvh = built[name]
-    o, d = rays
-    a = cast_rays(bvh, o, d, 5.0, backend="jax")
-    b = cast_rays(bvh, o, d, 5.0, backend="embree")
-    same = np.asarray(a.triangle) == np.asarray(b.triangle)
+def test_embree_backend_equals_jax(zoo, rays, name):
+    _, bvh = zoo
+    o, d = aimed(rays, name)
+    a = cast(bvh, o, d, 15.0, backend="jax")
+    b = cast(bvh, o, d, 15.0, backend="embree")
+    same = a.triangle == b.triangle
     assert same.mean() >= 0.999
     # Same formula; XLA may fuse multiply-adds that numpy rounds separately.
-    np.testing.assert_allclose(np.asarray(a.t)[same], np.asarray(b.t)[same], rtol=2e-6, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(a.point)[same], np.asarray(b.point)[same], atol=1e-5)
+    np.testing.assert_allclose(a.t[same], b.t[same], rtol=2e-6, atol=1e-6)
+    np.testing.assert_allclose(a.point[same], b.point[same], atol=1e-4)
 
 
 @pytest.mark.parametrize("name", ["sphere", "box"])
-def test_rays_from_inside_closed_mesh_always_hit(built, name):
-    _, bvh = built[name]
+def test_rays_from_inside_closed_mesh_always_hit(zoo, name):
+    _, bvh = zoo
     rng = np.random.default_rng(7)
-    o = (rng.uniform(-0.2, 0.2, (2000, 3))).astype(np.float32)
-    d = rng.normal(size=(2000, 3)).astype(np.float32)
+    o = rng.uniform(-0.2, 0.2, (N_RAYS - 9, 3))
+    d = rng.normal(size=(N_RAYS - 9, 3))
     # Axis-parallel and diagonal directions, including ones aimed at edges and corners.
     axes = np.concatenate([np.eye(3), -np.eye(3), np.array([[1, 1, 0], [1, -1, 1], [0, 1, 1]])])
-    o = np.concatenate([o, np.zeros((9, 3), np.float32)])
-    d = np.concatenate([d, axes.astype(np.float32)])
-    hits = cast_rays(bvh, o, d, backend="jax")
-    assert np.all(np.asarray(hits.triangle) >= 0)
+    o = np.concatenate([o, np.zeros((9, 3))]) + OFFSETS[name]
+    d = np.concatenate([d, axes])
+    hits = cast(bvh, o, d, backend="jax")
+    assert np.all(hits.triangle >= 0)
 
 
-def test_watertight_on_shared_edges_and_vertices(built):
-    mesh, bvh = built["heightfield"]
+def test_watertight_on_shared_edges_and_vertices(zoo):
+    mesh = heightfield()
+    _, bvh = zoo
     # Aim exactly at every vertex and every edge midpoint of the interior of the grid.
     v = mesh.vertices
-    edges = mesh.edges_unique
-    targets = np.concatenate([v, v[edges].mean(axis=1)])
-    inner = np.all(np.abs(targets[:, :2]) < 4.9, axis=1)
-    targets = targets[inner]
+    targets = np.concatenate([v, v[mesh.edges_unique].mean(axis=1)])
+    targets = targets[np.all(np.abs(targets[:, :2]) < 4.9, axis=1)]
+    assert len(targets) <= N_RAYS
     rng = np.random.default_rng(2)
-    o = targets + np.concatenate(
-        [rng.normal(size=(len(targets), 2)), np.full((len(targets), 1), 8.0)], 1
-    )
-    hits = cast_rays(bvh, o.astype(np.float32), (targets - o).astype(np.float32), backend="jax")
-    assert np.all(np.asarray(hits.triangle) >= 0)
-    np.testing.assert_allclose(np.asarray(hits.t), 1.0, atol=1e-4)
+    o = targets + np.column_stack([rng.normal(size=(len(targets), 2)), np.full(len(targets), 8.0)])
+    off = OFFSETS["heightfield"].astype(np.float64)
+    o32, t32 = (o + off).astype(np.float32), (targets + off).astype(np.float32)
+    hits = cast(bvh, o32, t32 - o32, backend="jax")
+    assert np.all(hits.triangle >= 0)
+    np.testing.assert_allclose(hits.t, 1.0, atol=1e-4)
 
 
-def test_grazing_and_axis_parallel_rays(built):
-    mesh, bvh = built["box"]  # a 2 x 1 x 0.5 box centred at 0
+def test_grazing_and_axis_parallel_rays(zoo):
+    mesh, bvh = zoo  # the box: 2 x 1 x 0.5 centred at OFFSETS["box"]
     # Rays skimming just above the top face at small angles, and axis-parallel rays that hit a
     # face squarely, run along a face plane, or pass just outside.
     angles = np.array([1e-1, 1e-2, 1e-3, 1e-4])
@@ -195,14 +215,15 @@ def test_grazing_and_axis_parallel_rays(built):
     d1 = np.stack([np.cos(angles), np.zeros(4), -np.sin(angles)], 1)
     o2 = np.array([[-5, 0, 0], [-5, 0.3, 0.2], [0, -5, 0], [0, 0, 5], [0, 0.6, 5], [5, 0.5001, 0]])
     d2 = np.array([[1, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, -1], [0, 0, -1], [-1, 0, 0]])
-    o = np.concatenate([o1, o2]).astype(np.float32)
+    o = (np.concatenate([o1, o2]) + OFFSETS["box"]).astype(np.float32)
     d = np.concatenate([d1, d2]).astype(np.float32)
-    hits = cast_rays(bvh, o, d, backend="jax")
+    hits = cast(bvh, o, d, backend="jax")
     t_bf, tri_bf = brute_force(mesh.triangles, o, d)
-    np.testing.assert_array_equal(np.asarray(hits.triangle) >= 0, tri_bf >= 0)
+    np.testing.assert_array_equal(hits.triangle >= 0, tri_bf >= 0)
     hit = tri_bf >= 0
-    np.testing.assert_allclose(np.asarray(hits.t)[hit], t_bf[hit], rtol=1e-4, atol=1e-4)
-    assert hit[:4].sum() >= 2 and hit[4:8].all() and not hit[8:].any()
+    np.testing.assert_allclose(hits.t[hit], t_bf[hit], rtol=1e-4, atol=1e-4)
+    # The last ray passes just beside the box and goes on to hit the sphere 100 m away.
+    assert hit[:4].sum() >= 2 and hit[4:8].all() and not hit[8] and hits.t[9] > 90
 
 
 def test_undercut_scene_against_embree():
@@ -213,7 +234,7 @@ def test_undercut_scene_against_embree():
     bvh = build_bvh(mesh.vertices, mesh.faces)
     rng = np.random.default_rng(5)
     # From above the pit and from the rim, looking into it and under the overhang.
-    n = 1500
+    n = N_RAYS // 2
     o = np.concatenate(
         [
             np.column_stack([rng.uniform(-20, 20, n), rng.uniform(-20, 20, n), np.full(n, 40.0)]),
@@ -231,34 +252,34 @@ def test_undercut_scene_against_embree():
     assert_agree(hits.t, hits.triangle, t_em, tri_em)
 
 
-def test_max_range_and_non_unit_directions(built):
-    _, bvh = built["box"]
-    o = np.array([[-5.0, 0.0, 0.0]] * 3, np.float32)
+def test_max_range_and_non_unit_directions(zoo):
+    _, bvh = zoo
+    o = np.array([[-5.0, 0.0, 0.0]] * 3, np.float32) + OFFSETS["box"]
     d = np.array([[1.0, 0, 0], [2.0, 0, 0], [0.5, 0, 0]], np.float32)
-    hits = cast_rays(bvh, o, d, backend="jax")  # the -x face at x = -1: 4 m away
-    np.testing.assert_allclose(np.asarray(hits.t), [4.0, 2.0, 8.0], rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(hits.point)[:, 0], -1.0, atol=1e-6)
+    hits = cast(bvh, o, d, backend="jax")  # the -x face at x = -1: 4 m away
+    np.testing.assert_allclose(hits.t, [4.0, 2.0, 8.0], rtol=1e-6)
+    np.testing.assert_allclose(hits.point[:, 0], OFFSETS["box"][0] - 1.0, atol=1e-5)
     for backend in ("jax", "embree"):
-        near = cast_rays(bvh, o, d, 3.9, backend=backend)  # max_range is metres
-        assert np.all(np.asarray(near.triangle) == -1) and np.all(np.isinf(np.asarray(near.t)))
-        far = cast_rays(bvh, o, d, 4.1, backend=backend)
-        assert np.all(np.asarray(far.triangle) >= 0)
+        near = cast(bvh, o, d, 3.9, backend=backend)  # max_range is metres
+        assert np.all(near.triangle == -1) and np.all(np.isinf(near.t))
+        far = cast(bvh, o, d, 4.1, backend=backend)
+        assert np.all(far.triangle >= 0)
 
 
-def test_bad_rays_are_documented_misses(built):
-    _, bvh = built["sphere"]
+def test_bad_rays_are_documented_misses(zoo):
+    _, bvh = zoo
     o = np.array([[np.nan, 0, 0], [0, 0, 0], [0, 0, 0], [np.inf, 0, 0], [0, 0, 0]], np.float32)
     d = np.array([[1, 0, 0], [0, 0, 0], [np.nan, 1, 0], [1, 0, 0], [1, 0, 0]], np.float32)
     for backend in ("jax", "embree"):
-        hits = cast_rays(bvh, o, d, backend=backend)
-        np.testing.assert_array_equal(np.asarray(hits.triangle)[:4], -1)
-        assert np.all(np.isinf(np.asarray(hits.t)[:4]))
-        assert int(hits.triangle[4]) >= 0  # the one good ray still hits
-        assert np.all(np.isfinite(np.asarray(hits.point)))
+        hits = cast(bvh, o, d, backend=backend)
+        np.testing.assert_array_equal(hits.triangle[:4], -1)
+        assert np.all(np.isinf(hits.t[:4]))
+        assert hits.triangle[4] >= 0  # the one good ray still hits (the sphere, from inside)
+        assert np.all(np.isfinite(hits.point))
 
 
-def test_bad_input_errors(built):
-    _, bvh = built["sphere"]
+def test_bad_input_errors(zoo):
+    _, bvh = zoo
     o = np.zeros((4, 3), np.float32)
     with pytest.raises(ValueError, match="directions"):
         cast_rays(bvh, o, np.zeros((3, 3), np.float32))
@@ -272,6 +293,8 @@ def test_bad_input_errors(built):
         cast_rays(bvh, o, o, backend="optix")
     with pytest.raises(ValueError, match="chunk_size"):
         cast_rays(bvh, o, o, chunk_size=0)
+    with pytest.raises(ValueError, match="bvh"):
+        cast_rays("mesh", o, o)
     with pytest.raises(ValueError, match="faces"):
         build_bvh(np.zeros((3, 3)), np.zeros((0, 3), int))
     with pytest.raises(ValueError, match="faces"):
@@ -284,60 +307,70 @@ def test_bad_input_errors(built):
     assert empty.t.shape == (0,) and empty.point.shape == (0, 3)
 
 
-def test_chunk_size_invariance_and_vmap_equals_loop(built, rays):
-    _, bvh = built["overhang"]
-    o, d = rays
-    target = o[:300] + d[:300]
-    o = o[:300] * np.float32(2) + np.float32([0, 0, 12])
-    d = target - o
-    ref = cast_rays(bvh, o, d, backend="jax", chunk_size=300)
-    for chunk in (7, 64):
-        other = cast_rays(bvh, o, d, backend="jax", chunk_size=chunk)
-        np.testing.assert_array_equal(np.asarray(other.triangle), np.asarray(ref.triangle))
-        np.testing.assert_array_equal(np.asarray(other.t), np.asarray(ref.t))
+def test_chunk_size_invariance_and_vmap_equals_loop(zoo, rays):
+    _, bvh = zoo
+    o, d = aimed(rays, "overhang")
+    ref = cast(bvh, o, d, backend="jax")  # 1024 lanes
+    other = cast(bvh, o, d, backend="jax", chunk_size=48)  # a pool smaller than the batch
+    np.testing.assert_array_equal(other.triangle, ref.triangle)
+    np.testing.assert_array_equal(other.t, ref.t)
     one = jax.jit(raycast._cast_one)
-    for i in range(0, 300, 37):
+    for i in range(0, N_RAYS, 97):
         t, tri, _ = one(bvh, jnp.asarray(o[i]), jnp.asarray(d[i]), jnp.float32(np.inf))
         assert int(tri) == int(ref.triangle[i])
         # A scalar program may contract multiply-adds differently from the vector one.
         np.testing.assert_allclose(float(t), float(ref.t[i]), rtol=1e-6)
 
 
-def test_no_retrace_per_call(built, rays):
-    _, bvh = built["sphere"]
+def test_no_retrace_per_call(zoo, rays):
+    _, bvh = zoo
     o, d = rays
-    cast_rays(bvh, o, d, backend="jax", chunk_size=256)
+    cast(bvh, o, d, backend="jax")
     before = raycast._cast_jit._cache_size()
     for r in (1.0, 2.0, np.inf):
-        cast_rays(bvh, o + np.float32(r), d, r, backend="jax", chunk_size=256)
+        cast(bvh, o + np.float32(r), d, r, backend="jax")
+    cast(bvh, o[:700], d[:700], backend="jax")
     assert raycast._cast_jit._cache_size() == before
 
 
-def test_bvh_structure(built):
-    mesh, bvh = built["heightfield"]
+def test_trace_is_jittable_and_vmappable(zoo, rays):
+    _, bvh = zoo
+    o, d = aimed(rays, "sphere")
+    ref = cast(bvh, o, d, backend="jax")
+    # Two batches with different range limits in one vmapped, jitted call.
+    f = jax.jit(
+        jax.vmap(
+            lambda oo, dd, r: raycast.trace(bvh, oo, dd, r, chunk_size=256).t,
+            in_axes=(None, None, 0),
+        )
+    )
+    t = np.asarray(f(jnp.asarray(o), jnp.asarray(d), jnp.array([np.inf, 4.0])))
+    np.testing.assert_array_equal(t[0], ref.t)
+    np.testing.assert_array_equal(
+        t[1], np.where(ref.t <= 4.0 / np.linalg.norm(d, axis=1), ref.t, np.inf)
+    )
+
+
+def test_bvh_structure():
+    mesh = heightfield()
+    bvh = build_bvh(mesh.vertices, mesh.faces)
     w = bvh.width
     ids = np.asarray(bvh.tri_ids)
     np.testing.assert_array_equal(np.sort(ids[ids >= 0]), np.arange(len(mesh.faces)))
     np.testing.assert_array_equal(raycast.bvh_triangles(bvh), mesh.triangles.astype(np.float32))
     nodes, child = np.asarray(bvh.nodes), np.asarray(bvh.child)
     assert bvh.depth >= 2 and child[0] >= 0
-
-    def bounds(k):
-        if child[k] < 0:  # leaf: the box of its real triangles
-            slots = (-1 - child[k]) * w + np.arange(w)
-            v = nodes[k][ids[slots] >= 0].reshape(-1, 3)
-            return v.min(0), v.max(0)
-        return None
-
     # Every inner node's recorded child box contains the child's content.
     for k in np.nonzero(child >= 0)[0]:
         for j in range(w):
             c = child[k] + j
             lo, hi = nodes[k, j, :3], nodes[k, j, 3:6]
             if c >= len(child) or not np.all(lo <= hi):
-                continue
-            if child[c] < 0:
-                blo, bhi = bounds(c)
+                continue  # an empty padding box
+            if child[c] < 0:  # a leaf: the box of its real triangles
+                slots = (-1 - child[c]) * w + np.arange(w)
+                v = nodes[c][ids[slots] >= 0].reshape(-1, 3)
+                blo, bhi = v.min(0), v.max(0)
             else:
                 rows = nodes[c][nodes[c][:, 0] <= nodes[c][:, 3]]
                 blo, bhi = rows[:, :3].min(0), rows[:, 3:6].max(0)
