@@ -217,10 +217,14 @@ class SceneConfig:
 
     @classmethod
     def small(cls, **overrides) -> SceneConfig:
-        """A small scene for tests: 120 m square at 1 m spacing (~30k triangles, < 1 s)."""
+        """A small scene for tests: 120 m square at 1 m spacing (~30k triangles, < 1 s).
+
+        Its 10 m pit keeps a sharp rim (no funnel): at this scale a rover at the keep-out
+        edge would otherwise see most of the floor.
+        """
         params = dict(terrain_size=120.0, spacing=1.0, target_size=60.0, pit_radius=10.0,
                       pit_depth=12.0, crater_d_min=2.0, crater_d_max=20.0, rock_d_max=1.5,
-                      roughness_rms=0.5)
+                      roughness_rms=0.5, funnel_width_ratio=0.0)
         params.update(overrides)
         return cls(**params)
 
