@@ -200,7 +200,30 @@ def time_octomap(frames, voxel_size, repeats):
         best = min(best, time.perf_counter() - t)
         if best > 20.0:  # the lander's long beams: one run is enough to time
             break
-    return best
+    return best, tree
+
+
+def agreement(tree, model, grid, n_sample=5000, seed=0):
+    """Share of sampled JAX EMPTY / OCCUPIED voxels that OctoMap also holds free / occupied
+    (a check that both did the same work; OctoMap's log-odds can flip a few voxels)."""
+    import octomap
+
+    rng = np.random.default_rng(seed)
+    out = {}
+    for state, want in ((voxels.EMPTY, False), (voxels.OCCUPIED, True)):
+        ijk = np.argwhere(model == state)
+        if len(ijk) == 0:
+            out[state] = float("nan")
+            continue
+        ijk = ijk[rng.choice(len(ijk), min(n_sample, len(ijk)), replace=False)]
+        agree = 0
+        for c in grid.voxel_centers(ijk.astype(np.float64)):
+            try:
+                agree += tree.isNodeOccupied(tree.search(c)) == want
+            except octomap.NullPointerException:
+                pass
+        out[state] = agree / len(ijk)
+    return out
 
 
 def bench_pass(name, frames, grid, repeats):
@@ -210,10 +233,12 @@ def bench_pass(name, frames, grid, repeats):
     n = len(origins)
     steps = voxel_steps(grid, origins, points, valid)
     t_jax = time_jax(grid, origins, points, valid, repeats)
-    t_oct = time_octomap(frames, grid.voxel_size, repeats)
+    t_oct, tree = time_octomap(frames, grid.voxel_size, repeats)
     o_steps = octomap_steps(origins, points, valid, grid.voxel_size)
+    model = np.asarray(voxels.carve(grid, origins, points, valid=valid))
     return dict(name=name, frames=len(frames), rays=n, valid=int(valid.sum()), steps=steps,
-                t_jax=t_jax, t_oct=t_oct, octomap_own_steps=o_steps)
+                t_jax=t_jax, t_oct=t_oct, octomap_own_steps=o_steps,
+                agree=agreement(tree, model, grid))
 
 
 def big_grid_run(n_lander, n_rover):
@@ -241,7 +266,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames-lander", type=int, default=24)
     ap.add_argument("--frames-rover", type=int, default=16)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--skip-big", action="store_true")
     ap.add_argument("--big-only", action="store_true")
     args = ap.parse_args(argv)
@@ -258,6 +283,7 @@ def main(argv=None):
            f"{'jax rays/s':>11s} {'jax steps/s':>12s} {'octo s':>8s} {'octo rays/s':>11s} "
            f"{'octo steps/s':>12s} {'ratio':>6s} {'octo own steps/s':>16s}")
     print(hdr)
+    agree = []
     for name, frames in (("lander", lander), ("rover", rover)):
         r = bench_pass(name, frames, grid, args.repeats)
         print(f"{name:8s} {r['frames']:6d} {r['rays']:8d} {r['steps']:11,d} {r['t_jax']:8.3f} "
@@ -265,8 +291,13 @@ def main(argv=None):
               f"{r['t_oct']:8.3f} {r['rays'] / r['t_oct']:11.3g} "
               f"{r['steps'] / r['t_oct']:12.3g} {r['t_oct'] / r['t_jax']:6.1f} "
               f"{r['octomap_own_steps'] / r['t_oct']:16.3g}")
+        agree.append(f"{name}: OctoMap agrees on {100 * r['agree'][voxels.EMPTY]:.1f} % of "
+                     f"sampled EMPTY and {100 * r['agree'][voxels.OCCUPIED]:.1f} % of sampled "
+                     f"OCCUPIED voxels")
     print("# ratio = OctoMap time / JAX time for the same rays (same steps/s basis); "
           "'octo own steps/s' counts OctoMap's unclipped beams")
+    for line in agree:
+        print(f"# {line}")
     if not args.skip_big:
         cmd = [sys.executable, __file__, "--big-only", "--frames-lander",
                str(args.frames_lander), "--frames-rover", str(args.frames_rover)]
