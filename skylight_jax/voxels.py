@@ -758,6 +758,8 @@ def visible_unseen(model, grid: VoxelGrid, origins, directions, max_range, *, ga
 
     Returns int32 flat voxel ids (-1: none) [, overflow]. Jittable and vmappable (grid, gain,
     depth, max_steps, chunk_size and return_overflow static); ids are not deduplicated.
+    The walk starts in the voxel holding the origin (when inside the grid): a sensor sitting
+    in an UNSEEN voxel reports that voxel first with gain="first".
     """
     if gain not in ("first", "depth"):
         raise ValueError(f"gain must be 'first' or 'depth', got {gain!r}")
