@@ -5,16 +5,9 @@
 Resumable: rerun into the same --out and finished points are skipped.
 """
 
-import argparse
 import sys
 
-from skylight_jax import cli
+from skylight_jax.sweeps import script_main
 
 if __name__ == "__main__":
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--preset", default="quick")
-    p.add_argument("--values", default="0.5,1.0,2.0")
-    p.add_argument("--out", default="runs/sweep-voxel-size")
-    a, rest = p.parse_known_args()
-    sys.exit(cli.main(["sweep", "--preset", a.preset, "--param", "voxel_size", "--values",
-                       a.values, "--out", a.out, *rest]))
+    sys.exit(script_main("voxel_size", "0.5,1.0,2.0", "runs/sweep-voxel-size"))

@@ -372,3 +372,18 @@ def sensitivity_cli(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=T
             stage / "figures" / "sensitivity.png", xlabel=xk,
             title=f"Coverage against {xk} (vmapped batch of {len(seed_col)})")
     return table
+
+
+def script_main(param: str, default_values: str, default_out: str, argv=None) -> int:
+    """The body of the experiments/sweep_*.py scripts: one swept key, CLI-style options."""
+    import argparse
+
+    from skylight_jax import cli
+
+    p = argparse.ArgumentParser(description=f"Outer-loop sweep of {param} (resumable).")
+    p.add_argument("--preset", default="quick")
+    p.add_argument("--values", default=default_values)
+    p.add_argument("--out", default=default_out)
+    a, rest = p.parse_known_args(argv)
+    return cli.main(["sweep", "--preset", a.preset, "--param", param, "--values", a.values,
+                     "--out", a.out, *rest])
