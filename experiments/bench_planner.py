@@ -81,12 +81,13 @@ def main(argv=None):
     resolutions = list(args.resolutions) + ([128] if args.full_resolution else [])
     for res in resolutions:
         sspec = dataclasses.replace(spec, resolution=res)
+        rc = dataclasses.replace(cfg.planner, score_resolution=res).traversal_chunk
         kw = dict(grid=grid, spec=sspec, gain=cfg.planner.gain, depth=cfg.planner.depth)
         _block(planning.score_views(model, flat, chunk_size=cfg.planner.chunk_size,
-                                    ray_chunk=cfg.planner.ray_chunk, **kw))
+                                    ray_chunk=rc, **kw))
         t = time.perf_counter()  # timed after a compile on the same shapes
         ids = _block(planning.score_views(model, flat, chunk_size=cfg.planner.chunk_size,
-                                          ray_chunk=cfg.planner.ray_chunk, **kw))
+                                          ray_chunk=rc, **kw))
         t_vec = time.perf_counter() - t
         planning.score_views_loop(model, jax.tree_util.tree_map(lambda x: x[:1], sub), **kw)
         t = time.perf_counter()

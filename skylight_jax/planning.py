@@ -80,8 +80,9 @@ class PlannerConfig:
     max_steps: static budget of greedy steps (the loop's fixed output size); hitting it with
         gain left sets `overflow`.
     chunk_size: views scored per `lax.map` step (bounds memory; results do not depend on it).
-    ray_chunk: rays the voxel traversal steps in lockstep (performance only; 1024 was the
-        fastest of 512-4096 on a 2-core CPU, with views grouped by tilt).
+    ray_chunk: rays the voxel traversal steps in lockstep (performance only); 0 = auto: the
+        rays of one scoring view, clamped to [1024, 4096] (the fastest on a 2-core CPU at
+        32 x 32 and 64 x 64 rays a view).
     ring_spacing_m: beyond the paper: also offer candidates on a circle just outside the
         keep-out disk, this far apart along it, metres (0 = off, the paper's grid only). The
         grid's cells nearest the disk lie up to a cell beyond its edge, from where less of
@@ -102,7 +103,7 @@ class PlannerConfig:
     views: str = "seeing"
     max_steps: int = 256
     chunk_size: int = 128
-    ray_chunk: int = 1024
+    ray_chunk: int = 0
     ring_spacing_m: float = 0.0
 
     def __post_init__(self):
@@ -112,8 +113,10 @@ class PlannerConfig:
         _nonneg("PlannerConfig.mast_height_m", self.mast_height_m)
         _nonneg("PlannerConfig.keepout_width_m", self.keepout_width_m)
         _nonneg("PlannerConfig.ring_spacing_m", self.ring_spacing_m)
-        for name in ("n_pans", "score_resolution", "max_steps", "chunk_size", "depth",
-                     "ray_chunk"):
+        if not (isinstance(self.ray_chunk, int) and self.ray_chunk >= 0):
+            raise ValueError(f"PlannerConfig.ray_chunk must be an integer >= 0, got "
+                             f"{self.ray_chunk!r}")
+        for name in ("n_pans", "score_resolution", "max_steps", "chunk_size", "depth"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
                 raise ValueError(f"PlannerConfig.{name} must be an integer >= 1, got {value!r}")
@@ -138,6 +141,13 @@ class PlannerConfig:
     def n_views(self) -> int:
         """Views per candidate position: pans x tilts."""
         return self.n_pans * len(self.tilts_deg)
+
+    @property
+    def traversal_chunk(self) -> int:
+        """The lockstep ray chunk used for scoring (`ray_chunk`, or its auto value)."""
+        if self.ray_chunk:
+            return self.ray_chunk
+        return min(4096, max(1024, self.score_resolution**2))
 
 
 def _positive(name, value):
@@ -476,7 +486,7 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
     sspec = scoring_spec(spec, cfg)
     view_ids = score_views(model, flat_poses, grid=grid, spec=sspec, gain=cfg.gain,
                            depth=cfg.depth, chunk_size=cfg.chunk_size,
-                           ray_chunk=cfg.ray_chunk)
+                           ray_chunk=cfg.traversal_chunk)
     view_ids.block_until_ready()
     timings["score_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
