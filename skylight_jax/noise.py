@@ -35,6 +35,7 @@ import jax.numpy as jnp
 __all__ = [
     "NoiseConfig",
     "apply_lidar_noise",
+    "drift_scans",
     "dropout_mask",
     "lander_pose_error",
     "odometry_drift",
@@ -267,3 +268,25 @@ class NoiseConfig:
     def lander_att_std(self) -> float:
         """radians."""
         return math.radians(self.lander_att_std_deg)
+
+
+def drift_scans(key, origins, points, sigma_pos, sigma_heading, *, distances=None):
+    """Place a traverse's frames with dead-reckoned poses (`odometry_drift` + `rigid_displace`).
+
+    key: a PRNG key. origins, points: (m, n, 3) metres, frames in traverse order (the sensor
+    origin of frame i is origins[i, 0]). sigma_pos: () m / sqrt(m); sigma_heading: () rad /
+    sqrt(m). distances: optional (m,) metres travelled up to each frame (default: straight
+    lines between consecutive frame origins).
+    Returns (origins, points, dpos (m, 3), dheading (m,)): the frames as carving would see them
+    and the pose errors. Unchanged bit for bit when both sigmas are zero.
+    """
+    origins = jnp.asarray(origins)
+    points = jnp.asarray(points)
+    if origins.ndim != 3 or origins.shape[-1] != 3 or points.shape != origins.shape:
+        raise ValueError(f"drift_scans: origins and points must both be (m, n, 3), got "
+                         f"{origins.shape} and {points.shape}")
+    dpos, dheading = odometry_drift(key, origins[:, 0], sigma_pos, sigma_heading,
+                                    distances=distances)
+    o2, p2 = jax.vmap(rigid_displace)(origins, points, dpos.astype(points.dtype),
+                                      dheading.astype(points.dtype))
+    return o2, p2, dpos, dheading

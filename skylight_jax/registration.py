@@ -345,10 +345,15 @@ class RegistrationConfig:
     huber_delta: metres, the point-to-plane residual where the Huber loss turns linear.
     max_outer: re-association (ICP) iterations at most. inner_steps: L-BFGS steps per
         association. memory_size: L-BFGS history.
+        linesearch_steps: function evaluations of each step's zoom line search at most.
     tol_trans: metres, tol_rot_deg: degrees; converged when one outer iteration moves the pose
         by less than both.
     min_inliers: correspondences needed to move the pose at all (else it stays at the initial
-        guess and `converged` is False).
+        guess and `converged` is False); min_inlier_fraction: the same as a share of the used
+        points (a scan mostly outside the reference is not trusted).
+    prior_weight: 1/m^2, weight of a quadratic pull toward the initial guess (both halves of
+        the pose in metres of point motion), relative to the mean Huber cost; 0 = none. It
+        keeps directions that a scan of flat ground cannot observe at the odometry estimate.
     """
 
     max_points: int = 2048
@@ -357,19 +362,29 @@ class RegistrationConfig:
     max_outer: int = 30
     inner_steps: int = 10
     memory_size: int = 6
+    linesearch_steps: int = 4
     tol_trans: float = 5e-4
     tol_rot_deg: float = 5e-3
     min_inliers: int = 50
+    min_inlier_fraction: float = 0.0
+    prior_weight: float = 0.0
 
     def __post_init__(self):
-        for name in ("max_points", "max_outer", "inner_steps", "memory_size", "min_inliers"):
+        for name in ("max_points", "max_outer", "inner_steps", "memory_size", "linesearch_steps",
+                     "min_inliers"):
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
                 raise ValueError(f"RegistrationConfig.{name} must be an int >= 1, got {v!r}")
+
         for name in ("max_dist", "huber_delta", "tol_trans", "tol_rot_deg"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"RegistrationConfig.{name} must be a finite number > 0, "
+                                 f"got {v!r}")
+        for name, hi in (("min_inlier_fraction", 1.0), ("prior_weight", 1e6)):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and not isinstance(v, bool) and 0 <= v <= hi):
+                raise ValueError(f"RegistrationConfig.{name} must be a number in [0, {hi}], "
                                  f"got {v!r}")
         if self.min_inliers > self.max_points:
             raise ValueError(f"RegistrationConfig.min_inliers must be <= max_points="
@@ -383,13 +398,16 @@ class Registration(NamedTuple):
         ``q_corrected = R(rotvec) q + translation``.
     residual: (...) metres, RMS point-to-plane residual of the final inliers (inf if none).
     inlier_fraction: (...) fraction of the used scan points with a correspondence.
-    iterations: (...) int32 outer iterations run. converged: (...) bool.
+    inliers: (...) int32 number of those points (the pose moved only if >= min_inliers).
+    iterations: (...) int32 outer iterations run. converged: (...) bool, the pose stopped
+        moving (within tol) before max_outer.
     """
 
     rotvec: jax.Array
     translation: jax.Array
     residual: jax.Array
     inlier_fraction: jax.Array
+    inliers: jax.Array
     iterations: jax.Array
     converged: jax.Array
 
@@ -433,9 +451,14 @@ def _register_one(ref: Reference, points, valid, rotvec0, trans0, cfg: Registrat
 
     def cost(x, p, n, w):
         r = jnp.sum(n * (moved(x) - p), -1)
-        return jnp.sum(w * _huber(r, cfg.huber_delta)) / jnp.maximum(jnp.sum(w), 1.0)
+        data = jnp.sum(w * _huber(r, cfg.huber_delta)) / jnp.maximum(jnp.sum(w), 1.0)
+        # The odometry prior: directions the scan cannot constrain stay at the initial guess.
+        return data + 0.5 * cfg.prior_weight * jnp.sum((x - x0) ** 2)
 
-    opt = optax.lbfgs(memory_size=cfg.memory_size)
+    # A short zoom line search: under vmap every scan waits for the slowest one's search, and
+    # plain unit L-BFGS steps (no search) diverge on the first associations.
+    search = optax.scale_by_zoom_linesearch(max_linesearch_steps=cfg.linesearch_steps)
+    opt = optax.lbfgs(memory_size=cfg.memory_size, linesearch=search)
 
     def inner(x, p, n, w):
         f = functools.partial(cost, p=p, n=n, w=w)
@@ -455,6 +478,10 @@ def _register_one(ref: Reference, points, valid, rotvec0, trans0, cfg: Registrat
 
     tol_rot = math.radians(cfg.tol_rot_deg)
 
+    def enough_inliers(w):
+        nw = jnp.sum(w)
+        return (nw >= cfg.min_inliers) & (nw >= cfg.min_inlier_fraction * count)
+
     def cond(c):
         x, it, done = c
         return (it < cfg.max_outer) & ~done
@@ -462,7 +489,7 @@ def _register_one(ref: Reference, points, valid, rotvec0, trans0, cfg: Registrat
     def body(c):
         x, it, _ = c
         p, n, w = associate(x)
-        enough = jnp.sum(w) >= cfg.min_inliers
+        enough = enough_inliers(w)
         x_new = jnp.where(enough, inner(x, p, n, w), x)
         dt = jnp.linalg.norm(x_new[:3] - x[:3])
         dr = jnp.linalg.norm(x_new[3:] - x[3:]) / scale
@@ -476,8 +503,9 @@ def _register_one(ref: Reference, points, valid, rotvec0, trans0, cfg: Registrat
     residual = jnp.where(nw > 0, jnp.sqrt(jnp.sum(w * r * r) / jnp.maximum(nw, 1.0)), jnp.inf)
     rotvec = x[3:] / scale
     translation = centre + x[:3] - rotvec_to_matrix(rotvec) @ centre
-    converged = done & (nw >= cfg.min_inliers)
-    return Registration(rotvec, translation, residual, nw / count, iters, converged)
+    converged = done & enough_inliers(w)
+    return Registration(rotvec, translation, residual, nw / count, nw.astype(jnp.int32), iters,
+                        converged)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
@@ -496,9 +524,12 @@ def _register_sequence_jit(ref, points, valid, rotvec0, trans0, *, cfg):
     def step(carry, a):
         rv, tr = carry
         res = _register_one(ref, a[0], a[1], rv, tr, cfg)
-        # A failed scan passes its initial guess on, not a bad correction.
-        rv = jnp.where(res.converged, res.rotvec, rv)
-        tr = jnp.where(res.converged, res.translation, tr)
+        # A scan without enough correspondences passes its initial guess on; one that hit
+        # max_outer still passes its (improved) estimate.
+        ok = ((res.inliers >= cfg.min_inliers) & (res.inlier_fraction >= cfg.min_inlier_fraction)
+              & jnp.isfinite(res.residual))
+        rv = jnp.where(ok, res.rotvec, rv)
+        tr = jnp.where(ok, res.translation, tr)
         return (rv, tr), res
 
     _, out = jax.lax.scan(step, (rotvec0, trans0), (points, valid))
@@ -594,3 +625,14 @@ def window_scans(points, valid, window: int):
     if not (isinstance(window, int) and window >= 1 and m % window == 0):
         raise ValueError(f"window_scans.window must be an int >= 1 dividing {m}, got {window!r}")
     return (points.reshape(m // window, window * n, 3), valid.reshape(m // window, window * n))
+
+
+def apply_corrections(result: Registration, origins, points):
+    """Move each frame by its registration correction (jittable, vmapped over frames).
+
+    result: a `Registration` with leading axis (m,); origins, points: (m, n, 3) metres.
+    Returns the corrected (origins, points), ready for `voxels.carve` / `voxels.merge`.
+    """
+    move = jax.vmap(apply_transform)
+    return (move(result.rotvec, result.translation, jnp.asarray(origins)),
+            move(result.rotvec, result.translation, jnp.asarray(points)))

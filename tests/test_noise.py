@@ -211,3 +211,22 @@ def test_config_defaults_off():
     assert not c2.is_zero
     assert abs(c2.odo_heading_sigma - np.radians(1.0)) < 1e-12
     assert abs(c2.pointing_std - np.radians(2.0)) < 1e-12
+
+
+def test_drift_scans_is_odometry_plus_rigid_displace():
+    rng = np.random.default_rng(4)
+    o = np.repeat(np.cumsum(rng.uniform(1, 5, (6, 1, 3)), axis=0), 20, axis=1).astype(np.float32)
+    p = (o + rng.normal(size=(6, 20, 3)) * 10).astype(np.float32)
+    dist = np.cumsum(rng.uniform(1, 9, 6)).astype(np.float32)
+    key = jax.random.key(11)
+    o2, p2, dpos, dh = noise.drift_scans(key, o, p, 0.05, 0.01, distances=dist)
+    want_dpos, want_dh = noise.odometry_drift(key, o[:, 0], 0.05, 0.01, distances=dist)
+    np.testing.assert_array_equal(np.asarray(dpos), np.asarray(want_dpos))
+    for i in range(6):
+        wo, wp = noise.rigid_displace(o[i], p[i], want_dpos[i], want_dh[i])
+        np.testing.assert_allclose(np.asarray(o2[i]), np.asarray(wo), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(p2[i]), np.asarray(wp), atol=1e-5)
+    z = noise.drift_scans(key, o, p, 0.0, 0.0)
+    assert np.array_equal(_bits(z[0]), _bits(o)) and np.array_equal(_bits(z[1]), _bits(p))
+    with pytest.raises(ValueError, match="drift_scans"):
+        noise.drift_scans(key, o[0], p[0], 0.1, 0.1)
