@@ -242,3 +242,23 @@ def test_bad_inputs_raise(world, batch):
 def test_config_validation(field, value):
     with pytest.raises(ValueError, match=f"RegistrationConfig.{field}"):
         registration.RegistrationConfig(**{field: value})
+
+
+def test_prior_holds_unobservable_directions_and_gate_rejects_outside_scans():
+    # Flat ground constrains z, tilt and roll only; the prior keeps x, y and yaw at the guess.
+    rng = np.random.default_rng(5)
+    g = np.stack(np.meshgrid(np.arange(-20, 20, 0.25), np.arange(-20, 20, 0.25)), -1)
+    ref = registration.build_reference(np.c_[g.reshape(-1, 2), np.zeros(g.size // 2)])
+    xy = rng.uniform(-10, 10, (3000, 2))
+    flat = np.c_[xy, np.full(3000, 0.4)] + [0.3, -0.2, 0.0]
+    outside = np.c_[xy * 0.2 + 60.0, np.zeros(3000)]  # beyond the reference: no inliers
+    outside[:1000] = flat[:1000]  # a third inside: under the 0.5 inlier-fraction gate
+    cfg = registration.RegistrationConfig(prior_weight=1e-2, min_inlier_fraction=0.5)
+    out = registration.register_many(ref, np.stack([flat, outside]).astype(np.float32),
+                                     np.ones((2, 3000), bool), config=cfg)
+    np.testing.assert_allclose(np.asarray(out.translation[0]), [0.0, 0.0, -0.4], atol=0.01)
+    assert np.degrees(np.linalg.norm(np.asarray(out.rotvec[0]))) < 0.05
+    assert bool(out.converged[0]) and not bool(out.converged[1])
+    np.testing.assert_array_equal(np.asarray(out.translation[1]), np.zeros(3))
+    np.testing.assert_array_equal(np.asarray(out.rotvec[1]), np.zeros(3))
+    assert 0.3 < float(out.inlier_fraction[1]) < 0.4
