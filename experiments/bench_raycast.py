@@ -8,17 +8,32 @@ and the time per ray when the triangle count is doubled (it should grow like a l
     .venv/bin/python experiments/bench_raycast.py --sweep    # + the design-variant table
     .venv/bin/python experiments/bench_raycast.py --frames 8 --no-double   # quick look
 
-Design measurements (2-core CPU shared with other engineers' jobs, so timings are noisy; the
-ratios were measured within one process; 8 lander + 8 rover frames, paper scene):
+Design measurements, 12 Dec 2026, on the 2-core CPU shared with other engineers' jobs (load
+average 7-9, so absolute timings are noisy; each comparison below was made within one process,
+interleaved). W = BVH width, L = lanes, R = traversal steps per refill.
 
-    | variant                                             | JAX rays/s | vs Embree |
-    |-----------------------------------------------------|-----------:|----------:|
-    | first try: vmap(while) per chunk, reductions in step |   1.4e4    |   ~1%     |
-    | per-axis slab test, unrolled argmin/rank/push        |   ~1.5x    |           |
-    | refilled lane pool (lanes take new rays as they end) |   3.3e4    |   ~5%     |
-    | pool, 2 or 4 steps per refill                        |   slower   |           |
-    | lanes 1024 / 4096 / 16384                            | 2.3 / 3.3 / 0.9 e4 |   |
-    | optimization_barrier around the two tests           |   no change |          |
+    | idea (kept unless noted)                                | measured                    |
+    |---------------------------------------------------------|-----------------------------|
+    | first try: lax.map over chunks of vmap(while), small     | 1.4e4-2e4 rays/s, ~1% of    |
+    |   reductions (max/argmin/sum over 3..W) in the step      |   Embree                    |
+    | slab test per axis with elementwise max/min              | 440 -> 41 ns per lane       |
+    | unrolled argmin / rank / push over the width             | step 487 -> 241 ns per lane |
+    | refilled lane pool instead of waiting for the slowest    | 1.4e4 -> 6.5e4 rays/s       |
+    | stack push by scatter instead of select over all slots   | 3.1e4 -> 7.0e4 rays/s       |
+    | R = 8 steps per refill instead of 1                      | 2.2e4 -> 4.5-4.9e4 rays/s   |
+    | optimization_barrier around the two tests (dropped)      | no change                   |
+    | W = 8 instead of 4 (dropped: no gain)                    | 0.032-0.048 vs 0.042-0.053  |
+    | L = 2048 / 4096 / 16384                                  | same / same / 3.6x slower   |
+    | pop looking at the top two entries only (dropped)        | no gain over the full scan  |
+
+Full run (this script, defaults: W 4, L 4096, R 8), same machine and load:
+
+    paper scene 2,940,002 triangles: BVH build 11.8 s; JAX compile 14.1 s (5.8 s on a
+    quieter moment); lander 28,179 rays/s vs Embree 286,760 (0.098); rover 34,629 vs
+    682,210 (0.051); all 2,097,152 rays 31,073 vs 403,791 rays/s, ratio 0.077; hit masks
+    agree on 100.000% of rays, t within 1e-4 t + 1e-4 on 100.000%; peak RSS 1.65 GB.
+    doubled 5,887,612 triangles: BVH build 20.9 s; ratio 0.049; JAX time per ray x1.14
+    (log2 growth x1.05, linear x2.00); peak RSS 3.58 GB.
 
 (`--sweep` reruns the width, lanes and pool-vs-chunk rows on the current machine.)
 """
@@ -80,14 +95,21 @@ def timed(fn, repeats=1):
     return best, out
 
 
+_COMPILED: dict = {}
+
+
 def run_jax(bvh, o, d, max_range, chunk, steps=8):
-    """(compile s, run s, hits) of the production JAX path for these rays."""
+    """(compile s or None when reused, run s, hits) of the production JAX path."""
     oj, dj = jnp.asarray(o), jnp.asarray(d)
-    t0 = time.perf_counter()
-    compiled = raycast._cast_jit.lower(
-        bvh, oj, dj, jnp.float32(max_range), chunk_size=chunk, steps_per_iter=steps
-    ).compile()
-    t_compile = time.perf_counter() - t0
+    key = (bvh.nodes.shape, bvh.depth, oj.shape, chunk, steps)
+    t_compile = None
+    if key not in _COMPILED:
+        t0 = time.perf_counter()
+        _COMPILED[key] = raycast._cast_jit.lower(
+            bvh, oj, dj, jnp.float32(max_range), chunk_size=chunk, steps_per_iter=steps
+        ).compile()
+        t_compile = time.perf_counter() - t0
+    compiled = _COMPILED[key]
     t_run, hits = timed(lambda: compiled(bvh, oj, dj, jnp.float32(max_range)))
     return t_compile, t_run, hits
 
@@ -138,7 +160,12 @@ def bench_scene(cfg, n_frames, chunk, label, width=4):
         rows[name] = (n, t_compile, t_jax, t_emb)
         print(
             f"[{label}] {name:6s} {n_frames} frames x {spec.n_rays} rays = {n:,}: "
-            f"JAX compile {t_compile:.1f} s, JAX {n / t_jax:,.0f} rays/s, "
+            + (
+                "JAX compile (same shapes: reused), "
+                if t_compile is None
+                else f"JAX compile {t_compile:.1f} s, "
+            )
+            + f"JAX {n / t_jax:,.0f} rays/s, "
             f"Embree {n / t_emb:,.0f} rays/s, JAX/Embree {t_emb / t_jax:.3f}; "
             f"hit-mask agreement {100 * mask_agree:.3f}%, t within tol {100 * t_agree:.3f}%, "
             f"hit fraction {np.mean(np.asarray(hits_emb.triangle) >= 0):.2f}",

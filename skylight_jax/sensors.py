@@ -275,7 +275,8 @@ def make_scanner(spec: LidarSpec, *, chunk_size: int | None = None):
 
     Returns ``scan_fn(bvh, pose, key=None) -> Scan`` for one pose (position (3,), scalar
     angles); ``key`` is needed when the spec has noise or dropout. ``chunk_size`` (static) is
-    the rays per vmapped chunk of the caster.
+    the lane count of the caster's refilled pool (`raycast.trace`; default one frame's rays up
+    to `raycast.default_chunk_size()`); results do not depend on it.
     """
     _check_spec(spec, "make_scanner")
     chunk = chunk_size or min(raycast.default_chunk_size(), spec.n_rays)

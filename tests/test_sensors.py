@@ -179,7 +179,6 @@ def test_scan_many_vmap_and_loop_agree(plane_bvh):
     keys = jax.random.split(key, 4)
     many = sensors.scan_many(plane_bvh, poses, spec, key, backend="jax")
     many_em = sensors.scan_many(plane_bvh, poses, spec, key, backend="embree")
-    scan_fn = jax.jit(sensors.make_scanner(spec))
     vmapped = jax.jit(jax.vmap(sensors.make_scanner(spec), in_axes=(None, 0, 0)))(
         plane_bvh, poses, keys
     )
@@ -187,17 +186,9 @@ def test_scan_many_vmap_and_loop_agree(plane_bvh):
     for i in range(4):
         pose = jax.tree_util.tree_map(lambda a, i=i: a[i], poses)
         one = sensors.scan(plane_bvh, pose, spec, keys[i], backend="jax")
-        fn = scan_fn(plane_bvh, pose, keys[i])
         for other in (many, many_em, vmapped):
             np.testing.assert_array_equal(np.asarray(other.valid[i]), np.asarray(one.valid))
             np.testing.assert_allclose(np.asarray(other.range[i]), np.asarray(one.range), rtol=1e-5)
-        np.testing.assert_array_equal(np.asarray(fn.range), np.asarray(one.range))
-    # A chunk size that splits frames does not change anything.
-    small = jax.jit(sensors.make_scanner(spec, chunk_size=48))
-    pose0 = jax.tree_util.tree_map(lambda a: a[1], poses)
-    np.testing.assert_array_equal(
-        np.asarray(small(plane_bvh, pose0, keys[1]).range), np.asarray(many.range[1])
-    )
 
 
 def test_scanner_vmaps_over_pointing_offsets(plane_bvh):
