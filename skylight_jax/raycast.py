@@ -76,7 +76,7 @@ class Bvh:
         ``leaf_index * width + j``.
     tri_ids: (n_leaves * width,) int32, the input face index of each triangle slot, -1 for
         padding.
-    face_normals: (n_faces,) x 3 float32, unit normals of the input faces (right-hand rule on
+    face_normals: (n_faces, 3) float32, unit normals of the input faces (right-hand rule on
         the face's vertex order; zero for degenerate faces).
     width: static int, the branching factor and the triangles per leaf.
     depth: static int, the number of inner levels above the leaves (0 when the root is a

@@ -34,7 +34,7 @@ def brute_force(tris, o, d):
         q = np.cross(s, e1)
         v = np.sum(d * q, -1) * inv
         t = np.sum(e2 * q, -1) * inv
-    ok = (np.abs(det) > 1e-14) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+        ok = (np.abs(det) > 1e-14) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
     t = np.where(ok, t, np.inf)
     tri = np.argmin(t, axis=1)
     tmin = t[np.arange(len(t)), tri]
