@@ -786,12 +786,16 @@ def cast_rays(
         ``|direction|`` (metres for unit directions).
     max_range: metres (a distance, whatever ``|direction|``), > 0; hits farther than it are
         misses.
-    backend: 'jax' (the reference kernel; jittable), 'embree' (host, needs embreex) or
-        'auto' (Embree on the CPU when installed, else jax). Both give the same `RayHits`.
-    chunk_size: rays per vmapped chunk for the jax backend (default `default_chunk_size()`).
+    backend: 'jax' (the reference kernel), 'embree' (host, needs embreex) or 'auto' (Embree
+        on the CPU when installed, else jax). Both give the same `RayHits` (same triangle; t
+        from the same float32 formula, equal to ~1 ulp).
+    chunk_size: lanes of the jax backend's refilled pool (default `default_chunk_size()`);
+        results do not depend on it. The ray count is padded to a power of two (or a multiple
+        of the lanes) so that varying n reuses a few compiled kernels.
 
-    A ray with a non-finite origin or direction, or a zero direction, is a miss.
-    Returns `RayHits` of jax arrays.
+    A ray with a non-finite origin or direction, or a zero direction, is a miss. This entry
+    validates on the host; inside `jit` / `vmap` call `trace` instead. Returns `RayHits` of
+    jax arrays.
     """
     if not isinstance(bvh, Bvh):
         raise ValueError(f"cast_rays.bvh must be a Bvh from build_bvh, got {type(bvh).__name__}")
