@@ -48,14 +48,20 @@ def _frame_distances(origins0: np.ndarray, path_length: float) -> np.ndarray:
     return np.cumsum(legs) * scale
 
 
-def _rover_frames(result: scenarios.ScenarioResult, n_rays: int):
+def _rover_frames(result: scenarios.ScenarioResult, n_rover: int, n_lander: int):
+    """Split a result's rays: rover frames (m, n_rover, ...) and the lander rays (flat).
+
+    Frames are stored in pose order, lander frames (source 0) first (scenarios contract)."""
     origins, points, valid = result.scans
-    m = origins.shape[0] // n_rays
-    frames = (origins.reshape(m, n_rays, 3), points.reshape(m, n_rays, 3),
-              valid.reshape(m, n_rays))
-    rover = np.asarray(result.source) == 1
-    lander = tuple(a[~rover].reshape(-1, *a.shape[2:]) for a in frames)
-    return tuple(a[rover] for a in frames), lander
+    source = np.asarray(result.source)
+    n_l = int(np.sum(source == 0)) * n_lander
+    m = int(np.sum(source == 1))
+    if origins.shape[0] != n_l + m * n_rover or np.any(np.diff(source) < 0):
+        raise ValueError("scenario scans do not match its frames (lander first, then rover)")
+    lander = (origins[:n_l], points[:n_l], valid[:n_l])
+    rover = (origins[n_l:].reshape(m, n_rover, 3), points[n_l:].reshape(m, n_rover, 3),
+             valid[n_l:].reshape(m, n_rover))
+    return rover, lander
 
 
 def _metrics(scene, grid, truth, model, rover_points, rover_valid, true_origins, est_origins,
@@ -103,7 +109,7 @@ def run(drifts, seeds, out: pathlib.Path, n_surface: int = 20_000):
     rng = np.random.default_rng(0)
     for path_name in ("naive", "informed"):
         res = base["rover" if path_name == "naive" else "informed"]
-        (o, p, v), lander = _rover_frames(res, n_rays)
+        (o, p, v), lander = _rover_frames(res, n_rays, cfg.lander_lidar.n_rays)
         dist = _frame_distances(o[:, 0], res.path_length_m)
         for drift in drifts:
             for seed in seeds:
