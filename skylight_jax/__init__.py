@@ -10,6 +10,7 @@ and degrees at the config edge (fields named ``*_deg``).
 
 __version__ = "0.1.0"
 
+from skylight_jax import export
 from skylight_jax.experiment import ExperimentConfig, Results, preset, run, write_run
 from skylight_jax.grid import VoxelGrid
 from skylight_jax.missions import (
@@ -19,7 +20,8 @@ from skylight_jax.missions import (
     naive_rover_path,
 )
 from skylight_jax.planning import PlannerConfig, RoverPlan, plan_rover_views
-from skylight_jax.raycast import Bvh, RayHits, build_bvh, cast_rays
+from skylight_jax.raycast import Bvh, RayHits, build_bvh, cast_rays, trace
+from skylight_jax.render import render, sun_direction
 from skylight_jax.scenarios import (
     ScenarioConfig,
     ScenarioResult,
@@ -51,22 +53,26 @@ from skylight_jax.voxels import (
     OCCUPIED,
     UNSEEN,
     carve,
+    carve_jit,
     coverage,
     coverage_by_region,
     merge,
     occupancy,
     precision,
     region_masks,
+    traverse,
+    traverse_batch,
     visible_unseen,
 )
 
 __all__ = [
     "CameraSpec", "LidarSpec", "LANDER_CAMERA", "LANDER_LIDAR", "ROVER_CAMERA", "ROVER_LIDAR",
     "Pose", "Scan", "make_pose", "make_scanner", "ray_directions", "scan", "scan_many",
-    "Bvh", "RayHits", "build_bvh", "cast_rays",
+    "Bvh", "RayHits", "build_bvh", "cast_rays", "trace", "render", "sun_direction",
     "Scene", "SceneConfig", "make_scene",
     "VoxelGrid", "default_grid", "ground_truth", "voxelize_surface",
-    "UNSEEN", "EMPTY", "OCCUPIED", "occupancy", "carve", "merge", "visible_unseen",
+    "UNSEEN", "EMPTY", "OCCUPIED", "occupancy", "carve", "carve_jit", "merge", "visible_unseen",
+    "traverse", "traverse_batch", "export",
     "coverage", "coverage_by_region", "region_masks", "precision",
     "LanderConfig", "NaiveRoverConfig", "lander_flyover", "naive_rover_path",
     "PlannerConfig", "RoverPlan", "plan_rover_views",
