@@ -438,7 +438,8 @@ def _write_models(mdir: pathlib.Path, art: dict[str, Any]) -> None:
 
 def write_figures(results: Results, fdir) -> list[pathlib.Path]:
     """Every figure of the run directory (paper Figs. 3, 5-8 and the coverage curves)."""
-    from skylight_jax import plots, render
+    from skylight_jax import plots
+    from skylight_jax.render import render, sun_direction
 
     fdir = pathlib.Path(fdir)
     art, cfg, s = results.artifacts, results.config, results.summary
@@ -479,11 +480,11 @@ def write_figures(results: Results, fdir) -> list[pathlib.Path]:
     # (15 deg elevation) from the south-east, as in a lunar morning.
     from skylight_jax.sensors import LANDER_CAMERA, ROVER_CAMERA, make_pose
 
-    bvh, sun = art["bvh"], render.sun_direction(135.0, 15.0)
+    bvh, sun = art["bvh"], sun_direction(135.0, 15.0)
     r_edge = scene.pit_radius + cfg.rover.keepout_width_m
     z_edge = float(scene.terrain_height(np.array([[r_edge, 0.0]]))[0]) + cfg.rover.mast_height_m
     pose = make_pose([r_edge, 0.0, z_edge], 180.0, -12.0)
-    img = render.render(bvh, pose, ROVER_CAMERA, sun, resolution=400, backend=cfg.backend)
+    img = render(bvh, pose, ROVER_CAMERA, sun, resolution=400, backend=cfg.backend)
     out.append(plots.image(img, fdir / "fig5_rover_view.png",
                            title="Rover's-eye view of the skylight edge (Lambertian, shadows)"))
     lmission = lander.mission["lander"]
@@ -491,7 +492,7 @@ def write_figures(results: Results, fdir) -> list[pathlib.Path]:
     i = int(np.argmin(np.linalg.norm(np.asarray(lmission.aims)[:, :2], axis=1)
                       + 1e-3 * np.arange(len(lmission.aims))))
     pose = type(poses)(*(np.asarray(f)[i] for f in poses))
-    img = render.render(bvh, pose, LANDER_CAMERA, sun, resolution=400, backend=cfg.backend)
+    img = render(bvh, pose, LANDER_CAMERA, sun, resolution=400, backend=cfg.backend)
     out.append(plots.image(img, fdir / "lander_view.png",
                            title=f"Lander camera view, frame {i} (15 deg FOV)"))
     return out
