@@ -183,9 +183,10 @@ def _figure(rows, path):
     import matplotlib.pyplot as plt
 
     means = _mean_rows(rows)
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
     panels = (("coverage", "coverage"), ("false_occupied", "false-occupied rate"),
-              ("surf_p95", "surface error p95 (m)"))
+              ("surf_p95", "rover returns' surface error p95 (m, capped at 3)"),
+              ("pose_mean", "frame position error, mean (m)"))
     styles = {("naive", "drifted"): ("tab:red", "--"), ("naive", "registered"): ("tab:red", "-"),
               ("informed", "drifted"): ("tab:blue", "--"),
               ("informed", "registered"): ("tab:blue", "-")}
@@ -196,8 +197,8 @@ def _figure(rows, path):
             if sel:
                 ax.plot([m["drift"] for m in sel], [m[field] for m in sel], ls, color=color,
                         marker="o", label=f"{pth}, {mode}")
-        ax.set_xlabel("odometry drift (m/sqrt(m), and deg/sqrt(m) in heading)")
-        ax.set_title(label)
+        ax.set_xlabel("odometry drift (m/sqrt(m); deg/sqrt(m) in heading)")
+        ax.set_title(label, fontsize=10)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
