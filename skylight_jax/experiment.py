@@ -473,14 +473,16 @@ def write_figures(results: Results, fdir) -> list[pathlib.Path]:
          "lander + informed rover": (curves["informed"]["length_m"],
                                      curves["informed"]["coverage"])},
         fdir / "coverage_vs_path.png",
-        paper_points={"naive": (PAPER["rover"]["path_length_m"], PAPER["rover"]["coverage"]),
-                      "informed": (PAPER["combined"]["path_length_m"],
-                                   PAPER["combined"]["coverage"])}))
-    # Fig. 5: a rover's-eye camera image of the skylight edge, and a lander view; low sun
-    # (15 deg elevation) from the south-east, as in a lunar morning.
+        paper_points={"naive rover": (PAPER["rover"]["path_length_m"],
+                                      PAPER["rover"]["coverage"]),
+                      "lander + informed rover": (PAPER["combined"]["path_length_m"],
+                                                  PAPER["combined"]["coverage"])}))
+    # Fig. 5: a rover's-eye camera image of the skylight edge, and a lander view. The sun is
+    # 25 deg up in the east-north-east, behind the rover (which looks west across the pit),
+    # so the far wall is lit down to where the near rim's shadow falls.
     from skylight_jax.sensors import LANDER_CAMERA, ROVER_CAMERA, make_pose
 
-    bvh, sun = art["bvh"], sun_direction(135.0, 15.0)
+    bvh, sun = art["bvh"], sun_direction(20.0, 25.0)
     r_edge = scene.pit_radius + cfg.rover.keepout_width_m
     z_edge = float(scene.terrain_height(np.array([[r_edge, 0.0]]))[0]) + cfg.rover.mast_height_m
     pose = make_pose([r_edge, 0.0, z_edge], 180.0, -12.0)

@@ -175,14 +175,17 @@ def coverage_curves(curves: dict, path, *, paper_points: dict | None = None,
     """Coverage (fraction) against path length for several paths.
 
     curves: name -> (lengths (k,) metres, coverage (k,) fraction).
-    paper_points: name -> (length, coverage) markers from the paper.
+    paper_points: name -> (length, coverage) markers from the paper, drawn in the colour of
+        the curve of the same name.
     """
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    colors = {}
     for name, (length, cov) in curves.items():
-        ax.plot(np.asarray(length), 100 * np.asarray(cov), lw=2, label=name)
+        (line,) = ax.plot(np.asarray(length), 100 * np.asarray(cov), lw=2, label=name)
+        colors[name] = line.get_color()
     for name, (length, cov) in (paper_points or {}).items():
         ax.plot([length], [100 * cov], marker="x", ms=10, mew=2, ls="none",
-                label=f"paper: {name}")
+                color=colors.get(name), label=f"paper: {name}")
     ax.set_xlabel("rover path length (m)")
     ax.set_ylabel("coverage of ground truth (%)")
     ax.set_ylim(0, 100)
