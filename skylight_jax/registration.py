@@ -16,7 +16,11 @@ Pipeline, host builders separate from jittable queries:
 - `register` / `register_many` / `register_sequence` (jitted; `register_many` vmapped over scans,
   chunked with `lax.map`): an ICP-style loop. The outer `lax.while_loop` re-associates each scan
   point with its nearest reference point; the inner loop runs a fixed number of optax L-BFGS
-  steps on the robust (Huber) point-to-plane cost with those correspondences fixed.
+  steps (short zoom line search) on the robust (Huber) point-to-plane cost with those
+  correspondences fixed, plus an optional quadratic odometry prior. `register_sequence` runs
+  the frames of a traverse in order (`lax.scan`), each starting from the last correction;
+  `window_scans` groups consecutive frames into one rigid body.
+- `apply_corrections` (jittable): the corrected frames, ready for `voxels.carve`/`merge`.
 
 Transforms are world-frame rigid maps ``q' = R(rotvec) q + translation`` (metres, radians);
 `apply_transform` applies one and `correct_pose` moves a `sensors.Pose` with it.
@@ -351,9 +355,10 @@ class RegistrationConfig:
     min_inliers: correspondences needed to move the pose at all (else it stays at the initial
         guess and `converged` is False); min_inlier_fraction: the same as a share of the used
         points (a scan mostly outside the reference is not trusted).
-    prior_weight: 1/m^2, weight of a quadratic pull toward the initial guess (both halves of
-        the pose in metres of point motion), relative to the mean Huber cost; 0 = none. It
-        keeps directions that a scan of flat ground cannot observe at the odometry estimate.
+    prior_weight: dimensionless weight of a quadratic pull ``0.5 w |x - x0|^2`` toward the
+        initial guess (both halves of the pose x in metres of point motion) added to the mean
+        Huber cost (m^2); 0 = none. It keeps directions that a scan of flat ground cannot
+        observe at the odometry estimate.
     """
 
     max_points: int = 2048
@@ -375,7 +380,6 @@ class RegistrationConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
                 raise ValueError(f"RegistrationConfig.{name} must be an int >= 1, got {v!r}")
-
         for name in ("max_dist", "huber_delta", "tol_trans", "tol_rot_deg"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
