@@ -262,3 +262,14 @@ def test_prior_holds_unobservable_directions_and_gate_rejects_outside_scans():
     np.testing.assert_array_equal(np.asarray(out.translation[1]), np.zeros(3))
     np.testing.assert_array_equal(np.asarray(out.rotvec[1]), np.zeros(3))
     assert 0.3 < float(out.inlier_fraction[1]) < 0.4
+
+
+def test_window_scans_groups_consecutive_frames():
+    pts = np.arange(6 * 4 * 3, dtype=np.float32).reshape(6, 4, 3)
+    valid = np.arange(24).reshape(6, 4) % 3 > 0
+    wp, wv = registration.window_scans(pts, valid, 2)
+    assert wp.shape == (3, 8, 3) and wv.shape == (3, 8)
+    np.testing.assert_array_equal(np.asarray(wp[1]), np.concatenate([pts[2], pts[3]]))
+    np.testing.assert_array_equal(np.asarray(wv[2]), np.concatenate([valid[4], valid[5]]))
+    with pytest.raises(ValueError, match="window"):
+        registration.window_scans(pts, valid, 4)
