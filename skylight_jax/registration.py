@@ -359,6 +359,9 @@ class RegistrationConfig:
         initial guess (both halves of the pose x in metres of point motion) added to the mean
         Huber cost (m^2); 0 = none. It keeps directions that a scan of flat ground cannot
         observe at the odometry estimate.
+    max_correction: metres, the largest accepted change from the initial guess (translation
+        and scaled rotation together); a larger result is rejected (the pose stays at the
+        initial guess, `converged` is False). inf = no limit.
     """
 
     max_points: int = 2048
@@ -373,6 +376,7 @@ class RegistrationConfig:
     min_inliers: int = 50
     min_inlier_fraction: float = 0.0
     prior_weight: float = 0.0
+    max_correction: float = math.inf
 
     def __post_init__(self):
         for name in ("max_points", "max_outer", "inner_steps", "memory_size", "linesearch_steps",
@@ -390,6 +394,9 @@ class RegistrationConfig:
             if not (isinstance(v, int | float) and not isinstance(v, bool) and 0 <= v <= hi):
                 raise ValueError(f"RegistrationConfig.{name} must be a number in [0, {hi}], "
                                  f"got {v!r}")
+        if not (isinstance(self.max_correction, int | float) and self.max_correction > 0):
+            raise ValueError(f"RegistrationConfig.max_correction must be a number > 0 (inf "
+                             f"allowed), got {self.max_correction!r}")
         if self.min_inliers > self.max_points:
             raise ValueError(f"RegistrationConfig.min_inliers must be <= max_points="
                              f"{self.max_points}, got {self.min_inliers}")
@@ -501,6 +508,11 @@ def _register_one(ref: Reference, points, valid, rotvec0, trans0, cfg: Registrat
         return x_new, it + 1, done
 
     x, iters, done = jax.lax.while_loop(cond, body, (x0, jnp.int32(0), jnp.bool_(False)))
+    # A correction far beyond what the odometry can have drifted is a false alignment
+    # (self-similar terrain): keep the initial guess.
+    accept = jnp.linalg.norm(x - x0) <= cfg.max_correction
+    x = jnp.where(accept, x, x0)
+    done = done & accept
     p, n, w = associate(x)
     r = jnp.sum(n * (moved(x) - p), -1)
     nw = jnp.sum(w)

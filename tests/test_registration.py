@@ -238,7 +238,8 @@ def test_bad_inputs_raise(world, batch):
 @pytest.mark.parametrize("field,value", [("max_points", 0), ("max_dist", -1.0),
                                          ("huber_delta", float("inf")), ("inner_steps", 1.5),
                                          ("min_inliers", 10_000),
-                                         ("min_inlier_fraction", 1.5), ("prior_weight", -1.0)])
+                                         ("min_inlier_fraction", 1.5), ("prior_weight", -1.0),
+                                         ("max_correction", 0.0)])
 def test_config_validation(field, value):
     with pytest.raises(ValueError, match=f"RegistrationConfig.{field}"):
         registration.RegistrationConfig(**{field: value})
@@ -262,6 +263,14 @@ def test_prior_holds_unobservable_directions_and_gate_rejects_outside_scans():
     np.testing.assert_array_equal(np.asarray(out.translation[1]), np.zeros(3))
     np.testing.assert_array_equal(np.asarray(out.rotvec[1]), np.zeros(3))
     assert 0.3 < float(out.inlier_fraction[1]) < 0.4
+    # A correction larger than max_correction is rejected: the initial guess is kept.
+    capped = registration.register_many(
+        ref, np.stack([flat, flat]).astype(np.float32), np.ones((2, 3000), bool),
+        init=(np.zeros(3), np.array([0.0, 0.0, -0.35])),
+        config=registration.RegistrationConfig(prior_weight=1e-2, max_correction=0.02))
+    np.testing.assert_allclose(np.asarray(capped.translation), [[0.0, 0.0, -0.35]] * 2,
+                               atol=1e-6)
+    assert not np.any(np.asarray(capped.converged))
 
 
 def test_window_scans_groups_consecutive_frames():
