@@ -98,13 +98,14 @@ def run(drifts, seeds, out: pathlib.Path, n_surface: int = 20_000):
     # per-frame budget (512 points, 8 associations) so 400+ frames register in ~40 s, and an
     # odometry prior: most naive frames see flat ground near the rover, which cannot fix the
     # along-ground position; without the prior such frames wander and the chained initial
-    # guess carries the error on (prior_weight 1e-3 still diverged on the naive path). A frame
-    # whose correction jumps > 1 m from the chained guess (a false alignment on self-similar
-    # terrain; per-frame drift here is a few decimetres) keeps the guess.
+    # guess carries the error on (prior_weight 1e-3 still diverged on the naive path).
+    # max_correction is not used: in a chain, once a few frames are rejected the drift they
+    # missed exceeds the gate and every later frame is rejected too (tried at 1 m: coverage
+    # fell to 0.55 at 0.05 m/sqrt(m)).
     reg_cfg = registration.RegistrationConfig(max_dist=1.5, min_inliers=100, max_points=512,
                                               max_outer=8, inner_steps=6, tol_trans=2e-3,
                                               tol_rot_deg=0.01, prior_weight=1e-2,
-                                              min_inlier_fraction=0.5, max_correction=1.0)
+                                              min_inlier_fraction=0.5)
     print(f"reference: {ref.points.shape[0]} lander points, "
           f"{float(np.mean(np.asarray(ref.normal_ok))):.2f} with normals")
     rows = []
