@@ -6,9 +6,11 @@ vmapped sensitivity batch in one call against 64 sequential calls of the same me
 
 Each preset runs twice in one process: the first run includes compilation, the second shows
 the steady state (compiled executables are cached at module level). Peak RSS is reported.
-The sequential peer is the same jitted single-member function called once per member (no
-re-planning, no scene rebuild): it isolates what vmap + sharding buy. For reference, the
-script also prints what 64 sequential *full runs* would cost at the measured per-run time.
+The batch varies LIDAR range noise and seeds, so its members share one cast of the run's
+frames (see `sweeps.sensitivity`). Two peers: the same jitted single-member function called
+once per member (isolates what vmap + sharding buy over a Python loop), and 64 sequential
+full runs of the experiment at the measured cached per-run time (what a user without the
+batch would do: rebuild, re-plan and re-cast per setting).
 """
 
 import argparse
@@ -51,8 +53,7 @@ def stage_table(presets):
 def batch_vs_sequential(res, members, max_frames, run_s):
     params = sweeps.batch_params(members, range_std=np.linspace(0, 0.5, members),
                                  seed=np.arange(members))
-    inp = sweeps.sensitivity_inputs(res, max_frames)
-    f = sweeps.member_fn(inp["grid"], inp["lander_spec"], inp["rover_spec"])
+    f, static = sweeps.member_and_inputs(res, params, max_frames=max_frames)
     t0 = time.perf_counter()
     sweeps.sensitivity(res, params, max_frames=max_frames)
     first = time.perf_counter() - t0
@@ -61,12 +62,12 @@ def batch_vs_sequential(res, members, max_frames, run_s):
     batched = time.perf_counter() - t0
     one = jax.jit(f)
     member = jax.tree_util.tree_map(lambda x: x[0], params)
-    jax.block_until_ready(one(member, *inp["arrays"]))  # compile once
+    jax.block_until_ready(one(member, *static))  # compile once
     t0 = time.perf_counter()
     seq = []
     for i in range(members):
         p = jax.tree_util.tree_map(lambda x, i=i: x[i], params)
-        seq.append(jax.block_until_ready(one(p, *inp["arrays"])))
+        seq.append(jax.block_until_ready(one(p, *static)))
     sequential = time.perf_counter() - t0
     seq_cov = np.array([int(s["combined"]["covered"]) for s in seq])
     n_truth = int(np.asarray(res.artifacts["truth"]).sum())

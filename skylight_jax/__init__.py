@@ -10,7 +10,7 @@ and degrees at the config edge (fields named ``*_deg``).
 
 __version__ = "0.1.0"
 
-from skylight_jax import export
+from skylight_jax import export, render  # modules: render.render, render.sun_direction
 from skylight_jax.experiment import ExperimentConfig, Results, preset, run, write_run
 from skylight_jax.grid import VoxelGrid
 from skylight_jax.missions import (
@@ -21,7 +21,6 @@ from skylight_jax.missions import (
 )
 from skylight_jax.planning import PlannerConfig, RoverPlan, plan_rover_views
 from skylight_jax.raycast import Bvh, RayHits, build_bvh, cast_rays, trace
-from skylight_jax.render import render, sun_direction
 from skylight_jax.scenarios import (
     ScenarioConfig,
     ScenarioResult,
@@ -68,7 +67,7 @@ from skylight_jax.voxels import (
 __all__ = [
     "CameraSpec", "LidarSpec", "LANDER_CAMERA", "LANDER_LIDAR", "ROVER_CAMERA", "ROVER_LIDAR",
     "Pose", "Scan", "make_pose", "make_scanner", "ray_directions", "scan", "scan_many",
-    "Bvh", "RayHits", "build_bvh", "cast_rays", "trace", "render", "sun_direction",
+    "Bvh", "RayHits", "build_bvh", "cast_rays", "trace", "render",
     "Scene", "SceneConfig", "make_scene",
     "VoxelGrid", "default_grid", "ground_truth", "voxelize_surface",
     "UNSEEN", "EMPTY", "OCCUPIED", "occupancy", "carve", "carve_jit", "merge", "visible_unseen",

@@ -12,6 +12,7 @@ sharded batch.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import pathlib
 import re
@@ -170,6 +171,56 @@ def _observe(params, key, bvh, poses, spec, scan_fn, *, lander: bool):
 
 
 _MEMBER_FNS: dict = {}
+# Parameters that move the sensor (and so need every member to cast its own rays); a batch in
+# which all of them are zero shares one cast of the run's poses (`lidar_member_fn`).
+POSE_PARAMS = ("pointing_std_deg", "pan_offset_deg", "tilt_offset_deg", "lander_pos_std",
+               "lander_att_std_deg")
+
+
+def _stats(occ, truth, near_truth):
+    """Integer counts (exact whatever the sharding; ratios are taken on the host)."""
+    import jax.numpy as jnp
+
+    from skylight_jax import voxels
+
+    occupied = occ == voxels.OCCUPIED
+    return {"covered": jnp.sum(occupied & truth, dtype=jnp.int32),
+            "occupied": jnp.sum(occupied, dtype=jnp.int32),
+            "false_occupied": jnp.sum(occupied & ~near_truth, dtype=jnp.int32)}
+
+
+def lidar_member_fn(grid):
+    """The member function of a batch that varies only LIDAR errors and seeds, cached.
+
+    ``f(params, truth, near_truth, lander_scan, rover_scan, informed_scan)`` with each scan
+    an ``(origins, points, valid)`` of the run's frames, cast once for the whole batch; the
+    member only perturbs returns (`noise.apply_lidar_noise`) and bins them. Same outputs as
+    `member_fn` (other random draws of the same noise).
+    """
+    key = ("lidar", grid)
+    if key in _MEMBER_FNS:
+        return _MEMBER_FNS[key]
+    import jax
+    import jax.numpy as jnp
+
+    from skylight_jax import noise, voxels
+
+    def observe(params, k, scan):
+        o, p, v = scan
+        p, v = noise.apply_lidar_noise(k, o, p, v, params["range_std"], params["range_frac"],
+                                       params["dropout"])
+        return voxels.occupancy(grid, p, v)
+
+    def f(params, truth, near_truth, lander_scan, rover_scan, informed_scan):
+        k_l, k_r, k_i = jax.random.split(jax.random.PRNGKey(params["seed"]), 3)
+        occ_l = observe(params, k_l, lander_scan)
+        occ_r = observe(params, k_r, rover_scan)
+        occ_i = observe(params, k_i, informed_scan)
+        return {name: _stats(occ, truth, near_truth) for name, occ in (
+            ("lander", occ_l), ("rover", occ_r), ("combined", jnp.maximum(occ_l, occ_i)))}
+
+    _MEMBER_FNS[key] = f
+    return f
 
 
 def member_fn(grid, lander_spec, rover_spec):
@@ -197,13 +248,6 @@ def member_fn(grid, lander_spec, rover_spec):
     scan_l = sensors.make_scanner(dc.replace(lander_spec, **clean))
     scan_r = sensors.make_scanner(dc.replace(rover_spec, **clean))
 
-    def stats(occ, truth, near_truth):
-        # integer counts: exact whatever the sharding; ratios are taken on the host
-        occupied = occ == voxels.OCCUPIED
-        return {"covered": jnp.sum(occupied & truth, dtype=jnp.int32),
-                "occupied": jnp.sum(occupied, dtype=jnp.int32),
-                "false_occupied": jnp.sum(occupied & ~near_truth, dtype=jnp.int32)}
-
     def f(params, bvh, truth, near_truth, lander_poses, rover_poses, informed_poses):
         k_l, k_r, k_i = jax.random.split(jax.random.PRNGKey(params["seed"]), 3)
         occ_l = voxels.occupancy(grid, *_observe(params, k_l, bvh, lander_poses, lander_spec,
@@ -212,7 +256,7 @@ def member_fn(grid, lander_spec, rover_spec):
                                                  scan_r, lander=False))
         occ_i = voxels.occupancy(grid, *_observe(params, k_i, bvh, informed_poses, rover_spec,
                                                  scan_r, lander=False))
-        return {name: stats(occ, truth, near_truth) for name, occ in (
+        return {name: _stats(occ, truth, near_truth) for name, occ in (
             ("lander", occ_l), ("rover", occ_r), ("combined", jnp.maximum(occ_l, occ_i)))}
 
     _MEMBER_FNS[key] = f
@@ -222,12 +266,18 @@ def member_fn(grid, lander_spec, rover_spec):
 _BATCH_FNS: dict = {}
 
 
-def _batch_fn(f):
+def _batch_fn(f, n_static: int = 6, members_per_step: int = 8):
+    """vmap of a member function over its params, `members_per_step` members at a time
+    (`lax.map` with a batch size bounds the memory of large batches)."""
     import jax
 
-    if f not in _BATCH_FNS:
-        _BATCH_FNS[f] = jax.vmap(f, in_axes=(0, None, None, None, None, None, None))
-    return _BATCH_FNS[f]
+    key = (f, n_static, members_per_step)
+    if key not in _BATCH_FNS:
+        def batch(params, *static):
+            return jax.lax.map(lambda p: f(p, *static), params, batch_size=members_per_step)
+
+        _BATCH_FNS[key] = batch
+    return _BATCH_FNS[key]
 
 
 def _thin(pose, max_frames):
@@ -271,29 +321,61 @@ def sensitivity_inputs(results, max_frames: int | None = None):
     }
 
 
+def _shared_scans(results, inp):
+    """The run's frames cast once (the run's backend), as jax (origins, points, valid)."""
+    import jax.numpy as jnp
+
+    from skylight_jax import scenarios
+
+    cfg = results.config
+    bvh = results.artifacts["bvh"]
+    out = []
+    for pose, spec in zip(inp["arrays"][3:], (cfg.lander_lidar, cfg.rover_lidar,
+                                               cfg.rover_lidar), strict=True):
+        o, p, v = scenarios.scan_frames(bvh, pose, dataclasses.replace(
+            spec, range_noise_std=0.0, dropout=0.0), backend=cfg.backend)
+        out.append((jnp.asarray(o), jnp.asarray(p), jnp.asarray(v)))
+    return tuple(out)
+
+
+def member_and_inputs(results, params, *, max_frames=None, shared_cast=True):
+    """The single-member function of a batch and its static inputs: ``f(member, *static)``.
+
+    A batch in which no member moves the sensors (see `sensitivity`) gets `lidar_member_fn`
+    over the run's frames cast once; any other gets `member_fn`, which casts per member.
+    """
+    inp = sensitivity_inputs(results, max_frames)
+    if shared_cast and not any(np.any(np.asarray(params[k]) != 0) for k in POSE_PARAMS):
+        return lidar_member_fn(inp["grid"]), inp["arrays"][1:3] + _shared_scans(results, inp)
+    return member_fn(inp["grid"], inp["lander_spec"], inp["rover_spec"]), inp["arrays"]
+
+
 def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=True,
-                max_frames: int | None = None):
+                max_frames: int | None = None, shared_cast: bool = True):
     """Evaluate a batch of error settings on a run's planned poses: one vmapped jitted call.
 
     results: `experiment.run` output (its scene, BVH, truth and the lander, naive-rover and
     informed-rover poses are reused; nothing is re-planned). params: `batch_params(...)`.
     sharded: shard the batch over every device (`parallel.sharded_map`); False runs it on one.
     max_frames: see `sensitivity_inputs`.
+    shared_cast: when no member moves the sensors (every `POSE_PARAMS` column is zero), cast
+      the run's frames once and let members only perturb and bin the returns; False forces
+      every member to cast its own rays with the JAX kernel.
     Returns dict of (b,) numpy arrays: ``<case>_coverage`` and ``<case>_false_occupied``
     (float64 fractions) and ``<case>_occupied`` (voxel counts), case in lander, rover,
     combined.
     """
     from skylight_jax import parallel
 
-    inp = sensitivity_inputs(results, max_frames)
-    f = member_fn(inp["grid"], inp["lander_spec"], inp["rover_spec"])
+    f, static = member_and_inputs(results, params, max_frames=max_frames,
+                                  shared_cast=shared_cast)
+    batch = _batch_fn(f, len(static))
     if sharded:
-        counts = parallel.sharded_map(_batch_fn(f), params, mesh=mesh, static=inp["arrays"])
+        counts = parallel.sharded_map(batch, params, mesh=mesh, static=static)
     else:
         import jax
 
-        counts = parallel._jitted(_batch_fn(f))(jax.tree_util.tree_map(np.asarray, params),
-                                                *inp["arrays"])
+        counts = parallel._jitted(batch)(jax.tree_util.tree_map(np.asarray, params), *static)
         counts = jax.tree_util.tree_map(np.asarray, counts)
     n_truth = int(np.asarray(results.artifacts["truth"]).sum())
     out = {}

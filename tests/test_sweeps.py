@@ -62,3 +62,17 @@ def test_batch_params_validation():
         sweeps.batch_params(2, dropout=1.5)
     with pytest.raises(ValueError, match="unknown sensitivity parameter 'noise'"):
         sweeps.batch_params(2, noise=0.1)
+
+
+def test_lidar_only_batch_shares_one_cast(tiny_results):
+    """Members that do not move the sensors reuse the run's cast: a zero-noise member then
+    reproduces the run's own coverage exactly; noise lowers nothing it should not."""
+    p = sweeps.batch_params(3, range_std=[0.0, 0.5, 0.0], dropout=[0.0, 0.0, 0.5])
+    out = sweeps.sensitivity(tiny_results, p)
+    for name in ("lander", "rover", "combined"):
+        assert out[f"{name}_coverage"][0] * tiny_results.artifacts["truth"].sum() == \
+            pytest.approx(tiny_results.scenarios[name]["coverage"]
+                          * tiny_results.artifacts["truth"].sum(), abs=0.01)
+        assert out[f"{name}_occupied"][0] == tiny_results.scenarios[name]["occupied_voxels"]
+    assert out["combined_occupied"][1] > out["combined_occupied"][0]  # noise scatters returns
+    assert out["lander_occupied"][2] < out["lander_occupied"][0]  # dropout loses returns
