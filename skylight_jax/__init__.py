@@ -10,7 +10,14 @@ and degrees at the config edge (fields named ``*_deg``).
 
 __version__ = "0.1.0"
 
-from skylight_jax import export, render  # modules: render.render, render.sun_direction
+from skylight_jax import (  # modules; render.render and render.sun_direction draw images
+    accuracy,
+    export,
+    noise,
+    registration,
+    render,
+)
+from skylight_jax.accuracy import false_occupied_rate, pose_error_stats, surface_error
 from skylight_jax.experiment import ExperimentConfig, Results, preset, run, write_run
 from skylight_jax.grid import VoxelGrid
 from skylight_jax.missions import (
@@ -19,8 +26,20 @@ from skylight_jax.missions import (
     lander_flyover,
     naive_rover_path,
 )
+from skylight_jax.noise import NoiseConfig
 from skylight_jax.planning import PlannerConfig, RoverPlan, plan_rover_views
 from skylight_jax.raycast import Bvh, RayHits, build_bvh, cast_rays, trace
+from skylight_jax.registration import (
+    Reference,
+    Registration,
+    RegistrationConfig,
+    apply_corrections,
+    build_reference,
+    reference_from_model,
+    register,
+    register_many,
+    register_sequence,
+)
 from skylight_jax.scenarios import (
     ScenarioConfig,
     ScenarioResult,
@@ -79,4 +98,8 @@ __all__ = [
     "run_informed",
     "ExperimentConfig", "Results", "preset", "run", "write_run",
     "batch_params", "sensitivity",
+    "accuracy", "noise", "registration", "NoiseConfig", "RegistrationConfig", "Registration",
+    "Reference", "build_reference", "reference_from_model", "register", "register_many",
+    "register_sequence", "apply_corrections", "false_occupied_rate", "surface_error",
+    "pose_error_stats",
 ]

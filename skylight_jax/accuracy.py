@@ -23,9 +23,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .registration import bucket_candidates, build_bucket_grid
+from skylight_jax import voxels
+from skylight_jax.voxels import OCCUPIED
 
-OCCUPIED = 2  # voxels.OCCUPIED, by the DESIGN.md state contract
+from .registration import bucket_candidates, build_bucket_grid
 
 __all__ = [
     "PoseErrorStats",
@@ -39,18 +40,8 @@ __all__ = [
 
 
 def dilate(mask):
-    """3x3x3 binary dilation of a (nx, ny, nz) bool array (jittable; edges are not wrapped)."""
-    mask = jnp.asarray(mask, bool)
-    out = mask
-    for axis in range(3):
-        pad = [(0, 0)] * 3
-        pad[axis] = (1, 1)
-        p = jnp.pad(out, pad)
-        n = out.shape[axis]
-        lo = jax.lax.slice_in_dim(p, 0, n, axis=axis)
-        hi = jax.lax.slice_in_dim(p, 2, n + 2, axis=axis)
-        out = out | lo | hi
-    return out
+    """3x3x3 binary dilation of a (nx, ny, nz) bool array: `voxels.dilate` with radius 1."""
+    return voxels.dilate(mask, 1)
 
 
 @jax.jit

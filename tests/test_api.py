@@ -16,7 +16,7 @@ def test_all_names_resolve():
 
 
 CONFIGS = [sj.SceneConfig, sj.LanderConfig, sj.NaiveRoverConfig, sj.PlannerConfig,
-           sj.ScenarioConfig, sj.ExperimentConfig, noise.NoiseConfig]
+           sj.ScenarioConfig, sj.ExperimentConfig, noise.NoiseConfig, sj.RegistrationConfig]
 
 
 @pytest.mark.parametrize("cls", CONFIGS, ids=lambda c: c.__name__)
@@ -32,7 +32,7 @@ def test_configs_are_frozen_and_hashable(cls):
 def test_random_functions_take_key_first():
     for fn in (noise.range_noise, noise.dropout_mask, noise.pointing_noise,
                noise.perturb_pointing, noise.odometry_drift, noise.lander_pose_error,
-               noise.apply_lidar_noise):
+               noise.apply_lidar_noise, noise.drift_scans):
         assert next(iter(inspect.signature(fn).parameters)) == "key", fn.__name__
     for fn in (sj.scan, sj.scan_many):
         assert "key" in inspect.signature(fn).parameters
