@@ -71,7 +71,9 @@ def batch_vs_sequential(res, members, max_frames, run_s):
     sequential = time.perf_counter() - t0
     seq_cov = np.array([int(s["combined"]["covered"]) for s in seq])
     n_truth = int(np.asarray(res.artifacts["truth"]).sum())
-    same = np.array_equal(seq_cov, np.round(batch["combined_coverage"] * n_truth).astype(int))
+    batch_cov = np.round(batch["combined_coverage"] * n_truth).astype(int)
+    same = np.array_equal(seq_cov, batch_cov)
+    diff = int(np.abs(seq_cov - batch_cov).max())
     print(f"\nSensitivity batch: {members} members, {len(jax.devices())} device(s) "
           f"({jax.devices()[0].platform}), frames per source <= {max_frames or 'all'}")
     print("| what | wall s | per member s | speed-up vs sequential calls |")
@@ -84,7 +86,9 @@ def batch_vs_sequential(res, members, max_frames, run_s):
     print(f"| {members} sequential full runs (measured run x {members}) | "
           f"{run_s * members:.0f} | {run_s:.1f} | {run_s * members / batched:.0f} x slower "
           f"than the batch |")
-    print(f"batch == sequential (combined covered voxels): {same}; peak RSS {rss_mb():.0f} MB")
+    print(f"batch == sequential (combined covered voxels): {same} (max difference {diff} of "
+          f"{n_truth} truth voxels; XLA fuses the batched float math differently, so a return "
+          f"on a voxel face can fall either side); peak RSS {rss_mb():.0f} MB")
 
 
 def main():
