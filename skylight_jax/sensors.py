@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax import raycast
+from skylight_jax import noise, raycast
 
 __all__ = [
     "Pose",
@@ -241,13 +241,12 @@ def _finish(spec: LidarSpec, origin, directions, t, key) -> Scan:
     n = directions.shape[0]
     valid = jnp.isfinite(t)
     rng = jnp.where(valid, t, 0.0)
-    if spec.noisy:
+    if spec.noisy:  # the error models of `noise`, so scans and sensitivity batches agree
         k_noise, k_drop = jax.random.split(key)
         if spec.range_noise_std > 0:
-            noise = spec.range_noise_std * jax.random.normal(k_noise, (n,), jnp.float32)
-            rng = jnp.maximum(rng + noise, 0.0)
+            rng = noise.range_noise(k_noise, rng, spec.range_noise_std, 0.0)
         if spec.dropout > 0:
-            valid = valid & (jax.random.uniform(k_drop, (n,)) >= spec.dropout)
+            valid = valid & noise.dropout_mask(k_drop, (n,), spec.dropout)
     origins = jnp.broadcast_to(origin, (n, 3))
     points = jnp.where(valid[:, None], origins + rng[:, None] * directions, origins)
     return Scan(
