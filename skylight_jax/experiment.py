@@ -46,7 +46,7 @@ class ExperimentConfig:
         "jax" or "embree"; outputs are the same either way.
     frames_per_call: LIDAR frames cast per call (bounds memory).
     seed: seed of the random keys of noisy sensors (LidarSpec.range_noise_std / dropout);
-        scene randomness is scene.seed. noisy_seed: pass keys even for noise-free sensors.
+        scene randomness is scene.seed.
     figures, exports: write figures/ and models/ in the run directory.
     """
 
@@ -61,7 +61,6 @@ class ExperimentConfig:
     backend: str = "auto"
     frames_per_call: int = 32
     seed: int = 0
-    noisy_seed: bool = False
     figures: bool = True
     exports: bool = True
 
@@ -287,7 +286,7 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
 
     t_start = time.perf_counter()
     scfg = cfg.scenario
-    noisy = cfg.lander_lidar.noisy or cfg.rover_lidar.noisy or cfg.noisy_seed
+    noisy = cfg.lander_lidar.noisy or cfg.rover_lidar.noisy
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), 3) if noisy else (None,) * 3
     st = _Stages(STAGES, progress)
     try:

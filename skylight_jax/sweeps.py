@@ -417,6 +417,8 @@ def sensitivity_cli(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=T
     io.check_output_dir(out, overwrite)
     import time
 
+    import jax
+
     base = experiment.run(cfg, progress=progress)
     t0 = time.perf_counter()
     res = sensitivity(base, params)
@@ -438,7 +440,7 @@ def sensitivity_cli(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=T
             + " |")
     table = "\n".join(lines)
     table += (f"\n\n{len(seed_col)} members in one vmapped call over "
-              f"{len(__import__('jax').devices())} device(s): {wall:.1f} s")
+              f"{len(jax.devices())} device(s): {wall:.1f} s")
     with io.staged_dir(out, overwrite=overwrite) as stage:
         io.write_json(stage / "sensitivity.json", {
             "grid": grid, "seeds": seeds, "members": {k: v.tolist() for k, v in res.items()},
