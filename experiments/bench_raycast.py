@@ -114,6 +114,32 @@ def run_jax(bvh, o, d, max_range, chunk, steps=8):
     return t_compile, t_run, hits
 
 
+def steps_per_ray(bvh, o, d, max_range, sample=8):
+    """Mean traversal steps (node visits) per ray over every `sample`-th ray."""
+    oj = jnp.asarray(o[::sample])
+    dj = jnp.asarray(d[::sample])
+    tl = raycast._t_limit(dj, jnp.float32(max_range))
+
+    @jax.jit
+    def count(oj, dj, tl):
+        def one(o1, d1, t1):
+            ok = raycast._ray_ok(o1, d1, t1)
+            o_s, d_s = raycast._sanitize(o1, d1, ok)
+            ray = raycast._prepare_ray(o_s, d_s)
+            st = raycast._init_state(bvh, ok, t1)
+            _, k = jax.lax.while_loop(
+                lambda c: c[0].node >= 0,
+                lambda c: (raycast._step(bvh, ray, c[0]), c[1] + 1),
+                (st, jnp.int32(0)),
+            )
+            return k
+
+        return jax.lax.map(lambda x: jax.vmap(one)(*x), (oj.reshape(-1, 256, 3),
+                           dj.reshape(-1, 256, 3), tl.reshape(-1, 256)))
+
+    return float(np.mean(np.asarray(count(oj, dj, tl))))
+
+
 def run_embree(bvh, o, d, max_range):
     raycast.cast_rays(bvh, o[:64], d[:64], max_range, backend="embree")  # build its scene
     return timed(lambda: raycast.cast_rays(bvh, o, d, max_range, backend="embree").t, repeats=2)
@@ -131,18 +157,18 @@ def peak_rss_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def bench_scene(cfg, n_frames, chunk, label, width=4):
+def bench_scene(cfg, n_frames, chunk, label, width=4, method="sah"):
     t0 = time.perf_counter()
     scene = make_scene(cfg)
     t_scene = time.perf_counter() - t0
     mesh = scene.mesh
     t0 = time.perf_counter()
-    bvh = raycast.build_bvh(mesh.vertices, mesh.faces, width=width)
+    bvh = raycast.build_bvh(mesh.vertices, mesh.faces, width=width, method=method)
     jax.block_until_ready(bvh.nodes)
     t_build = time.perf_counter() - t0
     print(
         f"[{label}] scene {len(mesh.faces):,} triangles (made in {t_scene:.1f} s); "
-        f"BVH build {t_build:.2f} s (width {bvh.width}, depth {bvh.depth}, "
+        f"BVH build {t_build:.2f} s ({method}, width {bvh.width}, depth {bvh.depth}, "
         f"{bvh.n_nodes:,} nodes)",
         flush=True,
     )
@@ -156,6 +182,7 @@ def bench_scene(cfg, n_frames, chunk, label, width=4):
         t_emb, _ = run_embree(bvh, o, d, spec.max_range)
         hits_emb = raycast.cast_rays(bvh, o, d, spec.max_range, backend="embree")
         mask_agree, t_agree = agreement(hits_jax, hits_emb)
+        steps = steps_per_ray(bvh, o, d, spec.max_range)
         n = len(o)
         rows[name] = (n, t_compile, t_jax, t_emb)
         print(
@@ -168,7 +195,8 @@ def bench_scene(cfg, n_frames, chunk, label, width=4):
             + f"JAX {n / t_jax:,.0f} rays/s, "
             f"Embree {n / t_emb:,.0f} rays/s, JAX/Embree {t_emb / t_jax:.3f}; "
             f"hit-mask agreement {100 * mask_agree:.3f}%, t within tol {100 * t_agree:.3f}%, "
-            f"hit fraction {np.mean(np.asarray(hits_emb.triangle) >= 0):.2f}",
+            f"hit fraction {np.mean(np.asarray(hits_emb.triangle) >= 0):.2f}, "
+            f"{steps:.1f} steps/ray",
             flush=True,
         )
     n_all = sum(r[0] for r in rows.values())
@@ -236,6 +264,7 @@ def main(argv=None):
     p.add_argument("--no-double", action="store_true", help="skip the doubled-triangle run")
     p.add_argument("--sweep", action="store_true", help="also print the design-variant table")
     p.add_argument("--width", type=int, default=4, help="BVH width")
+    p.add_argument("--method", default="sah", choices=("sah", "morton"), help="BVH build")
     args = p.parse_args(argv)
     if args.frames < 1:
         print("--frames must be >= 1", file=sys.stderr)
@@ -247,13 +276,17 @@ def main(argv=None):
         flush=True,
     )
     base = SceneConfig()
-    n1, tj1, te1, bvh, scene = bench_scene(base, args.frames, chunk, "paper", args.width)
+    n1, tj1, te1, bvh, scene = bench_scene(
+        base, args.frames, chunk, "paper", args.width, args.method
+    )
     if args.sweep:
         sweep(bvh, scene, max(2, args.frames // 8))
     del bvh
     if not args.no_double:
         doubled = SceneConfig(spacing=base.spacing / math.sqrt(2.0))
-        n2, tj2, te2, _, _ = bench_scene(doubled, args.frames, chunk, "doubled", args.width)
+        n2, tj2, te2, _, _ = bench_scene(
+            doubled, args.frames, chunk, "doubled", args.width, args.method
+        )
         print(
             f"\ntriangles x{n2 / n1:.2f}: JAX time/ray x{tj2 / tj1:.2f}, "
             f"Embree time/ray x{te2 / te1:.2f} (log2 growth would be "

@@ -150,7 +150,163 @@ def _morton_order(centroids: np.ndarray) -> np.ndarray:
     return np.argsort(code, kind="stable")
 
 
-def build_bvh(vertices, faces, *, width: int = 4) -> Bvh:
+def _seg_cummin(v, seg, big):
+    """Running minimum of v (m, 3) restarting at every segment (seg (m,) non-decreasing ids).
+
+    Segment s is shifted down by s * big (big > the value range), so a running minimum over
+    the whole array never reaches back into an earlier segment. Approximate (float64 rounding
+    at the shifted magnitude); used only to score splits, never for the stored boxes.
+    """
+    off = (seg * big)[:, None]
+    return np.minimum.accumulate(v - off, axis=0) + off
+
+
+def _seg_cummax(v, seg, big):
+    off = (seg * big)[:, None]
+    return np.maximum.accumulate(v + off, axis=0) - off
+
+
+def _half_area(lo, hi):
+    e = np.maximum(hi - lo, 0.0)
+    return e[..., 0] * e[..., 1] + e[..., 1] * e[..., 2] + e[..., 2] * e[..., 0]
+
+
+# Binary levels after which a segment is split in the middle instead of by SAH (bounds the
+# depth, hence the traversal stack, on adversarial inputs).
+_SAH_MAX_LEVELS = 48
+
+
+def _sah_binary(tlo, thi, width):
+    """Top-down binary SAH tree over triangles already sorted along a Morton curve.
+
+    Every node is a contiguous range of the sorted list; a node of more than `width`
+    triangles is split at the position (any of them) minimising
+    ``area(left) * ceil(n_left / width) + area(right) * ceil(n_right / width)`` (leaf-count
+    SAH: leaves always hold up to `width` triangles). All nodes of a level are split together
+    with segmented running min/max passes over their triangles' boxes (vectorized numpy).
+
+    tlo, thi: (n, 3) float64 triangle boxes in sorted order. Returns (start, count, left,
+    right, level) per binary node (node 0 the root; left = right = -1 for leaves; nodes of
+    each level are contiguous and ordered by start).
+    """
+    n = len(tlo)
+    cap = 2 * n + 1
+    b_start = np.zeros(cap, np.int64)
+    b_count = np.zeros(cap, np.int64)
+    b_left = np.full(cap, -1, np.int64)
+    b_right = np.full(cap, -1, np.int64)
+    b_level = np.zeros(cap, np.int64)
+    b_count[0] = n
+    n_nodes = 1
+    lo0 = tlo.min(axis=0)
+    tlo = tlo - lo0
+    thi = thi - lo0
+    big = 2.0 * float(np.max(thi)) + 1.0
+    active = np.array([0], np.int64) if n > width else np.zeros(0, np.int64)
+    level = 0
+    while active.size:
+        s, m = b_start[active], b_count[active]
+        k = len(active)
+        first = np.concatenate([[0], np.cumsum(m)[:-1]])
+        total = int(m.sum())
+        seg = np.repeat(np.arange(k, dtype=np.int64), m)
+        pos = np.arange(total, dtype=np.int64) - first[seg]
+        if level < _SAH_MAX_LEVELS:
+            idx = s[seg] + pos
+            lo, hi = tlo[idx], thi[idx]
+            pre = _half_area(_seg_cummin(lo, seg, big), _seg_cummax(hi, seg, big))
+            rseg = (k - 1) - seg[::-1]
+            suf = _half_area(
+                _seg_cummin(lo[::-1], rseg, big), _seg_cummax(hi[::-1], rseg, big)
+            )[::-1]
+            # Split after element e: left = segment start .. e, right = e + 1 .. end.
+            n_left = pos + 1
+            n_right = m[seg] - n_left
+            cost = np.empty(total)
+            cost[:-1] = pre[:-1] * -(-n_left[:-1] // width) + suf[1:] * -(-n_right[:-1] // width)
+            cost[first + m - 1] = np.inf
+            best = np.minimum.reduceat(cost, first)
+            cand = np.flatnonzero(cost <= best[seg])
+            cseg = seg[cand]
+            keep = np.concatenate([[True], cseg[1:] != cseg[:-1]])
+            split = pos[cand[keep]] + 1  # left count
+        else:
+            split = -(-(m // 2) // width) * width
+        split = np.clip(split, 1, m - 1)
+        left = n_nodes + 2 * np.arange(k)
+        right = left + 1
+        b_left[active], b_right[active] = left, right
+        b_start[left], b_count[left] = s, split
+        b_start[right], b_count[right] = s + split, m - split
+        b_level[n_nodes : n_nodes + 2 * k] = level + 1
+        n_nodes += 2 * k
+        kids = np.stack([left, right], axis=1).ravel()
+        active = kids[b_count[kids] > width]
+        level += 1
+    sl = slice(0, n_nodes)
+    return b_start[sl], b_count[sl], b_left[sl], b_right[sl], b_level[sl]
+
+
+def _build_tree(tri_sorted, width, method):
+    """Host tree over Morton-sorted triangles: (level_nodes, kids, start, count, lo, hi).
+
+    Returns a wide tree as per-level lists of binary-node ids (level 0 = [root]) and, for
+    each binary node, its triangle range (start, count) and exact float64 box; `kids[b]` is
+    the (width,) array of wide children of an inner wide node b (-1 padded).
+    """
+    vlo = tri_sorted.min(axis=1)
+    vhi = tri_sorted.max(axis=1)
+    if method == "sah":
+        start, count, left, right, level = _sah_binary(vlo, vhi, width)
+    else:
+        raise AssertionError(method)
+    # Exact boxes bottom-up: leaves from their triangles, inner nodes from their children.
+    n_b = len(start)
+    blo = np.empty((n_b, 3))
+    bhi = np.empty((n_b, 3))
+    leaf = left < 0
+    lid = np.flatnonzero(leaf)
+    order = lid[np.argsort(start[lid])]
+    bounds = np.stack([start[order], start[order] + count[order]], axis=1).ravel()
+    vlo_p = np.concatenate([vlo, vlo[-1:]])
+    vhi_p = np.concatenate([vhi, vhi[-1:]])
+    blo[order] = np.minimum.reduceat(vlo_p, bounds, axis=0)[::2]
+    bhi[order] = np.maximum.reduceat(vhi_p, bounds, axis=0)[::2]
+    for lev in range(int(level.max()), -1, -1):
+        ids = np.flatnonzero((level == lev) & ~leaf)
+        blo[ids] = np.minimum(blo[left[ids]], blo[right[ids]])
+        bhi[ids] = np.maximum(bhi[left[ids]], bhi[right[ids]])
+    area = _half_area(blo, bhi)
+
+    # Collapse to `width` children per node: open the largest-area inner child until full.
+    levels = [np.array([0], np.int64)]
+    kids_of = {}
+    while True:
+        cur = levels[-1]
+        inner = cur[left[cur] >= 0]
+        if not inner.size:
+            break
+        kids = np.full((len(inner), width), -1, np.int64)
+        kids[:, 0], kids[:, 1] = left[inner], right[inner]
+        rows = np.arange(len(inner))
+        for slot in range(2, width):
+            ok = kids >= 0
+            kk = np.maximum(kids, 0)
+            openable = ok & (left[kk] >= 0)
+            score = np.where(openable, area[kk], -1.0)
+            j = np.argmax(score, axis=1)
+            go = openable[rows, j]
+            victim = kids[rows, j]
+            kids[go, slot] = right[victim[go]]
+            kids[go, j[go]] = left[victim[go]]
+        key = np.where(kids >= 0, start[np.maximum(kids, 0)], np.iinfo(np.int64).max)
+        kids = np.take_along_axis(kids, np.argsort(key, axis=1, kind="stable"), axis=1)
+        kids_of[len(levels) - 1] = (inner, kids)
+        levels.append(kids[kids >= 0])
+    return levels, kids_of, start, count, left, blo, bhi
+
+
+def build_bvh(vertices, faces, *, width: int = 4, method: str = "sah") -> Bvh:
     """Build a wide BVH over a triangle mesh (host, numpy; returns jax arrays).
 
     vertices: (n_vertices, 3) float, metres, finite.
@@ -158,9 +314,16 @@ def build_bvh(vertices, faces, *, width: int = 4) -> Bvh:
     width: branching factor and triangles per leaf, 2 <= width <= 16 (4 measured fastest on
         the CPU; see experiments/bench_raycast.py).
 
+    method: 'sah' (default: top-down surface-area-heuristic splits of the Morton-sorted
+        triangles, collapsed to `width`-wide nodes) or 'morton' (the older bottom-up
+        grouping of `width` consecutive Morton-sorted triangles / nodes, all leaves at one
+        depth).
+
     Returns a `Bvh` whose arrays live on the default device. Degenerate faces are kept (they
     are never hit) so that face indices are preserved.
     """
+    if method not in ("sah", "morton"):
+        raise ValueError(f"build_bvh.method must be 'sah' or 'morton', got {method!r}")
     if not isinstance(width, int) or not 2 <= width <= 16:
         raise ValueError(f"build_bvh.width must be an integer in [2, 16], got {width!r}")
     vertices = np.asarray(vertices, dtype=np.float64)
@@ -187,6 +350,8 @@ def build_bvh(vertices, faces, *, width: int = 4) -> Bvh:
     normals = np.where(norm > 0, normals / np.where(norm > 0, norm, 1.0), 0.0)
 
     order = _morton_order(tri64.mean(axis=1))
+    if method == "sah":
+        return _build_sah(tri, order, normals, width, vertices)
     n_leaves = -(-n_faces // width)
     n_slots = n_leaves * width
     tri_ids = np.full(n_slots, -1, dtype=np.int32)
@@ -253,13 +418,73 @@ def build_bvh(vertices, faces, *, width: int = 4) -> Bvh:
     )
 
 
+def _build_sah(tri, order, normals, width, vertices) -> Bvh:
+    """The wide BVH records of `_build_tree` (see `build_bvh`)."""
+    n_faces = len(tri)
+    levels, kids_of, start, count, left, blo, bhi = _build_tree(
+        tri.astype(np.float64)[order], width, "sah"
+    )
+    sizes = [len(lv) for lv in levels]
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    n_nodes = int(offsets[-1])
+    all_b = np.concatenate(levels)  # binary id of each wide node, in storage order
+    is_leaf = left[all_b] < 0
+    leaf_nodes = np.flatnonzero(is_leaf)
+    n_leaves = len(leaf_nodes)
+    child = np.zeros(n_nodes, dtype=np.int64)
+    child[leaf_nodes] = -1 - np.arange(n_leaves)
+
+    # Leaves: triangle slots leaf_index * width + j.
+    lb = all_b[leaf_nodes]
+    cnt = count[lb]
+    rep = np.repeat(np.arange(n_leaves), cnt)
+    j = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    slots = rep * width + j
+    src = start[lb][rep] + j
+    tri_ids = np.full(n_leaves * width, -1, dtype=np.int32)
+    tri_ids[slots] = order[src]
+    leaf_tris = np.zeros((n_leaves * width, 9), dtype=np.float32)
+    leaf_tris[slots] = tri[order[src]].reshape(-1, 9)
+
+    nodes = np.zeros((n_nodes, width, 9), dtype=np.float32)
+    nodes[leaf_nodes] = leaf_tris.reshape(n_leaves, width, 9)
+    pad = _BOX_PAD_REL * float(np.max(np.abs(vertices))) + 1e-6
+    for k, (_, kids) in kids_of.items():
+        # Wide nodes of level k that are inner, in level order; their kids go to level k + 1.
+        pos_in_level = np.flatnonzero(left[levels[k]] >= 0)
+        nk = (kids >= 0).sum(axis=1)
+        first = offsets[k + 1] + np.concatenate([[0], np.cumsum(nk)[:-1]])
+        rows = offsets[k] + pos_in_level
+        child[rows] = first
+        kk = np.maximum(kids, 0)
+        valid = (kids >= 0)[..., None]
+        rec_lo = np.where(valid, blo[kk] - pad, np.inf)
+        rec_hi = np.where(valid, bhi[kk] + pad, -np.inf)
+        nodes[rows, :, 0:3] = np.nextafter(rec_lo.astype(np.float32), np.float32(-np.inf))
+        nodes[rows, :, 3:6] = np.nextafter(rec_hi.astype(np.float32), np.float32(np.inf))
+    depth = len(kids_of)
+    return Bvh(
+        nodes=jnp.asarray(nodes),
+        child=jnp.asarray(child.astype(np.int32)),
+        tri_ids=jnp.asarray(tri_ids),
+        face_normals=jnp.asarray(normals.astype(np.float32)),
+        width=width,
+        depth=depth,
+        n_faces=n_faces,
+    )
+
+
 def bvh_triangles(bvh: Bvh) -> np.ndarray:
     """(n_faces, 3, 3) float32, metres: the triangles of the input faces, in input order (host).
 
     Read back from the BVH's leaves, so it is exactly what the kernel intersects.
     """
     w = bvh.width
-    leaves = np.asarray(bvh.nodes[bvh.n_nodes - (len(bvh.tri_ids) // w) :]).reshape(-1, 3, 3)
+    child = np.asarray(bvh.child)
+    leaf_nodes = np.flatnonzero(child < 0)
+    leaves = np.zeros((len(bvh.tri_ids) // w, w, 9), dtype=np.float32)
+    leaves[-1 - child[leaf_nodes]] = np.asarray(bvh.nodes)[leaf_nodes]
+    leaves = leaves.reshape(-1, 3, 3)
     ids = np.asarray(bvh.tri_ids)
     out = np.zeros((bvh.n_faces, 3, 3), dtype=np.float32)
     keep = ids >= 0
