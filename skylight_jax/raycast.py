@@ -138,6 +138,11 @@ def _spread_bits_21(x: np.ndarray) -> np.ndarray:
 
 def _morton_order(centroids: np.ndarray) -> np.ndarray:
     """Indices sorting points (n, 3) along a 63-bit Morton curve of their bounding cube."""
+    return _morton_sort(centroids)[0]
+
+
+def _morton_sort(centroids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(order, sorted codes) of points (n, 3) along a 63-bit Morton curve (uint64 codes)."""
     lo = centroids.min(axis=0)
     extent = float(np.max(centroids.max(axis=0) - lo))
     scale = (2**21 - 1) / extent if extent > 0 else 0.0
@@ -147,47 +152,70 @@ def _morton_order(centroids: np.ndarray) -> np.ndarray:
         | (_spread_bits_21(q[:, 1]) << np.uint64(1))
         | _spread_bits_21(q[:, 2])
     )
-    return np.argsort(code, kind="stable")
+    order = np.argsort(code, kind="stable")
+    return order, code[order]
 
 
-def _seg_cummin(v, seg, big):
-    """Running minimum of v (m, 3) restarting at every segment (seg (m,) non-decreasing ids).
+def _high_bit(x: np.ndarray) -> np.ndarray:
+    """Index of the highest set bit of each uint64 (int64; -1 for 0), exactly."""
+    y = x.astype(np.uint64)
+    r = np.zeros(y.shape, np.int64)
+    for sh in (32, 16, 8, 4, 2, 1):
+        m = (y >> np.uint64(sh)) != 0
+        r += np.where(m, sh, 0)
+        y = np.where(m, y >> np.uint64(sh), y)
+    return np.where(x == 0, -1, r)
 
-    Segment s is shifted down by s * big (big > the value range), so a running minimum over
-    the whole array never reaches back into an earlier segment. Approximate (float64 rounding
-    at the shifted magnitude); used only to score splits, never for the stored boxes.
+
+def _seg_extent(lo, hi, off):
+    """Extent (3, m) of the running box of each block's segment, from the segment's start.
+
+    lo, hi: (3, m) block boxes (coordinates >= 0); off: (m,) = segment id * big, with big
+    above the value range. Shifting segment s by s * big lets one running max / min over the
+    whole array restart at every segment (an earlier segment's values can never win).
+    Approximate (float64 rounding at the shifted magnitude): only for scoring splits.
     """
-    off = (seg * big)[:, None]
-    return np.minimum.accumulate(v - off, axis=0) + off
-
-
-def _seg_cummax(v, seg, big):
-    off = (seg * big)[:, None]
-    return np.maximum.accumulate(v + off, axis=0) - off
+    return (np.maximum.accumulate(hi + off, axis=1) - np.minimum.accumulate(lo - off, axis=1)
+            - 2.0 * off)
 
 
 def _half_area(lo, hi):
+    """Half surface area of boxes (..., 3)."""
     e = np.maximum(hi - lo, 0.0)
     return e[..., 0] * e[..., 1] + e[..., 1] * e[..., 2] + e[..., 2] * e[..., 0]
+
+
+def _half_area_ext(e):
+    """Half surface area from extents (3, m)."""
+    e = np.maximum(e, 0.0)
+    return e[0] * e[1] + e[1] * e[2] + e[2] * e[0]
 
 
 # Binary levels after which a segment is split in the middle instead of by SAH (bounds the
 # depth, hence the traversal stack, on adversarial inputs).
 _SAH_MAX_LEVELS = 48
+# A segment of up to _SAH_EXACT triangles tries every split position; a larger one only the
+# boundaries of Morton cells up to _SAH_CELL_BITS code bits below its own common prefix
+# (<= 2^_SAH_CELL_BITS candidates). Along a Z-curve, a split a few triangles off a cell
+# boundary drags stray triangles from far away into a child: evenly spaced candidates (every
+# m/256 triangles) cost 30 % more traversal steps in the measurements.
+_SAH_EXACT = 16
+_SAH_CELL_BITS = 3
 
 
-def _sah_binary(tlo, thi, width):
+def _sah_binary(tlo, thi, code, width):
     """Top-down binary SAH tree over triangles already sorted along a Morton curve.
 
     Every node is a contiguous range of the sorted list; a node of more than `width`
-    triangles is split at the position (any of them) minimising
+    triangles is split at the candidate position minimising
     ``area(left) * ceil(n_left / width) + area(right) * ceil(n_right / width)`` (leaf-count
-    SAH: leaves always hold up to `width` triangles). All nodes of a level are split together
-    with segmented running min/max passes over their triangles' boxes (vectorized numpy).
+    SAH: a leaf holds up to `width` triangles). Candidates: every position in small segments,
+    Morton-cell boundaries in large ones (`_SAH_EXACT`). All nodes of a level are split
+    together with segmented running min/max passes (vectorized numpy).
 
-    tlo, thi: (n, 3) float64 triangle boxes in sorted order. Returns (start, count, left,
-    right, level) per binary node (node 0 the root; left = right = -1 for leaves; nodes of
-    each level are contiguous and ordered by start).
+    tlo, thi: (n, 3) float64 triangle boxes in sorted order; code: (n,) uint64 sorted Morton
+    codes. Returns (start, count, left, right, level) per binary node (node 0 the root;
+    left = right = -1 for leaves).
     """
     n = len(tlo)
     cap = 2 * n + 1
@@ -199,37 +227,78 @@ def _sah_binary(tlo, thi, width):
     b_count[0] = n
     n_nodes = 1
     lo0 = tlo.min(axis=0)
-    tlo = tlo - lo0
-    thi = thi - lo0
-    big = 2.0 * float(np.max(thi)) + 1.0
+    # (3, n + 1): one padding column so that reduceat may be given the end index n.
+    LO = np.ascontiguousarray(np.concatenate([tlo - lo0, tlo[-1:] - lo0]).T)
+    HI = np.ascontiguousarray(np.concatenate([thi - lo0, thi[-1:] - lo0]).T)
+    big = 2.0 * float(np.max(HI)) + 1.0
+    # hb[i]: highest bit in which codes i - 1 and i differ (-1: equal; hb[0] unused).
+    hb = np.concatenate([[64], _high_bit(code[1:] ^ code[:-1])]).astype(np.int8)
     active = np.array([0], np.int64) if n > width else np.zeros(0, np.int64)
     level = 0
     while active.size:
         s, m = b_start[active], b_count[active]
         k = len(active)
-        first = np.concatenate([[0], np.cumsum(m)[:-1]])
-        total = int(m.sum())
-        seg = np.repeat(np.arange(k, dtype=np.int64), m)
-        pos = np.arange(total, dtype=np.int64) - first[seg]
         if level < _SAH_MAX_LEVELS:
-            idx = s[seg] + pos
-            lo, hi = tlo[idx], thi[idx]
-            pre = _half_area(_seg_cummin(lo, seg, big), _seg_cummax(hi, seg, big))
-            rseg = (k - 1) - seg[::-1]
-            suf = _half_area(
-                _seg_cummin(lo[::-1], rseg, big), _seg_cummax(hi[::-1], rseg, big)
-            )[::-1]
-            # Split after element e: left = segment start .. e, right = e + 1 .. end.
-            n_left = pos + 1
+            # Block starts: every element of a small segment, the cell boundaries of a large.
+            bstart = np.zeros(0, np.int64)
+            small = m <= _SAH_EXACT
+            parts = []
+            if small.any():
+                ms = m[small]
+                e0 = np.repeat(s[small] - (np.cumsum(ms) - ms), ms)
+                parts.append(e0 + np.arange(int(ms.sum()), dtype=np.int64))
+            if (~small).any():
+                sl, ml = s[~small], m[~small]
+                top = _high_bit(code[sl] ^ code[sl + ml - 1])
+                thr = np.where(top < 0, -1, top - _SAH_CELL_BITS)
+                e0 = np.repeat(sl - (np.cumsum(ml) - ml), ml)
+                idx = e0 + np.arange(int(ml.sum()), dtype=np.int64)
+                t_el = np.repeat(thr, ml)
+                keep = (hb[idx] >= t_el) | (t_el < 0)
+                keep[np.cumsum(ml) - ml] = True  # the segment starts
+                parts.append(idx[keep])
+            bstart = np.concatenate(parts) if len(parts) == 1 else np.sort(np.concatenate(parts))
+            seg_of_start = np.searchsorted(s, bstart, side="right") - 1
+            total = len(bstart)
+            nb = np.bincount(seg_of_start, minlength=k)
+            first = np.concatenate([[0], np.cumsum(nb)[:-1]])
+            seg = seg_of_start
+            bend = np.empty(total, np.int64)
+            bend[:-1] = bstart[1:]
+            last = first + nb - 1
+            bend[last] = s + m
+            if total == int(m.sum()):
+                blo, bhi = LO[:, bstart], HI[:, bstart]
+            else:
+                # One reduceat index per block, plus one per gap between segments (the
+                # finished ranges in between), whose results are dropped.
+                ends = s + m
+                gap = np.ones(k, bool)
+                gap[:-1] = ends[:-1] != s[1:]
+                bounds = np.concatenate([bstart, ends[gap]])
+                is_block = np.concatenate([np.ones(total, bool), np.zeros(int(gap.sum()), bool)])
+                o = np.argsort(bounds, kind="stable")
+                bounds, is_block = bounds[o], is_block[o]
+                sel = np.flatnonzero(is_block)
+                blo = np.minimum.reduceat(LO, bounds, axis=1)[:, sel]
+                bhi = np.maximum.reduceat(HI, bounds, axis=1)[:, sel]
+            off = seg * big
+            pre = _half_area_ext(_seg_extent(blo, bhi, off))
+            roff = ((k - 1) - seg[::-1]) * big
+            suf = _half_area_ext(_seg_extent(blo[:, ::-1], bhi[:, ::-1], roff))[::-1]
+            # Split after block e: left = segment start .. end of e, right = the rest.
+            n_left = bend - s[seg]
             n_right = m[seg] - n_left
             cost = np.empty(total)
             cost[:-1] = pre[:-1] * -(-n_left[:-1] // width) + suf[1:] * -(-n_right[:-1] // width)
-            cost[first + m - 1] = np.inf
+            cost[last] = np.inf
             best = np.minimum.reduceat(cost, first)
             cand = np.flatnonzero(cost <= best[seg])
             cseg = seg[cand]
             keep = np.concatenate([[True], cseg[1:] != cseg[:-1]])
-            split = pos[cand[keep]] + 1  # left count
+            split = n_left[cand[keep]]
+            # A segment whose candidates are all inf-cost (a single block) splits in the middle.
+            split = np.where(nb > 1, split, m // 2)
         else:
             split = -(-(m // 2) // width) * width
         split = np.clip(split, 1, m - 1)
@@ -247,7 +316,7 @@ def _sah_binary(tlo, thi, width):
     return b_start[sl], b_count[sl], b_left[sl], b_right[sl], b_level[sl]
 
 
-def _build_tree(tri_sorted, width, method):
+def _build_tree(tri_sorted, code, width, method):
     """Host tree over Morton-sorted triangles: (level_nodes, kids, start, count, lo, hi).
 
     Returns a wide tree as per-level lists of binary-node ids (level 0 = [root]) and, for
@@ -257,7 +326,7 @@ def _build_tree(tri_sorted, width, method):
     vlo = tri_sorted.min(axis=1)
     vhi = tri_sorted.max(axis=1)
     if method == "sah":
-        start, count, left, right, level = _sah_binary(vlo, vhi, width)
+        start, count, left, right, level = _sah_binary(vlo, vhi, code, width)
     else:
         raise AssertionError(method)
     # Exact boxes bottom-up: leaves from their triangles, inner nodes from their children.
@@ -349,9 +418,9 @@ def build_bvh(vertices, faces, *, width: int = 4, method: str = "sah") -> Bvh:
     norm = np.linalg.norm(normals, axis=1, keepdims=True)
     normals = np.where(norm > 0, normals / np.where(norm > 0, norm, 1.0), 0.0)
 
-    order = _morton_order(tri64.mean(axis=1))
+    order, code = _morton_sort(tri64.mean(axis=1))
     if method == "sah":
-        return _build_sah(tri, order, normals, width, vertices)
+        return _build_sah(tri, order, code, normals, width, vertices)
     n_leaves = -(-n_faces // width)
     n_slots = n_leaves * width
     tri_ids = np.full(n_slots, -1, dtype=np.int32)
@@ -418,11 +487,11 @@ def build_bvh(vertices, faces, *, width: int = 4, method: str = "sah") -> Bvh:
     )
 
 
-def _build_sah(tri, order, normals, width, vertices) -> Bvh:
+def _build_sah(tri, order, code, normals, width, vertices) -> Bvh:
     """The wide BVH records of `_build_tree` (see `build_bvh`)."""
     n_faces = len(tri)
     levels, kids_of, start, count, left, blo, bhi = _build_tree(
-        tri.astype(np.float64)[order], width, "sah"
+        tri.astype(np.float64)[order], code, width, "sah"
     )
     sizes = [len(lv) for lv in levels]
     offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
