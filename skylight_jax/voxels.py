@@ -42,8 +42,13 @@ Writes without contention losses
 --------------------------------
 The kernel is written for ONE ray (`ray_start`, `ray_visit`, `ray_advance`: exact DDA state,
 one voxel per step) and lifted with vmap; `_walk` is the one loop, stepping a chunk of rays in
-lockstep until all are finished. Rays are sorted by their clipped length first, so the rays of
-a chunk finish together (measured: ~75-95 % of lockstep steps are useful, vs 30-50 % unsorted).
+lockstep until all are finished. The state holds one scalar per axis (not (3,) vectors), so a
+batch is a set of contiguous (c,) vectors and the step is purely elementwise (measured 1.6x
+faster than (3,)-vector fields, which XLA laid out as (c, 3) with transposes and axis
+reductions in every step). Rays are ordered by their clipped length first, in groups of 8
+consecutive input rays, so the rays of a chunk finish together (measured: 93-98 % of lockstep
+steps are useful, vs 40-60 % in input order) while neighbours of a frame stay together (their
+gathers and scatters hit the same cache lines); each chunk starts its own rays inside the loop.
 Per-ray reductions (`traverse`, `visible_unseen`) keep a small carry per ray. Carving instead
 carves ONE shared flat model in place: at every step each live ray reads its voxel's state and,
 unless it is OCCUPIED (the ray stops there), writes EMPTY at that id; rays that do not write
@@ -54,6 +59,10 @@ no read-modify-write of a shared counter), and the result is exact and independe
 order and chunk size. Memory is the model plus a few hundred bytes per ray in flight: no
 ``(rays, max_steps)`` id buffer (measured 10-40x slower on CPU, the buffer being re-written
 per step) and no separate visited mask (reading and writing one array halved the walk time).
+With several devices (`carve`'s ``devices``), each carves a share of the rays into its own
+copy of the start model and the copies are merged by an elementwise max: exact for the same
+reason (states only grow, UNSEEN < EMPTY < OCCUPIED). One XLA:CPU device runs a loop on one
+core, so this is how carving uses every core of a CPU.
 Thanks to the spare slot every index is in bounds, so scatters and gathers are
 ``promise_in_bounds`` (on XLA:CPU ~10x faster than ``mode="drop"``, measured). The
 state order ``UNSEEN < EMPTY < OCCUPIED`` makes merging models an elementwise max.
@@ -167,33 +176,64 @@ def _is_traced(*xs) -> bool:
 
 
 class RayWalk(NamedTuple):
-    """The DDA state of ONE ray (batched with vmap: every field gains a leading axis).
+    """The DDA state of ONE ray, one scalar per axis (batched with vmap: every leaf gains one
+    leading axis, so a batch is a set of contiguous (c,) vectors, structure of arrays).
 
-    ijk: (3,) int32, the current voxel. face: (3,) float32, the next face crossed per axis
-    (grid units). t_next: (3,) float32, the ray parameter at that face (inf: never).
-    t: () float32, where the ray entered the current voxel. t_end: () float32, where the
-    clipped segment ends (``t >= t_end``: finished). g0, dg: (3,) float32, origin and
-    direction in grid units (dg = 1 on axes the ray does not move along). moving: (3,) bool.
-    n: () int32, voxels visited so far. stopped: () bool, a reduction asked to stop.
+    i: 3-tuple of () int32, the current voxel. t_next: 3-tuple of () float32, the ray
+    parameter where it crosses the next face of each axis (inf: never). t: () float32, where
+    it entered the current voxel. t_end: () float32, where the clipped segment ends
+    (``t >= t_end``: finished). g0, dg: 3-tuples of () float32, origin and direction in grid
+    units (dg = 1 on axes the ray does not move along; their t_next is inf). n: () int32,
+    voxels visited so far. stopped: () bool, a reduction asked to stop.
+
+    The next face of axis a is ``i[a] + 1`` when ``dg[a] > 0``, else ``i[a]``.
     """
 
-    ijk: jax.Array
-    face: jax.Array
-    t_next: jax.Array
+    i: tuple
+    t_next: tuple
     t: jax.Array
     t_end: jax.Array
-    g0: jax.Array
-    dg: jax.Array
-    moving: jax.Array
+    g0: tuple
+    dg: tuple
     n: jax.Array
     stopped: jax.Array
 
 
-def _t_face(w_g0, w_dg, moving, k):
+def _t_face(g0, dg, moving, k):
     # The one crossing-time function that clipping, the start voxel and every step use: one
     # rounding from the origin (no accumulated increments), monotone in k, so exact ties
     # (edges, corners) compare equal.
-    return jnp.where(moving, (k - w_g0) / w_dg, jnp.inf)
+    return jnp.where(moving, (k - g0) / dg, jnp.inf)
+
+
+def _clip(grid: VoxelGrid, origin, direction, t_max):
+    """Per-axis grid-unit origin/direction and the clipped parameter interval of one segment.
+
+    Returns (g0, dg, moving, t0, t1, active) with 3-tuples for the per-axis values.
+    """
+    f32 = jnp.float32
+    g0, dg, moving = [], [], []
+    t_in, t_out = [], []
+    for a in range(3):
+        g = (jnp.asarray(origin[a], f32) - f32(grid.origin[a])) / f32(grid.voxel_size)
+        d = jnp.asarray(direction[a], f32) / f32(grid.voxel_size)
+        pos = d > 0
+        mov = pos | (d < 0)
+        d = jnp.where(mov, d, 1.0)
+        n_a = f32(grid.shape[a])
+        inside = (g >= 0) & (g < n_a)
+        t_in.append(jnp.where(mov, _t_face(g, d, mov, jnp.where(pos, 0.0, n_a)),
+                              jnp.where(inside, -jnp.inf, jnp.inf)))
+        t_out.append(jnp.where(mov, _t_face(g, d, mov, jnp.where(pos, n_a, 0.0)),
+                               jnp.where(inside, jnp.inf, -jnp.inf)))
+        g0.append(g)
+        dg.append(d)
+        moving.append(mov)
+    t_max = jnp.asarray(t_max, f32)
+    t0 = jnp.maximum(jnp.maximum(jnp.maximum(t_in[0], t_in[1]), t_in[2]), 0.0)
+    t1 = jnp.minimum(jnp.minimum(jnp.minimum(t_out[0], t_out[1]), t_out[2]), t_max)
+    active = (t0 < t1) & (t_max > 0) & (moving[0] | moving[1] | moving[2])
+    return tuple(g0), tuple(dg), tuple(moving), jnp.where(active, t0, 0.0), t1, active
 
 
 def ray_start(grid: VoxelGrid, origin, direction, t_max) -> RayWalk:
@@ -203,42 +243,31 @@ def ray_start(grid: VoxelGrid, origin, direction, t_max) -> RayWalk:
     Returns the RayWalk positioned on the first voxel (finished at once when the segment has
     zero length or misses the grid).
     """
-    f32 = jnp.float32
-    shape_f = jnp.asarray(grid.shape, f32)
-    g0 = (jnp.asarray(origin, f32) - jnp.asarray(grid.origin, f32)) / grid.voxel_size
-    dg = jnp.asarray(direction, f32) / grid.voxel_size
-    t_max = jnp.asarray(t_max, f32)
-    pos = dg > 0
-    moving = pos | (dg < 0)
-    dg = jnp.where(moving, dg, 1.0)
-    step = jnp.where(moving, jnp.where(pos, 1.0, -1.0), 0.0)
-    t_face = functools.partial(_t_face, g0, dg, moving)
-
-    inside_slab = (g0 >= 0) & (g0 < shape_f)
-    t_in = jnp.where(moving, t_face(jnp.where(pos, 0.0, shape_f)),
-                     jnp.where(inside_slab, -jnp.inf, jnp.inf))
-    t_out = jnp.where(moving, t_face(jnp.where(pos, shape_f, 0.0)),
-                      jnp.where(inside_slab, jnp.inf, -jnp.inf))
-    t0 = jnp.maximum(jnp.max(t_in), 0.0)
-    t1 = jnp.minimum(jnp.min(t_out), t_max)
-    active = (t0 < t1) & (t_max > 0) & jnp.any(moving)
-    t0 = jnp.where(active, t0, 0.0)
-
-    # Starting voxel: the one in which the segment spends positive length right after t0;
-    # a +-1 correction makes the floor estimate agree with t_face.
-    est = jnp.floor(g0 + jnp.where(moving, t0 * dg, 0.0))
-    est = est + jnp.where(t_face(jnp.where(pos, est + 1.0, est)) <= t0, step, 0.0)
-    est = est - jnp.where(t_face(jnp.where(pos, est, est + 1.0)) > t0, step, 0.0)
-    est = jnp.clip(est, 0.0, shape_f - 1.0)
-    face = jnp.where(pos, est + 1.0, est)
-    return RayWalk(ijk=est.astype(jnp.int32), face=face, t_next=t_face(face), t=t0,
-                   t_end=jnp.where(active, t1, t0), g0=g0, dg=dg, moving=moving,
-                   n=jnp.int32(0), stopped=jnp.bool_(False))
+    g0, dg, moving, t0, t1, active = _clip(grid, origin, direction, t_max)
+    ijk, t_next = [], []
+    for a in range(3):
+        g, d, mov = g0[a], dg[a], moving[a]
+        pos = d > 0
+        step = jnp.where(mov, jnp.where(pos, 1.0, -1.0), 0.0)
+        # Starting voxel: the one in which the segment spends positive length right after
+        # t0; a +-1 correction makes the floor estimate agree with _t_face.
+        est = jnp.floor(g + jnp.where(mov, t0 * d, 0.0))
+        est = est + jnp.where(_t_face(g, d, mov, jnp.where(pos, est + 1.0, est)) <= t0, step, 0.0)
+        est = est - jnp.where(_t_face(g, d, mov, jnp.where(pos, est, est + 1.0)) > t0, step, 0.0)
+        est = jnp.clip(est, 0.0, float(grid.shape[a] - 1))
+        ijk.append(est.astype(jnp.int32))
+        t_next.append(_t_face(g, d, mov, jnp.where(pos, est + 1.0, est)))
+    return RayWalk(i=tuple(ijk), t_next=tuple(t_next), t=t0, t_end=jnp.where(active, t1, t0),
+                   g0=g0, dg=dg, n=jnp.int32(0), stopped=jnp.bool_(False))
 
 
-def ray_live(w: RayWalk, max_steps: int):
-    """() bool: the ray has a voxel to visit (not finished, not stopped, within budget)."""
-    return ~w.stopped & (w.t < w.t_end) & (w.n < max_steps)
+def ray_live(w: RayWalk, max_steps: int | None):
+    """() bool: the ray has a voxel to visit (not finished, not stopped, within budget).
+
+    max_steps None: no budget check (for budgets that no segment in the grid can reach).
+    """
+    live = ~w.stopped & (w.t < w.t_end)
+    return live if max_steps is None else live & (w.n < max_steps)
 
 
 def ray_overflow(w: RayWalk):
@@ -246,13 +275,19 @@ def ray_overflow(w: RayWalk):
     return ~w.stopped & (w.t < w.t_end)
 
 
+def _voxel_id(grid: VoxelGrid, i):
+    _, ny, nz = grid.shape
+    return (i[0] * ny + i[1]) * nz + i[2]
+
+
 def ray_visit(grid: VoxelGrid, w: RayWalk, model_flat=None) -> Visit:
     """The Visit record of the current voxel of one ray."""
-    voxel = grid.flat(w.ijk)
+    voxel = _voxel_id(grid, w.i)
     state = (jnp.zeros((), _STATE_DTYPE) if model_flat is None
              else model_flat.at[voxel].get(mode="clip").astype(_STATE_DTYPE))
-    t_exit = jnp.minimum(jnp.min(w.t_next), w.t_end)
-    return Visit(w.n, voxel, w.ijk, w.t, t_exit, state)
+    t_exit = jnp.minimum(jnp.minimum(jnp.minimum(w.t_next[0], w.t_next[1]), w.t_next[2]),
+                         w.t_end)
+    return Visit(w.n, voxel, jnp.stack(w.i), w.t, t_exit, state)
 
 
 def ray_advance(w: RayWalk, stop, live=True) -> RayWalk:
@@ -263,35 +298,47 @@ def ray_advance(w: RayWalk, stop, live=True) -> RayWalk:
     ray really visited its voxel; a ray that is not live keeps its t, n and stopped (the other
     fields may move on: they are not read again once the ray is not live).
     """
-    t_min = jnp.min(w.t_next)
-    cross = w.moving & (w.t_next == t_min)
-    step = jnp.where(w.dg > 0, 1, -1).astype(jnp.int32)
-    ijk = w.ijk + jnp.where(cross, step, 0)
-    face = w.face + jnp.where(cross, step, 0).astype(jnp.float32)
-    t_next = jnp.where(cross, _t_face(w.g0, w.dg, w.moving, face), w.t_next)
+    t_min = jnp.minimum(jnp.minimum(w.t_next[0], w.t_next[1]), w.t_next[2])
+    ijk, t_next = [], []
+    for a in range(3):
+        # An axis the ray does not move along has t_next = inf and never equals a finite
+        # t_min; when t_min is inf the ray has finished and its fields are not read again.
+        pos = w.dg[a] > 0
+        cross = w.t_next[a] == t_min
+        i = w.i[a] + jnp.where(cross, jnp.where(pos, 1, -1), 0).astype(jnp.int32)
+        face = (i + pos.astype(jnp.int32)).astype(jnp.float32)
+        ijk.append(i)
+        t_next.append(jnp.where(cross, (face - w.g0[a]) / w.dg[a], w.t_next[a]))
     live = jnp.asarray(live, bool)
-    return w._replace(ijk=ijk, face=face, t_next=t_next, t=jnp.where(live, t_min, w.t),
+    return w._replace(i=tuple(ijk), t_next=tuple(t_next), t=jnp.where(live, t_min, w.t),
                       n=w.n + live.astype(jnp.int32),
                       stopped=w.stopped | (jnp.asarray(stop, bool) & live))
 
 
-def ray_length_estimate(w: RayWalk):
-    """() float32: voxels the clipped segment crosses (its L1 length in voxels + 1)."""
-    return (w.t_end - w.t) * jnp.sum(jnp.where(w.moving, jnp.abs(w.dg), 0.0)) + 1.0
+def ray_length_estimate(grid: VoxelGrid, origin, direction, t_max):
+    """() float32: voxels the clipped segment crosses (its L1 length in voxels + 1; 0 when
+    it misses the grid). Cheaper than `ray_start` (no start voxel)."""
+    _, dg, moving, t0, t1, active = _clip(grid, origin, direction, t_max)
+    l1 = sum(jnp.where(m, jnp.abs(d), 0.0) for d, m in zip(dg, moving, strict=True))
+    return jnp.where(active, (t1 - t0) * l1 + 1.0, 0.0)
 
 
-def _walk(grid: VoxelGrid, walks: RayWalk, reduce_batch, carry, model_flat, max_steps: int):
+def _walk(grid: VoxelGrid, walks: RayWalk, reduce_batch, carry, model_flat, max_steps):
     """THE loop: step a batch of rays (leading axis) in lockstep until all are finished.
 
     reduce_batch(carry, visits, live) -> (carry, stop): `visits` is a batched Visit, `live`
     (c,) bool marks the rays that really visit a voxel this step; `stop` (c,) bool.
+    max_steps: int, or None when no segment can exhaust the budget (then the step count is
+    not checked, and XLA drops it when the reduction does not read ``visit.step``).
     Returns (walks, carry).
     """
-    # Inside the loop the per-axis fields are laid out (3, c), rays along the minor axis, so
-    # that every per-axis operation is a contiguous vector operation over rays.
-    visit = jax.vmap(ray_visit, in_axes=(None, _SOA, None))
-    advance = jax.vmap(ray_advance, in_axes=(_SOA, 0, 0), out_axes=_SOA)
-    live_of = jax.vmap(ray_live, in_axes=(_SOA, None))
+    # Every leaf of the batched RayWalk is a contiguous (c,) vector and every operation of
+    # the step is elementwise over rays (no (c, 3) arrays, no reductions over axes, no
+    # transposes): XLA fuses the step into a few loops (measured 1.6x faster than (3,)-vector
+    # fields batched as (c, 3) or (3, c) arrays).
+    visit = jax.vmap(ray_visit, in_axes=(None, 0, None))
+    advance = jax.vmap(ray_advance)
+    live_of = jax.vmap(ray_live, in_axes=(0, None))
 
     def cond(s):
         return jnp.any(live_of(s[0], max_steps))
@@ -303,19 +350,7 @@ def _walk(grid: VoxelGrid, walks: RayWalk, reduce_batch, carry, model_flat, max_
         carry, stop = reduce_batch(carry, visit(grid, w, model_flat), live)
         return advance(w, stop, live), carry
 
-    w, carry = jax.lax.while_loop(cond, body, (_move_axes(walks, 0, _SOA), carry))
-    return _move_axes(w, _SOA, 0), carry
-
-
-def _move_axes(w: RayWalk, src, dst) -> RayWalk:
-    src = RayWalk(*([src] * len(RayWalk._fields))) if isinstance(src, int) else src
-    dst = RayWalk(*([dst] * len(RayWalk._fields))) if isinstance(dst, int) else dst
-    return RayWalk(*(x if x.ndim < 2 else jnp.moveaxis(x, a, b)
-                     for x, a, b in zip(w, src, dst, strict=True)))
-
-
-# vmap axes of a batched RayWalk inside `_walk`: per-axis (3,) fields batched on axis 1.
-_SOA = RayWalk(ijk=1, face=1, t_next=1, t=0, t_end=0, g0=1, dg=1, moving=1, n=0, stopped=0)
+    return jax.lax.while_loop(cond, body, (walks, carry))
 
 
 def _lift(reduce: Reduce):
@@ -360,7 +395,7 @@ def traverse(
     Jittable and vmappable; `traverse_batch` is the chunked batch form. Tie-breaking and edge
     cases are described in the module docstring.
     """
-    steps = _steps(grid, max_steps)
+    steps = _budget(grid, max_steps)
     model_flat = None if model is None else jnp.ravel(model)
     w = jax.tree_util.tree_map(lambda x: x[None], ray_start(grid, origin, direction, t_max))
     carry = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], carry0)
@@ -374,6 +409,13 @@ def _steps(grid: VoxelGrid, max_steps) -> int:
     if steps < 1:
         raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
     return steps
+
+
+def _budget(grid: VoxelGrid, max_steps) -> int | None:
+    """The budget `_walk` checks: None when it is at least the most voxels any segment in the
+    grid visits (nx + ny + nz - 2), so it cannot bind."""
+    steps = _steps(grid, max_steps)
+    return None if steps >= default_max_steps(grid) - 2 else steps
 
 
 def _length_order(est, max_idx_bits: int = 22):
@@ -398,27 +440,43 @@ def _length_order(est, max_idx_bits: int = 22):
     return order.reshape(-1)[:n]
 
 
-def _sorted_chunks(grid: VoxelGrid, origins, directions, t_max, chunk: int):
-    """Start the rays, sorted by estimated length (so each lockstep chunk does similar work),
-    as (n_chunks, chunk) blocks of RayWalks; padding rays have t_max = 0 (finished at once).
+# Rays are ordered by length in groups of this many consecutive input rays (a group's key is
+# its longest ray). Neighbouring rays of a frame have similar lengths and cross the same
+# voxels, so whole groups keep the gathers and scatters of a chunk cache-friendly, and the sort
+# has 8x fewer keys. Measured on the paper scene's rover pass, 2048-ray chunks: lockstep
+# efficiency 0.98 (G = 1), 0.96 (8), 0.90 (32); lander 0.97 / 0.91 / 0.77.
+_GROUP = 8
 
-    Returns (blocks, order): ray ``order[i]`` of the input is ray i of the flattened blocks.
+
+def _ray_blocks(grid: VoxelGrid, origins, directions, t_max, chunk: int):
+    """The rays, ordered so that each lockstep chunk does similar work, as (n_chunks, chunk)
+    blocks of (origins, directions, t_max); padding rays have t_max = 0 (finished at once).
+    Each chunk starts its own rays (`ray_start`) inside the loop over chunks, so no start
+    state for all rays is ever held.
+
+    Returns (blocks, order): ray ``order[k]`` of the padded input is ray k of the flattened
+    blocks (a permutation of ``range(n_chunks * chunk)``; indices >= n are padding).
     """
-    start = jax.vmap(ray_start, in_axes=(None, 0, 0, 0))
     n = origins.shape[0]
-    order = _length_order(jax.vmap(ray_length_estimate)(start(grid, origins, directions, t_max)))
     n_chunks = max(1, -(-n // chunk))
     pad = n_chunks * chunk - n
+    origins = jnp.pad(origins, ((0, pad), (0, 0)))
+    directions = jnp.pad(directions, ((0, pad), (0, 0)))
+    t_max = jnp.pad(t_max, (0, pad))
+    group = _GROUP if chunk % _GROUP == 0 else 1
+    est = jax.vmap(ray_length_estimate, in_axes=(None, 0, 0, 0))(grid, origins, directions,
+                                                                 t_max)
+    groups = _length_order(jnp.max(est.reshape(-1, group), axis=1))
+    order = (groups[:, None] * group + jnp.arange(group, dtype=jnp.int32)).reshape(-1)
 
     def block(x):
         x = x.at[order].get(mode="promise_in_bounds")  # a permutation: in bounds
-        x = jnp.pad(x, ((0, pad),) + ((0, 0),) * (x.ndim - 1))
-        return x.reshape((n_chunks * chunk,) + x.shape[1:])
+        return x.reshape((n_chunks, chunk) + x.shape[1:])
 
-    # Permute the 7 input floats per ray and start again, rather than gathering the RayWalk.
-    walks = start(grid, block(origins), block(directions), block(t_max))
-    return jax.tree_util.tree_map(lambda x: x.reshape((n_chunks, chunk) + x.shape[1:]),
-                                  walks), order
+    return (block(origins), block(directions), block(t_max)), order
+
+
+_start_batch = jax.vmap(ray_start, in_axes=(None, 0, 0, 0))
 
 
 def traverse_batch(
@@ -443,27 +501,29 @@ def traverse_batch(
 
     Returns (carry, overflow): the carry pytree with a leading (n,) axis and (n,) bool.
     """
-    steps = _steps(grid, max_steps)
+    steps = _budget(grid, max_steps)
     origins = jnp.asarray(origins, jnp.float32)
     directions = jnp.asarray(directions, jnp.float32)
     n = origins.shape[0]
     t_max = jnp.broadcast_to(jnp.asarray(t_max, jnp.float32), (n,))
     chunk = min(default_chunk_size() if chunk_size is None else int(chunk_size), max(n, 1))
     model_flat = None if model is None else jnp.ravel(model)
-    blocks, order = _sorted_chunks(grid, origins, directions, t_max, chunk)
+    blocks, order = _ray_blocks(grid, origins, directions, t_max, chunk)
     carry_block = jax.tree_util.tree_map(
         lambda x: jnp.broadcast_to(jnp.asarray(x), (chunk,) + jnp.shape(x)), carry0)
     reduce_batch = _lift(reduce)
 
-    def one_chunk(w):
-        w, carry = _walk(grid, w, reduce_batch, carry_block, model_flat, steps)
+    def one_chunk(block):
+        w, carry = _walk(grid, _start_batch(grid, *block), reduce_batch, carry_block,
+                         model_flat, steps)
         return carry, jax.vmap(ray_overflow)(w)
 
     carry, overflow = jax.lax.map(one_chunk, blocks)
-    inverse = jnp.zeros_like(order).at[order].set(jnp.arange(n, dtype=order.dtype),
+    # Back to input order: ray k of the blocks is input ray order[k].
+    inverse = jnp.zeros_like(order).at[order].set(jnp.arange(order.shape[0], dtype=order.dtype),
                                                   mode="promise_in_bounds")
     return jax.tree_util.tree_map(
-        lambda x: x.reshape((-1,) + x.shape[2:])[:n].at[inverse].get(mode="promise_in_bounds"),
+        lambda x: x.reshape((-1,) + x.shape[2:]).at[inverse[:n]].get(mode="promise_in_bounds"),
         (carry, overflow))
 
 
@@ -485,8 +545,10 @@ def _carve_reduce(grid: VoxelGrid):
     """
 
     def reduce_batch(model, visits: Visit, live):
-        hit = model.at[visits.voxel].get(mode="clip") == OCCUPIED
-        ids = jnp.where(live & ~hit, visits.voxel, grid.size)
+        # Finished rays may have stepped out of the grid: they read the spare slot (UNSEEN).
+        ids = jnp.where(live, visits.voxel, grid.size)
+        hit = model.at[ids].get(mode="promise_in_bounds") == OCCUPIED
+        ids = jnp.where(hit, grid.size, ids)
         return model.at[ids].set(jnp.uint8(EMPTY), mode="promise_in_bounds"), hit
 
     return reduce_batch
@@ -571,17 +633,14 @@ def occupancy(grid: VoxelGrid, points, valid=None):
     return _occupancy(grid, points, valid)
 
 
-def _carve_impl(grid, origins, points, model, valid, miss_directions, miss_range, max_steps,
-                chunk_size):
-    steps = default_max_steps(grid) if max_steps is None else int(max_steps)
-    chunk = default_chunk_size() if chunk_size is None else int(chunk_size)
+def _carve_inputs(grid, origins, points, model, valid, miss_directions, miss_range):
+    """The flat start model (binned points over `model`, plus the spare slot) and each ray's
+    segment ``origin + t * direction, 0 <= t <= t_max``."""
     origins = jnp.asarray(origins, jnp.float32)
     points = jnp.asarray(points, jnp.float32)
     valid = jnp.asarray(valid, bool)
-    n = origins.shape[0]
     occ = _occupancy(grid, points, valid)
     occ = occ if model is None else jnp.maximum(jnp.asarray(model, _STATE_DTYPE), occ)
-
     directions = points - origins
     t_max = valid.astype(jnp.float32)
     if miss_directions is not None:
@@ -591,19 +650,90 @@ def _carve_impl(grid, origins, points, model, valid, miss_directions, miss_range
         directions = jnp.where(valid[:, None], directions,
                                miss_d * jnp.asarray(miss_range, jnp.float32))
         t_max = jnp.ones_like(t_max)
+    # One spare slot takes the writes of rays that do not carve this step (see `_mark`).
+    flat = jnp.concatenate([occ.reshape(-1), jnp.zeros(1, _STATE_DTYPE)])
+    return flat, origins, directions, t_max
 
-    chunk = min(chunk, max(n, 1))
-    blocks, _ = _sorted_chunks(grid, origins, directions, t_max, chunk)
 
-    def chunk_step(carry, w):
+def _carve_rays(grid, flat, origins, directions, t_max, max_steps, chunk_size):
+    """Carve segments into the flat model ``(size + 1,)``: returns (flat, overflow)."""
+    steps = default_max_steps(grid) if max_steps is None else int(max_steps)
+    chunk = default_chunk_size() if chunk_size is None else int(chunk_size)
+    chunk = min(chunk, max(origins.shape[0], 1))
+    blocks, _ = _ray_blocks(grid, origins, directions, t_max, chunk)
+    budget = _budget(grid, steps)
+
+    def chunk_step(carry, block):
         model, overflow = carry
-        w, model = _walk(grid, w, _carve_reduce(grid), model, None, steps)
+        w, model = _walk(grid, _start_batch(grid, *block), _carve_reduce(grid), model, None,
+                         budget)
         return (model, overflow | jnp.any(jax.vmap(ray_overflow)(w))), None
 
-    # One spare slot takes the writes of rays that do not carve this step (see `_mark`).
-    init = (jnp.concatenate([occ.reshape(-1), jnp.zeros(1, _STATE_DTYPE)]), jnp.bool_(False))
-    (model, overflow), _ = jax.lax.scan(chunk_step, init, blocks)
-    return model[: grid.size].reshape(grid.shape), overflow
+    (flat, overflow), _ = jax.lax.scan(chunk_step, (flat, jnp.bool_(False)), blocks)
+    return flat, overflow
+
+
+def _carve_impl(grid, origins, points, model, valid, miss_directions, miss_range, max_steps,
+                chunk_size):
+    flat, origins, directions, t_max = _carve_inputs(grid, origins, points, model, valid,
+                                                     miss_directions, miss_range)
+    flat, overflow = _carve_rays(grid, flat, origins, directions, t_max, max_steps, chunk_size)
+    return flat[: grid.size].reshape(grid.shape), overflow
+
+
+_RAYS = "rays"
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "mesh", "max_steps", "chunk_size"))
+def _carve_sharded(grid: VoxelGrid, mesh, origins, points, model, valid, miss_directions,
+                   miss_range, *, max_steps, chunk_size):
+    """`carve_jit` with the rays split over the devices of a 1-D mesh.
+
+    Every device carves its share of the rays into its own copy of the start model (the
+    points of ALL rays binned, so every device stops at the same voxels); the copies are
+    merged by an elementwise max, which is exact because carving only ever writes EMPTY over
+    UNSEEN and the states are ordered UNSEEN < EMPTY < OCCUPIED.
+    """
+    from jax.sharding import PartitionSpec as P
+
+    flat, origins, directions, t_max = _carve_inputs(grid, origins, points, model, valid,
+                                                     miss_directions, miss_range)
+    n_dev = mesh.devices.size
+    pad = -origins.shape[0] % n_dev
+    origins = jnp.pad(origins, ((0, pad), (0, 0)))
+    directions = jnp.pad(directions, ((0, pad), (0, 0)))
+    t_max = jnp.pad(t_max, (0, pad))  # padding rays have zero length: they carve nothing
+
+    def per_device(o, d, t, start):
+        out, overflow = _carve_rays(grid, start, o, d, t, max_steps, chunk_size)
+        return out[None], overflow[None]
+
+    models, overflow = jax.shard_map(
+        per_device, mesh=mesh, in_specs=(P(_RAYS), P(_RAYS), P(_RAYS), P()),
+        out_specs=(P(_RAYS), P(_RAYS)), check_vma=False)(origins, directions, t_max, flat)
+    return jnp.max(models, axis=0)[: grid.size].reshape(grid.shape), jnp.any(overflow)
+
+
+def _carve_mesh(devices):
+    """The 1-D mesh `carve` splits its rays over, or None for one device.
+
+    devices: None (every local device of JAX's default backend), an int k (the first k of
+    them) or a sequence of devices.
+    """
+    from jax.sharding import Mesh
+
+    if devices is None or isinstance(devices, int | np.integer):
+        local = jax.local_devices()
+        if devices is not None:
+            if not 1 <= int(devices) <= len(local):
+                raise ValueError(f"devices must be in [1, {len(local)}] (the local devices), "
+                                 f"got {devices!r}")
+            local = local[: int(devices)]
+        devices = local
+    devices = list(devices)
+    if not devices:
+        raise ValueError("devices must name at least one device, got none")
+    return None if len(devices) == 1 else Mesh(np.asarray(devices), (_RAYS,))
 
 
 @functools.partial(jax.jit, static_argnames=("grid", "max_steps", "chunk_size"))
@@ -622,7 +752,8 @@ def carve_jit(grid: VoxelGrid, origins, points, model=None, valid=None, miss_dir
 
 
 def carve(grid: VoxelGrid, origins, points, model=None, valid=None, *, miss_directions=None,
-          miss_range=None, max_steps: int | None = None, chunk_size: int | None = None):
+          miss_range=None, max_steps: int | None = None, chunk_size: int | None = None,
+          devices=None):
     """Bin the points as OCCUPIED (on top of `model`), then carve each ray's free space.
 
     Each ray walks from its origin toward its point and marks the voxels it passes through
@@ -637,6 +768,12 @@ def carve(grid: VoxelGrid, origins, points, model=None, valid=None, *, miss_dire
         metres along `miss_directions` ((n, 3), any length). Off by default, as in the paper.
     max_steps, chunk_size: static budgets (defaults: `default_max_steps`,
         `default_chunk_size`); results do not depend on chunk_size.
+    devices: where the rays are carved: None (every local device of JAX's default backend),
+        an int k (the first k) or a sequence of devices. With several devices the rays are
+        split over them and the per-device models merged by a max (exact, see
+        `_carve_sharded`); results do not depend on the device count. A CPU shows one device
+        unless ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` is set before JAX
+        starts (the CLI sets it to the core count); then carving uses N cores.
 
     Returns (nx, ny, nz) uint8 states. Documented results: an empty batch returns the model
     (or an all-UNSEEN grid); a ray whose point equals its origin carves nothing.
@@ -671,10 +808,20 @@ def carve(grid: VoxelGrid, origins, points, model=None, valid=None, *, miss_dire
             if model is None:
                 return jnp.zeros(grid.shape, _STATE_DTYPE)
             return jnp.asarray(model, _STATE_DTYPE)
-    elif valid is None:
-        valid = jnp.ones(jnp.shape(origins)[:1], bool)
-    out, overflow = carve_jit(grid, origins, points, model, valid, miss_directions, miss_range,
-                              max_steps=max_steps, chunk_size=chunk_size)
+        mesh = _carve_mesh(devices)
+    else:
+        mesh = None  # under jit/vmap: the caller's transformation decides the placement
+        if valid is None:
+            valid = jnp.ones(jnp.shape(origins)[:1], bool)
+    if mesh is None:
+        out, overflow = carve_jit(grid, origins, points, model, valid, miss_directions,
+                                  miss_range, max_steps=max_steps, chunk_size=chunk_size)
+    else:
+        out, overflow = _carve_sharded(grid, mesh, origins, points, model, valid,
+                                       miss_directions, miss_range, max_steps=max_steps,
+                                       chunk_size=chunk_size)
+        # One array on the first device, like the one-device result (no mixed placements).
+        out = jax.device_put(out, mesh.devices.flat[0])
     if not traced and bool(overflow):
         raise RuntimeError(f"carve: a ray needed more than max_steps={max_steps} voxel steps; "
                            f"use the default budget {default_max_steps(grid)}")
@@ -682,7 +829,7 @@ def carve(grid: VoxelGrid, origins, points, model=None, valid=None, *, miss_dire
 
 
 def merge(grid: VoxelGrid, *sources, model=None, max_steps: int | None = None,
-          chunk_size: int | None = None):
+          chunk_size: int | None = None, devices=None):
     """Merge scans from several sources (lander + rover) into one model.
 
     The union of all sources' points is binned first, then every ray of every source is
@@ -691,7 +838,7 @@ def merge(grid: VoxelGrid, *sources, model=None, max_steps: int | None = None,
 
     sources: each a `Scan` (anything with ``origins``, ``points``, ``valid`` arrays, any
         leading batch axes, e.g. from ``scan_many``) or a tuple ``(origins, points[, valid])``.
-    model: optional prior states, as in `carve`.
+    model, max_steps, chunk_size, devices: as in `carve`.
     Returns (nx, ny, nz) uint8.
     """
     if not sources:
@@ -713,7 +860,8 @@ def merge(grid: VoxelGrid, *sources, model=None, max_steps: int | None = None,
         points.append(p)
         valid.append(v)
     return carve(grid, np.concatenate(origins), np.concatenate(points), model=model,
-                 valid=np.concatenate(valid), max_steps=max_steps, chunk_size=chunk_size)
+                 valid=np.concatenate(valid), max_steps=max_steps, chunk_size=chunk_size,
+                 devices=devices)
 
 
 # --------------------------------------------------------------------------------------------

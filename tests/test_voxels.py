@@ -312,12 +312,38 @@ def test_carve_jit_vmaps_over_passes(rays):
     assert not np.any(overflow)
 
 
-def test_carve_does_not_retrace(rays):
+@pytest.mark.parametrize("devices", [1, None])
+def test_carve_does_not_retrace(rays, devices):
     origins, points, valid = rays
-    V.carve(GRID, origins, points, valid=valid)
-    before = V.carve_jit._cache_size()
-    V.carve(GRID, origins + np.float32(0.01), points, valid=valid)
-    assert V.carve_jit._cache_size() == before
+    V.carve(GRID, origins, points, valid=valid, devices=devices)
+    before = V.carve_jit._cache_size(), V._carve_sharded._cache_size()
+    V.carve(GRID, origins + np.float32(0.01), points, valid=valid, devices=devices)
+    assert (V.carve_jit._cache_size(), V._carve_sharded._cache_size()) == before
+    assert sum(before) >= 1
+
+
+def test_carve_over_devices_equals_one_device(rays):
+    # conftest gives two host devices: the rays are split over them and the models merged.
+    assert len(jax.local_devices()) == 2
+    origins, points, valid = rays
+    o, p, v = origins[:59], points[:59], valid[:59]  # odd count: one padding ray
+    prior = np.zeros(GRID.shape, np.uint8)
+    prior[1, 2, :] = V.OCCUPIED
+    miss = np.tile(np.float32([[0.3, -1.0, 0.2]]), (59, 1))
+    kw = dict(model=prior, valid=v, miss_directions=miss, miss_range=2.5)
+    one = np.asarray(V.carve(GRID, o, p, devices=1, **kw))
+    two = V.carve(GRID, o, p, devices=2, **kw)
+    np.testing.assert_array_equal(np.asarray(two), one)
+    assert two.devices() == {jax.local_devices()[0]}
+    np.testing.assert_array_equal(np.asarray(V.carve(GRID, o, p, valid=v, devices=2)),
+                                  reference_carve(GRID, o, p, v))
+    assert {V.EMPTY, V.OCCUPIED} <= set(np.unique(one).tolist())
+
+
+@pytest.mark.parametrize("devices", [0, 3, []])
+def test_carve_bad_devices(devices):
+    with pytest.raises(ValueError, match="devices"):
+        V.carve(GRID, np.zeros((1, 3)), np.ones((1, 3)), devices=devices)
 
 
 def test_merge_order_independent(rays):
