@@ -112,6 +112,9 @@ def main(argv=None) -> int:
     """Console entry point; returns the exit status (2 for any user error)."""
     argv = sys.argv[1:] if argv is None else argv
     try:
+        from skylight_jax import parallel
+
+        parallel.use_host_cores()  # every CPU core a JAX device (carving, sweeps)
         return _main(argv)
     except (ConfigError, ValueError) as e:
         print(f"skylight-jax: error: {' '.join(str(e).split())}", file=sys.stderr)

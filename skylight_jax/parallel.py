@@ -6,6 +6,11 @@ devices, and, when the process was started under `jax.distributed`, the devices 
 The batch is padded to a multiple of the device count by repeating its last member; the pad is
 dropped from the outputs, so sharded and unsharded results are equal.
 
+CPU cores: one XLA:CPU device runs a loop (a carving walk, a traversal) on one core. With
+``XLA_FLAGS=--xla_force_host_platform_device_count=N`` set before JAX starts, the CPU shows N
+devices and everything sharded here, and `voxels.carve`, uses N cores. `use_host_cores` sets it
+(the CLI calls it; ``SKYLIGHT_HOST_DEVICES=1`` opts out).
+
 Multi-host launch: set ``SKYLIGHT_COORDINATOR=host:port``, ``SKYLIGHT_NUM_PROCESSES=N`` and
 ``SKYLIGHT_PROCESS_ID=i`` (or pass them to `init_distributed`) in each process, then run the
 same command everywhere. Every process computes its slice; all of them get the whole result.
@@ -47,6 +52,43 @@ def init_distributed(coordinator: str | None = None, num_processes: int | None =
     jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id)
     _initialized = True
     return True
+
+
+_HOST_FLAG = "--xla_force_host_platform_device_count"
+
+
+def _backends_started() -> bool:
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):  # unknown JAX internals: assume started
+        return True
+
+
+def use_host_cores(n: int | None = None) -> int | None:
+    """Expose the CPU's cores as `n` JAX host devices, if JAX has not started its backends.
+
+    n: devices to ask for (default: ``SKYLIGHT_HOST_DEVICES``, else the cores this process may
+    run on). Does nothing when XLA_FLAGS already sets a host device count, when n is 1, or
+    once JAX's backends are running (the flag is read only at start-up).
+    Returns the host device count that will be in effect, or None when left unchanged.
+    GPU runs are unaffected: the default backend stays the GPU; only CPU devices multiply.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _HOST_FLAG in flags or _backends_started():
+        return None
+    if n is None:
+        env = os.environ.get("SKYLIGHT_HOST_DEVICES")
+        if env and not env.strip().isdigit():
+            raise ValueError(f"SKYLIGHT_HOST_DEVICES must be an integer >= 1, got {env!r}")
+        n = int(env) if env else len(os.sched_getaffinity(0))
+    if n < 1:
+        raise ValueError(f"SKYLIGHT_HOST_DEVICES must be an integer >= 1, got {n!r}")
+    if n == 1:
+        return None
+    os.environ["XLA_FLAGS"] = f"{flags} {_HOST_FLAG}={n}".strip()
+    return n
 
 
 def batch_mesh(devices=None) -> Mesh:

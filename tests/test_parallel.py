@@ -76,3 +76,28 @@ def test_two_processes_jax_distributed(tmp_path):
         assert res["devices"] == 2
         np.testing.assert_allclose(res["y"], np.asarray(ref["y"]), rtol=1e-6)
         np.testing.assert_allclose(res["v"], np.asarray(ref["v"]), rtol=1e-6)
+
+
+def _fresh_python(code, **env_extra):
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env.update(JAX_PLATFORMS="cpu", **env_extra)
+    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_use_host_cores_in_a_fresh_process():
+    code = ("from skylight_jax import parallel; import jax; n = parallel.use_host_cores(); "
+            "print(n, len(jax.devices()), parallel.use_host_cores())")
+    out = _fresh_python(code, SKYLIGHT_HOST_DEVICES="3")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["3", "3", "None"]  # set once; a second call is a no-op
+    off = _fresh_python(code, SKYLIGHT_HOST_DEVICES="1")
+    assert off.stdout.split() == ["None", "1", "None"]
+
+
+def test_cli_bad_host_devices_exit_2():
+    out = _fresh_python("import sys; from skylight_jax import cli; "
+                        "sys.exit(cli.main(['keys']))", SKYLIGHT_HOST_DEVICES="two")
+    assert out.returncode == 2
+    assert out.stderr.strip().splitlines() == [
+        "skylight-jax: error: SKYLIGHT_HOST_DEVICES must be an integer >= 1, got 'two'"]
