@@ -34,8 +34,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax import voxels
+from skylight_jax import parallel, voxels
 from skylight_jax.grid import VoxelGrid
+
+parallel.use_host_cores()  # before JAX starts: every core a host device (carve uses them all)
 
 PIT_RADIUS = 30.0  # section 4.1: 30 m radius, about 40 m deep, 100 m square target area
 PIT_DEPTH = 40.0
@@ -177,12 +179,15 @@ def octomap_steps(origins, points, valid, voxel_size):
     return int(np.sum(np.ceil(d)))
 
 
-def time_jax(grid, origins, points, valid, repeats):
-    voxels.carve(grid, origins, points, valid=valid).block_until_ready()  # compile
+def time_jax(grid, origins, points, valid, repeats, devices=None):
+    def once():
+        return voxels.carve(grid, origins, points, valid=valid, devices=devices)
+
+    once().block_until_ready()  # compile
     best = np.inf
     for _ in range(repeats):
         t = time.perf_counter()
-        voxels.carve(grid, origins, points, valid=valid).block_until_ready()
+        once().block_until_ready()
         best = min(best, time.perf_counter() - t)
     return best
 
@@ -232,12 +237,15 @@ def bench_pass(name, frames, grid, repeats):
     valid = np.concatenate([f[2] for f in frames])
     n = len(origins)
     steps = voxel_steps(grid, origins, points, valid)
-    t_jax = time_jax(grid, origins, points, valid, repeats)
+    t_jax1 = time_jax(grid, origins, points, valid, repeats, devices=1)
+    t_jax = time_jax(grid, origins, points, valid, repeats)  # every local device
     t_oct, tree = time_octomap(frames, grid.voxel_size, repeats)
     o_steps = octomap_steps(origins, points, valid, grid.voxel_size)
     model = np.asarray(voxels.carve(grid, origins, points, valid=valid))
+    same = bool(np.array_equal(model, np.asarray(voxels.carve(grid, origins, points,
+                                                              valid=valid, devices=1))))
     return dict(name=name, frames=len(frames), rays=n, valid=int(valid.sum()), steps=steps,
-                t_jax=t_jax, t_oct=t_oct, octomap_own_steps=o_steps,
+                t_jax=t_jax, t_jax1=t_jax1, t_oct=t_oct, same=same, octomap_own_steps=o_steps,
                 agree=agreement(tree, model, grid))
 
 
@@ -273,29 +281,35 @@ def main(argv=None):
     if args.big_only:
         big_grid_run(args.frames_lander, args.frames_rover)
         return
-    print(f"# machine: {jax.devices()[0].platform}, {os.cpu_count()} cores "
-          f"(shared with other jobs: timings are noisy), jax {jax.__version__}")
+    n_dev = len(jax.local_devices())
+    print(f"# machine: {jax.devices()[0].platform}, {os.cpu_count()} cores, {n_dev} JAX "
+          f"device(s), jax {jax.__version__}, load average {os.getloadavg()[0]:.2f}")
     lander, rover, source, grids = passes(args.frames_lander, args.frames_rover)
     grid = grids[0.5]
     print(f"# rays from: {source}; grid {grid.shape} = {grid.size:,} voxels at 0.5 m; "
           f"best of {args.repeats}")
-    hdr = (f"{'pass':8s} {'frames':>6s} {'rays':>8s} {'steps':>11s} {'jax s':>8s} "
+    hdr = (f"{'pass':8s} {'frames':>6s} {'rays':>8s} {'steps':>11s} {'jax1 s':>8s} "
+           f"{'ratio1':>6s} {'jax s':>8s} "
            f"{'jax rays/s':>11s} {'jax steps/s':>12s} {'octo s':>8s} {'octo rays/s':>11s} "
            f"{'octo steps/s':>12s} {'ratio':>6s} {'octo own steps/s':>16s}")
     print(hdr)
     agree = []
     for name, frames in (("lander", lander), ("rover", rover)):
         r = bench_pass(name, frames, grid, args.repeats)
-        print(f"{name:8s} {r['frames']:6d} {r['rays']:8d} {r['steps']:11,d} {r['t_jax']:8.3f} "
+        print(f"{name:8s} {r['frames']:6d} {r['rays']:8d} {r['steps']:11,d} {r['t_jax1']:8.3f} "
+              f"{r['t_oct'] / r['t_jax1']:6.1f} {r['t_jax']:8.3f} "
               f"{r['rays'] / r['t_jax']:11.3g} {r['steps'] / r['t_jax']:12.3g} "
               f"{r['t_oct']:8.3f} {r['rays'] / r['t_oct']:11.3g} "
               f"{r['steps'] / r['t_oct']:12.3g} {r['t_oct'] / r['t_jax']:6.1f} "
               f"{r['octomap_own_steps'] / r['t_oct']:16.3g}")
+        agree.append(f"{name}: {n_dev}-device model identical to the 1-device model: "
+                     f"{r['same']}")
         agree.append(f"{name}: OctoMap agrees on {100 * r['agree'][voxels.EMPTY]:.1f} % of "
                      f"sampled EMPTY and {100 * r['agree'][voxels.OCCUPIED]:.1f} % of sampled "
                      f"OCCUPIED voxels")
-    print("# ratio = OctoMap time / JAX time for the same rays (same steps/s basis); "
-          "'octo own steps/s' counts OctoMap's unclipped beams")
+    print(f"# jax1 / ratio1: one JAX device (one core); jax / ratio: all {n_dev} device(s). "
+          "ratio = OctoMap time / JAX time for the same rays (same steps/s basis; OctoMap is "
+          "single-threaded); 'octo own steps/s' counts OctoMap's unclipped beams")
     for line in agree:
         print(f"# {line}")
     if not args.skip_big:
