@@ -123,10 +123,12 @@ _STATE_DTYPE = jnp.uint8
 # Rays stepped in lockstep per chunk. A chunk runs until its longest ray ends (rays are sorted
 # by length first), so small chunks waste fewer steps; CPUs want the per-step state of a chunk
 # in cache, GPUs want enough rays in flight to fill the device and to amortize the ~10 kernel
-# launches of each loop step. Measured on a 2-core CPU: 512-4096 are within noise of each
-# other, 32768 is 5-10x slower. The accelerator value is a design choice (not measured here:
-# no GPU in this session); at ~100 bytes of walk state per ray it is ~13 MB per chunk.
-_CHUNK_CPU = 1024
+# launches of each loop step. Measured on one core of the 2-core CPU, paper-scene carving
+# (rover / lander pass, best of 6): 512: 0.101 / 0.088 s, 1024: 0.090 / 0.084, 2048: 0.086 /
+# 0.081, 4096: 0.083 / 0.082, 8192: 0.086 / 0.085; 16384+ grows (cache). The accelerator value
+# is a design choice (not measured: no GPU lent); at ~100 bytes of walk state per ray it is
+# ~13 MB per chunk.
+_CHUNK_CPU = 4096
 _CHUNK_ACCELERATOR = 1 << 17
 
 
