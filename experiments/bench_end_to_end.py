@@ -22,6 +22,8 @@ import numpy as np
 
 from skylight_jax import experiment, parallel, sweeps
 
+parallel.use_host_cores()  # as the CLI does: every CPU core a JAX host device
+
 
 def rss_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
