@@ -351,22 +351,36 @@ def test_trace_is_jittable_and_vmappable(zoo, rays):
     )
 
 
-def test_bvh_structure():
-    mesh = heightfield()
-    bvh = build_bvh(mesh.vertices, mesh.faces)
+def check_bvh(bvh, mesh, min_kids=2):
+    """Structure invariants: every face in exactly one leaf slot, with its own vertices; every
+    inner record's box contains its child's content; children in range; the stack bound
+    holds on every root-to-leaf path."""
     w = bvh.width
     ids = np.asarray(bvh.tri_ids)
     np.testing.assert_array_equal(np.sort(ids[ids >= 0]), np.arange(len(mesh.faces)))
     np.testing.assert_array_equal(raycast.bvh_triangles(bvh), mesh.triangles.astype(np.float32))
     nodes, child = np.asarray(bvh.nodes), np.asarray(bvh.child)
-    assert bvh.depth >= 2 and child[0] >= 0
-    # Every inner node's recorded child box contains the child's content.
-    for k in np.nonzero(child >= 0)[0]:
+    leaves = -1 - child[child < 0]
+    np.testing.assert_array_equal(np.sort(leaves), np.arange(len(ids) // w))
+    # Padding slots hold all-zero (never hit) triangles.
+    for k in np.nonzero(child < 0)[0]:
+        slots = (-1 - child[k]) * w + np.arange(w)
+        assert np.all(nodes[k][ids[slots] < 0] == 0)
+    pushes = np.zeros(len(child), np.int64)  # stack entries pushed on the path to a node
+    seen = np.zeros(len(child), np.int64)
+    seen[0] = 1
+    for k in range(len(child)):  # parents precede their children (level order)
+        if child[k] < 0:
+            continue
+        n_kids = 0
         for j in range(w):
             c = child[k] + j
             lo, hi = nodes[k, j, :3], nodes[k, j, 3:6]
-            if c >= len(child) or not np.all(lo <= hi):
+            if not np.all(lo <= hi):
                 continue  # an empty padding box
+            assert c < len(child) and c > k
+            n_kids += 1
+            seen[c] += 1
             if child[c] < 0:  # a leaf: the box of its real triangles
                 slots = (-1 - child[c]) * w + np.arange(w)
                 v = nodes[c][ids[slots] >= 0].reshape(-1, 3)
@@ -375,3 +389,51 @@ def test_bvh_structure():
                 rows = nodes[c][nodes[c][:, 0] <= nodes[c][:, 3]]
                 blo, bhi = rows[:, :3].min(0), rows[:, 3:6].max(0)
             assert np.all(lo <= blo) and np.all(hi >= bhi)
+        assert n_kids >= min_kids
+        for j in range(n_kids):
+            pushes[child[k] + j] = pushes[k] + n_kids - 1
+    assert np.all(seen == 1)  # a tree: every node reached exactly once
+    assert pushes.max() + 1 <= bvh.stack_size
+
+
+@pytest.mark.parametrize("method", ["sah", "morton"])
+def test_bvh_structure(method):
+    mesh = heightfield(n=40)
+    bvh = build_bvh(mesh.vertices, mesh.faces, method=method)
+    assert bvh.depth >= 2 and np.asarray(bvh.child)[0] >= 0
+    # The Morton build's last node of a level may have a single child.
+    check_bvh(bvh, mesh, min_kids=2 if method == "sah" else 1)
+
+
+def test_sah_build_edge_cases(monkeypatch):
+    # Fewer faces than the width: the root is a leaf.
+    tiny = trimesh.creation.box().subdivide()
+    one = trimesh.Trimesh(tiny.vertices, tiny.faces[:3], process=False)
+    bvh = build_bvh(one.vertices, one.faces)
+    assert bvh.depth == 0 and bvh.n_nodes == 1
+    check_bvh(bvh, one)
+    # All centroids equal (equal Morton codes): splits still make progress.
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=(300, 3))
+    v = np.concatenate([v, -v, np.zeros((1, 3))])
+    f = np.stack([np.arange(300), np.arange(300, 600), np.full(300, 600)], 1)
+    same = trimesh.Trimesh(v, f, process=False)
+    check_bvh(build_bvh(same.vertices, same.faces), same)
+    # The median-split fallback for deep levels.
+    monkeypatch.setattr(raycast, "_SAH_MAX_LEVELS", 3)
+    mesh = heightfield(n=30)
+    check_bvh(build_bvh(mesh.vertices, mesh.faces), mesh)
+
+
+def test_sah_and_morton_trees_give_the_same_hits(zoo, rays):
+    mesh, bvh = zoo
+    old = build_bvh(mesh.vertices, mesh.faces, method="morton")
+    assert old.depth != bvh.depth or old.n_nodes != bvh.n_nodes
+    for name in MESHES:
+        o, d = aimed(rays, name)
+        a = cast(bvh, o, d, backend="jax")
+        b = cast(old, o, d, backend="jax")
+        # Same triangle test on the same float32 vertices: equal t; the triangle may differ
+        # only where two faces tie (a ray through a shared edge).
+        np.testing.assert_array_equal(a.t, b.t)
+        assert np.mean(a.triangle == b.triangle) >= 0.99
