@@ -3,9 +3,18 @@
 Two halves, kept apart:
 
 * `build_bvh` (host, numpy): sorts the triangles along a Morton curve of their centroids,
-  cuts the sorted list into leaves of `width` triangles and groups `width` consecutive nodes
-  into a parent, level by level, until one root is left. Every step is a vectorized numpy
-  pass, so 2.9 million triangles build in a few seconds. All leaves sit at the same depth.
+  then builds a binary tree top-down in which every node is a contiguous range of the sorted
+  list, split by the surface area heuristic (leaf-count SAH, leaves of up to `width`
+  triangles). A large range tries only the boundaries of Morton cells a few code bits below
+  its common prefix (a split a few triangles off a curve jump would drag far-away triangles
+  into a child), a small one every position. All ranges of a level are split together with
+  segmented running min/max passes, so the build is a few dozen vectorized numpy passes
+  (~11-16 s for 2.9 million triangles on one core). The binary tree is then collapsed to
+  `width`-wide nodes (a node adopts the children of its largest-area inner child until it has
+  `width`), stored level by level; leaves sit at various depths. On the paper scene this tree
+  takes ~17-19 traversal steps per ray against ~50 for the older build (kept as
+  ``method="morton"``: `width` consecutive sorted triangles per leaf, `width` consecutive
+  nodes per parent, all leaves at one depth).
 * `cast_rays` (jittable with the JAX backend): one ray's traversal is a near-first descent
   over a small fixed-size stack (`_step`, one node per step, `_cast_one` runs it to the end).
   It is lifted with `vmap` over a pool of `chunk_size` lanes; a lane whose ray is done takes
@@ -70,7 +79,8 @@ class Bvh:
         ``(lo_x, lo_y, lo_z, hi_x, hi_y, hi_z, 0, 0, 0)``, empty children have
         ``lo = +inf, hi = -inf``. Leaf: row j = triangle j's vertices ``(v0, v1, v2)``, padding
         triangles are all zero (degenerate, never hit). Node 0 is the root; nodes are stored
-        level by level.
+        level by level (a level may mix inner nodes and leaves), an inner node's children
+        after it.
     child: (n_nodes,) int32. Inner node: index of its first child (the children are
         contiguous). Leaf: ``-1 - leaf_index``; its triangle slots are
         ``leaf_index * width + j``.
@@ -79,8 +89,8 @@ class Bvh:
     face_normals: (n_faces, 3) float32, unit normals of the input faces (right-hand rule on
         the face's vertex order; zero for degenerate faces).
     width: static int, the branching factor and the triangles per leaf.
-    depth: static int, the number of inner levels above the leaves (0 when the root is a
-        leaf).
+    depth: static int, the largest number of inner nodes on a root-to-leaf path (0 when the
+        root is a leaf).
     n_faces: static int, the number of input faces.
     """
 
@@ -316,19 +326,19 @@ def _sah_binary(tlo, thi, code, width):
     return b_start[sl], b_count[sl], b_left[sl], b_right[sl], b_level[sl]
 
 
-def _build_tree(tri_sorted, code, width, method):
-    """Host tree over Morton-sorted triangles: (level_nodes, kids, start, count, lo, hi).
+def _build_tree(tri_sorted, code, width):
+    """Wide tree over Morton-sorted triangles (n, 3, 3) with sorted codes (n,) (host).
 
-    Returns a wide tree as per-level lists of binary-node ids (level 0 = [root]) and, for
-    each binary node, its triangle range (start, count) and exact float64 box; `kids[b]` is
-    the (width,) array of wide children of an inner wide node b (-1 padded).
+    Returns (levels, kids_of, start, count, left, blo, bhi): `levels[k]` the binary-node ids
+    of the wide nodes of level k (level 0 = [root]), in storage order; ``kids_of[k] = (inner,
+    kids)`` for the inner ones among them, `kids` (len(inner), width) their wide children's
+    binary ids in range order (-1 padded; these make up level k + 1, in order); and per
+    binary node its triangle range (start, count), left child (-1 for a leaf) and exact
+    float64 box (blo, bhi).
     """
     vlo = tri_sorted.min(axis=1)
     vhi = tri_sorted.max(axis=1)
-    if method == "sah":
-        start, count, left, right, level = _sah_binary(vlo, vhi, code, width)
-    else:
-        raise AssertionError(method)
+    start, count, left, right, level = _sah_binary(vlo, vhi, code, width)
     # Exact boxes bottom-up: leaves from their triangles, inner nodes from their children.
     n_b = len(start)
     blo = np.empty((n_b, 3))
@@ -382,11 +392,10 @@ def build_bvh(vertices, faces, *, width: int = 4, method: str = "sah") -> Bvh:
     faces: (n_faces, 3) int, vertex indices, n_faces >= 1.
     width: branching factor and triangles per leaf, 2 <= width <= 16 (4 measured fastest on
         the CPU; see experiments/bench_raycast.py).
-
     method: 'sah' (default: top-down surface-area-heuristic splits of the Morton-sorted
-        triangles, collapsed to `width`-wide nodes) or 'morton' (the older bottom-up
-        grouping of `width` consecutive Morton-sorted triangles / nodes, all leaves at one
-        depth).
+        triangles, collapsed to `width`-wide nodes; ~2.7x fewer traversal steps) or
+        'morton' (the older bottom-up grouping of `width` consecutive Morton-sorted
+        triangles / nodes, all leaves at one depth; a few times faster to build).
 
     Returns a `Bvh` whose arrays live on the default device. Degenerate faces are kept (they
     are never hit) so that face indices are preserved.
@@ -491,7 +500,7 @@ def _build_sah(tri, order, code, normals, width, vertices) -> Bvh:
     """The wide BVH records of `_build_tree` (see `build_bvh`)."""
     n_faces = len(tri)
     levels, kids_of, start, count, left, blo, bhi = _build_tree(
-        tri.astype(np.float64)[order], code, width, "sah"
+        tri.astype(np.float64)[order], code, width
     )
     sizes = [len(lv) for lv in levels]
     offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
