@@ -327,7 +327,7 @@ def _sah_binary(tlo, thi, code, width):
 
 
 def _build_tree(tri_sorted, code, width):
-    """Wide tree over Morton-sorted triangles (n, 3, 3) with sorted codes (n,) (host).
+    """Wide tree over Morton-sorted float32 triangles (n, 3, 3), sorted codes (n,) (host).
 
     Returns (levels, kids_of, start, count, left, blo, bhi): `levels[k]` the binary-node ids
     of the wide nodes of level k (level 0 = [root]), in storage order; ``kids_of[k] = (inner,
@@ -336,8 +336,8 @@ def _build_tree(tri_sorted, code, width):
     binary node its triangle range (start, count), left child (-1 for a leaf) and exact
     float64 box (blo, bhi).
     """
-    vlo = tri_sorted.min(axis=1)
-    vhi = tri_sorted.max(axis=1)
+    vlo = tri_sorted.min(axis=1).astype(np.float64)
+    vhi = tri_sorted.max(axis=1).astype(np.float64)
     start, count, left, right, level = _sah_binary(vlo, vhi, code, width)
     # Exact boxes bottom-up: leaves from their triangles, inner nodes from their children.
     n_b = len(start)
@@ -423,8 +423,19 @@ def build_bvh(vertices, faces, *, width: int = 4, method: str = "sah") -> Bvh:
     n_faces = faces.shape[0]
     tri64 = vertices[faces]  # (n_faces, 3, 3)
     tri = tri64.astype(np.float32)
-    normals = np.cross(tri64[:, 1] - tri64[:, 0], tri64[:, 2] - tri64[:, 0])
-    norm = np.linalg.norm(normals, axis=1, keepdims=True)
+    # Cross product written out per component: np.cross is ~5x slower on (n, 3) rows.
+    e1 = (tri64[:, 1] - tri64[:, 0]).T
+    e2 = (tri64[:, 2] - tri64[:, 0]).T
+    normals = np.stack(
+        [
+            e1[1] * e2[2] - e1[2] * e2[1],
+            e1[2] * e2[0] - e1[0] * e2[2],
+            e1[0] * e2[1] - e1[1] * e2[0],
+        ],
+        axis=1,
+    )
+    del e1, e2
+    norm = np.sqrt(np.einsum("ij,ij->i", normals, normals))[:, None]
     normals = np.where(norm > 0, normals / np.where(norm > 0, norm, 1.0), 0.0)
 
     order, code = _morton_sort(tri64.mean(axis=1))
@@ -500,7 +511,7 @@ def _build_sah(tri, order, code, normals, width, vertices) -> Bvh:
     """The wide BVH records of `_build_tree` (see `build_bvh`)."""
     n_faces = len(tri)
     levels, kids_of, start, count, left, blo, bhi = _build_tree(
-        tri.astype(np.float64)[order], code, width
+        tri[order], code, width
     )
     sizes = [len(lv) for lv in levels]
     offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
