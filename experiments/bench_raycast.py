@@ -26,14 +26,48 @@ interleaved). W = BVH width, L = lanes, R = traversal steps per refill.
     | L = 2048 / 4096 / 16384                                  | same / same / 3.6x slower   |
     | pop looking at the top two entries only (dropped)        | no gain over the full scan  |
 
-Full run (this script, defaults: W 4, L 4096, R 8), same machine and load:
+Tree and kernel measurements, 12 Dec 2026 (later), pinned to one core (`taskset -c 1`) while
+the other core ran another engineer's benchmarks (interleaved comparisons vary by +-15 %
+between runs; steps per ray are exact). Steps: lander / rover mean traversal steps per ray
+(node visits, 8 + 8 frames).
 
-    paper scene 2,940,002 triangles: BVH build 11.8 s; JAX compile 14.1 s (5.8 s on a
-    quieter moment); lander 28,179 rays/s vs Embree 286,760 (0.098); rover 34,629 vs
-    682,210 (0.051); all 2,097,152 rays 31,073 vs 403,791 rays/s, ratio 0.077; hit masks
-    agree on 100.000% of rays, t within 1e-4 t + 1e-4 on 100.000%; peak RSS 1.65 GB.
-    doubled 5,887,612 triangles: BVH build 20.9 s; ratio 0.049; JAX time per ray x1.14
-    (log2 growth x1.05, linear x2.00); peak RSS 3.58 GB.
+    | idea (kept unless noted)                                 | measured                   |
+    |----------------------------------------------------------|----------------------------|
+    | top-down SAH over the Morton order, collapsed to 4-wide, | steps 49.4 / 54.8 -> 19.6 /|
+    |   instead of bottom-up grouping (every split position)   |   21.8; 6.9e4 -> 1.7e5     |
+    |                                                          |   rays/s; build 4.4 -> 31 s|
+    | candidates every m/256 triangles in large segments       | steps 25.6 / 28.2: a split |
+    |   (dropped)                                              |   off a curve jump hurts   |
+    | candidates at Morton-cell boundaries 9 bits below the    | steps 18.6 / 21.3, build   |
+    |   segment prefix, every position up to 256 triangles     |   20 s                     |
+    | ... 3 bits, every position up to 16 (kept; 1-6 bits and  | steps 17.2 / 20.3 (others  |
+    |   8-64 triangles: 17.1-17.5 / 20.2-20.7)                 |   within 0.3), build 11-16s|
+    | SAH on triangle counts, not leaf counts (dropped)        | steps 17.15 / 20.27 but    |
+    |                                                          |   1.47 M nodes, not 1.27 M |
+    | collapse: open the child with most triangles / largest   | steps 17.7 / 20.9 and      |
+    |   area x triangles, not largest area (dropped)           |   17.4 / 20.7              |
+    | visits split: leaves 2.2 / 2.5, inner nodes 15.0 / 17.9  | so testing a leaf beside   |
+    |   per ray (max stack use 14 of 40)                       |   each inner step: <= 13 % |
+    | short 16-entry stack, overflowing rays re-traced with    | steps 5-10 % cheaper in a  |
+    |   the full one (dropped)                                 |   fixed-step test, but pool|
+    |                                                          |   1.28-1.30e5 vs 1.34e5/s  |
+    | one 4-index scatter per stack array, not 4 (dropped)     | 1.37e5 vs 1.66e5 rays/s    |
+    | L, R = 2048 / 4096 / 8192, 4 / 8 / 16 on 0.5 M rays      | 4096, 8 best (2048, 8 wins |
+    |                                                          |   only on 65 k-ray calls)  |
+    | rays to the sky (rover, 18 %): an early-out (not tried)  | 9.1 steps vs 22.8 for hits:|
+    |                                                          |   8 % of rover steps       |
+
+Full runs (this script, defaults: SAH build, W 4, L 4096, R 8), pinned to core 1, two runs a
+few minutes apart with the other core busy:
+
+    paper scene 2,940,002 triangles: BVH build 10.9 / 14.9 s (depth 13, 1,273,979 nodes);
+    JAX compile 2-3 s; lander 184,067 / 139,902 rays/s vs Embree 1,366,921 / 1,111,377
+    (0.135 / 0.126); rover 176,631 / 130,061 vs 1,507,079 / 1,332,108 (0.117 / 0.098); all
+    2,097,152 rays ratio 0.126 / 0.111; 17.2 / 18.9 steps per ray (lander / rover); hit masks
+    agree on 100.000% of rays, t within 1e-4 t + 1e-4 on 100.000%; peak RSS 2.3 GB.
+    doubled 5,887,612 triangles: BVH build 26.6 / 38.4 s; ratio 0.139 / 0.123; 17.7 / 20.1
+    steps per ray; JAX time per ray x1.19 / x0.87 (log2 growth x1.05, linear x2.00); peak
+    RSS 4.6 GB.
 
 (`--sweep` reruns the width, lanes and pool-vs-chunk rows on the current machine.)
 """
