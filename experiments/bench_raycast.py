@@ -1,12 +1,14 @@
 """Ray-casting benchmark on the paper scene: JAX kernel vs Embree, in one run, same machine.
 
 Prints: BVH build time; JAX compile time (separately); JAX and Embree rays/s and their ratio
-on 64 lander + 64 rover frames of 128 x 128; agreement of the two (hit masks, t); peak RSS;
+on 64 lander + 64 rover frames of 128 x 128; agreement of the two (hit masks, t); mean
+traversal steps per ray (every 8th ray); peak RSS;
 and the time per ray when the triangle count is doubled (it should grow like a logarithm).
 
     .venv/bin/python experiments/bench_raycast.py            # the issue's figures
     .venv/bin/python experiments/bench_raycast.py --sweep    # + the design-variant table
     .venv/bin/python experiments/bench_raycast.py --frames 8 --no-double   # quick look
+    .venv/bin/python experiments/bench_raycast.py --method morton          # the older tree
 
 Design measurements, 12 Dec 2026, on the 2-core CPU shared with other engineers' jobs (load
 average 7-9, so absolute timings are noisy; each comparison below was made within one process,
