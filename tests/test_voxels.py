@@ -316,9 +316,9 @@ def test_carve_jit_vmaps_over_passes(rays):
 def test_carve_does_not_retrace(rays, devices):
     origins, points, valid = rays
     V.carve(GRID, origins, points, valid=valid, devices=devices)
-    before = V.carve_jit._cache_size(), V._carve_sharded._cache_size()
+    before = V.carve_jit._cache_size(), V._carve_per_device._cache_size()
     V.carve(GRID, origins + np.float32(0.01), points, valid=valid, devices=devices)
-    assert (V.carve_jit._cache_size(), V._carve_sharded._cache_size()) == before
+    assert (V.carve_jit._cache_size(), V._carve_per_device._cache_size()) == before
     assert sum(before) >= 1
 
 
