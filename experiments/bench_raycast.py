@@ -86,8 +86,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax import raycast, sensors
+from skylight_jax import parallel, raycast, sensors
 from skylight_jax.scene import SceneConfig, make_scene
+
+parallel.use_host_cores()  # before JAX starts: every core a host device, as the CLI does
 
 
 def lander_poses(n: int, scene) -> sensors.Pose:
@@ -220,7 +222,19 @@ def bench_scene(cfg, n_frames, chunk, label, width=4, method="sah"):
         mask_agree, t_agree = agreement(hits_jax, hits_emb)
         steps = steps_per_ray(bvh, o, d, spec.max_range)
         n = len(o)
-        rows[name] = (n, t_compile, t_jax, t_emb)
+        n_dev = len(jax.local_devices())
+        t_dev = t_jax
+        if n_dev > 1:  # the same kernel with the rays split over every local device
+            def cast_all(o=o, d=d, r=spec.max_range):
+                return raycast.cast_rays(bvh, o, d, r, backend="jax", chunk_size=chunk).t
+
+            jax.block_until_ready(cast_all())  # compile
+            t_dev, t_all = timed(cast_all)
+            same = np.array_equal(np.asarray(t_all), np.asarray(hits_jax.t))
+            print(f"[{label}] {name:6s} {n_dev} devices: JAX {n / t_dev:,.0f} rays/s, "
+                  f"JAX/Embree {t_emb / t_dev:.3f}; t identical to one device: {same}",
+                  flush=True)
+        rows[name] = (n, t_compile, t_jax, t_emb, t_dev)
         print(
             f"[{label}] {name:6s} {n_frames} frames x {spec.n_rays} rays = {n:,}: "
             + (
@@ -238,10 +252,12 @@ def bench_scene(cfg, n_frames, chunk, label, width=4, method="sah"):
     n_all = sum(r[0] for r in rows.values())
     t_jax_all = sum(r[2] for r in rows.values())
     t_emb_all = sum(r[3] for r in rows.values())
+    t_dev_all = sum(r[4] for r in rows.values())
     print(
-        f"[{label}] all    {n_all:,} rays: JAX {n_all / t_jax_all:,.0f} rays/s, "
-        f"Embree {n_all / t_emb_all:,.0f} rays/s, ratio {t_emb_all / t_jax_all:.3f}; "
-        f"peak RSS {peak_rss_mb():,.0f} MB",
+        f"[{label}] all    {n_all:,} rays: JAX 1 device {n_all / t_jax_all:,.0f} rays/s, "
+        f"Embree {n_all / t_emb_all:,.0f} rays/s, ratio {t_emb_all / t_jax_all:.3f}; JAX "
+        f"{len(jax.local_devices())} device(s) {n_all / t_dev_all:,.0f} rays/s, ratio "
+        f"{t_emb_all / t_dev_all:.3f}; peak RSS {peak_rss_mb():,.0f} MB",
         flush=True,
     )
     return len(mesh.faces), t_jax_all / n_all, t_emb_all / n_all, bvh, scene

@@ -91,6 +91,32 @@ def use_host_cores(n: int | None = None) -> int | None:
     return n
 
 
+def local_mesh(devices=None, axis: str = BATCH_AXIS) -> Mesh | None:
+    """A 1-D mesh over local devices for splitting one call's rays, or None for one device.
+
+    devices: None (every local device of JAX's default backend), an int k (the first k of
+    them) or a sequence of devices.
+    """
+    if devices is None or isinstance(devices, int | np.integer):
+        local = jax.local_devices()
+        if devices is not None:
+            if not 1 <= int(devices) <= len(local):
+                raise ValueError(f"devices must be in [1, {len(local)}] (the local devices), "
+                                 f"got {devices!r}")
+            local = local[: int(devices)]
+        devices = local
+    devices = list(devices)
+    if not devices:
+        raise ValueError("devices must name at least one device, got none")
+    return None if len(devices) == 1 else Mesh(np.asarray(devices), (axis,))
+
+
+def gather_to_first(mesh: Mesh, tree):
+    """Copies every (sharded) array of `tree` onto the mesh's first device, as one array."""
+    first = mesh.devices.flat[0]
+    return jax.tree_util.tree_map(lambda x: jax.device_put(x, first), tree)
+
+
 def batch_mesh(devices=None) -> Mesh:
     """A 1-D mesh named ``batch`` over `devices` (default: every device of every process)."""
     devices = jax.devices() if devices is None else list(devices)

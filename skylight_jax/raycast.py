@@ -910,6 +910,23 @@ def _cast_jit(bvh, origins, directions, max_range, chunk_size, steps_per_iter=8)
     return _cast_chunked(bvh, origins, directions, t_limit, chunk_size, steps_per_iter)
 
 
+_RAYS = "rays"
+
+
+@functools.partial(jax.jit, static_argnames=("mesh", "chunk_size", "steps_per_iter"))
+def _cast_sharded(bvh, mesh, origins, directions, max_range, chunk_size, steps_per_iter=8):
+    """`_cast_jit` with the rays split over the devices of a 1-D mesh (the BVH replicated);
+    every device casts its share with the same kernel, so the hits are identical."""
+    from jax.sharding import PartitionSpec as P
+
+    def per_device(o, d, r, b):
+        return _cast_chunked(b, o, d, _t_limit(d, r), chunk_size, steps_per_iter)
+
+    return jax.shard_map(per_device, mesh=mesh, in_specs=(P(_RAYS), P(_RAYS), P(), P()),
+                         out_specs=P(_RAYS), check_vma=False)(origins, directions, max_range,
+                                                              bvh)
+
+
 def trace(
     bvh: Bvh,
     origins,
@@ -1092,6 +1109,7 @@ def cast_rays(
     *,
     backend: str = "auto",
     chunk_size: int | None = None,
+    devices=None,
 ) -> RayHits:
     """First hit of each ray against the mesh of `bvh`.
 
@@ -1106,6 +1124,11 @@ def cast_rays(
     chunk_size: lanes of the jax backend's refilled pool (default `default_chunk_size()`);
         results do not depend on it. The ray count is padded to a power of two (or a multiple
         of the lanes) so that varying n reuses a few compiled kernels.
+    devices: jax backend only: None (every local device of JAX's default backend), an int k
+        (the first k) or a sequence of devices; the rays are split over them (the BVH
+        replicated) and the hits gathered on the first. One XLA:CPU device casts on one core:
+        with ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (`parallel.use_host_cores`,
+        the CLI's default) a CPU casts on N cores. Results do not depend on it.
 
     A ray with a non-finite origin or direction, or a zero direction, is a miss. This entry
     validates on the host; inside `jit` / `vmap` call `trace` instead. Returns `RayHits` of
@@ -1133,17 +1156,27 @@ def cast_rays(
         )
     if backend == "embree":
         return _cast_embree(bvh, origins, directions, value)
+    from skylight_jax.parallel import gather_to_first, local_mesh
+
+    mesh = local_mesh(devices, _RAYS)
+    n_dev = 1 if mesh is None else mesh.devices.size
     chunk = chunk_size or default_chunk_size()
-    # Bucket the ray count (next power of two, then whole multiples of the lanes) so that
-    # callers with varying n reuse a few compiled kernels; padding rays have a zero direction
-    # (a miss that costs one step).
-    n_pad = max(64, 1 << (n - 1).bit_length()) if n <= chunk else -(-n // chunk) * chunk
+    # Bucket the ray count per device (next power of two, then whole multiples of the lanes)
+    # so that callers with varying n reuse a few compiled kernels; padding rays have a zero
+    # direction (a miss that costs one step).
+    per = -(-n // n_dev)
+    per_pad = max(64, 1 << (per - 1).bit_length()) if per <= chunk else -(-per // chunk) * chunk
+    n_pad = per_pad * n_dev
     o = jnp.asarray(origins, jnp.float32)
     d = jnp.asarray(directions, jnp.float32)
     if n_pad != n:
         o = jnp.pad(o, ((0, n_pad - n), (0, 0)))
         d = jnp.pad(d, ((0, n_pad - n), (0, 0)))
-    hits = _cast_jit(bvh, o, d, jnp.float32(value), min(chunk, n_pad))
+    if mesh is None:
+        hits = _cast_jit(bvh, o, d, jnp.float32(value), min(chunk, per_pad))
+    else:
+        hits = gather_to_first(mesh, _cast_sharded(bvh, mesh, o, d, jnp.float32(value),
+                                                   min(chunk, per_pad)))
     if n_pad != n:
         hits = RayHits(t=hits.t[:n], triangle=hits.triangle[:n], point=hits.point[:n])
     return hits

@@ -736,25 +736,10 @@ def _carve_sharded(grid: VoxelGrid, mesh, *args, max_steps, chunk_size):
 
 
 def _carve_mesh(devices):
-    """The 1-D mesh `carve` splits its rays over, or None for one device.
+    """The 1-D mesh `carve` splits its rays over, or None for one device."""
+    from skylight_jax.parallel import local_mesh
 
-    devices: None (every local device of JAX's default backend), an int k (the first k of
-    them) or a sequence of devices.
-    """
-    from jax.sharding import Mesh
-
-    if devices is None or isinstance(devices, int | np.integer):
-        local = jax.local_devices()
-        if devices is not None:
-            if not 1 <= int(devices) <= len(local):
-                raise ValueError(f"devices must be in [1, {len(local)}] (the local devices), "
-                                 f"got {devices!r}")
-            local = local[: int(devices)]
-        devices = local
-    devices = list(devices)
-    if not devices:
-        raise ValueError("devices must name at least one device, got none")
-    return None if len(devices) == 1 else Mesh(np.asarray(devices), (_RAYS,))
+    return local_mesh(devices, _RAYS)
 
 
 @functools.partial(jax.jit, static_argnames=("grid", "max_steps", "chunk_size"))

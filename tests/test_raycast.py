@@ -322,15 +322,35 @@ def test_chunk_size_invariance_and_vmap_equals_loop(zoo, rays):
         np.testing.assert_allclose(float(t), float(ref.t[i]), rtol=1e-6)
 
 
-def test_no_retrace_per_call(zoo, rays):
+@pytest.mark.parametrize("devices", [1, None])
+def test_no_retrace_per_call(zoo, rays, devices):
     _, bvh = zoo
     o, d = rays
-    cast(bvh, o, d, backend="jax")
-    before = raycast._cast_jit._cache_size()
+
+    def sizes():
+        return raycast._cast_jit._cache_size(), raycast._cast_sharded._cache_size()
+
+    cast(bvh, o, d, backend="jax", devices=devices)
+    before = sizes()
     for r in (1.0, 2.0, np.inf):
-        cast(bvh, o + np.float32(r), d, r, backend="jax")
-    cast(bvh, o[:700], d[:700], backend="jax")
-    assert raycast._cast_jit._cache_size() == before
+        cast(bvh, o + np.float32(r), d, r, backend="jax", devices=devices)
+    cast(bvh, o[:700], d[:700], backend="jax", devices=devices)
+    assert sizes() == before and sum(before) >= 1
+
+
+def test_rays_split_over_devices_equal_one_device(zoo, rays):
+    # conftest gives two host devices: the rays are split over them, the BVH replicated.
+    assert len(jax.local_devices()) == 2
+    _, bvh = zoo
+    o, d = aimed(rays, "overhang")
+    one = cast_rays(bvh, o[:1001], d[:1001], 30.0, backend="jax", devices=1)
+    two = cast_rays(bvh, o[:1001], d[:1001], 30.0, backend="jax", devices=2)
+    for a, b in zip(one, two, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert b.devices() == {jax.local_devices()[0]} and b.shape[0] == 1001
+    assert np.mean(np.asarray(one.triangle) >= 0) > 0.2
+    with pytest.raises(ValueError, match="devices"):
+        cast_rays(bvh, o, d, backend="jax", devices=3)
 
 
 def test_trace_is_jittable_and_vmappable(zoo, rays):
