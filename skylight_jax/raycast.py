@@ -927,6 +927,26 @@ def _cast_sharded(bvh, mesh, origins, directions, max_range, chunk_size, steps_p
                                                               bvh)
 
 
+_REPLICA_CACHE: dict = {}
+
+
+def _replicated(bvh: Bvh, mesh):
+    """The BVH placed on every device of `mesh` (copied once per BVH and mesh, cached by the
+    BVH's identity like the Embree scene): its arrays may be committed to one device."""
+    from jax.sharding import NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    key = (id(bvh.nodes), mesh)
+    hit = _REPLICA_CACHE.get(key)
+    if hit is not None and hit[0]() is bvh.nodes:
+        return hit[1]
+    replica = jax.device_put(bvh, NamedSharding(mesh, P()))
+    if len(_REPLICA_CACHE) >= 4:
+        _REPLICA_CACHE.clear()
+    _REPLICA_CACHE[key] = (weakref.ref(bvh.nodes), replica)
+    return replica
+
+
 def trace(
     bvh: Bvh,
     origins,
@@ -1175,8 +1195,13 @@ def cast_rays(
     if mesh is None:
         hits = _cast_jit(bvh, o, d, jnp.float32(value), min(chunk, per_pad))
     else:
-        hits = gather_to_first(mesh, _cast_sharded(bvh, mesh, o, d, jnp.float32(value),
-                                                   min(chunk, per_pad)))
+        from jax.sharding import NamedSharding
+        from jax.sharding import PartitionSpec as P
+
+        # Place the rays on the mesh (they may be committed to one device).
+        o, d = (jax.device_put(x, NamedSharding(mesh, P(_RAYS))) for x in (o, d))
+        hits = gather_to_first(mesh, _cast_sharded(_replicated(bvh, mesh), mesh, o, d,
+                                                   jnp.float32(value), min(chunk, per_pad)))
     if n_pad != n:
         hits = RayHits(t=hits.t[:n], triangle=hits.triangle[:n], point=hits.point[:n])
     return hits

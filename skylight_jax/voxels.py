@@ -727,6 +727,12 @@ def _carve_sharded(grid: VoxelGrid, mesh, *args, max_steps, chunk_size):
     (model, overflow). The merge copies each device's model to the first one (a memcpy on a
     CPU) and takes one max: measured ~4x cheaper than a max over the sharded stack inside
     the jitted computation (18 ms on the paper grid, a cross-device reduction)."""
+    from jax.sharding import NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    # Inputs may be committed to one device (a model from an earlier call): replicate them.
+    everywhere = NamedSharding(mesh, P())
+    args = [jax.device_put(a, everywhere) if isinstance(a, jax.Array) else a for a in args]
     models, overflow = _carve_per_device(grid, mesh, *args, max_steps=max_steps,
                                          chunk_size=chunk_size)
     first = mesh.devices.flat[0]

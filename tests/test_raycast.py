@@ -349,6 +349,11 @@ def test_rays_split_over_devices_equal_one_device(zoo, rays):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         assert b.devices() == {jax.local_devices()[0]} and b.shape[0] == 1001
     assert np.mean(np.asarray(one.triangle) >= 0) > 0.2
+    # Rays and a BVH committed to the first device are placed on the mesh.
+    first = jax.local_devices()[0]
+    committed = cast_rays(jax.device_put(bvh, first), jax.device_put(o[:1001], first),
+                          jax.device_put(d[:1001], first), 30.0, backend="jax", devices=2)
+    np.testing.assert_array_equal(np.asarray(committed.t), np.asarray(one.t))
     with pytest.raises(ValueError, match="devices"):
         cast_rays(bvh, o, d, backend="jax", devices=3)
 

@@ -337,6 +337,10 @@ def test_carve_over_devices_equals_one_device(rays):
     assert two.devices() == {jax.local_devices()[0]}
     np.testing.assert_array_equal(np.asarray(V.carve(GRID, o, p, valid=v, devices=2)),
                                   reference_carve(GRID, o, p, v))
+    # A model committed to the first device (an earlier result) is a valid prior.
+    again = V.carve(GRID, o[::-1], p[::-1], model=two, valid=v[::-1], devices=2)
+    np.testing.assert_array_equal(np.asarray(again), np.asarray(
+        V.carve(GRID, o[::-1], p[::-1], model=one, valid=v[::-1], devices=1)))
     assert {V.EMPTY, V.OCCUPIED} <= set(np.unique(one).tolist())
 
 
