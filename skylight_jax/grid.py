@@ -84,9 +84,12 @@ class VoxelGrid:
         return xp.all((ijk >= 0) & (ijk < shape), axis=-1)
 
     def flat(self, ijk):
-        """(...,) int32 flat C-order ids of integer indices (..., 3) (no bounds check)."""
+        """(...,) int32 flat C-order ids of integer indices (..., 3), or of a 3-tuple of
+        index arrays (i, j, k) (no bounds check)."""
         _, ny, nz = self.shape
-        return (ijk[..., 0] * ny + ijk[..., 1]) * nz + ijk[..., 2]
+        i, j, k = ijk if isinstance(ijk, tuple | list) else (ijk[..., 0], ijk[..., 1],
+                                                               ijk[..., 2])
+        return (i * ny + j) * nz + k
 
     def unflat(self, ids):
         """(..., 3) int32 indices of flat ids (...,)."""

@@ -277,14 +277,9 @@ def ray_overflow(w: RayWalk):
     return ~w.stopped & (w.t < w.t_end)
 
 
-def _voxel_id(grid: VoxelGrid, i):
-    _, ny, nz = grid.shape
-    return (i[0] * ny + i[1]) * nz + i[2]
-
-
 def ray_visit(grid: VoxelGrid, w: RayWalk, model_flat=None) -> Visit:
     """The Visit record of the current voxel of one ray."""
-    voxel = _voxel_id(grid, w.i)
+    voxel = grid.flat(w.i)
     state = (jnp.zeros((), _STATE_DTYPE) if model_flat is None
              else model_flat.at[voxel].get(mode="clip").astype(_STATE_DTYPE))
     t_exit = jnp.minimum(jnp.minimum(jnp.minimum(w.t_next[0], w.t_next[1]), w.t_next[2]),
