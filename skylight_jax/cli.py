@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from skylight_jax.config import ConfigError
+from skylight_jax.errors import ConfigError
 
 
 def _parser() -> argparse.ArgumentParser:

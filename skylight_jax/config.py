@@ -16,9 +16,7 @@ import types
 import typing
 from typing import Any
 
-
-class ConfigError(ValueError):
-    """A config key or value that cannot be used; the message is one line for the CLI."""
+from skylight_jax.errors import ConfigError  # re-exported: config.ConfigError
 
 
 def _fields(cls_or_obj) -> dict[str, dataclasses.Field]:

@@ -18,9 +18,7 @@ from typing import Any
 
 import numpy as np
 
-
-class OutputExistsError(ValueError):
-    """The output directory exists and --overwrite was not given."""
+from skylight_jax.errors import OutputExistsError  # noqa: E402,F401  (re-exported)
 
 
 def _jsonable(obj: Any) -> Any:

@@ -20,7 +20,7 @@ import re
 import numpy as np
 
 from skylight_jax import io
-from skylight_jax.config import ConfigError
+from skylight_jax.errors import ConfigError
 
 
 def _point_name(assign: dict[str, str]) -> str:

@@ -1,0 +1,118 @@
+"""Run directories: config.json, results.json, table.md, models/ and figures/, written
+atomically through `io.staged_dir`."""
+
+from __future__ import annotations
+
+import pathlib
+from typing import Any
+
+import numpy as np
+
+from skylight_jax import config as _config
+from skylight_jax import io
+from skylight_jax.evaluation import PAPER
+from skylight_jax.voxels import OCCUPIED
+
+
+def write_run(results, out, *, overwrite: bool = False) -> pathlib.Path:
+    """Writes a run directory atomically (staged, then renamed into place)."""
+    cfg = results.config
+    with io.staged_dir(out, overwrite=overwrite) as stage:
+        io.write_json(stage / "config.json", _config.to_dict(cfg))
+        io.write_atomic(stage / "results.json", results.to_json() + "\n")
+        io.write_atomic(stage / "table.md", results.table_markdown() + "\n")
+        art = results.artifacts
+        if art and cfg.exports:
+            _write_models(stage / "models", art)
+        if art and cfg.figures:
+            write_figures(results, stage / "figures")
+    return pathlib.Path(out)
+
+
+def _write_models(mdir: pathlib.Path, art: dict[str, Any]) -> None:
+    from skylight_jax import export
+
+    grid = art["grid"]
+    mdir.mkdir(parents=True, exist_ok=True)
+    for name in ("lander", "rover", "combined"):
+        model = np.asarray(art[name].model)
+        export.save_model_npz(mdir / f"{name}.npz", model, grid, scenario=name)
+        export.save_ply(mdir / f"{name}.ply", model, grid)
+    export.save_model_npz(mdir / "truth.npz", np.where(art["truth"], OCCUPIED, 0).astype(np.uint8),
+                          grid, scenario="truth")
+
+
+def write_figures(results, fdir) -> list[pathlib.Path]:
+    """Every figure of the run directory (paper Figs. 3, 5-8 and the coverage curves)."""
+    from skylight_jax import plots
+    from skylight_jax.render import render, sun_direction
+
+    fdir = pathlib.Path(fdir)
+    art, cfg, s = results.artifacts, results.config, results.summary
+    scene, grid = art["scene"], art["grid"]
+    lander, rover, plan, combined = art["lander"], art["rover"], art["plan"], art["combined"]
+    out = []
+    xs, ys, z = scene.heightmap(spacing=max(1.0, scene.config.spacing))
+    out.append(plots.scene_top_view(
+        xs, ys, z, scene.target_bounds, scene.pit_radius, fdir / "fig3_scene_top.png",
+        keepout_width=cfg.rover.keepout_width_m,
+        landing_site=np.asarray(lander.mission["lander"].landing_site)))
+    naive = rover.mission["rover"]
+    out.append(plots.path_over_model(
+        rover.model, grid, naive.path, np.asarray(naive.poses.position)[:, :2],
+        fdir / "fig6_naive_path.png",
+        title=f"Naive rover path ({rover.path_length_m:.0f} m) over the rover model",
+        pit_radius=scene.pit_radius, keepout_width=cfg.rover.keepout_width_m))
+    out.append(plots.path_over_model(
+        lander.model, grid, plan.path, np.asarray(plan.waypoints)[:, :2],
+        fdir / "fig7_planned_path.png",
+        title=f"Planned rover path ({plan.path_length_m:.0f} m) over the lander model",
+        view_dirs=_first_view_dirs(plan),
+        pit_radius=scene.pit_radius, keepout_width=cfg.rover.keepout_width_m,
+        order_labels=True))
+    out.append(plots.point_clouds(
+        {"flyover (lander)": lander.model, "rover (naive)": rover.model,
+         "flyover + informed rover": combined.model}, grid, fdir / "fig8_point_clouds.png"))
+    curves = s["curves"]
+    out.append(plots.coverage_curves(
+        {"naive rover": (curves["naive"]["length_m"], curves["naive"]["coverage"]),
+         "lander + informed rover": (curves["informed"]["length_m"],
+                                     curves["informed"]["coverage"])},
+        fdir / "coverage_vs_path.png",
+        paper_points={"naive rover": (PAPER["rover"]["path_length_m"],
+                                      PAPER["rover"]["coverage"]),
+                      "lander + informed rover": (PAPER["combined"]["path_length_m"],
+                                                  PAPER["combined"]["coverage"])}))
+    # Fig. 5: a rover's-eye camera image of the skylight edge, and a lander view. The sun is
+    # 25 deg up in the east-north-east, behind the rover (which looks west across the pit),
+    # so the far wall is lit down to where the near rim's shadow falls.
+    from skylight_jax.sensors import LANDER_CAMERA, ROVER_CAMERA, make_pose
+
+    bvh, sun = art["bvh"], sun_direction(20.0, 25.0)
+    r_edge = scene.pit_radius + cfg.rover.keepout_width_m
+    z_edge = float(scene.terrain_height(np.array([[r_edge, 0.0]]))[0]) + cfg.rover.mast_height_m
+    pose = make_pose([r_edge, 0.0, z_edge], 180.0, -12.0)
+    img = render(bvh, pose, ROVER_CAMERA, sun, resolution=400, backend=cfg.backend)
+    out.append(plots.image(img, fdir / "fig5_rover_view.png",
+                           title="Rover's-eye view of the skylight edge (Lambertian, shadows)"))
+    lmission = lander.mission["lander"]
+    poses = lmission.poses
+    i = int(np.argmin(np.linalg.norm(np.asarray(lmission.aims)[:, :2], axis=1)
+                      + 1e-3 * np.arange(len(lmission.aims))))
+    pose = type(poses)(*(np.asarray(f)[i] for f in poses))
+    img = render(bvh, pose, LANDER_CAMERA, sun, resolution=400, backend=cfg.backend)
+    out.append(plots.image(img, fdir / "lander_view.png",
+                           title=f"Lander camera view, frame {i} (15 deg FOV)"))
+    return out
+
+
+def _first_view_dirs(plan) -> np.ndarray:
+    """(n_waypoints, 2) unit pan direction of each waypoint's first view (for arrows)."""
+    pan = np.asarray(plan.views.pan)
+    wp = np.asarray(plan.view_waypoint)
+    out = np.zeros((len(plan.waypoints), 2))
+    for i in range(len(plan.waypoints)):
+        sel = np.flatnonzero(wp == i)
+        if len(sel):
+            out[i] = [np.cos(pan[sel[0]]), np.sin(pan[sel[0]])]
+    return out

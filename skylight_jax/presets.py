@@ -1,0 +1,123 @@
+"""The experiment's configuration: `ExperimentConfig`, the named presets and overrides.
+
+`resolve(preset, files, sets)` applies every override (config files, then ``--set``
+assignments) at once and validates the finished configuration, so the order of overrides
+never matters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from skylight_jax import config as _config
+from skylight_jax.missions import LanderConfig, NaiveRoverConfig
+from skylight_jax.planning import PlannerConfig
+from skylight_jax.scene import SceneConfig
+from skylight_jax.sensors import LANDER_LIDAR, ROVER_LIDAR, LidarSpec
+
+_BACKENDS = ("auto", "jax", "embree")
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    """Every parameter of one experiment; the defaults are the paper preset.
+
+    voxel_size: metres, the model and ground-truth voxel (section 4.1: 0.5 m).
+    backend: ray casting backend, "auto" (JAX on GPU, Embree on CPU when installed),
+        "jax" or "embree"; outputs are the same either way.
+    frames_per_call: LIDAR frames cast per call (bounds memory).
+    seed: seed of the random keys of noisy sensors (LidarSpec.range_noise_std / dropout);
+        scene randomness is scene.seed.
+    figures, exports: write figures/ and models/ in the run directory.
+    """
+
+    name: str = "paper"
+    scene: SceneConfig = dataclasses.field(default_factory=SceneConfig)
+    voxel_size: float = 0.5  # section 4.1
+    lander: LanderConfig = dataclasses.field(default_factory=LanderConfig)
+    lander_lidar: LidarSpec = LANDER_LIDAR  # section 4.3
+    rover: NaiveRoverConfig = dataclasses.field(default_factory=NaiveRoverConfig)
+    rover_lidar: LidarSpec = ROVER_LIDAR  # section 4.4
+    planner: PlannerConfig = dataclasses.field(default_factory=PlannerConfig)
+    backend: str = "auto"
+    frames_per_call: int = 32
+    seed: int = 0
+    figures: bool = True
+    exports: bool = True
+
+    def __post_init__(self):
+        if not (isinstance(self.voxel_size, int | float) and 0.05 <= self.voxel_size <= 10.0):
+            raise ValueError(
+                f"ExperimentConfig.voxel_size must be in [0.05, 10] metres, got "
+                f"{self.voxel_size!r}")
+        if self.backend not in _BACKENDS:
+            raise ValueError(f"ExperimentConfig.backend must be one of {_BACKENDS}, got "
+                             f"{self.backend!r}")
+        if not (isinstance(self.seed, int) and self.seed >= 0):
+            raise ValueError(f"ExperimentConfig.seed must be an integer >= 0, got {self.seed!r}")
+        self.scenario  # noqa: B018 -- validates the combination (one keep-out zone, ...)
+
+    @property
+    def scenario(self):
+        """The `scenarios.ScenarioConfig` of this experiment."""
+        from skylight_jax.scenarios import ScenarioConfig
+
+        return ScenarioConfig(lander=self.lander, rover=self.rover, planner=self.planner,
+                              lander_lidar=self.lander_lidar, rover_lidar=self.rover_lidar,
+                              frames_per_call=self.frames_per_call, backend=self.backend)
+
+
+def _quick() -> ExperimentConfig:
+    """The same pipeline, coarser: minutes on a 2-core laptop CPU (compilation included)."""
+    return ExperimentConfig(
+        name="quick",
+        scene=SceneConfig(terrain_size=300.0, spacing=1.0),
+        voxel_size=1.0,
+        lander=LanderConfig(frame_rate_hz=0.5),
+        lander_lidar=dataclasses.replace(LANDER_LIDAR, resolution=64),
+        rover_lidar=dataclasses.replace(ROVER_LIDAR, resolution=64),
+        rover=NaiveRoverConfig(desired_resolution_m=1.0),
+        planner=PlannerConfig(grid_spacing_m=10.0, score_resolution=16),
+    )
+
+
+def _small() -> ExperimentConfig:
+    """A 120 m scene with a 10 m pit: seconds per stage; for tests and notebooks."""
+    from skylight_jax.scenarios import ScenarioConfig
+
+    sc = ScenarioConfig.small()
+    return ExperimentConfig(
+        name="small", scene=SceneConfig.small(), voxel_size=1.0, lander=sc.lander,
+        lander_lidar=sc.lander_lidar, rover=sc.rover, rover_lidar=sc.rover_lidar,
+        planner=sc.planner)
+
+
+PRESETS = {"paper": ExperimentConfig, "quick": _quick, "small": _small}
+
+
+def preset(name: str) -> ExperimentConfig:
+    """A named preset: ``paper`` (the paper's parameters), ``quick`` (the same pipeline,
+    coarser: minutes on a laptop CPU) or ``small`` (a 10 m pit, for tests and notebooks)."""
+    if name not in PRESETS:
+        raise _config.ConfigError(
+            f"unknown preset {name!r}; allowed: {', '.join(sorted(PRESETS))}")
+    return PRESETS[name]()
+
+
+def apply_set(cfg: ExperimentConfig, assignment: str) -> ExperimentConfig:
+    """Applies one ``key.path=value`` override (as given to ``--set``)."""
+    key, value = _config.parse_assignment(assignment)
+    return _config.override(cfg, key, value)
+
+
+def apply_file(cfg: ExperimentConfig, path) -> ExperimentConfig:
+    """Applies the overrides of a TOML or JSON file (nested tables = nested configs)."""
+    return _config.from_dict(ExperimentConfig, _config.load_file(path), base=cfg)
+
+
+def config_dict(cfg: ExperimentConfig) -> dict:
+    return _config.to_dict(cfg)
+
+
+def config_from_dict(d: dict) -> ExperimentConfig:
+    return _config.from_dict(ExperimentConfig, d)
