@@ -14,19 +14,33 @@ from skylight_jax.evaluation import PAPER
 from skylight_jax.voxels import OCCUPIED
 
 
-def write_run(results, out, *, overwrite: bool = False) -> pathlib.Path:
-    """Writes a run directory atomically (staged, then renamed into place)."""
+def write_run(results, out=None, *, overwrite: bool = False, stage=None) -> pathlib.Path:
+    """Writes a run directory: config.json, results.json, table.md, models/, figures/.
+
+    out: the run directory, written atomically (`io.staged_dir`: staged, then renamed into
+      place; an existing one is replaced only with `overwrite` and only if this program
+      wrote it). Returns `out`.
+    stage: instead of `out`, an open ``io.staged_dir(..., kind="run")`` to write into; the
+      caller's ``with`` block commits it (so the location is checked before the run starts).
+      Returns `stage`.
+    """
+    if (out is None) == (stage is None):
+        raise TypeError("write_run needs exactly one of out or stage")
+    if stage is None:
+        with io.staged_dir(out, overwrite=overwrite, kind="run") as new_stage:
+            write_run(results, stage=new_stage)
+        return pathlib.Path(out)
+    stage = pathlib.Path(stage)
     cfg = results.config
-    with io.staged_dir(out, overwrite=overwrite) as stage:
-        io.write_json(stage / "config.json", _config.to_dict(cfg))
-        io.write_atomic(stage / "results.json", results.to_json() + "\n")
-        io.write_atomic(stage / "table.md", results.table_markdown() + "\n")
-        art = results.artifacts
-        if art and cfg.exports:
-            _write_models(stage / "models", art)
-        if art and cfg.figures:
-            write_figures(results, stage / "figures")
-    return pathlib.Path(out)
+    io.write_json(stage / "config.json", _config.to_dict(cfg))
+    io.write_atomic(stage / "results.json", results.to_json() + "\n")
+    io.write_atomic(stage / "table.md", results.table_markdown() + "\n")
+    art = results.artifacts
+    if art and cfg.exports:
+        _write_models(stage / "models", art)
+    if art and cfg.figures:
+        write_figures(results, stage / "figures")
+    return stage
 
 
 def _write_models(mdir: pathlib.Path, art: dict[str, Any]) -> None:
@@ -38,8 +52,9 @@ def _write_models(mdir: pathlib.Path, art: dict[str, Any]) -> None:
         model = np.asarray(art[name].model)
         export.save_model_npz(mdir / f"{name}.npz", model, grid, scenario=name)
         export.save_ply(mdir / f"{name}.ply", model, grid)
-    export.save_model_npz(mdir / "truth.npz", np.where(art["truth"], OCCUPIED, 0).astype(np.uint8),
-                          grid, scenario="truth")
+    truth = np.where(art["truth"], OCCUPIED, 0).astype(np.uint8)
+    export.save_model_npz(mdir / "truth.npz", truth, grid, scenario="truth")
+    export.save_ply(mdir / "truth.ply", truth, grid)
 
 
 def write_figures(results, fdir) -> list[pathlib.Path]:
@@ -62,12 +77,13 @@ def write_figures(results, fdir) -> list[pathlib.Path]:
         rover.model, grid, naive.path, np.asarray(naive.poses.position)[:, :2],
         fdir / "fig6_naive_path.png",
         title=f"Naive rover path ({rover.path_length_m:.0f} m) over the rover model",
-        pit_radius=scene.pit_radius, keepout_width=cfg.rover.keepout_width_m))
+        pit_radius=scene.pit_radius, keepout_width=cfg.rover.keepout_width_m,
+        positions_label="scan positions"))
     out.append(plots.path_over_model(
         lander.model, grid, plan.path, np.asarray(plan.waypoints)[:, :2],
         fdir / "fig7_planned_path.png",
         title=f"Planned rover path ({plan.path_length_m:.0f} m) over the lander model",
-        view_dirs=_first_view_dirs(plan),
+        view_arrows=_view_arrows(plan), positions_label="waypoints",
         pit_radius=scene.pit_radius, keepout_width=cfg.rover.keepout_width_m,
         order_labels=True))
     out.append(plots.point_clouds(
@@ -106,13 +122,16 @@ def write_figures(results, fdir) -> list[pathlib.Path]:
     return out
 
 
-def _first_view_dirs(plan) -> np.ndarray:
-    """(n_waypoints, 2) unit pan direction of each waypoint's first view (for arrows)."""
-    pan = np.asarray(plan.views.pan)
-    wp = np.asarray(plan.view_waypoint)
-    out = np.zeros((len(plan.waypoints), 2))
-    for i in range(len(plan.waypoints)):
-        sel = np.flatnonzero(wp == i)
-        if len(sel):
-            out[i] = [np.cos(pan[sel[0]]), np.sin(pan[sel[0]])]
-    return out
+def _view_arrows(plan) -> tuple[np.ndarray, np.ndarray]:
+    """((v, 2) origins, (v, 2) unit pan directions) of the plan's views, for arrows.
+
+    Views that differ only in tilt share an arrow.
+    """
+    xy = np.asarray(plan.views.position, dtype=np.float64).reshape(-1, 3)[:, :2]
+    pan = np.asarray(plan.views.pan, dtype=np.float64).reshape(-1)
+    if not len(pan):
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    key = np.round(np.column_stack([xy, np.cos(pan), np.sin(pan)]), 4)
+    _, first = np.unique(key, axis=0, return_index=True)
+    first = np.sort(first)
+    return xy[first], np.column_stack([np.cos(pan[first]), np.sin(pan[first])])

@@ -1,7 +1,14 @@
-"""Figures of the paper (Figs. 3, 5-8) and of the coverage curves, from plain arrays.
+"""Figures of the paper (Figs. 3, 5-8), the coverage curves and sweep plots, from plain arrays.
 
-Every function takes numpy arrays (or things `np.asarray` accepts) and a path, writes one PNG
-atomically and returns the path. Matplotlib runs on the Agg backend: no display needed.
+Every public function takes numpy arrays (or what `np.asarray` accepts) and a path, writes one
+PNG atomically (`io.write_atomic`) and returns the path; its figure is built by a private
+``_fig_*`` twin that the tests read legends and images from. Matplotlib runs on the Agg
+backend: no display needed.
+
+Three rules hold for every figure: legends sit outside the axes (below them), so they never
+cover data; every colour-mapped panel has a colour bar naming its quantity and unit; voxel
+models are drawn as rasters at voxel resolution (one cell per voxel column), so every
+occupied column is drawn and nothing is subsampled.
 """
 
 from __future__ import annotations
@@ -14,12 +21,27 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib.colors import LightSource  # noqa: E402
-from matplotlib.patches import Circle, Rectangle  # noqa: E402
+from matplotlib import transforms  # noqa: E402
+from matplotlib.colors import LightSource, ListedColormap, Normalize  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Circle, Patch, Rectangle  # noqa: E402
 
 from skylight_jax.io import write_atomic  # noqa: E402
+from skylight_jax.voxels import OCCUPIED  # noqa: E402
 
-OCC_CMAP = "viridis"
+HEIGHT_CMAP = "viridis"  # heights of occupied voxels in the point-cloud figure (Fig. 8)
+# The path figures draw the model in grey so that the coloured path, waypoints and circles
+# stand out against it (a green path on viridis greens is hard to see); the grey stops short
+# of white, which would read as "nothing there".
+MODEL_CMAP = ListedColormap(plt.get_cmap("gray")(np.linspace(0.08, 0.85, 256)),
+                            name="model_gray")
+NO_VOXEL = "#cfe0f3"  # background of columns without any occupied voxel
+RIM = {"color": "tab:red", "ls": "--", "lw": 1.3}
+KEEPOUT = {"color": "magenta", "ls": ":", "lw": 1.6}
+PATH = {"color": "tab:orange", "lw": 1.8}
+LANDING = {"marker": "*", "ms": 15, "color": "gold", "mec": "k", "ls": "none"}
+VIEWS = {"color": "tab:cyan"}
+HEIGHT_LABEL = "height of highest occupied voxel (m)"
 
 
 def _save(fig, path) -> pathlib.Path:
@@ -27,6 +49,87 @@ def _save(fig, path) -> pathlib.Path:
     fig.savefig(buf, format="png", dpi=130, bbox_inches="tight")
     plt.close(fig)
     return write_atomic(path, buf.getvalue())
+
+
+def _legend_below(fig, handles, ncol=3):
+    """One legend for the whole figure, below every axes (constrained layout makes room)."""
+    return fig.legend(handles=handles, loc="outside lower center", ncol=min(ncol, len(handles)),
+                      fontsize=8, frameon=False)
+
+
+def _legend_under(ax, handles, ncol=2):
+    """A legend just below one axes, clear of its tick labels and x label."""
+    anchor = transforms.offset_copy(ax.transAxes, fig=ax.figure, y=-34, units="points")
+    return ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.0),
+                     bbox_transform=anchor, ncol=min(ncol, len(handles)), fontsize=8,
+                     frameon=False)
+
+
+def _circle_handles(pit_radius, keepout_width):
+    out = []
+    if pit_radius:
+        out.append(Line2D([], [], **RIM, label=f"pit rim (r = {pit_radius:g} m)"))
+    if pit_radius and keepout_width:
+        out.append(Line2D([], [], **KEEPOUT,
+                          label=f"keep-out boundary (rim + {keepout_width:g} m)"))
+    return out
+
+
+def _draw_circles(ax, pit_radius, keepout_width, zorder=3):
+    if pit_radius:
+        ax.add_patch(Circle((0, 0), pit_radius, fill=False, ec=RIM["color"], ls=RIM["ls"],
+                            lw=RIM["lw"], zorder=zorder))
+    if pit_radius and keepout_width:
+        ax.add_patch(Circle((0, 0), pit_radius + keepout_width, fill=False,
+                            ec=KEEPOUT["color"], ls=KEEPOUT["ls"], lw=KEEPOUT["lw"],
+                            zorder=zorder))
+
+
+# --------------------------------------------------------------------------- rasters
+
+
+def top_height(model, grid) -> np.ndarray:
+    """Height of the highest OCCUPIED voxel's centre in each (x, y) column.
+
+    model: (nx, ny, nz) voxel states on `grid`. Returns (ny, nx) float64 metres (rows are y,
+    ready for ``imshow(origin="lower")``), NaN where the column holds no occupied voxel.
+    """
+    occ = np.asarray(model) == OCCUPIED
+    nz = occ.shape[2]
+    top = nz - 1 - np.argmax(occ[:, :, ::-1], axis=2)
+    z = grid.origin[2] + (top + 0.5) * grid.voxel_size
+    return np.where(occ.any(axis=2), z, np.nan).T
+
+
+def cross_section(model, grid, half_width) -> tuple[np.ndarray, int]:
+    """Occupied voxels whose centres lie within `half_width` metres of the plane y = 0.
+
+    Returns ((nz, nx) bool image, rows are z: a cell is set where any voxel of the slab in
+    that (x, z) cell is occupied; the number of occupied voxels in the slab). When no voxel
+    centre lies in the slab, the row of voxels nearest to y = 0 is used.
+    """
+    occ = np.asarray(model) == OCCUPIED
+    yc = grid.centers(1)
+    sel = np.abs(yc) < half_width
+    if not sel.any():
+        sel = np.abs(yc) == np.abs(yc).min()
+    slab = occ[:, sel, :]
+    return slab.any(axis=1).T, int(slab.sum())
+
+
+def _extent_xy(grid):
+    lo, hi = grid.lower, grid.upper
+    return (lo[0], hi[0], lo[1], hi[1])
+
+
+def _draw_model(ax, model, grid, *, cmap, norm=None):
+    """Top-height raster of a model on `ax`; returns the AxesImage (for a colour bar)."""
+    ax.set_facecolor(NO_VOXEL)
+    return ax.imshow(top_height(model, grid), origin="lower", extent=_extent_xy(grid),
+                     cmap=cmap, norm=norm, interpolation="nearest")
+
+
+# --------------------------------------------------------------------------- Fig. 3
 
 
 def _relief(ax, xs, ys, z, vert_exag=3.0):
@@ -38,136 +141,210 @@ def _relief(ax, xs, ys, z, vert_exag=3.0):
     return extent
 
 
-def scene_top_view(xs, ys, z, target_bounds, pit_radius, path, *, keepout_width=None,
-                   landing_site=None, title="Scene: shaded relief (paper Fig. 3)"):
-    """Shaded relief of a heightmap with the target area and the pit rim marked.
-
-    xs: (nx,) metres; ys: (ny,) metres; z: (ny, nx) metres (top-visible surface).
-    target_bounds: ((xmin, ymin), (xmax, ymax)) metres.
-    """
-    fig, axes = plt.subplots(1, 2, figsize=(13, 6.2))
+def _fig_scene(xs, ys, z, target_bounds, pit_radius, *, keepout_width=None, landing_site=None,
+               title="Scene: shaded relief (paper Fig. 3)"):
+    xs, ys = np.asarray(xs), np.asarray(ys)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 7), layout="constrained")
+    (x0, y0), (x1, y1) = target_bounds
     for ax, zoom in zip(axes, (False, True), strict=True):
-        _relief(ax, np.asarray(xs), np.asarray(ys), z)
-        (x0, y0), (x1, y1) = target_bounds
-        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ec="tab:orange",
-                               lw=2, label="target area"))
-        ax.add_patch(Circle((0, 0), pit_radius, fill=False, ec="tab:red", lw=1, ls="--",
-                            label="pit rim"))
-        if keepout_width:
-            ax.add_patch(Circle((0, 0), pit_radius + keepout_width, fill=False, ec="tab:pink",
-                                lw=1, ls=":", label="keep-out"))
+        _relief(ax, xs, ys, z)
+        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ec="tab:orange", lw=2))
+        _draw_circles(ax, pit_radius, keepout_width)
         if landing_site is not None:
-            ax.plot(*landing_site[:2], marker="*", ms=14, color="gold", mec="k",
-                    label="landing site", ls="none")
+            ax.plot(*np.asarray(landing_site)[:2], **LANDING)
         if zoom:
             pad = 0.15 * (x1 - x0)
-            ax.set_xlim(x0 - pad, x1 + pad)
-            ax.set_ylim(y0 - pad, y1 + pad)
-            ax.set_title("target area")
-            ax.legend(loc="upper right", fontsize=8)
+            lx0, lx1, ly0, ly1 = x0 - pad, x1 + pad, y0 - pad, y1 + pad
+            if landing_site is not None:  # keep the landing site in the close-up
+                sx, sy = np.asarray(landing_site)[:2]
+                lx0, lx1 = min(lx0, sx - 5), max(lx1, sx + 5)
+                ly0, ly1 = min(ly0, sy - 5), max(ly1, sy + 5)
+            ax.set_xlim(lx0, lx1)
+            ax.set_ylim(ly0, ly1)
+            ax.set_title("target area (close-up)")
         else:
             ax.set_title(title)
         ax.set_xlabel("x east (m)")
         ax.set_ylabel("y north (m)")
         ax.set_aspect("equal")
-    return _save(fig, path)
+    handles = [Patch(fill=False, ec="tab:orange", lw=2, label="target area")]
+    handles += _circle_handles(pit_radius, keepout_width)
+    if landing_site is not None:
+        handles.append(Line2D([], [], **LANDING, label="landing site"))
+    _legend_below(fig, handles, ncol=4)
+    return fig
 
 
-def _model_top(ax, model, grid, occupied_value=2):
-    """Top view of a voxel model: height of the highest occupied voxel per column."""
-    occ = np.asarray(model) == occupied_value
-    nz = occ.shape[2]
-    has = occ.any(axis=2)
-    top = nz - 1 - np.argmax(occ[:, :, ::-1], axis=2)
-    zc = grid.origin[2] + (top + 0.5) * grid.voxel_size
-    img = np.where(has, zc, np.nan).T
-    lo, hi = grid.lower, grid.upper
-    im = ax.imshow(img, origin="lower", extent=(lo[0], hi[0], lo[1], hi[1]), cmap=OCC_CMAP,
-                   interpolation="nearest")
-    ax.set_facecolor("#f0f0f0")
-    return im
+def scene_top_view(xs, ys, z, target_bounds, pit_radius, path, *, keepout_width=None,
+                   landing_site=None, title="Scene: shaded relief (paper Fig. 3)"):
+    """Shaded relief of a heightmap with the target area, pit rim and keep-out marked.
 
-
-def path_over_model(model, grid, path_xy, view_positions, path, *, title, view_dirs=None,
-                    pit_radius=None, keepout_width=None, order_labels=False):
-    """A rover path and its camera positions over the top view of a voxel model (Figs. 6, 7).
-
-    path_xy: (k, 2) metres, the driven polyline; view_positions: (m, 2) metres;
-    view_dirs: optional (m, 2) unit vectors of the views' pan directions.
+    xs: (nx,) metres; ys: (ny,) metres; z: (ny, nx) metres (top-visible surface).
+    target_bounds: ((xmin, ymin), (xmax, ymax)) metres; pit_radius, keepout_width: metres;
+    landing_site: optional (2,) or (3,) metres. The relief is grey shading (illumination
+    from the north-west), not a height scale, so it has no colour bar.
     """
-    fig, ax = plt.subplots(figsize=(7.5, 7))
-    im = _model_top(ax, model, grid)
-    fig.colorbar(im, ax=ax, shrink=0.75, label="top occupied voxel z (m)")
-    path_xy = np.asarray(path_xy)
-    if len(path_xy):
-        ax.plot(path_xy[:, 0], path_xy[:, 1], color="tab:green", lw=1.6, label="rover path")
-        ax.plot(*path_xy[0], marker="*", ms=14, color="gold", mec="k", ls="none",
-                label="start (landing site)")
-    vp = np.asarray(view_positions).reshape(-1, 2)
+    return _save(_fig_scene(xs, ys, z, target_bounds, pit_radius, keepout_width=keepout_width,
+                            landing_site=landing_site, title=title), path)
+
+
+# --------------------------------------------------------------------------- Figs. 6, 7
+
+
+def _fig_path(model, grid, path_xy, view_positions, *, title, view_arrows=None,
+              pit_radius=None, keepout_width=None, order_labels=False,
+              positions_label="camera positions"):
+    path_xy = np.asarray(path_xy, dtype=np.float64).reshape(-1, 2)
+    vp = np.asarray(view_positions, dtype=np.float64).reshape(-1, 2)
+    lo, hi = grid.lower, grid.upper
+    pad = 0.06 * float(hi[0] - lo[0])
+    allx = np.concatenate([path_xy[:, 0], vp[:, 0], [lo[0], hi[0]]])
+    ally = np.concatenate([path_xy[:, 1], vp[:, 1], [lo[1], hi[1]]])
+    xlim = (allx.min() - pad, allx.max() + pad)
+    ylim = (ally.min() - pad, ally.max() + pad)
+    # The figure's height follows the data's aspect, so the legend sits right under the axes.
+    aspect = (ylim[1] - ylim[0]) / (xlim[1] - xlim[0])
+    fig, ax = plt.subplots(figsize=(8, 6.2 * aspect + 2.2), layout="constrained")
+    im = _draw_model(ax, model, grid, cmap=MODEL_CMAP)
+    fig.colorbar(im, ax=ax, shrink=0.8, label=HEIGHT_LABEL)
+    handles = [Patch(fc=NO_VOXEL, ec="0.6", label="no occupied voxel in the column")]
+    # Drawing order: camera markers under the path, the path above them (thinner than the
+    # markers, so each marker shows on both sides of it), then circles, arrows and the
+    # landing site.
+    many = len(vp) > 60
+    marker, ms = ("o", 3.5) if many else ("s", 5.5)
     if len(vp):
-        ax.plot(vp[:, 0], vp[:, 1], "s", ms=4, color="k", label="camera positions")
-    if view_dirs is not None and len(vp):
-        vd = np.asarray(view_dirs).reshape(-1, 2)
-        ax.quiver(vp[:, 0], vp[:, 1], vd[:, 0], vd[:, 1], angles="xy", scale_units="xy",
-                  scale=0.25, width=0.003, color="tab:red", alpha=0.7)
+        ax.plot(vp[:, 0], vp[:, 1], marker, ms=ms, color="tab:blue", mec="k", mew=0.3,
+                ls="none", zorder=4)
+        handles.append(Line2D([], [], marker=marker, ms=ms, color="tab:blue", mec="k",
+                              mew=0.3, ls="none", label=f"{positions_label} ({len(vp)})"))
+    if len(path_xy):
+        ax.plot(path_xy[:, 0], path_xy[:, 1], zorder=5, **{**PATH, "lw": 1.1 if many else 1.8})
+        handles.insert(1, Line2D([], [], **PATH, label="rover path"))
+    if view_arrows is not None:
+        origins, dirs = (np.asarray(a, dtype=np.float64).reshape(-1, 2) for a in view_arrows)
+        if len(origins):
+            length = 0.05 * max(xlim[1] - xlim[0], ylim[1] - ylim[0])
+            ax.quiver(origins[:, 0], origins[:, 1], dirs[:, 0], dirs[:, 1], angles="xy",
+                      scale_units="xy", scale=1.0 / length, width=0.0035, zorder=6, **VIEWS)
+            handles.append(Line2D([], [], marker=r"$\rightarrow$", ms=13, ls="none", **VIEWS,
+                                  label=f"view directions ({len(origins)} views)"))
     if order_labels and len(vp) <= 80:
         for i, (x, y) in enumerate(vp):
-            ax.annotate(str(i + 1), (x, y), fontsize=6, xytext=(2, 2),
-                        textcoords="offset points")
-    for r, style in ((pit_radius, "--"), ((pit_radius or 0) + (keepout_width or 0), ":")):
-        if r:
-            ax.add_patch(Circle((0, 0), r, fill=False, ec="tab:red", lw=1, ls=style))
-    lo, hi = grid.lower, grid.upper
-    pad = 10.0
-    allx = np.concatenate([path_xy[:, 0], [lo[0], hi[0]]]) if len(path_xy) else [lo[0], hi[0]]
-    ally = np.concatenate([path_xy[:, 1], [lo[1], hi[1]]]) if len(path_xy) else [lo[1], hi[1]]
-    ax.set_xlim(min(allx) - pad, max(allx) + pad)
-    ax.set_ylim(min(ally) - pad, max(ally) + pad)
+            ax.annotate(str(i + 1), (x, y), fontsize=7, xytext=(3, 3),
+                        textcoords="offset points", zorder=7,
+                        bbox={"boxstyle": "round,pad=0.1", "fc": "w", "ec": "none",
+                              "alpha": 0.7})
+        handles.append(Line2D([], [], ls="none", marker="$1$", color="k",
+                              label="waypoint number = visiting order"))
+    _draw_circles(ax, pit_radius, keepout_width, zorder=5.5)
+    handles += _circle_handles(pit_radius, keepout_width)
+    if len(path_xy):
+        ax.plot(*path_xy[0], zorder=8, **LANDING)
+        handles.append(Line2D([], [], **LANDING, label="landing site (start)"))
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
     ax.set_aspect("equal")
     ax.set_xlabel("x east (m)")
     ax.set_ylabel("y north (m)")
     ax.set_title(title)
-    ax.legend(loc="upper left", fontsize=8)
-    return _save(fig, path)
+    _legend_under(ax, handles, ncol=2)
+    return fig
 
 
-def point_clouds(models: dict, grid, path, *, max_points=60000, seed=0):
-    """Side and top views of occupied voxels of several models (paper Fig. 8).
+def path_over_model(model, grid, path_xy, view_positions, path, *, title, view_arrows=None,
+                    pit_radius=None, keepout_width=None, order_labels=False,
+                    positions_label="camera positions"):
+    """A rover path and its camera positions over the top view of a voxel model (Figs. 6, 7).
 
-    models: name -> (nx, ny, nz) uint8 voxel model.
+    model: (nx, ny, nz) voxel states on `grid`, drawn as the height of each column's highest
+    occupied voxel. path_xy: (k, 2) metres, the driven polyline (its first point is the
+    landing site); view_positions: (m, 2) metres, marked and (with `order_labels`) numbered
+    in order. view_arrows: optional ((v, 2) origins, (v, 2) unit directions) of the views'
+    pan directions. pit_radius, keepout_width: metres, drawn as circles about the origin.
     """
-    rng = np.random.default_rng(seed)
+    return _save(_fig_path(model, grid, path_xy, view_positions, title=title,
+                           view_arrows=view_arrows, pit_radius=pit_radius,
+                           keepout_width=keepout_width, order_labels=order_labels,
+                           positions_label=positions_label), path)
+
+
+# --------------------------------------------------------------------------- Fig. 8
+
+
+def _fig_point_clouds(models: dict, grid):
     n = len(models)
-    fig, axes = plt.subplots(2, n, figsize=(5.2 * n, 8.5), squeeze=False,
-                             gridspec_kw={"height_ratios": [1, 1.6]})
+    fig, axes = plt.subplots(2, n, figsize=(5.6 * n, 9.5), squeeze=False, layout="constrained",
+                             gridspec_kw={"height_ratios": [1, 2]})
     lo, hi = grid.lower, grid.upper
+    tops = {name: top_height(m, grid) for name, m in models.items()}
+    finite = np.concatenate([t[np.isfinite(t)] for t in tops.values()] + [np.zeros(0)])
+    vmin, vmax = (finite.min(), finite.max()) if len(finite) else (lo[2], hi[2])
+    norm = Normalize(vmin=vmin, vmax=max(vmax, vmin + grid.voxel_size))
+    half = max(1.0, 2 * grid.voxel_size)
+    black = ListedColormap(["black"])
     for col, (name, model) in enumerate(models.items()):
-        ijk = np.argwhere(np.asarray(model) == 2)
-        if len(ijk) > max_points:
-            ijk = ijk[rng.choice(len(ijk), max_points, replace=False)]
-        pts = grid.origin + (ijk + 0.5) * grid.voxel_size
-        # side view: a cross-section through the pit centre (a slab a few voxels thick
-        # along y, from all occupied voxels, not only the subsample), looking north
-        half = max(1.0, 2 * grid.voxel_size)
-        all_pts = grid.origin + (np.argwhere(np.asarray(model) == 2) + 0.5) * grid.voxel_size
-        side = all_pts[np.abs(all_pts[:, 1]) < half]
+        letter = chr(97 + col)
+        n_vox = int(np.sum(np.asarray(model) == OCCUPIED))
+        # side view: every occupied voxel of a slab through the pit centre, looking north
+        img, n_slab = cross_section(model, grid, half)
         ax = axes[0, col]
-        ax.scatter(side[:, 0], side[:, 2], s=1.0, c="k")
-        ax.set_title(f"({chr(97 + col)}) {name}: cross-section |y| < {half:g} m")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("z (m)")
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[2], hi[2])
+        ax.set_facecolor("white")
+        ax.imshow(np.where(img, 1.0, np.nan), origin="lower", cmap=black, vmin=0, vmax=1,
+                  extent=(lo[0], hi[0], lo[2], hi[2]), interpolation="nearest")
+        ax.set_title(f"({letter}) {name}\ncross-section |y| < {half:g} m: {n_slab:,} voxels",
+                     fontsize=10)
+        ax.set_xlabel("x east (m)")
+        ax.set_ylabel("z up (m)")
         ax.set_aspect("equal")
+        # top view: one raster cell per column, every occupied column drawn
         ax = axes[1, col]
-        ax.scatter(pts[:, 0], pts[:, 1], s=0.2, c=pts[:, 2], cmap=OCC_CMAP)
-        ax.set_title(f"{name}: top view ({int((np.asarray(model) == 2).sum())} voxels)")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
+        im = _draw_model(ax, model, grid, cmap=HEIGHT_CMAP, norm=norm)
+        n_col = int(np.isfinite(tops[name]).sum())
+        ax.set_title(f"{name}: top view, all {n_vox:,} occupied voxels\n"
+                     f"(highest in each of {n_col:,} columns)", fontsize=10)
+        ax.set_xlabel("x east (m)")
+        ax.set_ylabel("y north (m)")
         ax.set_aspect("equal")
-    return _save(fig, path)
+        fig.colorbar(im, ax=ax, orientation="horizontal", shrink=0.85, label=HEIGHT_LABEL)
+    _legend_below(fig, [Patch(fc=NO_VOXEL, ec="0.6", label="no occupied voxel in the column"),
+                        Patch(fc="black", label="occupied voxel (cross-section)")], ncol=2)
+    return fig
+
+
+def point_clouds(models: dict, grid, path):
+    """Side and top views of the occupied voxels of several models (paper Fig. 8).
+
+    models: name -> (nx, ny, nz) voxel states on `grid`. Top row: the occupied voxels of a
+    slab through the pit centre (|y| < max(1 m, 2 voxels)) seen from the south; bottom row:
+    the height of every occupied column's highest voxel, on one colour scale shared by the
+    panels. Both are rasters at voxel resolution: nothing is subsampled.
+    """
+    return _save(_fig_point_clouds(models, grid), path)
+
+
+# --------------------------------------------------------------------------- curves
+
+
+def _fig_coverage(curves, *, paper_points=None, title="Coverage against rover path length"):
+    fig, ax = plt.subplots(figsize=(7.5, 5.4), layout="constrained")
+    colors = {}
+    handles = []
+    for name, (length, cov) in curves.items():
+        (line,) = ax.plot(np.asarray(length), 100 * np.asarray(cov), lw=2, label=name)
+        colors[name] = line.get_color()
+        handles.append(line)
+    for name, (length, cov) in (paper_points or {}).items():
+        (pt,) = ax.plot([length], [100 * cov], marker="x", ms=10, mew=2, ls="none",
+                        color=colors.get(name), label=f"paper: {name}")
+        handles.append(pt)
+    ax.set_xlabel("rover path length (m)")
+    ax.set_ylabel("coverage of ground truth (%)")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.set_title(title)
+    _legend_under(ax, handles, ncol=2)
+    return fig
 
 
 def coverage_curves(curves: dict, path, *, paper_points: dict | None = None,
@@ -178,44 +355,41 @@ def coverage_curves(curves: dict, path, *, paper_points: dict | None = None,
     paper_points: name -> (length, coverage) markers from the paper, drawn in the colour of
         the curve of the same name.
     """
-    fig, ax = plt.subplots(figsize=(7.5, 4.8))
-    colors = {}
-    for name, (length, cov) in curves.items():
-        (line,) = ax.plot(np.asarray(length), 100 * np.asarray(cov), lw=2, label=name)
-        colors[name] = line.get_color()
-    for name, (length, cov) in (paper_points or {}).items():
-        ax.plot([length], [100 * cov], marker="x", ms=10, mew=2, ls="none",
-                color=colors.get(name), label=f"paper: {name}")
-    ax.set_xlabel("rover path length (m)")
-    ax.set_ylabel("coverage of ground truth (%)")
-    ax.set_ylim(0, 100)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title(title)
-    return _save(fig, path)
+    return _save(_fig_coverage(curves, paper_points=paper_points, title=title), path)
 
 
 def image(img, path, *, title=""):
-    """A rendered camera image (paper Fig. 5), (h, w) in [0, 1]."""
+    """A rendered camera image (paper Fig. 5), (h, w) in [0, 1] (grey levels, no colour)."""
     img = np.asarray(img)
     h, w = img.shape[:2]
-    fig, ax = plt.subplots(figsize=(6, 6 * h / max(w, 1)))
+    fig, ax = plt.subplots(figsize=(6, 6 * h / max(w, 1)), layout="constrained")
     ax.imshow(img, cmap="gray", vmin=0, vmax=1)
     ax.set_axis_off()
     ax.set_title(title)
     return _save(fig, path)
 
 
-def sweep_plot(xs, series: dict, path, *, xlabel, ylabel="coverage (%)", title="",
-               scale=100.0):
-    """Line plot of several result series against one swept parameter."""
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+def _fig_sweep(xs, series, *, xlabel, ylabel="coverage (%)", title="", scale=100.0):
+    fig, ax = plt.subplots(figsize=(7, 5), layout="constrained")
+    handles = []
     for name, ys in series.items():
-        ax.plot(np.asarray(xs, dtype=float), scale * np.asarray(ys, dtype=float), marker="o",
-                label=name)
+        (line,) = ax.plot(np.asarray(xs, dtype=float), scale * np.asarray(ys, dtype=float),
+                          marker="o", label=name)
+        handles.append(line)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
     ax.set_title(title)
-    return _save(fig, path)
+    _legend_under(ax, handles, ncol=3)
+    return fig
+
+
+def sweep_plot(xs, series: dict, path, *, xlabel, ylabel="coverage (%)", title="",
+               scale=100.0):
+    """Line plot of several result series against one swept parameter.
+
+    xs: (k,) parameter values; series: name -> (k,) values, multiplied by `scale` (fractions
+    to percent by default) and labelled `ylabel`.
+    """
+    return _save(_fig_sweep(xs, series, xlabel=xlabel, ylabel=ylabel, title=title,
+                            scale=scale), path)
