@@ -1,5 +1,7 @@
-"""Export round trips: .npz (model + grid + meta), PLY via trimesh and our reader, OctoMap .bt."""
+"""Export round trips: .npz (model + grid + meta), PLY via trimesh and our reader, OctoMap .bt;
+file modes; the models/ directory of a run."""
 
+import importlib.util
 import os
 
 import numpy as np
@@ -116,3 +118,51 @@ def test_octomap_missing_gives_clear_import_error(tmp_path, model, monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_octomap)
     with pytest.raises(ImportError, match="pip install octomap-python"):
         export.save_octomap_bt(tmp_path / "m.bt", model, GRID)
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077])
+def test_model_files_have_the_shared_mode(tmp_path, model, umask):
+    """Model files get 0644 less the umask, like every other output (mkstemp alone is 0600)."""
+    import stat
+
+    old = os.umask(umask)
+    try:
+        export.save_model_npz(tmp_path / "m.npz", model, GRID)
+        export.save_ply(tmp_path / "m.ply", model, GRID)
+        export.save_ply(tmp_path / "a.ply", model, GRID, binary=False)
+        names = ["a.ply", "m.npz", "m.ply"]
+        if importlib.util.find_spec("octomap") is not None:
+            export.save_octomap_bt(tmp_path / "m.bt", model, GRID)
+            names.append("m.bt")
+    finally:
+        os.umask(old)
+    assert sorted(os.listdir(tmp_path)) == sorted(names)
+    for name in names:
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o644 & ~umask, name
+
+
+def test_run_models_directory(tmp_path, model):
+    """models/ of a run directory: every model as .npz and .ply, the ground truth included."""
+    import stat
+    import types
+
+    from skylight_jax import outputs
+
+    truth = model == V.OCCUPIED
+    art = {"grid": GRID, "truth": truth}
+    for name, m in (("lander", model), ("rover", np.where(truth, V.EMPTY, model)),
+                    ("combined", model)):
+        art[name] = types.SimpleNamespace(model=m.astype(np.uint8))
+    outputs._write_models(tmp_path / "models", art)
+    files = sorted(p.name for p in (tmp_path / "models").iterdir())
+    assert files == sorted(f"{n}.{e}" for n in ("lander", "rover", "combined", "truth")
+                           for e in ("npz", "ply"))
+    np.testing.assert_allclose(export.load_ply_points(tmp_path / "models" / "truth.ply"),
+                               _brute_centres(model), atol=1e-6)
+    got, grid, meta = export.load_model_npz(tmp_path / "models" / "truth.npz")
+    np.testing.assert_array_equal(got == V.OCCUPIED, truth)
+    assert grid == GRID and meta == {"scenario": "truth"}
+    umask = os.umask(0)
+    os.umask(umask)
+    for p in (tmp_path / "models").iterdir():
+        assert stat.S_IMODE(p.stat().st_mode) == 0o644 & ~umask, p.name
