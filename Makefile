@@ -1,11 +1,12 @@
 # Two commands for a newcomer: `make run` (the paper's experiment, quick preset) and `make test`.
+# `make notebook` opens the notebooks in JupyterLab on the same venv.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 RUN_DIR ?= runs/quick-$(shell date +%Y%m%d-%H%M%S)
 PRESET ?= quick
 
-.PHONY: run test lint paper bench clean
+.PHONY: run test lint paper bench notebook clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -19,11 +20,18 @@ $(VENV)/.installed-dev: pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	touch $(VENV)/.installed $@
 
+$(VENV)/.installed-notebooks: pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install -q -e '.[notebooks]'
+	touch $(VENV)/.installed $@
+
 run: $(VENV)/.installed
 	$(BIN)/skylight-jax run --preset $(PRESET) --out $(RUN_DIR)
 
 paper: $(VENV)/.installed
 	$(BIN)/skylight-jax run --preset paper --out runs/paper-$(shell date +%Y%m%d-%H%M%S)
+
+notebook: $(VENV)/.installed-notebooks
+	$(BIN)/jupyter lab notebooks/
 
 lint: $(VENV)/.installed-dev
 	$(BIN)/ruff check skylight_jax tests experiments
