@@ -13,8 +13,12 @@ from skylight_jax import cli
 
 if __name__ == "__main__":
     args = sys.argv[1:]
-    if "--preset" not in args:
+
+    def given(opt):
+        return any(a == opt or a.startswith(opt + "=") for a in args)
+
+    if not given("--preset"):
         args = ["--preset", "paper", *args]
-    if "--out" not in args:
+    if not given("--out"):
         args += ["--out", f"runs/paper-{datetime.datetime.now():%Y%m%d-%H%M%S}"]
     sys.exit(cli.main(["run", *args]))

@@ -22,6 +22,6 @@ if __name__ == "__main__":
     p.add_argument("--values", default="0,0.05,0.1,0.2,0.5")
     p.add_argument("--seeds", default="4")
     p.add_argument("--out", default="runs/sensitivity")
-    a, rest = p.parse_known_args()
+    a, rest = p.parse_known_args(cli.normalize_argv(sys.argv[1:]))  # --values -1,0.1
     sys.exit(cli.main(["sensitivity", "--preset", a.preset, "--param", a.param, "--values",
                        a.values, "--seeds", a.seeds, "--out", a.out, *rest]))

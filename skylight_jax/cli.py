@@ -1,38 +1,80 @@
-"""The ``skylight-jax`` command line: run, sweep, sensitivity.
+"""The ``skylight-jax`` command line: run, sweep, sensitivity, keys.
 
-Every user error (unknown key, bad value, existing output directory) is one line on stderr and
-exit status 2, raised before any JAX work and before anything is written.
+Every command resolves its whole configuration first (`presets.resolve`: the preset, the
+``--config`` files, then every ``--set``, validated once), then checks the output location by
+creating its staging directory, and only then starts any JAX work.
+
+Exit status:
+  0    done.
+  2    a user error (`errors.ConfigError`: an unknown key, a bad value, a refused or
+       unwritable output location, a bad option): one line on stderr, nothing written.
+  130  interrupted by SIGINT (Ctrl-C); 143 by SIGTERM. No partial output is left.
+  141  stdout was closed early (``skylight-jax keys | head -3``): quietly, the status of a
+       program stopped by SIGPIPE, so a pipeline under ``set -o pipefail`` sees the cut.
+  1    anything else: a bug, shown with its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import importlib.util
+import itertools
+import json
+import os
+import pathlib
+import re
+import signal
 import sys
+import threading
+import time
 
-from skylight_jax.errors import ConfigError
+import numpy as np
+
+from skylight_jax import config, experiment, io, outputs, presets, sweeps
+from skylight_jax.errors import ConfigError, OutputExistsError, one_line
+
+PROG = "skylight-jax"
+_PRESET_HELP = " | ".join(presets.PRESETS)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # a usage error is a user error like any other: one line
+        raise ConfigError(f"{message} (see {self.prog} --help)")
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="skylight-jax",
-        description="Lander flyover + rover reconnaissance of a lunar skylight (JAX).")
+    p = _Parser(prog=PROG, description="Lander flyover + rover reconnaissance of a lunar "
+                "skylight (JAX).", epilog="Exit status: 0 done, 2 user error (one line), "
+                "130/143 interrupted, 141 stdout closed, 1 a bug (traceback).")
     sub = p.add_subparsers(dest="command", required=True)
 
-    def common(sp):
-        sp.add_argument("--preset", default="quick", help="paper | quick (default: quick)")
-        sp.add_argument("--config", help="a .toml or .json file of overrides")
-        sp.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
-                        help="override one config key, e.g. --set planner.grid_spacing=10")
-        sp.add_argument("--out", required=True, help="output directory")
+    def config_options(sp):
+        sp.add_argument("--preset", default="quick",
+                        help=f"{_PRESET_HELP} (default: quick)")
+        sp.add_argument("--config", action="append", default=[], metavar="FILE",
+                        help="a .toml or .json file of overrides (repeatable; applied before "
+                             "--set)")
+        sp.add_argument("--set", dest="sets", action="append", default=[],
+                        metavar="KEY=VALUE",
+                        help="override one config key, e.g. --set planner.grid_spacing_m=10 "
+                             "(repeatable, any order; see the keys command)")
+
+    def output_options(sp, what):
+        sp.add_argument("--out", required=True, help=f"{what} directory (must not exist, be "
+                        "empty, or be one this program wrote)")
         sp.add_argument("--overwrite", action="store_true",
-                        help="replace an existing output directory")
+                        help=f"replace an existing {what} directory written by this program "
+                             "(never anything else)")
         sp.add_argument("--quiet", action="store_true", help="no progress bars")
 
     r = sub.add_parser("run", help="run the three scenarios and write a run directory")
-    common(r)
+    config_options(r)
+    output_options(r, "run")
 
     s = sub.add_parser("sweep", help="outer-loop sweep over config keys (resumable)")
-    common(s)
+    config_options(s)
+    output_options(s, "sweep")
     s.add_argument("--param", action="append", required=True, metavar="KEY",
                    help="config key to sweep (repeat for a grid)")
     s.add_argument("--values", action="append", required=True, metavar="V1,V2,...",
@@ -40,15 +82,37 @@ def _parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("sensitivity",
                        help="vmapped + sharded batch over shape-preserving parameters")
-    common(v)
+    config_options(v)
+    output_options(v, "sensitivity")
     v.add_argument("--param", action="append", required=True, metavar="NAME",
-                   help="a batch parameter (see skylight_jax.sweeps.BATCH_PARAMS)")
-    v.add_argument("--values", action="append", required=True, metavar="V1,V2,...")
+                   help=f"a batch parameter: {', '.join(sweeps.BATCH_PARAMS)}")
+    v.add_argument("--values", action="append", required=True, metavar="V1,V2,...",
+                   help="comma-separated numbers, one --values per --param (negative ones "
+                        "too: --values -1,0.1)")
     v.add_argument("--seeds", type=int, default=1, help="random seeds per parameter point")
 
     k = sub.add_parser("keys", help="list every config key of a preset with its value")
-    k.add_argument("--preset", default="quick")
+    config_options(k)
     return p
+
+
+def normalize_argv(argv: list[str]) -> list[str]:
+    """``--values -1,0.1`` -> ``--values=-1,0.1``: argparse takes a dash-led value for an
+    option, and leaves a lone negative number alone but not a list of them."""
+    out = []
+    it = iter(argv)
+    for tok in it:
+        if tok == "--values":
+            nxt = next(it, None)
+            if nxt is None:
+                out.append(tok)
+            elif nxt.startswith("-") and not nxt.startswith("--"):
+                out.append(f"--values={nxt}")
+            else:
+                out += [tok, nxt]
+        else:
+            out.append(tok)
+    return out
 
 
 def _parse_values(text: str) -> list[str]:
@@ -58,70 +122,358 @@ def _parse_values(text: str) -> list[str]:
     return vals
 
 
-def _resolve(args):
-    from skylight_jax import experiment
-
-    cfg = experiment.preset(args.preset)
-    if getattr(args, "config", None):
-        cfg = experiment.apply_file(cfg, args.config)
-    for item in getattr(args, "sets", []):
-        cfg = experiment.apply_set(cfg, item)
-    return cfg
-
-
-def _main(argv) -> int:
-    args = _parser().parse_args(argv)
-    if args.command == "sensitivity":
-        from skylight_jax import parallel
-
-        parallel.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
-    from skylight_jax import experiment, io, sweeps
-
-    if args.command == "keys":
-        from skylight_jax.config import get_path, leaf_paths
-
-        cfg = experiment.preset(args.preset)
-        for key in leaf_paths(cfg):
-            print(f"{key} = {get_path(cfg, key)!r}")
-        return 0
-
-    cfg = _resolve(args)
-    if args.command == "run":
-        io.check_output_dir(args.out, args.overwrite)
-        results = experiment.run(cfg, progress=not args.quiet)
-        experiment.write_run(results, args.out, overwrite=args.overwrite)
-        print(results.table_markdown())
-        print(f"\nrun directory: {args.out}  (results.json, table.md, figures/, models/)")
-        return 0
-
+def _grid(args) -> dict[str, list[str]]:
     if len(args.param) != len(args.values):
         raise ConfigError("give one --values for each --param")
-    grid = {p: _parse_values(v) for p, v in zip(args.param, args.values, strict=True)}
-    if args.command == "sweep":
-        table = sweeps.outer_sweep(cfg, grid, args.out, progress=not args.quiet,
-                                   overwrite=args.overwrite)
-    else:
-        table = sweeps.sensitivity_cli(cfg, grid, args.out, seeds=args.seeds,
-                                       progress=not args.quiet, overwrite=args.overwrite)
+    if len(set(args.param)) != len(args.param):
+        raise ConfigError("each --param may be given once")
+    return {p: _parse_values(v) for p, v in zip(args.param, args.values, strict=True)}
+
+
+def _grid_points(grid: dict[str, list[str]]) -> list[dict[str, str]]:
+    keys = list(grid)
+    return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*grid.values())]
+
+
+def _point_name(assign: dict[str, str]) -> str:
+    text = ",".join(f"{k}={v}" for k, v in assign.items())
+    return re.sub(r"[^A-Za-z0-9_.=,+-]", "_", text)
+
+
+def check_fits(cfg) -> None:
+    """Refuses a configuration that cannot fit memory or int32 indices (`resources.check`,
+    when that module is installed) before any work."""
+    if importlib.util.find_spec("skylight_jax.resources") is not None:
+        importlib.import_module("skylight_jax.resources").check(cfg)
+
+
+# ------------------------------------------------------------------ commands
+
+
+def _keys(args) -> int:
+    cfg = presets.resolve(args.preset, args.config, args.sets)
+    for key in config.leaf_paths(cfg):
+        print(f"{key} = {config.get_path(cfg, key)!r}")
+    return 0
+
+
+def _run(args) -> int:
+    cfg = presets.resolve(args.preset, args.config, args.sets)
+    check_fits(cfg)
+    with io.staged_dir(args.out, overwrite=args.overwrite, kind="run") as stage:
+        results = experiment.run(cfg, progress=not args.quiet)
+        outputs.write_run(results, stage=stage)
+    print(results.table_markdown())
+    print(f"\nrun directory: {args.out}  (results.json, table.md, figures/, models/)")
+    return 0
+
+
+def _sweep(args) -> int:
+    table = outer_sweep(_grid(args), args.out, preset=args.preset, config_files=args.config,
+                        sets=args.sets, progress=not args.quiet, overwrite=args.overwrite)
     print(table)
     print(f"\nsweep directory: {args.out}")
     return 0
 
 
-def main(argv=None) -> int:
-    """Console entry point; returns the exit status (2 for any user error)."""
-    argv = sys.argv[1:] if argv is None else argv
-    try:
-        from skylight_jax import parallel
+def _sensitivity(args) -> int:
+    from skylight_jax import parallel
 
-        parallel.use_host_cores()  # every CPU core a JAX device (carving, sweeps)
-        return _main(argv)
-    except (ConfigError, ValueError) as e:
-        print(f"skylight-jax: error: {' '.join(str(e).split())}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("skylight-jax: interrupted; no partial output was left", file=sys.stderr)
-        return 130
+    parallel.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
+    cfg = presets.resolve(args.preset, args.config, args.sets)
+    table = sensitivity_cli(cfg, _grid(args), args.out, seeds=args.seeds,
+                            progress=not args.quiet, overwrite=args.overwrite)
+    print(table)
+    print(f"\nsensitivity directory: {args.out}")
+    return 0
+
+
+# ------------------------------------------------------------------ outer sweep
+
+
+def _comparable(cfg) -> dict:
+    """A config as its run directory's config.json holds it (JSON types)."""
+    return json.loads(json.dumps(io._jsonable(config.to_dict(cfg))))
+
+
+def _differences(old, new, prefix: str = "") -> list[tuple[str, object, object]]:
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = []
+        for key in list(old) + [k for k in new if k not in old]:
+            path = f"{prefix}.{key}" if prefix else str(key)
+            out += _differences(old.get(key, "<missing>"), new.get(key, "<missing>"), path)
+        return out
+    return [] if old == new else [(prefix, old, new)]
+
+
+def _resume_plan(out: pathlib.Path, names, cfgs, overwrite: bool) -> list[bool]:
+    """For each point: True when its finished run directory is reused. Raises before any
+    work for a point directory this program did not write, or (without `overwrite`) one whose
+    stored config differs from the point's config."""
+    resume, mismatched = [], []
+    for name, cfg in zip(names, cfgs, strict=True):
+        pdir = out / "points" / name
+        if not pdir.exists() or (pdir.is_dir() and not any(pdir.iterdir())):
+            resume.append(False)
+            continue
+        if io.written_kind(pdir) != "run":
+            raise OutputExistsError(
+                f"sweep point directory {str(pdir)!r} holds files skylight-jax did not write; "
+                "move it away or choose a new --out")
+        if overwrite:
+            resume.append(False)
+            continue
+        try:
+            stored = io.read_json(pdir / "config.json")
+        except (OSError, ValueError):
+            stored = {"config.json": "<unreadable>"}
+        diff = _differences(stored, _comparable(cfg))
+        if diff:
+            mismatched.append((name, diff))
+        resume.append(not diff)
+    if mismatched:
+        name, diff = mismatched[0]
+        shown = ", ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in diff[:4])
+        more = f" and {len(diff) - 4} more keys" if len(diff) > 4 else ""
+        others = (f"; {len(mismatched) - 1} more point(s) differ too"
+                  if len(mismatched) > 1 else "")
+        raise ConfigError(
+            f"sweep point {name!r} in {str(out)!r} was run with other settings ({shown}{more})"
+            f"{others}; pass --overwrite to rerun, or choose a new --out")
+    return resume
+
+
+def outer_sweep(grid: dict[str, list], out, *, preset: str = "quick", config_files=(),
+                sets=(), progress: bool = True, overwrite: bool = False) -> str:
+    """Runs `experiment.run` for every point of `grid`; returns the aggregated markdown table.
+
+    grid: config key -> list of values (strings as typed, or numbers); each point's config is
+      the preset with `config_files`, `sets` and the point's assignments resolved together
+      (`presets.resolve`).
+    out: sweep directory, written in place (resumable): each point is a run directory
+      ``points/<name>/`` (written atomically, with its config.json). A rerun reuses a point
+      whose stored config equals the point's config, refuses one whose config differs
+      (naming the keys) unless `overwrite`, which reruns every point of the grid. A directory
+      this program did not write is refused. Everything is checked before any run starts.
+    """
+    if not grid:
+        raise ConfigError("a sweep needs at least one --param")
+    grid = {k: [str(v) for v in vs] for k, vs in grid.items()}
+    for key, vs in grid.items():
+        if not vs:
+            raise ConfigError(f"--param {key} needs at least one value")
+    base = presets.resolve(preset, config_files, sets)
+    points = _grid_points(grid)
+    names = [_point_name(a) for a in points]
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise ConfigError(f"two sweep points share the directory name {dup!r}; give each "
+                          "value once")
+    cfgs = [presets.resolve(preset, config_files,
+                            [*sets, *(f"{k}={v}" for k, v in a.items())]) for a in points]
+    for cfg in cfgs:
+        check_fits(cfg)
+    path = io.check_output_dir(out, overwrite=True, kind="sweep")
+    resume = _resume_plan(path, names, cfgs, overwrite) if path.is_dir() else [False] * len(
+        names)
+    path, _ = io.open_dir(out, kind="sweep")
+    io.write_json(path / "sweep.json", {
+        "grid": grid, "preset": preset, "config_files": [str(f) for f in config_files],
+        "sets": list(sets), "base": config.to_dict(base),
+        "points": dict(zip(names, points, strict=True))})
+    rows = []
+    for assign, name, cfg, reuse in zip(points, names, cfgs, resume, strict=True):
+        pdir = path / "points" / name
+        if not reuse:
+            with io.staged_dir(pdir, overwrite=True, kind="run") as stage:
+                outputs.write_run(experiment.run(cfg, progress=progress), stage=stage)
+        rows.append((assign, io.read_json(pdir / "results.json"),
+                     "resumed" if reuse else "ran"))
+    table = _sweep_table(rows)
+    io.write_atomic(path / "table.md", table + "\n")
+    _sweep_figure(rows, list(grid)[0], path / "figures" / "sweep.png")
+    return table
+
+
+def _sweep_table(rows) -> str:
+    keys = list(rows[0][0])
+    head = keys + ["lander cov %", "rover cov %", "combined cov %", "naive path m",
+                   "informed path m", "wall s", "status"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for assign, res, status in rows:
+        sc = res["scenarios"]
+        vals = [assign[k] for k in keys] + [
+            f"{100 * sc['lander']['coverage']:.1f}", f"{100 * sc['rover']['coverage']:.1f}",
+            f"{100 * sc['combined']['coverage']:.1f}", f"{sc['rover']['path_length_m']:.0f}",
+            f"{sc['combined']['path_length_m']:.0f}",
+            f"{res['timings_s'].get('total', float('nan')):.1f}", status]
+        lines.append("| " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
+def _sweep_figure(rows, key, path):
+    from skylight_jax import plots
+
+    try:
+        xs = [float(a[key]) for a, _, _ in rows]
+    except ValueError:
+        xs = list(range(len(rows)))
+    order = np.argsort(xs)
+    series = {name: [rows[i][1]["scenarios"][name]["coverage"] for i in order]
+              for name in ("lander", "rover", "combined")}
+    return plots.sweep_plot([xs[i] for i in order], series, path, xlabel=key,
+                            title=f"Coverage against {key}")
+
+
+# ------------------------------------------------------------------ sensitivity
+
+
+def sensitivity_cli(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=True,
+                    overwrite=False) -> str:
+    """``skylight-jax sensitivity``: the base run, then every grid point x seed as one batch;
+    written atomically to the sensitivity directory `out` (checked before the base run)."""
+    import jax
+
+    from skylight_jax import plots
+
+    for name in grid:
+        if name not in sweeps.BATCH_PARAMS:
+            raise ConfigError(f"unknown sensitivity parameter {name!r}; allowed: "
+                              f"{', '.join(sweeps.BATCH_PARAMS)}")
+    if not (isinstance(seeds, int) and seeds >= 1):
+        raise ConfigError(f"--seeds must be an integer >= 1, got {seeds!r}")
+    points = _grid_points(grid)
+    cols = {k: [] for k in grid}
+    seed_col = []
+    for assign in points:
+        for s in range(seeds):
+            for k, v in assign.items():
+                try:
+                    cols[k].append(float(v))
+                except ValueError:
+                    raise ConfigError(f"{k} values must be numbers, got {v!r}") from None
+            seed_col.append(s)
+    if "seed" not in cols:
+        cols["seed"] = seed_col
+    params = sweeps.batch_params(len(seed_col), **{k: np.asarray(v) for k, v in cols.items()})
+    check_fits(cfg)
+    with io.staged_dir(out, overwrite=overwrite, kind="sensitivity") as stage:
+        base = experiment.run(cfg, progress=progress)
+        t0 = time.perf_counter()
+        res = sweeps.sensitivity(base, params)
+        wall = time.perf_counter() - t0
+        keys = list(grid)
+        head = keys + ["seeds", "lander cov %", "rover cov %", "combined cov %",
+                       "combined false-occ %"]
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        summary = []
+        for i, assign in enumerate(points):
+            sl = slice(i * seeds, (i + 1) * seeds)
+            row = {k: float(assign[k]) for k in keys}
+            for m in res:
+                row[m] = float(np.mean(res[m][sl]))
+            summary.append(row)
+            lines.append("| " + " | ".join([assign[k] for k in keys] + [str(seeds)] + [
+                f"{100 * row[m]:.1f}" for m in ("lander_coverage", "rover_coverage",
+                                                "combined_coverage",
+                                                "combined_false_occupied")]) + " |")
+        table = "\n".join(lines)
+        table += (f"\n\n{len(seed_col)} members in one vmapped call over "
+                  f"{len(jax.devices())} device(s): {wall:.1f} s")
+        io.write_json(stage / "sensitivity.json", {
+            "grid": grid, "seeds": seeds, "members": {k: v.tolist() for k, v in res.items()},
+            "params": {k: v.tolist() for k, v in params.items()}, "summary": summary,
+            "batch_wall_s": wall, "base": base.summary})
+        io.write_atomic(stage / "table.md", table + "\n")
+        xk = keys[0]
+        xs = [r[xk] for r in summary]
+        order = np.argsort(xs)
+        plots.sweep_plot([xs[i] for i in order], {
+            m.replace("_", " "): [summary[i][m] for i in order]
+            for m in ("lander_coverage", "rover_coverage", "combined_coverage")},
+            stage / "figures" / "sensitivity.png", xlabel=xk,
+            title=f"Coverage against {xk} (vmapped batch of {len(seed_col)})")
+    return table
+
+
+# ------------------------------------------------------------------ entry points
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that every cleanup (staging directories) runs."""
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    if threading.current_thread() is not threading.main_thread() or not hasattr(
+            signal, "SIGTERM"):
+        yield
+        return
+
+    def on_term(signum, frame):
+        raise _Terminated
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if old is None else old)
+
+
+def _say(text: str) -> None:
+    with contextlib.suppress(OSError, ValueError):
+        print(f"{PROG}: {text}", file=sys.stderr)
+
+
+def _discard_stdout() -> None:
+    """After a broken pipe: point stdout at /dev/null so the final flush is quiet too."""
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+
+
+def _main(argv) -> int:
+    args = _parser().parse_args(argv)
+    code = {"keys": _keys, "run": _run, "sweep": _sweep,
+            "sensitivity": _sensitivity}[args.command](args)
+    sys.stdout.flush()  # a closed pipe shows here, where it is handled, not at exit
+    return code
+
+
+def main(argv=None) -> int:
+    """Console entry point; returns the exit status (see the module docstring)."""
+    argv = normalize_argv(list(sys.argv[1:] if argv is None else argv))
+    with _sigterm_as_interrupt():
+        try:
+            from skylight_jax import parallel
+
+            parallel.use_host_cores()  # every CPU core a JAX device (carving, sweeps)
+            return _main(argv)
+        except ConfigError as e:
+            _say(f"error: {one_line(e)}")
+            return 2
+        except KeyboardInterrupt as e:
+            sig = "SIGTERM" if isinstance(e, _Terminated) else "SIGINT"
+            _say(f"interrupted ({sig}); no partial output was left")
+            return 143 if isinstance(e, _Terminated) else 130
+        except BrokenPipeError:
+            _discard_stdout()
+            return 141
+        except SystemExit as e:  # --help
+            return e.code if isinstance(e.code, int) else 0
+
+
+def script_main(param: str, default_values: str, default_out: str, argv=None) -> int:
+    """The body of the experiments/sweep_*.py scripts: one swept key, CLI-style options."""
+    p = argparse.ArgumentParser(description=f"Outer-loop sweep of {param} (resumable).")
+    p.add_argument("--preset", default="quick")
+    p.add_argument("--values", default=default_values)
+    p.add_argument("--out", default=default_out)
+    argv = normalize_argv(list(sys.argv[1:] if argv is None else argv))
+    a, rest = p.parse_known_args(argv)
+    return main(["sweep", "--preset", a.preset, "--param", param, "--values", a.values,
+                 "--out", a.out, *rest])
 
 
 if __name__ == "__main__":

@@ -123,6 +123,9 @@ def from_dict(cls, data: dict, *, base=None, prefix: str = ""):
     Unknown keys raise `ConfigError` naming the key and the allowed ones; bad values raise the
     `ValueError` of the dataclass that owns the field.
     """
+    if not isinstance(data, dict):
+        where = f"{prefix} must be" if prefix else "a configuration must be"
+        raise ConfigError(f"{where} a table of keys, got {type(data).__name__} {data!r:.60}")
     base = cls() if base is None else base
     fields = _fields(cls)
     hints = _resolved_hints(cls)
@@ -145,11 +148,26 @@ def override(cfg, dotted: str, value: Any):
 
     `value` may be a string as typed on the command line; it is converted to the field's type.
     """
-    parts = dotted.split(".")
-    nested: dict[str, Any] = value
-    for part in reversed(parts[1:]):
-        nested = {part: nested}
-    return from_dict(type(cfg), {parts[0]: nested}, base=cfg)
+    return from_dict(type(cfg), nested(dotted, value), base=cfg)
+
+
+def nested(dotted: str, value: Any) -> dict[str, Any]:
+    """``nested("a.b.c", v) == {"a": {"b": {"c": v}}}``."""
+    out: Any = value
+    for part in reversed(dotted.split(".")):
+        out = {part: out}
+    return out
+
+
+def merge(base: dict, new: dict) -> dict:
+    """A new nested dict: `new` over `base`, table by table (`new` wins for the same key)."""
+    out = dict(base)
+    for key, value in new.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = value
+    return out
 
 
 def parse_assignment(text: str) -> tuple[str, str]:
@@ -166,17 +184,24 @@ def parse_assignment(text: str) -> tuple[str, str]:
 def load_file(path: str | pathlib.Path) -> dict:
     """Reads a TOML or JSON config file into a nested dict."""
     path = pathlib.Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise ConfigError(f"config file {str(path)!r} does not exist")
-    text = path.read_text()
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} is not a file")
+    suffix = path.suffix.lower()
+    if suffix not in (".toml", ".json"):
+        raise ConfigError(f"config file {str(path)!r} must end in .toml or .json")
     try:
-        if path.suffix.lower() == ".toml":
-            return tomllib.loads(text)
-        if path.suffix.lower() == ".json":
-            return json.loads(text)
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
+        text = path.read_text(encoding="utf-8")
+        data = tomllib.loads(text) if suffix == ".toml" else json.loads(text)
+    except OSError as e:
+        raise ConfigError(f"config file {str(path)!r} cannot be read: {e.strerror}") from None
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(f"config file {str(path)!r} is not valid: {_one_line(e)}") from None
-    raise ConfigError(f"config file {str(path)!r} must end in .toml or .json")
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {str(path)!r} must hold a table of keys at the top "
+                          f"level, got a {type(data).__name__}")
+    return data
 
 
 def leaf_paths(cfg, prefix: str = "") -> list[str]:

@@ -10,13 +10,12 @@ Model arrays are ``(nx, ny, nz)`` uint8 voxel states (`voxels.UNSEEN`, `EMPTY`, 
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import tempfile
 
 import numpy as np
 
+from skylight_jax import io
 from skylight_jax.grid import VoxelGrid
 from skylight_jax.voxels import EMPTY, OCCUPIED
 
@@ -26,20 +25,9 @@ __all__ = ["save_model_npz", "load_model_npz", "save_ply", "load_ply_points",
 _FORMAT = "skylight_jax.voxel_model/1"
 
 
-@contextlib.contextmanager
 def _atomic_path(path, suffix: str):
-    """Yield a temporary path next to `path`; on success move it onto `path`."""
-    path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=suffix, dir=directory)
-    os.close(fd)
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(tmp)
-        raise
+    """A temporary path next to `path`, moved onto it (mode 0644 less umask) on success."""
+    return io.atomic_path(path, suffix)
 
 
 def _check_model(model, grid: VoxelGrid) -> np.ndarray:

@@ -1,13 +1,16 @@
 """The experiment's configuration: `ExperimentConfig`, the named presets and overrides.
 
-`resolve(preset, files, sets)` applies every override (config files, then ``--set``
-assignments) at once and validates the finished configuration, so the order of overrides
-never matters.
+`resolve(preset, config_files, sets)` merges every override (config files, then ``--set``
+assignments; a later one wins for the same key) into one nested dict and builds the
+configuration from it in one pass, so each section is validated once with all of its new
+values and the order of overrides never matters. `apply_set` / `apply_file` apply one
+override at a time (each result must be valid on its own).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 
 from skylight_jax import config as _config
 from skylight_jax.missions import LanderConfig, NaiveRoverConfig
@@ -102,6 +105,33 @@ def preset(name: str) -> ExperimentConfig:
         raise _config.ConfigError(
             f"unknown preset {name!r}; allowed: {', '.join(sorted(PRESETS))}")
     return PRESETS[name]()
+
+
+def overrides(config_files=(), sets=()) -> dict:
+    """The nested dict of every override: the files' tables, then the ``--set`` assignments,
+    merged key by key (a later one wins for the same key). Nothing is validated yet."""
+    if isinstance(config_files, str | os.PathLike):
+        config_files = (config_files,)
+    if isinstance(sets, str):
+        sets = (sets,)
+    merged: dict = {}
+    for path in config_files:
+        merged = _config.merge(merged, _config.load_file(path))
+    for item in sets:
+        key, value = _config.parse_assignment(item)
+        merged = _config.merge(merged, _config.nested(key, value))
+    return merged
+
+
+def resolve(preset_name: str = "quick", config_files=(), sets=()) -> ExperimentConfig:
+    """The preset with every override applied at once (see `overrides`), validated once.
+
+    config_files: paths of TOML / JSON files (nested tables = nested configs), in order.
+    sets: ``key.path=value`` strings as given to ``--set``, applied after the files.
+    Raises `errors.ConfigError` (one line) for an unknown preset, key or a bad value.
+    """
+    return _config.from_dict(ExperimentConfig, overrides(config_files, sets),
+                             base=preset(preset_name))
 
 
 def apply_set(cfg: ExperimentConfig, assignment: str) -> ExperimentConfig:

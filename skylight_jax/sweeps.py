@@ -1,111 +1,21 @@
 """Sweeps: shape-changing parameters as an outer loop, shape-preserving ones as one vmapped,
 sharded batch.
 
-- `outer_sweep` runs the whole experiment once per point of a parameter grid (voxel size, grid
-  spacing, sensor resolution: anything that changes array shapes and so recompiles). Each point
-  is its own run directory, written atomically; a rerun into the same sweep directory skips the
-  points already done (resume). One aggregated table and plot summarise them.
-- `sensitivity` evaluates many members of a shape-preserving family (LIDAR noise, dropout,
-  pointing offsets, seeds) as one `jax.vmap` batch inside one jitted call, sharded over every
-  device (`skylight_jax.parallel`).
+- The outer loop (`cli.outer_sweep`, ``skylight-jax sweep``) runs the whole experiment once per
+  point of a parameter grid (voxel size, grid spacing, sensor resolution: anything that changes
+  array shapes and so recompiles); it lives with the command line, which owns run directories.
+- `sensitivity` (this module) evaluates many members of a shape-preserving family (LIDAR
+  noise, dropout, pointing offsets, seeds) as one `jax.vmap` batch inside one jitted call,
+  sharded over every device (`skylight_jax.parallel`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import itertools
-import pathlib
-import re
 
 import numpy as np
 
-from skylight_jax import io
 from skylight_jax.errors import ConfigError
-
-
-def _point_name(assign: dict[str, str]) -> str:
-    text = ",".join(f"{k}={v}" for k, v in assign.items())
-    return re.sub(r"[^A-Za-z0-9_.=,+-]", "_", text)
-
-
-def _grid_points(grid: dict[str, list[str]]) -> list[dict[str, str]]:
-    keys = list(grid)
-    return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*grid.values())]
-
-
-def outer_sweep(base_cfg, grid: dict[str, list[str]], out, *, progress=True, overwrite=False):
-    """Runs `experiment.run` for every point of `grid`; returns the aggregated markdown table.
-
-    grid: config key -> list of values (strings as typed, or numbers).
-    out: sweep directory; existing points (``points/<name>/results.json``) are skipped unless
-      `overwrite`, which starts the sweep afresh.
-    """
-    from skylight_jax import experiment
-
-    if not grid:
-        raise ConfigError("a sweep needs at least one --param")
-    points = _grid_points({k: [str(v) for v in vs] for k, vs in grid.items()})
-    # resolve every point first: a bad value anywhere fails before any work is done
-    cfgs = []
-    for assign in points:
-        cfg = base_cfg
-        for key, value in assign.items():
-            cfg = experiment.apply_set(cfg, f"{key}={value}")
-        cfgs.append(cfg)
-    out = pathlib.Path(out)
-    if out.exists() and overwrite:
-        import shutil
-
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
-    io.write_json(out / "sweep.json", {"grid": grid, "base": experiment.config_dict(base_cfg)})
-    rows = []
-    for assign, cfg in zip(points, cfgs, strict=True):
-        pdir = out / "points" / _point_name(assign)
-        if (pdir / "results.json").is_file():
-            res = io.read_json(pdir / "results.json")
-            status = "resumed"
-        else:
-            results = experiment.run(cfg, progress=progress)
-            experiment.write_run(results, pdir, overwrite=True)
-            res = io.read_json(pdir / "results.json")
-            status = "ran"
-        rows.append((assign, res, status))
-    table = _sweep_table(rows)
-    io.write_atomic(out / "table.md", table + "\n")
-    _sweep_figure(rows, list(grid)[0], out / "figures" / "sweep.png")
-    return table
-
-
-def _sweep_table(rows) -> str:
-    keys = list(rows[0][0])
-    head = keys + ["lander cov %", "rover cov %", "combined cov %", "naive path m",
-                   "informed path m", "wall s", "status"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for assign, res, status in rows:
-        sc = res["scenarios"]
-        vals = [assign[k] for k in keys] + [
-            f"{100 * sc['lander']['coverage']:.1f}", f"{100 * sc['rover']['coverage']:.1f}",
-            f"{100 * sc['combined']['coverage']:.1f}", f"{sc['rover']['path_length_m']:.0f}",
-            f"{sc['combined']['path_length_m']:.0f}",
-            f"{res['timings_s'].get('total', float('nan')):.1f}", status]
-        lines.append("| " + " | ".join(vals) + " |")
-    return "\n".join(lines)
-
-
-def _sweep_figure(rows, key, path):
-    from skylight_jax import plots
-
-    try:
-        xs = [float(a[key]) for a, _, _ in rows]
-    except ValueError:
-        xs = list(range(len(rows)))
-    order = np.argsort(xs)
-    series = {name: [rows[i][1]["scenarios"][name]["coverage"] for i in order]
-              for name in ("lander", "rover", "combined")}
-    return plots.sweep_plot([xs[i] for i in order], series, path, xlabel=key,
-                            title=f"Coverage against {key}")
-
 
 # --------------------------------------------------------------------------- sensitivity
 
@@ -126,19 +36,20 @@ BATCH_PARAMS = {
 def batch_params(n: int, **values) -> dict[str, np.ndarray]:
     """A full parameter batch of `n` members: zeros, then the given columns (scalars or (n,)).
 
-    Raises ValueError naming a parameter that is unknown or out of its range.
+    Raises `errors.ConfigError` (a ValueError) naming a parameter that is unknown or out of
+    its range.
     """
     if not (isinstance(n, int) and n >= 1):
-        raise ValueError(f"batch size must be an integer >= 1, got {n!r}")
+        raise ConfigError(f"batch size must be an integer >= 1, got {n!r}")
     out = {}
     for name, (lo, hi, _, _) in BATCH_PARAMS.items():
         v = np.broadcast_to(np.asarray(values.pop(name, 0), np.float64), (n,))
         if not np.all(np.isfinite(v)) or np.any(v < lo) or np.any(v > hi):
-            raise ValueError(f"sensitivity parameter {name} must be in [{lo}, {hi}], got "
+            raise ConfigError(f"sensitivity parameter {name} must be in [{lo}, {hi}], got "
                              f"{v.min()}..{v.max()}")
         out[name] = v.astype(np.int32 if name == "seed" else np.float32)
     if values:
-        raise ValueError(f"unknown sensitivity parameter {sorted(values)[0]!r}; allowed: "
+        raise ConfigError(f"unknown sensitivity parameter {sorted(values)[0]!r}; allowed: "
                          f"{', '.join(BATCH_PARAMS)}")
     return out
 
@@ -384,90 +295,3 @@ def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=Tr
         out[f"{name}_false_occupied"] = c["false_occupied"] / np.maximum(c["occupied"], 1)
         out[f"{name}_occupied"] = c["occupied"]
     return out
-
-
-def sensitivity_cli(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=True,
-                    overwrite=False):
-    """``skylight-jax sensitivity``: the base run, then every grid point x seed as one batch."""
-    from skylight_jax import experiment, plots
-
-    for name in grid:
-        if name not in BATCH_PARAMS:
-            raise ConfigError(f"unknown sensitivity parameter {name!r}; allowed: "
-                              f"{', '.join(BATCH_PARAMS)}")
-    if not (isinstance(seeds, int) and seeds >= 1):
-        raise ConfigError(f"--seeds must be an integer >= 1, got {seeds!r}")
-    points = _grid_points(grid)
-    cols = {k: [] for k in grid}
-    seed_col = []
-    for assign in points:
-        for s in range(seeds):
-            for k, v in assign.items():
-                try:
-                    cols[k].append(float(v))
-                except ValueError:
-                    raise ConfigError(f"{k} values must be numbers, got {v!r}") from None
-            seed_col.append(s)
-    if "seed" not in cols:
-        cols["seed"] = seed_col
-    try:
-        params = batch_params(len(seed_col), **{k: np.asarray(v) for k, v in cols.items()})
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
-    io.check_output_dir(out, overwrite)
-    import time
-
-    import jax
-
-    base = experiment.run(cfg, progress=progress)
-    t0 = time.perf_counter()
-    res = sensitivity(base, params)
-    wall = time.perf_counter() - t0
-    keys = list(grid)
-    head = keys + ["seeds", "lander cov %", "rover cov %", "combined cov %",
-                   "combined false-occ %"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    summary = []
-    for i, assign in enumerate(points):
-        sl = slice(i * seeds, (i + 1) * seeds)
-        row = {k: float(assign[k]) for k in keys}
-        for m in res:
-            row[m] = float(np.mean(res[m][sl]))
-        summary.append(row)
-        lines.append("| " + " | ".join([assign[k] for k in keys] + [str(seeds)] + [
-            f"{100 * row[m]:.1f}" for m in ("lander_coverage", "rover_coverage",
-                                            "combined_coverage", "combined_false_occupied")])
-            + " |")
-    table = "\n".join(lines)
-    table += (f"\n\n{len(seed_col)} members in one vmapped call over "
-              f"{len(jax.devices())} device(s): {wall:.1f} s")
-    with io.staged_dir(out, overwrite=overwrite) as stage:
-        io.write_json(stage / "sensitivity.json", {
-            "grid": grid, "seeds": seeds, "members": {k: v.tolist() for k, v in res.items()},
-            "params": {k: v.tolist() for k, v in params.items()}, "summary": summary,
-            "batch_wall_s": wall, "base": base.summary})
-        io.write_atomic(stage / "table.md", table + "\n")
-        xk = keys[0]
-        xs = [r[xk] for r in summary]
-        order = np.argsort(xs)
-        plots.sweep_plot([xs[i] for i in order], {
-            m.replace("_", " "): [summary[i][m] for i in order]
-            for m in ("lander_coverage", "rover_coverage", "combined_coverage")},
-            stage / "figures" / "sensitivity.png", xlabel=xk,
-            title=f"Coverage against {xk} (vmapped batch of {len(seed_col)})")
-    return table
-
-
-def script_main(param: str, default_values: str, default_out: str, argv=None) -> int:
-    """The body of the experiments/sweep_*.py scripts: one swept key, CLI-style options."""
-    import argparse
-
-    from skylight_jax import cli
-
-    p = argparse.ArgumentParser(description=f"Outer-loop sweep of {param} (resumable).")
-    p.add_argument("--preset", default="quick")
-    p.add_argument("--values", default=default_values)
-    p.add_argument("--out", default=default_out)
-    a, rest = p.parse_known_args(argv)
-    return cli.main(["sweep", "--preset", a.preset, "--param", param, "--values", a.values,
-                     "--out", a.out, *rest])

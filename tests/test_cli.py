@@ -1,4 +1,6 @@
-"""The command line: one-line errors with exit status 2, refusal to overwrite, resume."""
+"""The command line: one-line errors with exit status 2, refusal to overwrite, resume (and
+refusal to resume a point computed with other settings). Subprocess checks of the refusals,
+signals and file modes are in test_safety.py."""
 
 import json
 import subprocess
@@ -7,7 +9,7 @@ import sys
 import pytest
 from conftest import TINY
 
-from skylight_jax import cli
+from skylight_jax import cli, io
 
 
 def _sets(*extra):
@@ -82,6 +84,75 @@ def test_sweep_resumes(tmp_path, capsys):
     # a bad value anywhere in the grid fails before anything runs
     assert cli.main([*base, "--values", "1,-3"]) == 2
     assert not (out / "points" / "planner.min_gain=-3").exists()
+    assert sweep_leftovers(out) == []
+
+
+def sweep_leftovers(out):
+    return sorted(str(p) for p in out.rglob("*") if ".staging-" in p.name or ".old-" in p.name)
+
+
+def test_sweep_refuses_other_settings_then_overwrite_reruns(tmp_path, capsys):
+    """Issue 12 "Why" 4: a rerun with --set seed=3 must not report seed-0 results."""
+    out = tmp_path / "sweep"
+    base = ["sweep", *_sets("figures=false", "exports=false"), "--quiet", "--out", str(out),
+            "--param", "planner.min_gain", "--values", "1"]
+    assert cli.main(base) == 0
+    point = out / "points" / "planner.min_gain=1"
+    before = (point / "results.json").read_bytes()
+    capsys.readouterr()
+    assert cli.main([*base, "--set", "seed=3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "seed: 0 -> 3" in err[0] and "--overwrite" in err[0], err
+    assert (point / "results.json").read_bytes() == before
+    assert json.loads((point / "config.json").read_text())["seed"] == 0
+    assert cli.main([*base, "--set", "seed=3", "--overwrite"]) == 0
+    assert json.loads((point / "config.json").read_text())["seed"] == 3
+    assert "| ran |" in (out / "table.md").read_text()
+    assert cli.main([*base, "--set", "seed=3"]) == 0  # the same settings again: resumed
+    assert "| resumed |" in (out / "table.md").read_text()
+    assert sweep_leftovers(out) == []
+
+
+def test_sweep_directory_guarded(tmp_path, capsys):
+    """A sweep never writes into, or resumes from, what it did not write; all before work."""
+    user = tmp_path / "user"
+    user.mkdir()
+    (user / "important.txt").write_text("keep")
+    args = ["sweep", *_sets(), "--quiet", "--param", "seed", "--values", "1"]
+    assert cli.main([*args, "--out", str(user), "--overwrite"]) == 2
+    assert "did not write" in capsys.readouterr().err
+    assert sorted(p.name for p in user.iterdir()) == ["important.txt"]
+    # a run directory is not a sweep directory
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "results.json").write_text("{}")
+    (run / "config.json").write_text("{}")
+    io.write_marker(run, "run")
+    assert cli.main([*args, "--out", str(run), "--overwrite"]) == 2
+    assert "is a skylight-jax run directory, not a sweep directory" in capsys.readouterr().err
+    # a point directory holding a user's file stops the sweep before it runs anything
+    sweep = tmp_path / "sweep"
+    io.open_dir(sweep, "sweep")
+    io.write_json(sweep / "sweep.json", {})
+    (sweep / "points" / "seed=1").mkdir(parents=True)
+    (sweep / "points" / "seed=1" / "mine.txt").write_text("keep")
+    assert cli.main([*args, "--out", str(sweep), "--overwrite"]) == 2
+    assert "did not write" in capsys.readouterr().err
+    assert (sweep / "points" / "seed=1" / "mine.txt").read_text() == "keep"
+
+
+def test_only_config_errors_are_user_errors(tmp_path, capsys):
+    bad = tmp_path / "list.json"
+    bad.write_text("[1, 2, 3]")
+    assert cli.main(["run", "--config", str(bad), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "table of keys" in err[0]
+    assert cli.main(["keys", "--preset", "nope"]) == 2
+    assert "unknown preset 'nope'; allowed: paper, quick, small" in capsys.readouterr().err
+    assert cli.main(["run", "--out", str(tmp_path / "r"), "--bogus"]) == 2  # argparse: 1 line
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--bogus" in err[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["list.json"]
 
 
 def test_keys_lists_every_key(capsys):

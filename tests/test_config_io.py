@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import os
 
 import pytest
 
@@ -87,16 +88,154 @@ def test_staged_dir_leaves_nothing_on_failure(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def _fake_run(stage, value):
+    io.write_json(stage / "results.json", {"a": value})
+    io.write_json(stage / "config.json", {})
+
+
 def test_staged_dir_refuses_then_overwrites(tmp_path):
     out = tmp_path / "run"
     with io.staged_dir(out) as stage:
-        io.write_json(stage / "results.json", {"a": 1})
+        _fake_run(stage, 1)
+    assert io.written_kind(out) == "run"
     with pytest.raises(io.OutputExistsError, match="--overwrite"), io.staged_dir(out):
         pass
     with io.staged_dir(out, overwrite=True) as stage:
-        io.write_json(stage / "results.json", {"a": 2})
+        _fake_run(stage, 2)
     assert io.read_json(out / "results.json") == {"a": 2}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_overwrite_replaces_only_what_this_program_wrote(tmp_path):
+    user = tmp_path / "user"
+    user.mkdir()
+    (user / "important.txt").write_text("keep")
+    for overwrite in (False, True):
+        with pytest.raises(io.OutputExistsError, match="did not write"), \
+                io.staged_dir(user, overwrite=overwrite):
+            pytest.fail("the block must not run")
+    assert (user / "important.txt").read_text() == "keep"
+    # a marker alone does not make a run: its files must be there too
+    io.write_marker(user, "run")
+    with pytest.raises(io.OutputExistsError, match="did not write"):
+        io.check_output_dir(user, overwrite=True)
+    # a sweep directory is not a run directory
+    sweep, _ = io.open_dir(tmp_path / "sweep", "sweep")
+    io.write_json(sweep / "sweep.json", {})
+    with pytest.raises(io.OutputExistsError, match="sweep directory, not a run directory"):
+        io.check_output_dir(sweep, overwrite=True, kind="run")
+    assert io.open_dir(sweep, "sweep") == (sweep, True)
+    with pytest.raises(io.OutputExistsError, match="did not write"):
+        io.open_dir(user, "sweep")
+    # an empty directory may be used
+    (tmp_path / "empty").mkdir()
+    with io.staged_dir(tmp_path / "empty") as stage:
+        _fake_run(stage, 3)
+    assert io.read_json(tmp_path / "empty" / "results.json") == {"a": 3}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "sweep", "user"]
+
+
+@pytest.mark.parametrize("out,match", [
+    ("", "empty string"), (".", "current directory"), ("..", "parent of the current"),
+    ("/", "root directory"), ("~", "home directory")])
+def test_never_an_output_directory(out, match, tmp_path, monkeypatch):
+    (tmp_path / "home").mkdir()
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    out = str(tmp_path / "home") if out == "~" else out
+    with pytest.raises(io.OutputExistsError, match=match):
+        io.check_output_dir(out, overwrite=True)
+    assert [p.name for p in tmp_path.iterdir()] == ["home"]
+
+
+def test_staged_dir_checks_first_and_removes_the_parents_it_made(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(config.ConfigError, match="cannot be written"), \
+            io.staged_dir(tmp_path / "afile" / "sub"):
+        pytest.fail("the block must not run")
+    with pytest.raises(RuntimeError), io.staged_dir(tmp_path / "a" / "b" / "run") as stage:
+        assert stage.parent == tmp_path / "a" / "b"
+        raise RuntimeError
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_something_appearing_during_the_run_is_kept(tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(io.OutputExistsError, match="kept in"), io.staged_dir(out) as stage:
+        _fake_run(stage, 1)
+        out.mkdir()
+        (out / "theirs.txt").write_text("keep")  # another program, mid-run
+    assert (out / "theirs.txt").read_text() == "keep"
+    (kept,) = tmp_path.glob("run.new-*/run")
+    assert io.read_json(kept / "results.json") == {"a": 1}
+    assert not list(tmp_path.glob(".run.*"))
+
+
+def test_modes_honour_the_umask(tmp_path):
+    import stat
+
+    old = os.umask(0o027)
+    try:
+        io.write_atomic(tmp_path / "a.txt", "x")
+        with io.atomic_path(tmp_path / "b.bin") as tmp, open(tmp, "wb") as f:
+            f.write(b"y")
+        with io.staged_dir(tmp_path / "run") as stage:
+            _fake_run(stage, 1)
+    finally:
+        os.umask(old)
+    mode = lambda p: stat.S_IMODE(p.stat().st_mode)  # noqa: E731
+    assert mode(tmp_path / "a.txt") == mode(tmp_path / "b.bin") == 0o640
+    assert mode(tmp_path / "run") == 0o750 and mode(tmp_path / "run" / io.MARKER) == 0o640
+
+
+def test_write_run_takes_out_or_stage():
+    from skylight_jax import outputs
+
+    with pytest.raises(TypeError, match="exactly one"):
+        outputs.write_run(None)
+    with pytest.raises(TypeError, match="exactly one"):
+        outputs.write_run(None, "a", stage="b")
+
+
+def test_resolve_merges_everything_then_validates_once(tmp_path):
+    import itertools
+
+    from skylight_jax import presets
+
+    sets = ["scene.pit_radius=45", "scene.pit_undercut=15", "scene.target_size=150"]
+    with pytest.raises(config.ConfigError, match="pit_radius"):  # one at a time: refused
+        cfg = presets.preset("paper")
+        for s in sets:
+            cfg = presets.apply_set(cfg, s)
+    got = {presets.resolve("paper", sets=order) for order in itertools.permutations(sets)}
+    assert len(got) == 1
+    (cfg,) = got
+    assert (cfg.scene.pit_radius, cfg.scene.pit_undercut, cfg.scene.target_size) == (
+        45.0, 15.0, 150.0)
+    # files first, then --set; a later value wins for the same key
+    (tmp_path / "a.toml").write_text("seed = 4\nvoxel_size = 2.0\n[planner]\nn_pans = 4\n")
+    (tmp_path / "b.json").write_text('{"seed": 5, "planner": {"min_gain": 3}}')
+    cfg = presets.resolve("quick", [tmp_path / "a.toml", tmp_path / "b.json"],
+                          ["seed=6", "seed=7"])
+    assert (cfg.seed, cfg.voxel_size, cfg.planner.n_pans, cfg.planner.min_gain) == (
+        7, 2.0, 4, 3)
+    with pytest.raises(config.ConfigError, match="unknown preset"):
+        presets.resolve("fastest")
+
+
+def test_top_level_must_be_a_table(tmp_path):
+    (tmp_path / "list.json").write_text("[1, 2, 3]")
+    with pytest.raises(config.ConfigError, match="table of keys at the top level, got a list"):
+        config.load_file(tmp_path / "list.json")
+    with pytest.raises(config.ConfigError, match="table of keys"):
+        config.from_dict(Outer, [1, 2, 3])
+    with pytest.raises(config.ConfigError, match="inner must be a table"):
+        config.from_dict(Outer, {"inner": 3})
+    (tmp_path / "bin.toml").write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(config.ConfigError, match="not valid"):
+        config.load_file(tmp_path / "bin.toml")
+    with pytest.raises(config.ConfigError, match="is not a file"):
+        config.load_file(tmp_path)
 
 
 def test_write_json_handles_arrays_and_inf(tmp_path):

@@ -1,0 +1,231 @@
+"""The command line never loses data, checks its output location before any work, and turns
+only user errors into one line (issue 12, "Why" 1, 3, 5, 6, 8), typed as a user would.
+
+Each refusal runs ``python -m skylight_jax.cli`` on the default (quick) preset: were it
+refused only after the work, it would take minutes instead of the seconds asserted here.
+"""
+
+import os
+import signal
+import stat
+import subprocess
+import sys
+import time
+
+import pytest
+from conftest import TINY
+
+from skylight_jax import io, presets
+
+REFUSAL_S = 45  # python + jax import, under load; a run of the quick preset takes minutes
+
+
+def _cli(*args, cwd, env=None, timeout=180):
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "skylight_jax.cli", *args], cwd=cwd,
+                       capture_output=True, text=True, timeout=timeout,
+                       env={**os.environ, **(env or {})})
+    p.wall = time.perf_counter() - t0
+    return p
+
+
+def _tree(root):
+    """Every path under `root` with its bytes (files) or None (directories)."""
+    out = {}
+    for dirpath, dirnames, filenames in os.walk(root):
+        for d in dirnames:
+            out[os.path.relpath(os.path.join(dirpath, d), root)] = None
+        for f in filenames:
+            path = os.path.join(dirpath, f)
+            with open(path, "rb") as fh:
+                out[os.path.relpath(path, root)] = fh.read()
+    return out
+
+
+def _leftovers(root):
+    return sorted(p for p in _tree(root) if ".staging-" in p or ".old-" in p or ".new-" in p)
+
+
+def _assert_one_line_error(p, needle, code=2):
+    assert p.returncode == code, (p.returncode, p.stderr[-2000:])
+    assert "Traceback" not in p.stderr, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1, p.stderr
+    assert lines[0].startswith("skylight-jax: error: "), lines[0]
+    assert needle in lines[0], lines[0]
+
+
+@pytest.fixture
+def user_area(tmp_path):
+    """A working directory holding a user's directory, a plain file and a home directory."""
+    (tmp_path / "userdir").mkdir()
+    (tmp_path / "userdir" / "important.txt").write_text("do not delete\n")
+    (tmp_path / "afile").write_text("a plain file\n")
+    (tmp_path / "home").mkdir()
+    (tmp_path / "home" / "notes.txt").write_text("mine\n")
+    (tmp_path / "list.json").write_text("[1, 2, 3]\n")
+    return tmp_path
+
+
+REFUSALS = [
+    (["run", "--out", "userdir", "--overwrite"], "did not write"),
+    (["run", "--out", "userdir"], "did not write"),
+    (["run", "--out", "", "--overwrite"], "empty string"),
+    (["run", "--out", ".", "--overwrite"], "is the current directory"),
+    (["run", "--out", "..", "--overwrite"], "parent of the current directory"),
+    (["run", "--out", "/", "--overwrite"], "root directory"),
+    (["run", "--out", "HOME", "--overwrite"], "home directory"),
+    (["run", "--out", "afile", "--overwrite"], "is not a directory"),
+    (["run", "--out", "afile/sub"], "cannot be written"),
+    (["run", "--out", "/proc/x"], "cannot be written"),
+    (["run", "--out", "/proc/x/y"], "cannot be written"),
+    (["sweep", "--param", "seed", "--values", "1", "--out", "userdir", "--overwrite"],
+     "did not write"),
+    (["run", "--config", "list.json", "--out", "r"], "table of keys at the top level"),
+    (["run", "--preset", "fastest", "--out", "r"], "unknown preset 'fastest'; allowed: "
+     + ", ".join(sorted(presets.PRESETS))),
+    (["run", "--set", "planner.grid_spacing=10", "--out", "r"], "grid_spacing_m"),
+    # the values are parsed and validated (a negative list is not taken for an option); the
+    # refusal then comes from the output location, before the base run
+    (["sensitivity", "--param", "pan_offset_deg", "--values", "-1,0.1", "--out", "afile/s"],
+     "cannot be written"),
+    (["sensitivity", "--param", "range_std", "--values", "-1,0.1", "--out", "r"],
+     "range_std must be in [0.0, 100.0]"),
+]
+
+
+@pytest.mark.parametrize("args,needle", REFUSALS, ids=[" ".join(a) for a, _ in REFUSALS])
+def test_refused_in_seconds_one_line_nothing_touched(user_area, args, needle,
+                                                     tmp_path_factory):
+    if any(a.startswith("/proc") for a in args) and not os.path.isdir("/proc/self"):
+        pytest.skip("no /proc")
+    home = str(user_area / "home")
+    args = [home if a == "HOME" else a for a in args]
+    before = _tree(user_area)
+    mpl = str(tmp_path_factory.mktemp("mpl"))  # matplotlib's cache, not in the user's home
+    p = _cli(*args, cwd=user_area, env={"HOME": home, "MPLCONFIGDIR": mpl})
+    _assert_one_line_error(p, needle)
+    assert p.wall < REFUSAL_S, f"refused only after {p.wall:.0f} s"
+    assert _tree(user_area) == before  # nothing deleted, nothing created, nothing left
+    assert not os.path.exists("/proc/x")
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only directories")
+def test_unwritable_parent_refused(user_area):
+    ro = user_area / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        p = _cli("run", "--out", "ro/run", cwd=user_area)
+        _assert_one_line_error(p, "cannot be written")
+        assert list(ro.iterdir()) == []
+    finally:
+        ro.chmod(0o755)
+
+
+def test_overrides_in_any_order_on_the_command_line(tmp_path):
+    """The issue's three --set, in its order: each alone would break the rim check."""
+    sets = ["scene.pit_radius=45", "scene.pit_undercut=15", "scene.target_size=150"]
+    p = _cli("keys", "--preset", "paper", *[x for s in sets for x in ("--set", s)],
+             cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert "scene.pit_radius = 45.0" in p.stdout and "scene.target_size = 150.0" in p.stdout
+
+
+def test_keys_into_a_closed_pipe_is_quiet(tmp_path):
+    """``skylight-jax keys | head -3``: the reader goes away; no traceback, status 141."""
+    proc = subprocess.Popen([sys.executable, "-m", "skylight_jax.cli", "keys", "--preset",
+                             "quick"], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()  # before the first line is written: every write meets a closed pipe
+    err = proc.stderr.read()
+    assert proc.wait(timeout=120) == 141, err
+    assert err == ""
+    shell = subprocess.run(
+        ["bash", "-c", f"set -o pipefail; {sys.executable} -m skylight_jax.cli keys "
+                       "--preset quick | head -3"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert len(shell.stdout.splitlines()) == 3 and shell.returncode in (0, 141)
+    assert shell.stderr == ""
+
+
+def test_sigterm_leaves_nothing_behind(tmp_path):
+    """A real run, terminated once its staging directory exists: exit 143, one line, no
+    hidden ``.run.staging-*`` left and no run directory."""
+    args = ["run", "--preset", "small", "--quiet", "--out", "run"]
+    for s in [*TINY, "figures=false", "exports=false"]:
+        args += ["--set", s]
+    proc = subprocess.Popen([sys.executable, "-m", "skylight_jax.cli", *args], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not any(".run.staging-" in n for n in os.listdir(tmp_path)):
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "no staging directory appeared"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=180)
+    assert proc.returncode == 143, err
+    assert "Traceback" not in err
+    assert err.strip().splitlines() == [
+        "skylight-jax: interrupted (SIGTERM); no partial output was left"]
+    assert os.listdir(tmp_path) == []
+
+
+def test_real_run_files_0644_marked_and_only_ours_replaced(tmp_path):
+    """One real run of the tiny config: every file 0644 and directory 0755 (less the umask),
+    the marker; then --overwrite replaces it, and a user's file put into it blocks that."""
+    args = ["run", "--preset", "small", "--quiet", "--out", "run"]
+    for s in TINY:
+        args += ["--set", s]
+    p = _cli(*args, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-3000:]
+    run = tmp_path / "run"
+    assert io.written_kind(run) == "run"
+    assert io.read_json(run / io.MARKER)["schema"] == io.SCHEMA
+    mask = os.umask(0)
+    os.umask(mask)
+    modes = {}
+    for path in run.rglob("*"):
+        modes.setdefault(stat.S_IMODE(path.stat().st_mode), []).append(path.name)
+    assert set(modes) == {0o644 & ~mask, 0o755 & ~mask}, modes
+    assert {"lander.npz", "truth.npz", "lander.ply", "results.json"} <= set(
+        modes[0o644 & ~mask])
+    assert stat.S_IMODE(run.stat().st_mode) == 0o755 & ~mask
+    assert _leftovers(tmp_path) == []
+
+
+def test_a_bug_keeps_its_traceback(tmp_path, monkeypatch, capsys):
+    """A plain ValueError from deep code is not a user error: it propagates (exit 1 with a
+    traceback from the console script), and the staging directory is still removed."""
+    from skylight_jax import cli, experiment
+
+    def broken(cfg, progress=True):
+        raise ValueError("a bug deep in the code")
+
+    monkeypatch.setattr(experiment, "run", broken)
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ValueError, match="a bug deep"):
+        cli.main(["run", "--preset", "small", "--out", "run"])
+    assert os.listdir(tmp_path) == []
+    assert "error" not in capsys.readouterr().err
+
+
+def test_help_is_true(capsys):
+    from skylight_jax import cli, config
+
+    assert cli.main(["run", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--set planner.grid_spacing_m=10" in text
+    config.get_path(presets.preset("quick"), "planner.grid_spacing_m")  # a real key
+    assert " | ".join(presets.PRESETS) in text and "small" in text
+
+
+def test_values_with_leading_minus_reach_the_parser():
+    from skylight_jax import cli
+
+    assert cli.normalize_argv(["sensitivity", "--values", "-1,0.1", "--values", "2"]) == [
+        "sensitivity", "--values=-1,0.1", "--values", "2"]
+    assert cli.normalize_argv(["--values", "--out"]) == ["--values", "--out"]
+    args = cli._parser().parse_args(cli.normalize_argv(
+        ["sensitivity", "--param", "pan_offset_deg", "--values", "-1,-0.5", "--out", "x"]))
+    assert args.values == ["-1,-0.5"]
