@@ -155,6 +155,20 @@ def test_only_config_errors_are_user_errors(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["list.json"]
 
 
+def test_sensitivity_command_writes_a_marked_directory(tmp_path, capsys):
+    out = tmp_path / "sens"
+    args = ["sensitivity", *_sets("figures=false", "exports=false"), "--quiet", "--param",
+            "range_std", "--values", "0,0.2", "--out", str(out)]
+    assert cli.main(args) == 0
+    assert "2 members in one vmapped call" in capsys.readouterr().out
+    assert io.written_kind(out) == "sensitivity"
+    summary = io.read_json(out / "sensitivity.json")["summary"]
+    assert [row["range_std"] for row in summary] == [0.0, 0.2]
+    assert cli.main(args) == 2  # exists: refused before the base run
+    assert "--overwrite" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sens"]
+
+
 def test_keys_lists_every_key(capsys):
     assert cli.main(["keys", "--preset", "paper"]) == 0
     text = capsys.readouterr().out

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from skylight_jax import sweeps
+from skylight_jax.errors import ConfigError
 
 FRAMES = 12  # frames per source: a coarse study keeps the test quick
 
@@ -62,6 +63,8 @@ def test_batch_params_validation():
         sweeps.batch_params(2, dropout=1.5)
     with pytest.raises(ValueError, match="unknown sensitivity parameter 'noise'"):
         sweeps.batch_params(2, noise=0.1)
+    with pytest.raises(ConfigError):  # a user's value: one line and exit 2 from the CLI
+        sweeps.batch_params(2, range_std=-1)
 
 
 def test_lidar_only_batch_shares_one_cast(tiny_results):
