@@ -18,11 +18,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from skylight_jax import paths, sensors
+from skylight_jax.checks import choice, number
+from skylight_jax.errors import ConfigError
 
 __all__ = [
     "LanderConfig",
     "LanderMission",
     "lander_flyover",
+    "lander_frame_times",
     "NaiveRoverConfig",
     "NaiveRoverMission",
     "RoverFootprint",
@@ -44,33 +47,11 @@ FRAME_RING = 2
 FRAME_FAR_WALL = 3
 
 
-def _check(cls, name, value, lo=None, hi=None, lo_open=False, integer=False):
-    kind = "an integer" if integer else "a finite number"
-    ok = isinstance(value, int) if integer else (
-        isinstance(value, int | float) and math.isfinite(value))
-    if ok and lo is not None:
-        ok = value > lo if lo_open else value >= lo
-    if ok and hi is not None:
-        ok = value <= hi
-    if not ok:
-        rng = []
-        if lo is not None:
-            rng.append(f"{'>' if lo_open else '>='} {lo}")
-        if hi is not None:
-            rng.append(f"<= {hi}")
-        raise ValueError(f"{cls}.{name} must be {kind} {' and '.join(rng)}, got {value!r}")
-
-
 def _pose(position, pan, tilt):
     """A `sensors.Pose` (radians) from numpy arrays."""
     pan = np.asarray(pan, np.float32)
     return sensors.Pose(jnp.asarray(position, jnp.float32), jnp.asarray(pan),
                         jnp.asarray(tilt, jnp.float32), jnp.zeros_like(jnp.asarray(pan)))
-
-
-def _boresight(pan, tilt):
-    """(..., 3) unit boresight of pan/tilt in radians (docs/DESIGN.md convention)."""
-    return np.stack([np.cos(tilt) * np.cos(pan), np.cos(tilt) * np.sin(pan), np.sin(tilt)], -1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -92,11 +73,13 @@ class LanderConfig:
         the lander does not land inside the 100 m target area being modelled.
     hover_altitude_m: altitude above the landing site at which the lander zeros its forward
         velocity (it then descends vertically, section 4.3); with the glide slope this puts
-        the lander about 100 m above the pit as it passes it.
+        the lander about 100 m above the pit as it passes it. None (the default): 60 m, or
+        start_altitude_m if that is lower.
     scan_start_m: scanning starts this far (along track) before the pit centre; further out
         the pit is seen at long range and grazing incidence.
     final_altitude_m: the last frame is taken at this altitude during the vertical descent
-        (plume and dust hide the ground below it).
+        (plume and dust hide the ground below it). None (the default): 10 m, or the hover
+        altitude if that is lower.
     frame_rate_hz: lidar/camera frames per second (flash lidars run at 1-30 Hz; 1 Hz keeps
         the data volume of a real descent).
     raster_n, raster_half_width_m: an n x n raster of aim points spanning +-half width around
@@ -116,9 +99,9 @@ class LanderConfig:
     descent_speed_mps: float = 3.5  # section 4.3
     heading_deg: float = 0.0
     landing_offset_m: float = 90.0
-    hover_altitude_m: float = 60.0
+    hover_altitude_m: float | None = None  # derived: 60 m, at most start_altitude_m
     scan_start_m: float = 300.0
-    final_altitude_m: float = 10.0
+    final_altitude_m: float | None = None  # derived: 10 m, at most the hover altitude
     frame_rate_hz: float = 1.0
     raster_n: int = 3
     raster_half_width_m: float = 35.0
@@ -128,21 +111,37 @@ class LanderConfig:
 
     def __post_init__(self):
         c = "LanderConfig"
-        _check(c, "pit_aim_depth_m", self.pit_aim_depth_m, 0.0)
-        _check(c, "start_altitude_m", self.start_altitude_m, 0.0, lo_open=True)
-        _check(c, "along_track_speed_mps", self.along_track_speed_mps, 0.0, lo_open=True)
-        _check(c, "descent_speed_mps", self.descent_speed_mps, 0.0, lo_open=True)
-        _check(c, "heading_deg", self.heading_deg, -360.0, 360.0)
-        _check(c, "landing_offset_m", self.landing_offset_m, 0.0)
-        _check(c, "hover_altitude_m", self.hover_altitude_m, 0.0, self.start_altitude_m,
-               lo_open=True)
-        _check(c, "scan_start_m", self.scan_start_m, 0.0)
-        _check(c, "final_altitude_m", self.final_altitude_m, 0.0, self.hover_altitude_m)
-        _check(c, "frame_rate_hz", self.frame_rate_hz, 0.0, 1000.0, lo_open=True)
-        _check(c, "raster_n", self.raster_n, 1, integer=True)
-        _check(c, "raster_half_width_m", self.raster_half_width_m, 0.0)
-        _check(c, "landing_raster_n", self.landing_raster_n, 0, integer=True)
-        _check(c, "landing_half_width_m", self.landing_half_width_m, 0.0)
+        m = "metres"
+        number(c, "pit_aim_depth_m", self.pit_aim_depth_m, 0.0, unit=m)
+        start = number(c, "start_altitude_m", self.start_altitude_m, 0.0, lo_open=True, unit=m)
+        number(c, "along_track_speed_mps", self.along_track_speed_mps, 0.0, lo_open=True,
+               unit="m/s")
+        number(c, "descent_speed_mps", self.descent_speed_mps, 0.0, lo_open=True, unit="m/s")
+        number(c, "heading_deg", self.heading_deg, -360.0, 360.0, unit="degrees")
+        number(c, "landing_offset_m", self.landing_offset_m, 0.0, unit=m)
+        derived = {}
+        hover = self.hover_altitude_m
+        if hover is None:
+            hover = derived["hover_altitude_m"] = min(60.0, start)
+        else:
+            number(c, "hover_altitude_m", hover, 0.0, start, lo_open=True,
+                   unit="metres (start_altitude_m)")
+        if self.final_altitude_m is None:
+            derived["final_altitude_m"] = min(10.0, hover)
+        else:
+            number(c, "final_altitude_m", self.final_altitude_m, 0.0, hover,
+                   unit="metres (hover_altitude_m)")
+        object.__setattr__(self, "_derived", derived)
+        number(c, "scan_start_m", self.scan_start_m, 0.0, unit=m)
+        number(c, "frame_rate_hz", self.frame_rate_hz, 0.0, 1000.0, lo_open=True, unit="Hz")
+        number(c, "raster_n", self.raster_n, 1, integer=True)
+        number(c, "raster_half_width_m", self.raster_half_width_m, 0.0, unit=m)
+        number(c, "landing_raster_n", self.landing_raster_n, 0, integer=True)
+        number(c, "landing_half_width_m", self.landing_half_width_m, 0.0, unit=m)
+
+    def resolved(self) -> LanderConfig:
+        """This config with the derived altitudes (left None) set to their values."""
+        return dataclasses.replace(self, **self._derived) if self._derived else self
 
 
 class LanderMission(NamedTuple):
@@ -175,13 +174,29 @@ def _raster(center, half, n):
     return np.asarray(center, np.float64)[:2] + np.stack([gx, gy], -1).reshape(-1, 2)
 
 
+def lander_frame_times(cfg: LanderConfig) -> tuple[np.ndarray, float]:
+    """The lander's frame times: ((m,) seconds since the trajectory start, glide duration s).
+
+    The schedule depends on the config alone (not on the scene), so the number of frames is
+    known before a scene is built (`resources.estimate` uses it).
+    """
+    cfg = cfg.resolved()
+    v, w = cfg.along_track_speed_mps, cfg.descent_speed_mps
+    glide_time = (cfg.start_altitude_m - cfg.hover_altitude_m) / w
+    s0 = cfg.landing_offset_m - glide_time * v
+    vertical_time = (cfg.hover_altitude_m - cfg.final_altitude_m) / w
+    t_scan0 = max(0.0, (-cfg.scan_start_m - s0) / v)
+    times = np.arange(t_scan0, glide_time + vertical_time + 1e-9, 1.0 / cfg.frame_rate_hz)
+    return times, glide_time
+
+
 def lander_flyover(scene, cfg: LanderConfig | None = None) -> LanderMission:
     """Poses of the lander's flash lidar / camera over the final descent (section 4.3).
 
     scene: a `Scene` (pit_center, terrain_height). Returns a `LanderMission`.
     Altitudes are above the landing site's terrain height (the glide is inertial).
     """
-    cfg = LanderConfig() if cfg is None else cfg
+    cfg = (LanderConfig() if cfg is None else cfg).resolved()
     c = np.asarray(scene.pit_center, np.float64)[:2]
     hd = math.radians(cfg.heading_deg)
     u = np.array([math.cos(hd), math.sin(hd)])
@@ -189,12 +204,8 @@ def lander_flyover(scene, cfg: LanderConfig | None = None) -> LanderMission:
     z_ref = float(np.asarray(scene.terrain_height(land_xy[None]))[0])
     v, w = cfg.along_track_speed_mps, cfg.descent_speed_mps
     # Along-track coordinate s (0 at the pit centre) and altitude h on the glide.
-    glide_time = (cfg.start_altitude_m - cfg.hover_altitude_m) / w
+    times, glide_time = lander_frame_times(cfg)
     s0 = cfg.landing_offset_m - glide_time * v
-    vertical_time = (cfg.hover_altitude_m - cfg.final_altitude_m) / w
-    t_scan0 = max(0.0, (-cfg.scan_start_m - s0) / v)
-    dt = 1.0 / cfg.frame_rate_hz
-    times = np.arange(t_scan0, glide_time + vertical_time + 1e-9, dt)
     glide = times <= glide_time
     s = np.where(glide, s0 + v * times, cfg.landing_offset_m)
     h = np.where(glide, cfg.start_altitude_m - w * times,
@@ -230,12 +241,13 @@ def lander_flyover(scene, cfg: LanderConfig | None = None) -> LanderMission:
         [*land_xy, z_ref + cfg.hover_altitude_m],
         [*land_xy, z_ref],
     ])
+    poses = _pose(pos, pan, tilt)
     return LanderMission(
-        poses=_pose(pos, pan, tilt),
+        poses=poses,
         times_s=times,
         phase=np.where(glide, PHASE_GLIDE, PHASE_VERTICAL).astype(np.int32),
         aims=chosen,
-        boresight=_boresight(pan, tilt),
+        boresight=np.asarray(sensors.pose_axes(poses)[0], np.float64),
         track=track,
         landing_site=np.array([land_xy[0], land_xy[1], z_ref]),
         heading=u,
@@ -248,7 +260,10 @@ def lander_flyover(scene, cfg: LanderConfig | None = None) -> LanderMission:
 
 @dataclasses.dataclass(frozen=True)
 class NaiveRoverConfig:
-    """Naive full-coverage rover path (section 4.4).
+    """The rover vehicle and its naive full-coverage path (section 4.4).
+
+    The vehicle facts (`mast_height_m`, `keepout_width_m`) are stored here only: the informed
+    planner (`planning.plan_rover_views`) and the evaluation take them from this config.
 
     mast_height_m: sensor height above the terrain (assumption: 1.5 m).
     desired_resolution_m: the ground sample spacing wanted at the far edge of each frame,
@@ -270,13 +285,13 @@ class NaiveRoverConfig:
 
     def __post_init__(self):
         c = "NaiveRoverConfig"
-        _check(c, "mast_height_m", self.mast_height_m, 0.0, lo_open=True)
-        _check(c, "desired_resolution_m", self.desired_resolution_m, 0.0, lo_open=True)
+        number(c, "mast_height_m", self.mast_height_m, 0.0, lo_open=True, unit="metres")
+        number(c, "desired_resolution_m", self.desired_resolution_m, 0.0, lo_open=True,
+               unit="metres")
         for name in ("overlap_along", "overlap_between", "wall_overlap"):
-            _check(c, name, getattr(self, name), 0.0, 0.9)
-        _check(c, "keepout_width_m", self.keepout_width_m, 0.0)
-        if self.lanes_along not in ("x", "y"):
-            raise ValueError(f"{c}.lanes_along must be 'x' or 'y', got {self.lanes_along!r}")
+            number(c, name, getattr(self, name), 0.0, 0.9)
+        number(c, "keepout_width_m", self.keepout_width_m, 0.0, unit="metres")
+        choice(c, "lanes_along", self.lanes_along, ("x", "y"))
 
 
 class RoverFootprint(NamedTuple):
@@ -312,14 +327,16 @@ def rover_footprint(spec, mast_height_m: float, desired_resolution_m: float) -> 
     fov, res = _fov_res(spec)
     h = float(mast_height_m)
     delta = fov / res
+    # The top row must look below the horizon (ratio < 1) and the bottom row above nadir
+    # (b_top + fov < pi / 2), i.e. desired > h delta / cos(fov)^2.
+    lowest = h * delta / math.cos(fov) ** 2 if fov < math.pi / 2 else math.inf
+    if not float(desired_resolution_m) > lowest:
+        raise ConfigError(
+            f"NaiveRoverConfig.desired_resolution_m must be > {lowest:.4g} metres for "
+            f"mast_height_m {h} and a {math.degrees(fov):.4g} deg, {res}-pixel rover lidar "
+            f"(finer would look past nadir), got {desired_resolution_m!r}")
     ratio = h * delta / float(desired_resolution_m)
-    if ratio >= 1.0:
-        raise ValueError(f"NaiveRoverConfig.desired_resolution_m must be > {h * delta:.3g} "
-                         f"for this mast and lidar, got {desired_resolution_m!r}")
     b_top = math.asin(math.sqrt(ratio))
-    if b_top + fov >= math.pi / 2:
-        raise ValueError(f"NaiveRoverConfig.desired_resolution_m is too coarse: the frame "
-                         f"would look past nadir, got {desired_resolution_m!r}")
     tilt = -(b_top + fov / 2)
     far = h / math.tan(b_top)
     near = h / math.tan(b_top + fov)

@@ -32,6 +32,8 @@ import math
 import jax
 import jax.numpy as jnp
 
+from skylight_jax.checks import NOISE_BOUNDS, number
+
 __all__ = [
     "NoiseConfig",
     "apply_lidar_noise",
@@ -210,13 +212,6 @@ def apply_lidar_noise(key, origins, points, valid, range_std=0.0, range_frac=0.0
     return new_points, new_valid
 
 
-def _check(name: str, value, lo: float, hi: float = math.inf) -> None:
-    if not (isinstance(value, int | float) and not isinstance(value, bool)
-            and math.isfinite(value) and lo <= value <= hi):
-        rng = f"[{lo}, {hi}]" if math.isfinite(hi) else f">= {lo}"
-        raise ValueError(f"NoiseConfig.{name} must be a finite number {rng}, got {value!r}")
-
-
 @dataclasses.dataclass(frozen=True)
 class NoiseConfig:
     """All error magnitudes in one static config; the defaults (all zero) mean "off".
@@ -229,6 +224,7 @@ class NoiseConfig:
     odo_pos_sigma: metres per sqrt(metre) travelled, per-axis position random walk.
     odo_heading_sigma_deg: degrees per sqrt(metre) travelled, heading random walk.
     lander_pos_std: metres per axis, lander_att_std_deg: degrees, per lander view.
+    The allowed ranges are `checks.NOISE_BOUNDS` (shared with `sweeps.BATCH_PARAMS`).
     """
 
     range_std: float = 0.0
@@ -241,14 +237,8 @@ class NoiseConfig:
     lander_att_std_deg: float = 0.0
 
     def __post_init__(self):
-        _check("range_std", self.range_std, 0.0, 100.0)
-        _check("range_frac", self.range_frac, 0.0, 1.0)
-        _check("dropout", self.dropout, 0.0, 0.999)
-        _check("pointing_std_deg", self.pointing_std_deg, 0.0, 30.0)
-        _check("odo_pos_sigma", self.odo_pos_sigma, 0.0, 10.0)
-        _check("odo_heading_sigma_deg", self.odo_heading_sigma_deg, 0.0, 30.0)
-        _check("lander_pos_std", self.lander_pos_std, 0.0, 1000.0)
-        _check("lander_att_std_deg", self.lander_att_std_deg, 0.0, 30.0)
+        for name, (lo, hi, unit) in NOISE_BOUNDS.items():
+            number("NoiseConfig", name, getattr(self, name), lo, hi, unit=unit)
 
     @property
     def is_zero(self) -> bool:

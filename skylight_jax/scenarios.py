@@ -22,6 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from skylight_jax import missions, planning, sensors, voxels
+from skylight_jax.checks import choice, number
+from skylight_jax.errors import ConfigError
 from skylight_jax.grid import VoxelGrid
 
 __all__ = [
@@ -32,7 +34,11 @@ __all__ = [
     "run_rover_only",
     "run_informed",
     "run_all",
+    "BACKENDS",
 ]
+
+# Ray-casting backends: "auto" (JAX on accelerators, Embree on the CPU when installed).
+BACKENDS = ("auto", "jax", "embree")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,9 +48,12 @@ class ScenarioConfig:
     lander, rover, planner: the mission configs. lander_lidar, rover_lidar: sensor specs
     (section 4.3: 15 deg 128 x 128; 4.4: 45 deg 128 x 128). frames_per_call: frames cast per
     `scan_many` call (bounds memory; the last call is padded, so it never recompiles).
-    backend: ray-casting backend for `sensors.scan_many`. keepout_width_m: the keep-out ring
-    used for the "rim" region of the coverage table. keep_scans: keep every frame's rays in
-    the result (for figures and for reusing case 1 in case 3; ~28 bytes a ray).
+    backend: ray-casting backend for `sensors.scan_many`. keep_scans: keep every frame's rays
+    in the result (for figures and for reusing case 1 in case 3; ~28 bytes a ray).
+    The rover vehicle (mast height, keep-out width) is `rover`'s: the naive path, the informed
+    planner and the "rim" region of the coverage table all use it. Validation checks that
+    the rover's desired resolution can be reached with its mast and lidar
+    (`missions.rover_footprint`), so a bad combination fails here, not mid-run.
     """
 
     lander: missions.LanderConfig = missions.LanderConfig()
@@ -57,23 +66,17 @@ class ScenarioConfig:
     keep_scans: bool = True
 
     def __post_init__(self):
-        checks = (("lander", missions.LanderConfig), ("rover", missions.NaiveRoverConfig),
-                  ("planner", planning.PlannerConfig), ("lander_lidar", sensors.LidarSpec),
-                  ("rover_lidar", sensors.LidarSpec))
-        for name, cls in checks:
+        types = (("lander", missions.LanderConfig), ("rover", missions.NaiveRoverConfig),
+                 ("planner", planning.PlannerConfig), ("lander_lidar", sensors.LidarSpec),
+                 ("rover_lidar", sensors.LidarSpec))
+        for name, cls in types:
             if not isinstance(getattr(self, name), cls):
-                raise ValueError(f"ScenarioConfig.{name} must be a {cls.__name__}, got "
-                                 f"{type(getattr(self, name)).__name__}")
-        if not (isinstance(self.frames_per_call, int) and self.frames_per_call >= 1):
-            raise ValueError(f"ScenarioConfig.frames_per_call must be an integer >= 1, got "
-                             f"{self.frames_per_call!r}")
-        if self.backend not in ("auto", "jax", "embree"):
-            raise ValueError(f"ScenarioConfig.backend must be 'auto', 'jax' or 'embree', got "
-                             f"{self.backend!r}")
-        if self.rover.keepout_width_m != self.planner.keepout_width_m:
-            raise ValueError("ScenarioConfig.planner.keepout_width_m must equal "
-                             f"rover.keepout_width_m ({self.rover.keepout_width_m}), got "
-                             f"{self.planner.keepout_width_m}")
+                raise ConfigError(f"ScenarioConfig.{name} must be a {cls.__name__}, got "
+                                  f"{type(getattr(self, name)).__name__}")
+        number("ScenarioConfig", "frames_per_call", self.frames_per_call, 1, integer=True)
+        choice("ScenarioConfig", "backend", self.backend, BACKENDS)
+        missions.rover_footprint(self.rover_lidar, self.rover.mast_height_m,
+                                 self.rover.desired_resolution_m)
 
     @classmethod
     def small(cls, **overrides) -> ScenarioConfig:
@@ -88,8 +91,7 @@ class ScenarioConfig:
                                          final_altitude_m=8.0, raster_half_width_m=15.0,
                                          landing_half_width_m=8.0, pit_aim_depth_m=6.0),
             rover=missions.NaiveRoverConfig(keepout_width_m=3.0, desired_resolution_m=1.0),
-            planner=planning.PlannerConfig(keepout_width_m=3.0, score_resolution=16,
-                                           grid_spacing_m=6.0),
+            planner=planning.PlannerConfig(score_resolution=16, grid_spacing_m=6.0),
             lander_lidar=sensors.LidarSpec(fov_deg=15.0, resolution=48, max_range=1000.0),
             rover_lidar=sensors.LidarSpec(fov_deg=45.0, resolution=32, max_range=60.0),
         )
@@ -279,7 +281,7 @@ def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None 
     timings["lander_scan_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     plan = planning.plan_rover_views(lander.model, grid, scene, lmission.landing_site[:2],
-                                     cfg.planner, spec=cfg.rover_lidar)
+                                     cfg.planner, spec=cfg.rover_lidar, rover=cfg.rover)
     timings["plan_s"] = time.perf_counter() - t0
     timings.update({f"plan_{k}": v for k, v in plan.timings.items()})
     t0 = time.perf_counter()

@@ -38,6 +38,9 @@ import pathlib
 import numpy as np
 import trimesh
 
+from skylight_jax.checks import number
+from skylight_jax.errors import ConfigError
+
 __all__ = [
     "SceneConfig",
     "Scene",
@@ -60,22 +63,6 @@ _MAX_POSTS = 40_000_000
 _STAMP_BUDGET = 1 << 22
 
 
-def _finite(name: str, value, *, lo=None, hi=None, lo_open=False, hi_open=False) -> float:
-    """Check that ``value`` is a finite real number in a range; return it as a float."""
-    ok = isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
-    ok = ok and math.isfinite(float(value))
-    if ok and lo is not None:
-        ok = float(value) > lo if lo_open else float(value) >= lo
-    if ok and hi is not None:
-        ok = float(value) < hi if hi_open else float(value) <= hi
-    if not ok:
-        lo_s = "" if lo is None else (f"> {lo}" if lo_open else f">= {lo}")
-        hi_s = "" if hi is None else (f"< {hi}" if hi_open else f"<= {hi}")
-        rng = " and ".join(s for s in (lo_s, hi_s) if s)
-        raise ValueError(f"{name} must be a finite number {rng}, got {value!r}")
-    return float(value)
-
-
 @dataclasses.dataclass(frozen=True)
 class SceneConfig:
     """Scene parameters; the defaults are the paper's (Sec. 5, Fig. 3).
@@ -84,6 +71,18 @@ class SceneConfig:
     ``N(>= D) = crater_a * D**-2`` craters per m^2 for ``crater_d_min <= D <= crater_d_max``
     and ``N(>= D) = rock_density * (D / rock_d_min)**-rock_exponent`` rocks per m^2 for
     ``rock_d_min <= D <= rock_d_max``.
+
+    Derived fields (``None``, the default; `resolved` fills them in) take the paper's value,
+    or the largest value that fits the other fields when that is less; an explicit value is
+    checked against the same limit:
+
+    - crater_d_max: 100 m, at most the diameter whose keep-out disc (pit + ejecta,
+      ``CRATER_EXTENT / 2`` crater diameters) leaves ~5 % of the terrain free;
+    - rock_d_max: 2 m, at most pit_radius / 2;
+    - wall_roughness: 0.2 m, at most spacing;
+    - floor_roughness: 0.1 m, at most pit_depth / 10;
+    - roughness_rms: 1 m, at most pit_depth / 4;
+    - funnel_width_ratio: 2/3, at most what keeps the funnel 4 spacings inside the terrain.
     """
 
     terrain_size: float = 600.0  # Fig. 3: "Section shown is 600m long" (square, metres)
@@ -106,22 +105,22 @@ class SceneConfig:
     # floor but not the floor's centre, as the paper describes. A width ratio of 0 gives a
     # sharp rim (the depth ratio is then ignored).
     # pit_depth is still measured from the undisturbed terrain (z = 0) to the floor.
-    funnel_width_ratio: float = 2.0 / 3.0
+    funnel_width_ratio: float | None = None  # derived: see `resolved`
     funnel_depth_ratio: float = 0.125
-    wall_roughness: float = 0.2  # rms radial roughness of the wall (metres)
-    floor_roughness: float = 0.1  # rms roughness of the pit floor (metres)
+    wall_roughness: float | None = None  # rms radial roughness of the wall (metres), derived
+    floor_roughness: float | None = None  # rms roughness of the pit floor (metres), derived
     mound_height: float = 0.2  # rubble mound height as a fraction of pit_depth
     mound_radius: float = 0.6  # rubble mound base radius as a fraction of the floor radius
-    roughness_rms: float = 1.0  # rms height of the fractal base roughness (metres)
+    roughness_rms: float | None = None  # rms height of the fractal roughness (m), derived
     roughness_hurst: float = 0.8  # Hurst exponent of the fractal roughness, in (0, 1]
     crater_a: float = 0.08  # N(>=D) = a D^-2 per m^2; a ~ 0.08 is steady state (mature mare)
     crater_d_min: float = 2.0  # smallest stamped crater diameter (metres)
-    crater_d_max: float = 100.0  # largest stamped crater diameter (metres)
+    crater_d_max: float | None = None  # largest stamped crater diameter (metres), derived
     crater_depth_ratio: tuple[float, float] = (0.1, 0.2)  # fresh crater depth/diameter range
     crater_rim_ratio: float = 0.04  # rim height / diameter (Pike 1977: ~0.036 D^1.014)
     rock_density: float = 0.03  # rocks >= rock_d_min per m^2 (Surveyor sites: 0.01-0.1)
     rock_d_min: float = 0.25  # metres
-    rock_d_max: float = 2.0  # metres
+    rock_d_max: float | None = None  # metres, derived
     rock_exponent: float = 2.5  # cumulative power-law exponent of rock diameters
     rock_height_ratio: float = 0.5  # rock height / diameter
     dem_path: str | None = None  # optional base terrain: .npy or GeoTIFF (.tif/.tiff)
@@ -133,87 +132,107 @@ class SceneConfig:
     fine_size: float | None = None
 
     def __post_init__(self):
-        c = "SceneConfig."
-        ts = _finite(c + "terrain_size", self.terrain_size, lo=0, lo_open=True)
-        sp = _finite(c + "spacing", self.spacing, lo=0, lo_open=True)
-        tg = _finite(c + "target_size", self.target_size, lo=0, lo_open=True, hi=ts)
-        r = _finite(c + "pit_radius", self.pit_radius, lo=0, lo_open=True)
-        d = _finite(c + "pit_depth", self.pit_depth, lo=0, lo_open=True)
-        u = _finite(c + "pit_undercut", self.pit_undercut, lo=0, hi=r, hi_open=True)
-        if not isinstance(self.seed, int | np.integer) or isinstance(self.seed, bool) \
-                or self.seed < 0:
-            raise ValueError(f"SceneConfig.seed must be an integer >= 0, got {self.seed!r}")
+        c = "SceneConfig"
+        ts = number(c, "terrain_size", self.terrain_size, 0, lo_open=True, unit="metres")
+        sp = number(c, "spacing", self.spacing, 0, lo_open=True, unit="metres")
+        tg = number(c, "target_size", self.target_size, 0, ts, lo_open=True, unit="metres")
+        r = number(c, "pit_radius", self.pit_radius, 0, lo_open=True, unit="metres")
+        d = number(c, "pit_depth", self.pit_depth, 0, lo_open=True, unit="metres")
+        u = number(c, "pit_undercut", self.pit_undercut, 0, r, hi_open=True, unit="metres")
+        number(c, "seed", self.seed, 0, integer=True)
         if 2 * (r + u) >= tg:
-            raise ValueError(
+            raise ConfigError(
                 f"SceneConfig.pit_radius + pit_undercut must be < target_size / 2 = {tg / 2}, "
                 f"got {r + u}")
-        if sp > r / 4:
-            raise ValueError(f"SceneConfig.spacing must be <= pit_radius / 4 = {r / 4}, got {sp}")
-        if sp > d / 4:
-            raise ValueError(f"SceneConfig.spacing must be <= pit_depth / 4 = {d / 4}, got {sp}")
+        number(c, "spacing", sp, 0, min(r, d) / 4, lo_open=True,
+               unit="metres (pit_radius / 4 and pit_depth / 4)")
         n_posts = (2 * math.ceil(ts / (2 * sp) - 1e-9) + 1) ** 2
         if n_posts > _MAX_POSTS:
-            raise ValueError(
+            raise ConfigError(
                 f"SceneConfig.spacing must be >= {ts / (2 * math.sqrt(_MAX_POSTS) / 2):.4g} "
                 f"for terrain_size {ts} (at most {_MAX_POSTS} posts), got {sp}")
-        _finite(c + "undercut_lip", self.undercut_lip, lo=0, lo_open=True, hi=1)
-        fw = _finite(c + "funnel_width_ratio", self.funnel_width_ratio, lo=0, hi=2)
-        _finite(c + "funnel_depth_ratio", self.funnel_depth_ratio, lo=0, hi=0.5)
-        if r * (1 + fw) > ts / 2 - 4 * sp:
-            raise ValueError(
-                f"SceneConfig.funnel_width_ratio must be <= {(ts / 2 - 4 * sp) / r - 1:.3g} "
-                f"so the funnel fits the terrain, got {fw}")
-        _finite(c + "wall_roughness", self.wall_roughness, lo=0, hi=sp)
-        _finite(c + "floor_roughness", self.floor_roughness, lo=0, hi=d / 10)
-        _finite(c + "mound_height", self.mound_height, lo=0, hi=0.5)
-        _finite(c + "mound_radius", self.mound_radius, lo=0, hi=0.8)
-        _finite(c + "roughness_rms", self.roughness_rms, lo=0, hi=d / 4)
-        _finite(c + "roughness_hurst", self.roughness_hurst, lo=0, lo_open=True, hi=1)
-        _finite(c + "crater_a", self.crater_a, lo=0, hi=1)
-        dmin = _finite(c + "crater_d_min", self.crater_d_min, lo=0, lo_open=True)
+        number(c, "undercut_lip", self.undercut_lip, 0, 1, lo_open=True)
+        fw_hi = min(2.0, (ts / 2 - 4 * sp) / r - 1)
+        if fw_hi < 0:
+            raise ConfigError(f"SceneConfig.pit_radius must be <= {ts / 2 - 4 * sp:.4g} metres "
+                              f"so the pit fits the terrain, got {r}")
+        dmin = number(c, "crater_d_min", self.crater_d_min, 0, lo_open=True, unit="metres")
         # The largest crater's keep-out disc (pit + ejecta) must leave room on the terrain:
         # a radius of at most 1.2 half-sides leaves ~5 % of the square free.
         dmax_hi = (1.2 * ts / 2 - r - u - 2 * sp) / (CRATER_EXTENT / 2)
-        _finite(c + "crater_d_max", self.crater_d_max, lo=dmin, lo_open=True, hi=dmax_hi)
+        rmin = number(c, "rock_d_min", self.rock_d_min, 0, lo_open=True, unit="metres")
+        limits = {"funnel_width_ratio": (2.0 / 3.0, 0.0, fw_hi, ""),
+                  "wall_roughness": (0.2, 0.0, sp, "metres (spacing)"),
+                  "floor_roughness": (0.1, 0.0, d / 10, "metres (pit_depth / 10)"),
+                  "roughness_rms": (1.0, 0.0, d / 4, "metres (pit_depth / 4)"),
+                  "crater_d_max": (100.0, dmin, dmax_hi, "metres (fits the terrain)"),
+                  "rock_d_max": (2.0, rmin, r / 2, "metres (pit_radius / 2)")}
+        derived = {}
+        for name, (paper, lo, hi, unit) in limits.items():
+            value = getattr(self, name)
+            if value is None:
+                value = min(paper, hi)
+                lo_open = name == "crater_d_max"
+                if value < lo or (lo_open and value == lo):
+                    # the lower bound is another field: name that one
+                    other = {"crater_d_max": "crater_d_min", "rock_d_max": "rock_d_min"}[name]
+                    raise ConfigError(f"SceneConfig.{other} must be {'<' if lo_open else '<='} "
+                                      f"{name} = {value:.4g} metres, got {lo}")
+                derived[name] = value
+            else:
+                number(c, name, value, lo, hi, lo_open=name == "crater_d_max", unit=unit)
+        object.__setattr__(self, "_derived", derived)
+        number(c, "funnel_depth_ratio", self.funnel_depth_ratio, 0, 0.5)
+        number(c, "mound_height", self.mound_height, 0, 0.5)
+        number(c, "mound_radius", self.mound_radius, 0, 0.8)
+        number(c, "roughness_hurst", self.roughness_hurst, 0, 1, lo_open=True)
+        number(c, "crater_a", self.crater_a, 0, 1)
         ratio = tuple(self.crater_depth_ratio)
         if len(ratio) != 2:
-            raise ValueError(f"SceneConfig.crater_depth_ratio must be a pair (lo, hi), "
-                             f"got {self.crater_depth_ratio!r}")
-        lo_r = _finite(c + "crater_depth_ratio[0]", ratio[0], lo=0, lo_open=True, hi=0.5)
-        _finite(c + "crater_depth_ratio[1]", ratio[1], lo=lo_r, hi=0.5)
+            raise ConfigError(f"SceneConfig.crater_depth_ratio must be a pair (lo, hi), "
+                              f"got {self.crater_depth_ratio!r}")
+        lo_r = number(c, "crater_depth_ratio[0]", ratio[0], 0, 0.5, lo_open=True)
+        number(c, "crater_depth_ratio[1]", ratio[1], lo_r, 0.5)
         object.__setattr__(self, "crater_depth_ratio", (float(ratio[0]), float(ratio[1])))
-        _finite(c + "crater_rim_ratio", self.crater_rim_ratio, lo=0, hi=0.2)
-        _finite(c + "rock_density", self.rock_density, lo=0, hi=10)
-        rmin = _finite(c + "rock_d_min", self.rock_d_min, lo=0, lo_open=True)
-        _finite(c + "rock_d_max", self.rock_d_max, lo=rmin, hi=r / 2)
-        _finite(c + "rock_exponent", self.rock_exponent, lo=0, lo_open=True)
-        _finite(c + "rock_height_ratio", self.rock_height_ratio, lo=0, hi=1)
+        number(c, "crater_rim_ratio", self.crater_rim_ratio, 0, 0.2)
+        number(c, "rock_density", self.rock_density, 0, 10, unit="per m^2")
+        number(c, "rock_exponent", self.rock_exponent, 0, lo_open=True)
+        number(c, "rock_height_ratio", self.rock_height_ratio, 0, 1)
         if self.dem_path is not None:
             p = pathlib.Path(self.dem_path)
             if p.suffix.lower() not in (".npy", ".tif", ".tiff"):
-                raise ValueError(f"SceneConfig.dem_path must end in .npy, .tif or .tiff, "
-                                 f"got {self.dem_path!r}")
+                raise ConfigError(f"SceneConfig.dem_path must end in .npy, .tif or .tiff, "
+                                  f"got {self.dem_path!r}")
             if not p.is_file():
-                raise ValueError(f"SceneConfig.dem_path must be an existing file, "
-                                 f"got {self.dem_path!r}")
+                raise ConfigError(f"SceneConfig.dem_path must be an existing file, "
+                                  f"got {self.dem_path!r}")
             if p.suffix.lower() == ".npy":
-                _finite(c + "dem_spacing", self.dem_spacing, lo=0, lo_open=True)
+                number(c, "dem_spacing", self.dem_spacing, 0, lo_open=True, unit="metres")
         if self.dem_spacing is not None:
-            _finite(c + "dem_spacing", self.dem_spacing, lo=0, lo_open=True)
+            number(c, "dem_spacing", self.dem_spacing, 0, lo_open=True, unit="metres")
         if self.far_spacing is not None:
-            _finite(c + "far_spacing", self.far_spacing, lo=sp, hi=tg / 4)
+            number(c, "far_spacing", self.far_spacing, sp, tg / 4, unit="metres")
         if self.fine_size is not None:
-            _finite(c + "fine_size", self.fine_size, lo=tg, hi=ts)
+            number(c, "fine_size", self.fine_size, tg, ts, unit="metres")
+
+    def resolved(self) -> SceneConfig:
+        """This config with every derived field (left None) set to its value (class doc)."""
+        return dataclasses.replace(self, **self._derived) if self._derived else self
+
+    def _value(self, name: str) -> float:
+        value = getattr(self, name)
+        return self._derived[name] if value is None else value
 
     @property
     def funnel_width(self) -> float:
         """metres: horizontal extent of the funnel outside the rim."""
-        return self.funnel_width_ratio * self.pit_radius
+        return self._value("funnel_width_ratio") * self.pit_radius
 
     @property
     def funnel_depth(self) -> float:
         """metres: the drop from the undisturbed terrain to the lip of the wall."""
-        return self.funnel_depth_ratio * self.pit_depth if self.funnel_width_ratio > 0 else 0.0
+        return (self.funnel_depth_ratio * self.pit_depth if self._value("funnel_width_ratio") > 0
+                else 0.0)
 
     @classmethod
     def small(cls, **overrides) -> SceneConfig:
@@ -344,8 +363,8 @@ class Scene:
         spacing: metres, default the lattice spacing. Returns (xs (nx,), ys (ny,), z (ny, nx))
         float64 metres over the whole terrain square; row 0 is the southernmost (ys ascending).
         """
-        h = self.config.lattice_spacing if spacing is None else _finite(
-            "spacing", spacing, lo=0, lo_open=True)
+        h = self.config.lattice_spacing if spacing is None else number(
+            "Scene.heightmap", "spacing", spacing, 0, lo_open=True, unit="metres")
         half = self.config.terrain_size / 2
         n = int(math.floor(2 * half / h + 1e-9)) + 1
         xs = -half + np.arange(n) * h
@@ -400,6 +419,7 @@ def _truncated_power_law(rng, n, d_min, d_max, exponent):
 
 def crater_count_mean(cfg: SceneConfig) -> float:
     """Expected number of craters in [crater_d_min, crater_d_max] over the terrain square."""
+    cfg = cfg.resolved()
     return cfg.crater_a * cfg.terrain_size ** 2 * (cfg.crater_d_min ** -2 - cfg.crater_d_max ** -2)
 
 
@@ -423,6 +443,7 @@ def draw_craters(cfg: SceneConfig, rng: np.random.Generator) -> np.ndarray:
     a keep-out disc that keeps each crater's ejecta off the pit rim (a crater drawn inside it
     is moved, not dropped, so the size law is unbiased).
     """
+    cfg = cfg.resolved()
     n = int(rng.poisson(crater_count_mean(cfg)))
     d = _truncated_power_law(rng, n, cfg.crater_d_min, cfg.crater_d_max, 2.0)
     keep = cfg.floor_radius + CRATER_EXTENT * d / 2 + 2 * cfg.lattice_spacing
@@ -434,6 +455,7 @@ def draw_craters(cfg: SceneConfig, rng: np.random.Generator) -> np.ndarray:
 
 def draw_rocks(cfg: SceneConfig, rng: np.random.Generator) -> np.ndarray:
     """Rock population: (m, 3) float64 [x, y, D], centres snapped to lattice posts."""
+    cfg = cfg.resolved()
     m = int(rng.poisson(cfg.rock_density * cfg.terrain_size ** 2))
     d = _truncated_power_law(rng, m, cfg.rock_d_min, cfg.rock_d_max, cfg.rock_exponent)
     h = cfg.lattice_spacing
@@ -707,7 +729,7 @@ def _far_faces(n_post: int, n: int, k: int, f: int) -> np.ndarray:
 
 def make_scene(cfg: SceneConfig | None = None) -> Scene:
     """Build the scene mesh and metadata (host side, numpy; deterministic in ``cfg.seed``)."""
-    cfg = SceneConfig() if cfg is None else cfg
+    cfg = (SceneConfig() if cfg is None else cfg).resolved()
     if not isinstance(cfg, SceneConfig):
         raise ValueError(f"cfg must be a SceneConfig, got {type(cfg).__name__}")
     dem = load_dem(cfg) if cfg.dem_path is not None else None

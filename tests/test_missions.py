@@ -63,7 +63,8 @@ def test_lander_never_looks_backward(heading):
 
 
 def test_lander_trajectory_follows_the_glide_then_descends_vertically():
-    cfg = missions.LanderConfig()
+    cfg = missions.LanderConfig().resolved()
+    assert (cfg.hover_altitude_m, cfg.final_altitude_m) == (60.0, 10.0)  # the derived values
     m = missions.lander_flyover(_flat_scene(), cfg)
     pos = np.asarray(m.poses.position, np.float64)
     glide = m.phase == missions.PHASE_GLIDE
@@ -109,8 +110,38 @@ def test_lander_points_at_the_pit_and_the_landing_zone(aim_depth):
 def test_lander_config_validation():
     with pytest.raises(ValueError, match="LanderConfig.frame_rate_hz"):
         missions.LanderConfig(frame_rate_hz=0.0)
-    with pytest.raises(ValueError, match="LanderConfig.hover_altitude_m"):
+    with pytest.raises(ValueError, match=r"LanderConfig.hover_altitude_m must be in \(0, 500\]"):
         missions.LanderConfig(hover_altitude_m=600.0)
+    with pytest.raises(ValueError, match=r"final_altitude_m must be in \[0, 5\]"):
+        missions.LanderConfig(hover_altitude_m=5.0, final_altitude_m=8.0)
+
+
+def test_lander_altitudes_are_derived_from_the_start_altitude():
+    """A lower start never invalidates the untouched hover / final altitudes."""
+    low = missions.LanderConfig(start_altitude_m=40.0)
+    assert low.hover_altitude_m is None
+    assert (low.resolved().hover_altitude_m, low.resolved().final_altitude_m) == (40.0, 10.0)
+    lower = missions.LanderConfig(start_altitude_m=6.0).resolved()
+    assert (lower.hover_altitude_m, lower.final_altitude_m) == (6.0, 6.0)
+    m = missions.lander_flyover(_flat_scene(), low)
+    assert len(m.times_s) == len(missions.lander_frame_times(low)[0]) > 0
+    pos = np.asarray(m.poses.position, np.float64)
+    assert pos[:, 2].max() <= 40.0 + 1e-3 and pos[-1, 2] >= 10.0 - 1e-3
+
+
+def test_boresight_is_the_sensor_convention():
+    m = missions.lander_flyover(_flat_scene(), missions.LanderConfig())
+    f = np.asarray(sensors.pose_axes(m.poses)[0])
+    np.testing.assert_array_equal(m.boresight, f.astype(np.float64))
+
+
+def test_rover_footprint_refuses_unreachable_resolutions():
+    spec = sensors.ROVER_LIDAR
+    fov, delta = np.radians(45.0), np.radians(45.0) / 128
+    lowest = 1.5 * delta / np.cos(fov) ** 2
+    missions.rover_footprint(spec, 1.5, lowest * 1.01)
+    with pytest.raises(ValueError, match="desired_resolution_m must be > "):
+        missions.rover_footprint(spec, 1.5, lowest * 0.99)
 
 
 # ------------------------------------------------------------------------------ naive rover

@@ -6,6 +6,7 @@ import pytest
 from skylight_jax import raycast, scenarios, voxels
 from skylight_jax import scene as scene_mod
 from skylight_jax import truth as truth_mod
+from skylight_jax.errors import ConfigError
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +89,12 @@ def test_bad_inputs(world):
     scene, bvh, grid, truth = world
     with pytest.raises(ValueError, match="ScenarioConfig.frames_per_call"):
         scenarios.ScenarioConfig(frames_per_call=0)
-    with pytest.raises(ValueError, match="keepout_width_m"):
-        scenarios.ScenarioConfig.small(rover=scenarios.missions.NaiveRoverConfig())
+    # The rover's resolution must be reachable with its mast and lidar: checked up front.
+    with pytest.raises(ConfigError, match="NaiveRoverConfig.desired_resolution_m must be > "):
+        scenarios.ScenarioConfig.small(rover=scenarios.missions.NaiveRoverConfig(
+            mast_height_m=100.0))
+    # One keep-out width (the rover's): the planner has none of its own.
+    with pytest.raises(TypeError):
+        scenarios.planning.PlannerConfig(keepout_width_m=3.0)
     with pytest.raises(ValueError, match="truth"):
         scenarios.run_lander_only(scene, bvh, grid, truth[:-1], scenarios.ScenarioConfig.small())

@@ -84,6 +84,54 @@ def test_bad_config_names_the_field(field, value):
         SceneConfig(**{field: value})
 
 
+@pytest.mark.parametrize("changes,field,value", [
+    # the paper's 100 m largest crater does not fit a 200 m terrain: the largest that does
+    (dict(terrain_size=200.0), "crater_d_max", (1.2 * 100 - 30 - 1) / (sc.CRATER_EXTENT / 2)),
+    (dict(spacing=0.1), "wall_roughness", 0.1),
+    (dict(pit_depth=0.8, spacing=0.2), "floor_roughness", 0.08),
+    (dict(pit_depth=3.0), "roughness_rms", 0.75),
+    (dict(pit_radius=3.0, spacing=0.5), "rock_d_max", 1.5),
+    (dict(terrain_size=120.0, target_size=90.0, pit_radius=40.0, spacing=1.0),
+     "funnel_width_ratio", (60 - 4) / 40 - 1),
+])
+def test_derived_defaults_follow_the_other_fields(changes, field, value):
+    """Changing one field never invalidates an untouched default: the derived value is the
+    paper's where it fits, else the largest that fits; config dicts keep None."""
+    from skylight_jax import checks, config
+
+    paper = SceneConfig().resolved()
+    cfg = SceneConfig(**changes)
+    assert getattr(cfg, field) is None and config.to_dict(cfg)[field] is None
+    assert getattr(cfg.resolved(), field) == pytest.approx(value)
+    assert value < getattr(paper, field)
+    assert checks.derived(cfg)[field] == pytest.approx(value)
+    # The same value set explicitly is accepted; a larger one names the field and its limit.
+    SceneConfig(**changes, **{field: value})
+    with pytest.raises(ValueError, match=f"SceneConfig.{field} must be in .*, got"):
+        SceneConfig(**changes, **{field: value * 1.01 + 0.01})
+
+
+def test_paper_values_of_the_derived_fields():
+    cfg = SceneConfig().resolved()
+    assert (cfg.crater_d_max, cfg.rock_d_max, cfg.wall_roughness, cfg.floor_roughness,
+            cfg.roughness_rms) == (100.0, 2.0, 0.2, 0.1, 1.0)
+    assert cfg.funnel_width_ratio == pytest.approx(2 / 3)
+    assert SceneConfig().resolved() == SceneConfig(**{
+        k: getattr(cfg, k) for k in ("crater_d_max", "rock_d_max", "wall_roughness",
+                                     "floor_roughness", "roughness_rms",
+                                     "funnel_width_ratio")}).resolved()
+    # A derived upper limit below the user's lower bound names the user's field.
+    with pytest.raises(ValueError, match="SceneConfig.crater_d_min must be < crater_d_max"):
+        SceneConfig(crater_d_min=150.0)
+
+
+def test_a_scene_with_derived_fields_builds_with_the_resolved_config():
+    cfg = SceneConfig(terrain_size=160.0, spacing=2.0, pit_radius=20.0, target_size=60.0)
+    scene = make_scene(cfg)
+    assert scene.config == cfg.resolved() and scene.config.crater_d_max < 100.0
+    assert scene.config.crater_d_max == pytest.approx((1.2 * 80 - 20 - 4) / 1.25)
+
+
 def test_small_preset_is_small_and_fast(small):
     assert 10_000 < len(small.mesh.faces) < 60_000
     assert SceneConfig.small(seed=3).seed == 3
