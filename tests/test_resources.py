@@ -1,0 +1,158 @@
+"""Resource estimates: refusals before any work, suggested values that fit, calibration."""
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from skylight_jax import missions, presets, resources, truth
+from skylight_jax.errors import ConfigError
+from skylight_jax.scene import make_scene
+
+GIB = 2**30
+MACHINE = 24 * GIB  # the 2-core 24 GiB machine the estimate was calibrated on
+
+
+def _cfg(name, *sets):
+    cfg = presets.preset(name)
+    for s in sets:
+        cfg = presets.apply_set(cfg, s)
+    return cfg
+
+
+def test_paper_voxel_005_is_refused_in_seconds_with_a_value_that_fits():
+    cfg = _cfg("paper", "voxel_size=0.05")
+    t0 = time.perf_counter()
+    with pytest.raises(ConfigError) as info:
+        resources.check(cfg, memory_bytes=MACHINE)
+    assert time.perf_counter() - t0 < 5.0
+    msg = str(info.value)
+    assert "\n" not in msg
+    assert msg.startswith("voxel_size=0.05 does not fit:") and "int32 voxel ids" in msg
+    assert "peak ~" in msg and "grid 2000 x 2000 x " in msg
+    fit = float(msg.rsplit("voxel_size=", 1)[1])
+    assert 0.05 < fit < 0.1
+    est = resources.check(_cfg("paper", f"voxel_size={fit}"), memory_bytes=MACHINE)
+    assert est.voxels < resources.INT32_MAX and est.peak_bytes <= MACHINE
+    # "nearest": a step finer no longer fits
+    finer = round(fit - 0.001, 3)
+    with pytest.raises(ConfigError):
+        resources.check(_cfg("paper", f"voxel_size={finer}"), memory_bytes=MACHINE)
+
+
+def test_the_int32_limit_alone_is_refused_whatever_the_memory():
+    cfg = _cfg("paper", "voxel_size=0.05")
+    with pytest.raises(ConfigError, match="int32 voxel ids") as info:
+        resources.check(cfg, memory_bytes=2**50)
+    fit = float(str(info.value).rsplit("voxel_size=", 1)[1])
+    est = resources.check(_cfg("paper", f"voxel_size={fit}"), memory_bytes=2**50)
+    assert est.voxels + 1 <= resources.INT32_MAX
+
+
+@pytest.mark.parametrize("name", ["paper", "quick", "small"])
+def test_presets_fit(name):
+    est = resources.check(_cfg(name), memory_bytes=MACHINE)
+    assert 0 < est.peak_bytes < 4e9
+
+
+def test_memory_refusal_names_the_dominant_field():
+    cfg = _cfg("small", "voxel_size=0.1")
+    est = resources.estimate(cfg)
+    memory = int(est.peak_bytes * 0.8)
+    with pytest.raises(ConfigError, match=r"^voxel_size=0.1 does not fit: ~.* of memory") as e:
+        resources.check(cfg, memory_bytes=memory)
+    fit = float(str(e.value).rsplit("voxel_size=", 1)[1])
+    assert fit > 0.1
+    resources.check(_cfg("small", f"voxel_size={fit}"), memory_bytes=memory)
+
+
+def test_too_many_rays_per_carve_call_suggests_a_lidar_resolution():
+    cfg = _cfg("small", "rover_lidar.resolution=2048")
+    with pytest.raises(ConfigError, match="rays per carve call exceed int32") as e:
+        resources.check(cfg, memory_bytes=MACHINE)
+    res = int(str(e.value).rsplit("rover_lidar.resolution=", 1)[1])
+    assert 1 <= res < 2048
+    resources.check(_cfg("small", f"rover_lidar.resolution={res}"), memory_bytes=MACHINE)
+    with pytest.raises(ConfigError):
+        resources.check(_cfg("small", f"rover_lidar.resolution={res + 1}"), memory_bytes=MACHINE)
+
+
+def test_nothing_fits_says_so():
+    with pytest.raises(ConfigError, match="no value of .* alone fits"):
+        resources.check(_cfg("small"), memory_bytes=10**6)
+
+
+@pytest.mark.parametrize("name,sets", [("small", ()), ("small", ("voxel_size=0.3",)),
+                                       ("quick", ()), ("paper", ("voxel_size=1.5",))])
+def test_grid_triangles_and_frames_match_what_a_run_builds(name, sets):
+    cfg = _cfg(name, *sets)
+    est = resources.estimate(cfg)
+    scene = make_scene(cfg.scene)
+    grid = truth.default_grid(scene, cfg.voxel_size)
+    assert est.grid_shape[:2] == grid.shape[:2]
+    # z: the relief above the rim is estimated, at most a few voxels or 10 % more
+    assert grid.shape[2] <= est.grid_shape[2] <= max(grid.shape[2] * 1.1, grid.shape[2] + 3)
+    assert est.triangles == pytest.approx(len(scene.mesh.faces), rel=0.01)
+    lander = missions.lander_flyover(scene, cfg.lander)
+    rover = missions.naive_rover_path(scene, cfg.rover_lidar, lander.landing_site[:2],
+                                      cfg.rover)
+    assert est.frames[:2] == (len(lander.times_s), len(rover.kind))
+
+
+def test_run_refuses_before_any_work(monkeypatch):
+    from skylight_jax import experiment, scene
+
+    def boom(*a, **k):
+        raise AssertionError("work started")
+
+    monkeypatch.setattr(scene, "make_scene", boom)
+    monkeypatch.setattr(resources, "available_memory", lambda: MACHINE)
+    with pytest.raises(ConfigError, match="voxel_size=0.05 does not fit"):
+        experiment.run(_cfg("paper", "voxel_size=0.05"), progress=False)
+
+
+def test_cli_refuses_voxel_005_in_seconds(tmp_path):
+    out = tmp_path / "r"
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "skylight_jax.cli", "run", "--preset", "paper",
+                        "--set", "voxel_size=0.05", "--out", str(out), "--quiet"],
+                       capture_output=True, text=True, timeout=60,
+                       env={"JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin"})
+    assert time.perf_counter() - t0 < 10.0
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+    assert "voxel_size=0.05 does not fit" in lines[0] and "nearest value that fits" in lines[0]
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+_CHILD = r"""
+import json, resource, sys
+sys.path.insert(0, sys.argv[1])
+from conftest import tiny_config
+from skylight_jax import experiment, resources
+cfg = tiny_config()
+est = resources.estimate(cfg)
+experiment.run(cfg, progress=False)
+print(json.dumps({"rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+                  "est": est.peak_bytes}))
+"""
+
+
+def test_estimate_is_within_a_factor_of_the_measured_peak(request):
+    """The small-preset (tiny) run's peak resident set against the estimate: within 1.5x
+    either way (the calibration of docs/BENCHMARKS.md is within 0.8-1.1x)."""
+    tests_dir = str(request.path.parent)
+    p = subprocess.run([sys.executable, "-c", _CHILD, tests_dir], capture_output=True,
+                       text=True, timeout=600, check=True)
+    m = json.loads(p.stdout.strip().splitlines()[-1])
+    assert 1 / 1.5 < m["rss"] / m["est"] < 1.5, m
+
+
+def test_estimate_dict_is_json_ready():
+    d = resources.estimate(_cfg("small")).to_dict()
+    json.dumps(d)
+    assert d["voxels"] == int(np.prod(d["grid_shape"]))
