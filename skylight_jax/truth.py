@@ -24,6 +24,7 @@ import math
 
 import numpy as np
 
+from skylight_jax.checks import number
 from skylight_jax.grid import VoxelGrid
 
 __all__ = [
@@ -54,10 +55,8 @@ def default_grid(scene, voxel_size: float = 0.5, *, margin: int = DEFAULT_MARGIN
 
     voxel_size: metres, > 0. Returns a VoxelGrid.
     """
-    if not (isinstance(voxel_size, int | float) and math.isfinite(voxel_size) and voxel_size > 0):
-        raise ValueError(f"voxel_size must be a finite number > 0, got {voxel_size!r}")
-    if not (isinstance(margin, int) and margin >= 0):
-        raise ValueError(f"margin must be an integer >= 0, got {margin!r}")
+    number("default_grid", "voxel_size", voxel_size, 0, lo_open=True, unit="metres")
+    number("default_grid", "margin", margin, 0, integer=True)
     (xmin, ymin), (xmax, ymax) = scene.target_bounds
     v = np.asarray(scene.mesh.vertices, dtype=np.float64)
     faces = np.asarray(scene.mesh.faces)
@@ -147,8 +146,7 @@ def voxelize_surface(mesh, grid: VoxelGrid, *, chunk_size: int = DEFAULT_CHUNK) 
     """
     if not isinstance(grid, VoxelGrid):
         raise ValueError(f"grid must be a VoxelGrid, got {type(grid).__name__}")
-    if not (isinstance(chunk_size, int | np.integer) and chunk_size >= 1):
-        raise ValueError(f"chunk_size must be an integer >= 1, got {chunk_size!r}")
+    number("voxelize_surface", "chunk_size", chunk_size, 1, integer=True)
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64)
     if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
