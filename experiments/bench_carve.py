@@ -17,7 +17,12 @@ from a synthetic scene (heightfield terrain with a 30 m radius, 40 m deep cylind
 cast with Embree through trimesh).
 
 Usage: .venv/bin/python experiments/bench_carve.py [--frames-lander 24] [--frames-rover 16]
-       [--repeats 3] [--skip-big] [--big-only]
+       [--repeats 3] [--skip-big] [--big-only] [--json]
+
+--json: JAX carving only (no OctoMap, no 0.25 m grid), one JSON line: per pass the rays,
+voxel steps and best-of-repeats seconds on one device and on all devices, and the peak RSS.
+It uses only API that older trees of the package also have, so the same command times a
+checkout before a refactor (``PYTHONPATH=/path/to/old/tree``) and after it.
 """
 
 from __future__ import annotations
@@ -36,6 +41,15 @@ import numpy as np
 
 from skylight_jax import parallel, voxels
 from skylight_jax.grid import VoxelGrid
+
+try:  # the execution policy (older trees: voxels.default_chunk_size)
+    from skylight_jax import execution
+
+    def carve_chunk() -> int:
+        return execution.policy().carve_chunk
+except ImportError:  # pragma: no cover - an older tree
+    def carve_chunk() -> int:
+        return voxels.default_chunk_size()
 
 parallel.use_host_cores()  # before JAX starts: every core a host device (carve uses them all)
 
@@ -267,7 +281,25 @@ def big_grid_run(n_lander, n_rover):
     counts = np.bincount(model.ravel(), minlength=3)
     print(json.dumps(dict(shape=grid.shape, voxels=grid.size, rays=len(origins), seconds=dt,
                           peak_rss_gib=rss, empty=int(counts[1]), occupied=int(counts[2]),
-                          chunk=voxels.default_chunk_size(), source=source)))
+                          chunk=carve_chunk(), source=source)))
+
+
+def json_line(n_lander, n_rover, repeats):
+    """JAX carving of both passes, one device and all devices: prints one JSON line."""
+    lander, rover, source, grids = passes(n_lander, n_rover)
+    grid = grids[0.5]
+    out = dict(bench="carve", platform=jax.default_backend(), devices=len(jax.local_devices()),
+               chunk=carve_chunk(), grid=list(grid.shape), source=source)
+    for name, frames in (("lander", lander), ("rover", rover)):
+        o, p, v = (np.concatenate([f[i] for f in frames]) for i in range(3))
+        steps = voxel_steps(grid, o, p, v)
+        t1 = time_jax(grid, o, p, v, repeats, devices=1)
+        tn = time_jax(grid, o, p, v, repeats)
+        out[name] = dict(rays=len(o), steps=steps, s_1dev=round(t1, 4), s_all=round(tn, 4),
+                         steps_per_s_1dev=round(steps / t1), steps_per_s_all=round(steps / tn))
+    out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    out["load_average"] = round(os.getloadavg()[0], 2)
+    print(json.dumps(out), flush=True)
 
 
 def main(argv=None):
@@ -277,9 +309,14 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--skip-big", action="store_true")
     ap.add_argument("--big-only", action="store_true")
+    ap.add_argument("--json", action="store_true",
+                    help="JAX carving only, one JSON line (see the module docstring)")
     args = ap.parse_args(argv)
     if args.big_only:
         big_grid_run(args.frames_lander, args.frames_rover)
+        return
+    if args.json:
+        json_line(args.frames_lander, args.frames_rover, args.repeats)
         return
     n_dev = len(jax.local_devices())
     print(f"# machine: {jax.devices()[0].platform}, {os.cpu_count()} cores, {n_dev} JAX "

@@ -2,7 +2,11 @@
 vmapped sensitivity batch in one call against 64 sequential calls of the same member.
 
     python experiments/bench_end_to_end.py [--presets quick,paper] [--members 64]
-        [--batch-preset quick] [--max-frames N]
+        [--batch-preset quick] [--max-frames N] [--json]
+
+--json: only the presets' runs (no batch), one JSON line per preset: total and stage seconds
+of the first run (compiles) and of the second (cached), coverage and peak RSS. It uses only
+API that older trees of the package also have (``PYTHONPATH=/path/to/old/tree``).
 
 Each preset runs twice in one process: the first run includes compilation, the second shows
 the steady state (compiled executables are cached at module level). Peak RSS is reported.
@@ -14,6 +18,8 @@ batch would do: rebuild, re-plan and re-cast per setting).
 """
 
 import argparse
+import json
+import os
 import resource
 import time
 
@@ -93,14 +99,37 @@ def batch_vs_sequential(res, members, max_frames, run_s):
           f"on a voxel face can fall either side); peak RSS {rss_mb():.0f} MB")
 
 
+def json_lines(presets):
+    for name in presets:
+        cfg = experiment.apply_set(experiment.preset(name), "figures=false")
+        cfg = experiment.apply_set(cfg, "exports=false")
+        runs = []
+        for _ in range(2):
+            res = experiment.run(cfg, progress=False)
+            runs.append(res.summary["timings_s"])
+        sc = res.scenarios
+        print(json.dumps(dict(
+            bench="end_to_end", preset=name, platform=jax.default_backend(),
+            devices=len(jax.devices()), first_s=round(runs[0]["total"], 2),
+            second_s=round(runs[1]["total"], 2),
+            stages_second={k: round(runs[1][k], 2) for k in experiment.STAGES},
+            coverage={k: round(sc[k]["coverage"], 4) for k in sc},
+            peak_rss_mb=round(rss_mb()), load_average=round(os.getloadavg()[0], 2))),
+            flush=True)
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--presets", default="quick,paper")
     p.add_argument("--batch-preset", default="quick")
     p.add_argument("--members", type=int, default=64)
     p.add_argument("--max-frames", type=int, default=None)
+    p.add_argument("--json", action="store_true", help="preset runs only, one JSON line each")
     a = p.parse_args()
     parallel.init_distributed()
+    if a.json:
+        json_lines([s for s in a.presets.split(",") if s])
+        return
     print(f"devices: {jax.devices()}; {experiment.machine()}")
     per_run = stage_table([s for s in a.presets.split(",") if s])
     if a.batch_preset not in per_run:

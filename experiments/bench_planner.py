@@ -12,13 +12,22 @@ Prints three tables:
 3. the three-scenario table beside the paper's numbers (section 5).
 
 Usage: python experiments/bench_planner.py [--small] [--loop-views N] [--resolutions 16 32 64]
+       [--json] [--repeats 3]
 Timings are wall clock on whatever machine runs it (noisy on a shared CPU).
+
+--json: only the paper planner's own scoring resolution: best-of-repeats seconds of scoring
+every candidate view and of the whole planning step, one JSON line with the peak RSS. It uses
+only API that older trees of the package also have (``PYTHONPATH=/path/to/old/tree`` times a
+checkout before a refactor with the same command).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import os
+import resource
 import time
 
 import jax
@@ -35,6 +44,47 @@ def _block(x):
     return jax.tree_util.tree_map(lambda a: a.block_until_ready(), x)
 
 
+def _ray_chunk(planner_cfg):
+    # Older trees resolve the auto lockstep chunk in PlannerConfig.traversal_chunk; newer ones
+    # leave None to the execution policy.
+    return getattr(planner_cfg, "traversal_chunk", None) or (planner_cfg.ray_chunk or None)
+
+
+def _best(fn, repeats):
+    fn()  # compile
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def json_line(scene, bvh, grid, truth, cfg, lander, repeats):
+    """Scoring and planning at the config's score_resolution: prints one JSON line."""
+    model, spec, pcfg = lander.model, cfg.rover_lidar, cfg.planner
+    cand = planning.candidate_positions(scene, pcfg)
+    poses = planning.candidate_poses(cand, pcfg)
+    p, v = cand.shape[0], pcfg.n_views
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((p * v,) + x.shape[2:]), poses)
+    sspec = planning.scoring_spec(spec, pcfg)
+    kw = dict(grid=grid, spec=sspec, gain=pcfg.gain, depth=pcfg.depth,
+              chunk_size=pcfg.chunk_size, ray_chunk=_ray_chunk(pcfg))
+    t_score = _best(lambda: _block(planning.score_views(model, flat, **kw)), repeats)
+    site = lander.mission["lander"].landing_site
+    t_plan = _best(lambda: planning.plan_rover_views(model, grid, scene, site, pcfg, spec=spec),
+                   repeats)
+    plan = planning.plan_rover_views(model, grid, scene, site, pcfg, spec=spec)
+    print(json.dumps(dict(
+        bench="planner", platform=jax.default_backend(), devices=len(jax.local_devices()),
+        views=p * v, rays_per_view=sspec.n_rays, score_s=round(t_score, 4),
+        views_per_s=round(p * v / t_score), plan_s=round(t_plan, 4),
+        waypoints=len(plan.waypoints), predicted_seen=int(plan.predicted_seen),
+        path_m=round(float(plan.path_length_m), 1),
+        peak_rss_mb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
+        load_average=round(os.getloadavg()[0], 2))), flush=True)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--small", action="store_true", help="SceneConfig.small() (quick check)")
@@ -44,6 +94,9 @@ def main(argv=None):
     ap.add_argument("--full-resolution", action="store_true",
                     help="also time scoring at the lidar's full 128 x 128 (slow on a CPU)")
     ap.add_argument("--skip-scenarios", action="store_true")
+    ap.add_argument("--json", action="store_true",
+                    help="scoring and planning at the config's resolution, one JSON line")
+    ap.add_argument("--repeats", type=int, default=3, help="--json: best of this many")
     args = ap.parse_args(argv)
     if args.loop_views < 1 or any(r < 1 for r in args.resolutions):
         raise SystemExit("--loop-views and --resolutions must be >= 1")
@@ -61,6 +114,9 @@ def main(argv=None):
     t0 = time.perf_counter()
     lander = scenarios.run_lander_only(scene, bvh, grid, truth, cfg)
     print(f"lander model: {time.perf_counter() - t0:.1f} s, coverage {lander.coverage:.3f}")
+    if args.json:
+        json_line(scene, bvh, grid, truth, cfg, lander, max(1, args.repeats))
+        return
     model = lander.model
     spec = cfg.rover_lidar
 
@@ -81,7 +137,7 @@ def main(argv=None):
     resolutions = list(args.resolutions) + ([128] if args.full_resolution else [])
     for res in resolutions:
         sspec = dataclasses.replace(spec, resolution=res)
-        rc = dataclasses.replace(cfg.planner, score_resolution=res).traversal_chunk
+        rc = _ray_chunk(dataclasses.replace(cfg.planner, score_resolution=res))
         kw = dict(grid=grid, spec=sspec, gain=cfg.planner.gain, depth=cfg.planner.depth)
         _block(planning.score_views(model, flat, chunk_size=cfg.planner.chunk_size,
                                     ray_chunk=rc, **kw))

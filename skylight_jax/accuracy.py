@@ -5,7 +5,7 @@ found; it is blind to misplaced data. Under pose or range errors a model can kee
 and still be wrong, so these measure the wrong part:
 
 - `false_occupied_rate`: the share of OCCUPIED model voxels farther than one voxel from the
-  true surface (not inside a 3x3x3 dilation of the truth).
+  true surface (not inside a 3x3x3 dilation of the truth; `voxels.false_occupied_rate`).
 - `surface_error`: distances from model points (LIDAR returns, or voxel centres) to the true
   mesh, exact point-to-triangle distances for triangles within ``max_dist`` (found through a
   `registration.BucketGrid` of triangle boxes); farther points count as ``max_dist`` (a lower
@@ -24,7 +24,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from skylight_jax import voxels
-from skylight_jax.voxels import OCCUPIED
 
 from .registration import bucket_candidates, build_bucket_grid
 
@@ -44,27 +43,14 @@ def dilate(mask):
     return voxels.dilate(mask, 1)
 
 
-@jax.jit
-def _false_occupied(model, truth):
-    occ = model == OCCUPIED
-    bad = occ & ~dilate(truth)
-    n = jnp.sum(occ)
-    return jnp.where(n > 0, jnp.sum(bad) / jnp.maximum(n, 1), 0.0), jnp.sum(bad), n
-
-
 def false_occupied_rate(model, truth) -> float:
     """Share of OCCUPIED model voxels not within one voxel (26-neighbourhood) of the truth.
 
     model: (nx, ny, nz) uint8 voxel states; truth: (nx, ny, nz) bool ground-truth occupancy
-    on the same grid. Returns a float in [0, 1] (0 for a model with nothing occupied).
+    on the same grid. Returns a float in [0, 1] (0.0 for a model with nothing occupied).
+    `voxels.false_occupied_rate` with tolerance 1 (the one implementation).
     """
-    model = np.asarray(model)
-    truth = np.asarray(truth)
-    if model.shape != truth.shape or model.ndim != 3:
-        raise ValueError(f"false_occupied_rate: model and truth must be the same 3-D shape, "
-                         f"got {model.shape} and {truth.shape}")
-    rate, _, _ = _false_occupied(jnp.asarray(model), jnp.asarray(truth, bool))
-    return float(rate)
+    return voxels.false_occupied_rate(model, truth, 1)
 
 
 def point_triangle_distance(p, a, b, c):

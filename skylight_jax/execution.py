@@ -12,16 +12,18 @@ device count or the CPU set. The host wrappers and the runner ask this module in
   policy's compile trick, caches the executable and returns it; the caller calls that
   executable, so the trick never depends on JAX's own caches.
 
-The CPU compile trick. XLA:CPU splits a memory-bound op into up to sqrt(schedulable CPUs)
-parallel tasks, counting the CPUs the compiling thread may run on when it compiles. Inside a
-loop kernel (a carving walk, a BVH traversal) that split sends part of every step's gather and
-scatter to another core and back, once per step, which costs more than it gains at these
-sizes. `compiled` therefore compiles with the calling thread restricted to one CPU and restores
-its CPU set right after; the compiled executable then runs like any other, on as many cores
-as its devices use. Only the thread that compiles is restricted, for the duration of the
-compile: other threads of the process keep their CPU sets. A thread started by that thread
-during the compile inherits the one-CPU set; `compiled` gives such threads the original set
-back when the compile ends. ``SKYLIGHT_ONE_CORE_COMPILE=0`` turns the trick off; it is never
+The CPU compile trick. XLA:CPU splits memory-bound ops into parallel tasks according to the
+CPUs it may use when it compiles. Inside a loop kernel (a carving walk, a BVH traversal) that
+split sends part of every step's gather and scatter to another core and back, once per step,
+which costs more than it gains at these sizes. `compiled` therefore compiles such kernels with
+the process restricted to one CPU, for the duration of the compile only (not while lowering,
+never while running), and then gives every thread its own CPU set back exactly; threads
+started during the compile get the calling thread's set. The whole process is restricted,
+not only the calling thread, because the compile does part of its work on XLA's own threads,
+which cannot be told apart from the caller's (restricting only the calling thread was
+measured to lose the benefit, docs/BENCHMARKS.md); a thread of the user's that runs during
+those seconds runs on one CPU. The compiled executable then runs like any other, on as many
+cores as its devices use. ``SKYLIGHT_ONE_CORE_COMPILE=0`` turns the trick off; it is never
 used on GPU or TPU, without per-thread CPU affinity (non-Linux), or with one CPU.
 """
 
@@ -37,6 +39,8 @@ import threading
 import jax
 import numpy as np
 from jax.sharding import Mesh
+
+from skylight_jax.errors import ConfigError
 
 __all__ = [
     "Policy",
@@ -117,18 +121,18 @@ def policy(platform: str | None = None, n_devices: int | None = None) -> Policy:
     """The execution policy for `platform` (default: JAX's default backend) and `n_devices`
     (default: that backend's local device count; 1 when the backend is not present).
 
-    Cached per (platform, device count, SKYLIGHT_ONE_CORE_COMPILE). Raises ValueError for an
+    Cached per (platform, device count, SKYLIGHT_ONE_CORE_COMPILE). Raises ConfigError for an
     unknown platform or a device count < 1.
     """
     platform = jax.default_backend() if platform is None else str(platform).lower()
     if platform == "cuda" or platform == "rocm":
         platform = "gpu"
     if platform not in _PLATFORMS:
-        raise ValueError(f"platform must be one of {_PLATFORMS}, got {platform!r}")
+        raise ConfigError(f"platform must be one of {_PLATFORMS}, got {platform!r}")
     if n_devices is None:
         n_devices = _local_device_count(platform)
     if not (isinstance(n_devices, int | np.integer) and n_devices >= 1):
-        raise ValueError(f"n_devices must be an integer >= 1, got {n_devices!r}")
+        raise ConfigError(f"n_devices must be an integer >= 1, got {n_devices!r}")
     return _policy(platform, int(n_devices), os.environ.get(_ENV_ONE_CORE, "1").strip())
 
 
@@ -149,13 +153,13 @@ def mesh(devices=None, axis: str = RAYS) -> Mesh | None:
         local = jax.local_devices()
         if devices is not None:
             if not 1 <= int(devices) <= len(local):
-                raise ValueError(f"devices must be in [1, {len(local)}] (the local devices), "
+                raise ConfigError(f"devices must be in [1, {len(local)}] (the local devices), "
                                  f"got {devices!r}")
             local = local[: int(devices)]
         devices = local
     devices = list(devices)
     if not devices:
-        raise ValueError("devices must name at least one device, got none")
+        raise ConfigError("devices must name at least one device, got none")
     return None if len(devices) == 1 else Mesh(np.asarray(devices), (axis,))
 
 
@@ -172,22 +176,22 @@ def _thread_ids() -> set[int]:
 
 
 @contextlib.contextmanager
-def _calling_thread_on_one_cpu():
-    """Restricts the calling thread (only) to one CPU for the body, then restores its CPU
-    set; threads started during the body that still have the one-CPU set get the original
-    set back."""
+def _process_on_one_cpu():
+    """Restricts every thread of this process to one CPU for the body, then gives each thread
+    its own CPU set back exactly (threads started meanwhile get the calling thread's set)."""
     original = os.sched_getaffinity(0)  # pid 0: the calling thread
-    before = _thread_ids()
-    os.sched_setaffinity(0, {min(original)})
+    one = {min(original)}
+    saved = {}
+    for tid in _thread_ids():
+        with contextlib.suppress(OSError):  # the thread ended meanwhile
+            saved[tid] = os.sched_getaffinity(tid)
+            os.sched_setaffinity(tid, one)
     try:
         yield
     finally:
-        os.sched_setaffinity(0, original)
-        pinned = {min(original)}
-        for tid in _thread_ids() - before:
-            with contextlib.suppress(OSError):  # the thread ended meanwhile
-                if os.sched_getaffinity(tid) == pinned:
-                    os.sched_setaffinity(tid, original)
+        for tid in _thread_ids():
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(tid, saved.get(tid, original))
 
 
 def _static_params(fn) -> tuple[frozenset, frozenset]:
@@ -254,6 +258,11 @@ def compiled(fn, *args, **kwargs) -> Executable:
     """
     static_nums, static_names = _static_params(fn)
     key = _signature(fn, args, kwargs, static_nums, static_names)
+    try:
+        hash(key)
+    except TypeError:  # an unhashable static argument: JAX's own call reports it
+        fn.lower(*args, **kwargs)
+        raise
     with _LOCK:
         hit = _CACHE.get(key)
         if hit is not None:
@@ -261,7 +270,7 @@ def compiled(fn, *args, **kwargs) -> Executable:
             return hit
         lowered = fn.lower(*args, **kwargs)
         if policy().compile_on_one_core:
-            with _calling_thread_on_one_cpu():
+            with _process_on_one_cpu():
                 exe = lowered.compile()
         else:
             exe = lowered.compile()

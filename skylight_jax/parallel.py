@@ -9,7 +9,8 @@ dropped from the outputs, so sharded and unsharded results are equal.
 CPU cores: one XLA:CPU device runs a loop (a carving walk, a traversal) on one core. With
 ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` set before JAX starts, the CPU shows N
 devices and everything sharded here, and `voxels.carve`, uses N cores. `use_host_cores` sets it
-(the CLI calls it; ``SKYLIGHT_HOST_DEVICES=1`` opts out).
+(the CLI calls it; ``SKYLIGHT_HOST_DEVICES=1`` opts out). Chunk sizes, the mesh of one call's
+rays and the CPU compile trick belong to `execution`.
 
 Multi-host launch: set ``SKYLIGHT_COORDINATOR=host:port``, ``SKYLIGHT_NUM_PROCESSES=N`` and
 ``SKYLIGHT_PROCESS_ID=i`` (or pass them to `init_distributed`) in each process, then run the
@@ -18,14 +19,15 @@ same command everywhere. Every process computes its slice; all of them get the w
 
 from __future__ import annotations
 
-import contextlib
 import os
-import threading
 
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
+
+from skylight_jax import execution
+from skylight_jax.errors import ConfigError
 
 BATCH_AXIS = "batch"
 _initialized = False
@@ -46,7 +48,7 @@ def init_distributed(coordinator: str | None = None, num_processes: int | None =
     num_processes = int(num_processes or os.environ["SKYLIGHT_NUM_PROCESSES"])
     process_id = int(process_id if process_id is not None else os.environ["SKYLIGHT_PROCESS_ID"])
     if num_processes < 1 or not 0 <= process_id < num_processes:
-        raise ValueError(
+        raise ConfigError(
             f"process_id must be in [0, {num_processes}), got {process_id}")
     # CPU cross-process collectives (the all-gather of results) go through gloo; the flag
     # only concerns CPU devices. Asking for the backend here would initialise it too early.
@@ -83,121 +85,20 @@ def use_host_cores(n: int | None = None) -> int | None:
     if n is None:
         env = os.environ.get("SKYLIGHT_HOST_DEVICES")
         if env and not env.strip().isdigit():
-            raise ValueError(f"SKYLIGHT_HOST_DEVICES must be an integer >= 1, got {env!r}")
+            raise ConfigError(f"SKYLIGHT_HOST_DEVICES must be an integer >= 1, got {env!r}")
         n = int(env) if env else len(os.sched_getaffinity(0))
     if n < 1:
-        raise ValueError(f"SKYLIGHT_HOST_DEVICES must be an integer >= 1, got {n!r}")
+        raise ConfigError(f"SKYLIGHT_HOST_DEVICES must be an integer >= 1, got {n!r}")
     if n == 1:
         return None
     os.environ["XLA_FLAGS"] = f"{flags} {_HOST_FLAG}={n}".strip()
     return n
 
 
-def _thread_ids() -> list[int]:
-    try:
-        return [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:  # not Linux: no per-thread affinity to manage
-        return []
-
-
-@contextlib.contextmanager
-def one_core():
-    """Runs the body with every thread of this process restricted to one CPU, then restores
-    each thread's CPU set (threads started meanwhile get the process's original set).
-
-    For compiling loop kernels on XLA:CPU: the compiler splits memory-bound ops into up to
-    sqrt(schedulable CPUs) tasks, counting the CPUs of the compiling moment. Inside a loop
-    (a carving or traversal walk) the split sends half of every step's gather and scatter to
-    another core and back, thousands of times per call: measured on the 2-core CPU, the
-    paper-scene rover carve on one device took 126 ms compiled normally and 77 ms compiled
-    inside this context (same executable otherwise; big one-off ops outside loops keep their
-    split). Does nothing without per-thread affinity (non-Linux) or with one CPU.
-    """
-    if not hasattr(os, "sched_setaffinity"):
-        yield
-        return
-    cpus = os.sched_getaffinity(0)
-    if len(cpus) <= 1:
-        yield
-        return
-    saved = {}
-    for tid in _thread_ids():
-        try:
-            saved[tid] = os.sched_getaffinity(tid)
-            os.sched_setaffinity(tid, {min(cpus)})
-        except OSError:  # the thread ended meanwhile
-            saved.pop(tid, None)
-    try:
-        yield
-    finally:
-        for tid in _thread_ids():
-            with contextlib.suppress(OSError):
-                os.sched_setaffinity(tid, saved.get(tid, cpus))
-
-
-_COMPILED_ON_ONE_CORE: set = set()
-_COMPILE_LOCK = threading.Lock()
-
-
-def _signature(tree) -> tuple:
-    leaves, treedef = jax.tree_util.tree_flatten(tree)
-    sig = [treedef]
-    for x in leaves:
-        if isinstance(x, jax.Array):
-            sig.append((x.shape, x.dtype, x.sharding))
-        elif isinstance(x, np.ndarray | np.generic):
-            sig.append((x.shape, x.dtype))
-        else:
-            # A static argument (a grid, a mesh, a budget) or a Python scalar: by value (for a
-            # dynamic scalar a new value only costs a lookup in JAX's compilation cache).
-            sig.append((type(x), x))
-    return tuple(sig)
-
-
-def compile_loops_on_one_core(fn, *args, **kwargs) -> None:
-    """Compiles the jitted `fn` for these arguments inside `one_core` (once per signature);
-    the next ``fn(*args, **kwargs)`` reuses that executable from JAX's compilation cache.
-
-    For XLA:CPU only (other backends, traced arguments and a one-CPU process: nothing to do).
-    Use it for functions whose heavy part is a while loop over memory-bound steps.
-    """
-    if jax.default_backend() != "cpu" or not hasattr(os, "sched_getaffinity") or \
-            len(os.sched_getaffinity(0)) <= 1:
-        return
-    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((args, kwargs))):
-        return
-    key = (fn, _signature((args, sorted(kwargs.items()))))
-    with _COMPILE_LOCK:
-        if key in _COMPILED_ON_ONE_CORE:
-            return
-        try:
-            with one_core():
-                fn.lower(*args, **kwargs).compile()
-        except Exception:  # noqa: BLE001 - bad arguments: the call itself reports them
-            return
-        if len(_COMPILED_ON_ONE_CORE) > 4096:  # a bound on the bookkeeping, not on JAX's cache
-            _COMPILED_ON_ONE_CORE.clear()
-        _COMPILED_ON_ONE_CORE.add(key)
-
-
 def local_mesh(devices=None, axis: str = BATCH_AXIS) -> Mesh | None:
-    """A 1-D mesh over local devices for splitting one call's rays, or None for one device.
-
-    devices: None (every local device of JAX's default backend), an int k (the first k of
-    them) or a sequence of devices.
-    """
-    if devices is None or isinstance(devices, int | np.integer):
-        local = jax.local_devices()
-        if devices is not None:
-            if not 1 <= int(devices) <= len(local):
-                raise ValueError(f"devices must be in [1, {len(local)}] (the local devices), "
-                                 f"got {devices!r}")
-            local = local[: int(devices)]
-        devices = local
-    devices = list(devices)
-    if not devices:
-        raise ValueError("devices must name at least one device, got none")
-    return None if len(devices) == 1 else Mesh(np.asarray(devices), (axis,))
+    """A 1-D mesh over local devices for splitting one call's rays, or None for one device
+    (`execution.mesh`, with this module's default axis name)."""
+    return execution.mesh(devices, axis)
 
 
 def gather_to_first(mesh: Mesh, tree):

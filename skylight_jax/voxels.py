@@ -43,46 +43,44 @@ Writes without contention losses
 The kernel is written for ONE ray (`ray_start`, `ray_visit`, `ray_advance`: exact DDA state,
 one voxel per step) and lifted with vmap; `_walk` is the one loop, stepping a chunk of rays in
 lockstep until all are finished. The state holds one scalar per axis (not (3,) vectors), so a
-batch is a set of contiguous (c,) vectors and the step is purely elementwise (measured 1.6x
-faster than (3,)-vector fields, which XLA laid out as (c, 3) with transposes and axis
-reductions in every step). The state also carries the flat id of the voxel to visit, stepped
-by +-stride (the sentinel ``grid.size`` once the ray has finished or was stopped): a step's
-lookups index the model with it directly and liveness is one compare (measured 0.081 ->
-0.073 s for the paper rover pass on one core, against recomputing the id from the indices
-and keeping a stopped flag). Rays are ordered by their clipped length first, in groups of 8
-consecutive input rays, so the rays of a chunk finish together while neighbours of a frame
-stay together (their gathers and scatters hit the same cache lines); each chunk starts its
-own rays inside the loop (starting all rays before the loop made the starts 1.6x slower: the start
-state then leaves the cache). Measured on the paper passes with 4096-ray chunks, 78 %
-(rover) / 83 % (lander) of the lockstep steps are useful: the length estimate cannot see the
-early stops at OCCUPIED voxels (a sort by the true step count would give 94 %; two-round
-compaction of the stragglers was simulated at 81 %, not worth its cost).
-Per-ray reductions (`traverse`, `visible_unseen`) keep a small carry per ray. Carving instead
-carves ONE shared flat model in place: at every step each live ray reads its voxel's state and,
-unless it is OCCUPIED (the ray stops there), writes EMPTY at that id; rays that do not write
-this step write a spare slot at the end of the array. Every write stores the same value and no
-write touches an OCCUPIED voxel, so the stops are those of the binned points alone, duplicate
-ids within a step and across rays cannot lose or corrupt updates on any backend (no atomics,
-no read-modify-write of a shared counter), and the result is exact and independent of ray
-order and chunk size. Memory is the model plus a few hundred bytes per ray in flight: no
-``(rays, max_steps)`` id buffer (measured 10-40x slower on CPU, the buffer being re-written
-per step) and no separate visited mask (reading and writing one array halved the walk time).
+batch is a set of contiguous (c,) vectors and the step is purely elementwise (no (c, 3) arrays,
+transposes or axis reductions inside the loop). The state also carries the flat id of the voxel
+to visit, stepped by +-stride (the sentinel ``grid.size`` once the ray has finished or was
+stopped): a step's lookups index the model with it directly and liveness is one compare.
+Rays are ordered by their clipped length first, in groups of 8 consecutive input rays, so the
+rays of a chunk finish together while neighbours of a frame stay together (their gathers and
+scatters hit the same cache lines); each chunk starts its own rays inside the loop, so no start
+state for all rays is ever held. The length estimate cannot see the early stops at OCCUPIED
+voxels, so some lockstep steps of a chunk are idle (docs/BENCHMARKS.md gives the measured
+shares).
+Per-ray reductions (`traverse`, `visible_unseen_jit`) keep a small carry per ray. Carving
+instead carves ONE shared flat model in place: at every step each live ray reads its voxel's
+state and, unless it is OCCUPIED (the ray stops there), writes EMPTY at that id; rays that do
+not write this step write a spare slot at the end of the array. Every write stores the same
+value and no write touches an OCCUPIED voxel, so the stops are those of the binned points
+alone, duplicate ids within a step and across rays cannot lose or corrupt updates on any
+backend (no atomics, no read-modify-write of a shared counter), and the result is exact and
+independent of ray order and chunk size. Memory is the model plus a few hundred bytes per ray
+in flight: no ``(rays, max_steps)`` id buffer and no separate visited mask.
 With several devices (`carve`'s ``devices``), each device bins all the points itself and
-carves its share of the rays (groups of 8 dealt to the devices in turn, so the work is
-balanced) into its own copy of the start model; the copies are merged by an elementwise max:
-exact for the same reason (states only grow, UNSEEN < EMPTY < OCCUPIED). One XLA:CPU device
-runs a loop on one core, so this is how carving uses every core of a CPU.
-On XLA:CPU the host wrappers compile the carving kernels with the process on one CPU
-(`parallel.compile_loops_on_one_core`): otherwise the compiler splits every step's gather and
-scatter into two tasks on two cores, which costs more than it gains at this size.
+carves its share of the rays (groups of consecutive rays dealt to the devices in turn, so the
+work is balanced) into its own copy of the start model; the copies are merged by an
+elementwise max: exact for the same reason (states only grow, UNSEEN < EMPTY < OCCUPIED). One
+XLA:CPU device runs a loop on one core, so this is how carving uses every core of a CPU.
 Thanks to the spare slot every index is in bounds, so scatters and gathers are
-``promise_in_bounds`` (on XLA:CPU ~10x faster than ``mode="drop"``, measured). The
-state order ``UNSEEN < EMPTY < OCCUPIED`` makes merging models an elementwise max.
+``promise_in_bounds`` (much faster than ``mode="drop"`` on XLA:CPU). The state order
+``UNSEEN < EMPTY < OCCUPIED`` makes merging models an elementwise max.
 
-Jittable cores take the static grid and traced arrays (`carve_jit`, `visible_unseen`,
-`occupancy`, `traverse_batch`); the host wrappers (`carve`, `merge`) validate concrete inputs
-(NaN, shapes) and raise ValueError before any JAX work. Inside `jit`/`vmap` the checks on
-traced values are skipped.
+Kernels and host wrappers
+-------------------------
+The jittable kernels take the static grid, traced arrays and their chunk sizes as explicit
+static arguments; they never look at the machine and behave the same inside and outside
+`jit` (`carve_jit`, `visible_unseen_jit`, `occupancy_jit`, `coverage_jit`,
+`false_occupied_counts`, `traverse_batch`). The host wrappers (`carve`, `merge`,
+`visible_unseen`, `occupancy`, `coverage`, `precision`, `false_occupied_rate`) validate
+concrete inputs (NaN, shapes) and raise ValueError before any JAX work, take their chunk sizes
+and device mesh from `execution`, and return host values; called with traced arguments they
+raise TypeError (call the kernel there).
 """
 
 from __future__ import annotations
@@ -95,8 +93,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from skylight_jax import execution
 from skylight_jax.grid import VoxelGrid
-from skylight_jax.parallel import compile_loops_on_one_core
 from skylight_jax.truth import default_grid, voxelize_surface
 
 __all__ = [
@@ -125,7 +123,12 @@ __all__ = [
     "precision",
     "dilate",
     "default_max_steps",
-    "default_chunk_size",
+    "occupancy_jit",
+    "visible_unseen_jit",
+    "coverage_jit",
+    "false_occupied_counts",
+    "false_occupied_share",
+    "false_occupied_rate",
 ]
 
 UNSEEN = 0
@@ -133,16 +136,6 @@ EMPTY = 1
 OCCUPIED = 2
 
 _STATE_DTYPE = jnp.uint8
-# Rays stepped in lockstep per chunk. A chunk runs until its longest ray ends (rays are sorted
-# by length first), so small chunks waste fewer steps; CPUs want the per-step state of a chunk
-# in cache, GPUs want enough rays in flight to fill the device and to amortize the ~10 kernel
-# launches of each loop step. Measured on one core of the 2-core CPU, paper-scene carving
-# (rover / lander pass, best of 6): 512: 0.101 / 0.088 s, 1024: 0.090 / 0.084, 2048: 0.086 /
-# 0.081, 4096: 0.083 / 0.082, 8192: 0.086 / 0.085; 16384+ grows (cache). The accelerator value
-# is a design choice (not measured: no GPU lent); at ~100 bytes of walk state per ray it is
-# ~13 MB per chunk.
-_CHUNK_CPU = 4096
-_CHUNK_ACCELERATOR = 1 << 17
 
 
 class Visit(NamedTuple):
@@ -172,17 +165,11 @@ def default_max_steps(grid: VoxelGrid) -> int:
     return int(sum(grid.shape))
 
 
-def default_chunk_size(backend: str | None = None) -> int:
-    """Rays per lockstep chunk for `backend` (default: JAX's default backend).
-
-    Memory per chunk is a few hundred bytes per ray (the DDA state), independent of the grid.
-    """
-    backend = jax.default_backend() if backend is None else backend
-    return _CHUNK_CPU if backend == "cpu" else _CHUNK_ACCELERATOR
-
-
-def _is_traced(*xs) -> bool:
-    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
+def _host_only(where: str, kernel: str, *xs) -> None:
+    """Raises TypeError when a host wrapper gets traced arguments (inside jit / vmap)."""
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs)):
+        raise TypeError(f"voxels.{where} is a host function (it checks its inputs and returns "
+                        f"host values); inside jit or vmap call voxels.{kernel}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -286,8 +273,7 @@ def ray_start(grid: VoxelGrid, origin, direction, t_max) -> RayWalk:
     t_end = jnp.where(active, t1, t0)
     # The flat id and its steps are derived from the other outputs only (t0 < t_end iff the
     # segment is active; dv's sign on an axis the ray does not move along is never used, its
-    # face time being inf): XLA then computes the clip once, not once per output (measured
-    # 3x slower chunk starts otherwise).
+    # face time being inf): XLA then computes the clip once, not once per output.
     voxel = jnp.where(t0 < t_end, grid.flat(tuple(ijk)), grid.size).astype(jnp.int32)
     dv = tuple(jnp.where(d > 0, st, -st).astype(jnp.int32)
                for d, st in zip(dg, _strides(grid), strict=True))
@@ -367,8 +353,7 @@ def _walk(grid: VoxelGrid, walks: RayWalk, reduce_batch, carry, model_flat, max_
     """
     # Every leaf of the batched RayWalk is a contiguous (c,) vector and every operation of
     # the step is elementwise over rays (no (c, 3) arrays, no reductions over axes, no
-    # transposes): XLA fuses the step into a few loops (measured 1.6x faster than (3,)-vector
-    # fields batched as (c, 3) or (3, c) arrays).
+    # transposes): XLA fuses the step into a few loops.
     visit = jax.vmap(ray_visit, in_axes=(None, 0, None))
     advance = jax.vmap(ray_advance, in_axes=(None, 0, 0, 0))
     live_of = jax.vmap(ray_live, in_axes=(None, 0, None))
@@ -378,7 +363,7 @@ def _walk(grid: VoxelGrid, walks: RayWalk, reduce_batch, carry, model_flat, max_
 
     def body(s):
         w, carry = s
-        # One voxel per iteration: unrolling several steps per iteration measured no faster.
+        # One voxel per iteration (unrolling several steps per iteration gained nothing).
         live = live_of(grid, w, max_steps)
         carry, stop = reduce_batch(carry, visit(grid, w, model_flat), live)
         return advance(grid, w, stop, live), carry
@@ -444,6 +429,12 @@ def _steps(grid: VoxelGrid, max_steps) -> int:
     return steps
 
 
+def _chunk(chunk_size) -> int:
+    if not (isinstance(chunk_size, int | np.integer) and chunk_size >= 1):
+        raise ValueError(f"chunk_size must be an integer >= 1, got {chunk_size!r}")
+    return int(chunk_size)
+
+
 def _budget(grid: VoxelGrid, max_steps) -> int | None:
     """The budget `_walk` checks: None when it is at least the most voxels any segment in the
     grid visits (nx + ny + nz - 2), so it cannot bind."""
@@ -454,8 +445,8 @@ def _budget(grid: VoxelGrid, max_steps) -> int | None:
 def _length_order(est, max_idx_bits: int = 22):
     """A permutation of rays that groups similar estimated lengths (ascending).
 
-    One sort of packed uint32 keys ``(length << idx_bits) | index`` instead of an argsort: on
-    XLA:CPU a comparator sort over (key, index) pairs measured 3-5x slower. Rays are sorted in
+    One sort of packed uint32 keys ``(length << idx_bits) | index`` instead of an argsort (a
+    comparator sort over (key, index) pairs is much slower on XLA:CPU). Rays are sorted in
     blocks of up to 2^22 (only grouping matters), and lengths are clipped to what the spare
     key bits hold (>= 1023 voxels).
     """
@@ -476,8 +467,7 @@ def _length_order(est, max_idx_bits: int = 22):
 # Rays are ordered by length in groups of this many consecutive input rays (a group's key is
 # its longest ray). Neighbouring rays of a frame have similar lengths and cross the same
 # voxels, so whole groups keep the gathers and scatters of a chunk cache-friendly, and the sort
-# has 8x fewer keys. Measured on the paper scene's rover pass, 2048-ray chunks: lockstep
-# efficiency 0.98 (G = 1), 0.96 (8), 0.90 (32); lander 0.97 / 0.91 / 0.77.
+# has 8x fewer keys, at a small loss of lockstep efficiency (docs/BENCHMARKS.md).
 _GROUP = 8
 
 
@@ -522,13 +512,14 @@ def traverse_batch(
     *,
     model=None,
     max_steps: int | None = None,
-    chunk_size: int | None = None,
+    chunk_size: int,
 ):
     """`traverse` over a batch of rays: vmapped kernel, chunked with `lax.map`.
 
     origins, directions: (n, 3) float, metres; t_max: () or (n,) float.
     carry0: the initial carry of every ray (the same pytree for all).
-    chunk_size: static, rays stepped in lockstep per chunk (None: `default_chunk_size`).
+    chunk_size: static int >= 1, rays stepped in lockstep per chunk (the execution policy's
+        sizes: `execution.policy().carve_chunk` / `score_chunk_for`).
     Rays are sorted by length before chunking (chunks then finish together) and the results
     put back in input order, so results do not depend on chunk_size.
 
@@ -539,7 +530,7 @@ def traverse_batch(
     directions = jnp.asarray(directions, jnp.float32)
     n = origins.shape[0]
     t_max = jnp.broadcast_to(jnp.asarray(t_max, jnp.float32), (n,))
-    chunk = min(default_chunk_size() if chunk_size is None else int(chunk_size), max(n, 1))
+    chunk = min(_chunk(chunk_size), max(n, 1))
     model_flat = None if model is None else jnp.ravel(model)
     blocks, order = _ray_blocks(grid, origins, directions, t_max, chunk)
     carry_block = jax.tree_util.tree_map(
@@ -637,7 +628,13 @@ def _point_ids(grid: VoxelGrid, points, valid):
 
 
 @functools.partial(jax.jit, static_argnames=("grid",))
-def _occupancy(grid: VoxelGrid, points, valid):
+def occupancy_jit(grid: VoxelGrid, points, valid=None):
+    """Jittable `occupancy` (no input checks): (nx, ny, nz) uint8, OCCUPIED or UNSEEN.
+
+    points: (n, 3) float, metres; valid: optional (n,) bool. Vmappable over points / valid.
+    """
+    if valid is None:
+        valid = jnp.ones(jnp.shape(points)[:1], bool)
     ids = _point_ids(grid, points, valid)
     hit = _mark(grid.size, ids)
     return jnp.where(hit, OCCUPIED, UNSEEN).astype(_STATE_DTYPE).reshape(grid.shape)
@@ -645,8 +642,8 @@ def _occupancy(grid: VoxelGrid, points, valid):
 
 def _mark(size: int, ids):
     """(size,) bool, True at ids; ids == size are dropped. The mask has one spare slot that
-    takes the dropped writes, so every index is in bounds: on XLA:CPU a scatter promised in
-    bounds is ~10x faster than one with mode="drop" (measured)."""
+    takes the dropped writes, so every index is in bounds (on XLA:CPU a scatter promised in
+    bounds is much faster than one with mode="drop")."""
     return jnp.zeros(size + 1, bool).at[ids].set(True, mode="promise_in_bounds")[:size]
 
 
@@ -655,23 +652,21 @@ def occupancy(grid: VoxelGrid, points, valid=None):
 
     grid: VoxelGrid. points: (n, 3) float, metres (points outside the grid are ignored).
     valid: optional (n,) bool, rays whose point is used.
-    Returns (nx, ny, nz) uint8, OCCUPIED or UNSEEN. Jittable (grid static).
+    Returns (nx, ny, nz) uint8, OCCUPIED or UNSEEN (a jax array). Host wrapper: raises
+    ValueError on non-finite points or a mismatched `valid`; inside jit use `occupancy_jit`.
     """
-    if not _is_traced(points, valid):
-        points = _check_points("points", points)
-        if valid is not None:
-            valid = _check_valid(valid, points.shape[0])
-    if valid is None:
-        valid = jnp.ones(jnp.shape(points)[:1], bool)
-    return _occupancy(grid, points, valid)
+    _host_only("occupancy", "occupancy_jit", points, valid)
+    points = _check_points("points", points)
+    valid = np.ones(points.shape[0], bool) if valid is None else _check_valid(valid,
+                                                                              points.shape[0])
+    return occupancy_jit(grid, points, valid)
 
 
 def _start_model(grid: VoxelGrid, points, valid, model):
     """The flat start model ``(size + 1,)`` uint8: `model` (or UNSEEN), the points binned as
     OCCUPIED (OCCUPIED is the highest state, so a set is the max), and one spare slot that
     takes the writes of rays that do not carve a step (it stays UNSEEN). Built in one buffer:
-    every extra model-sized temporary costs its page faults on each call (~1 ms per 3.5 MB
-    measured on the paper grid)."""
+    every extra model-sized temporary costs its page faults on each call."""
     ids = _point_ids(grid, points, valid)  # grid.size (the spare slot) where dropped
     if model is None:
         flat = jnp.zeros(grid.size + 1, _STATE_DTYPE)
@@ -712,8 +707,7 @@ def _carve_inputs(grid, origins, points, model, valid, miss_directions, miss_ran
 def _carve_rays(grid, flat, origins, directions, t_max, max_steps, chunk_size):
     """Carve segments into the flat model ``(size + 1,)``: returns (flat, overflow)."""
     steps = default_max_steps(grid) if max_steps is None else int(max_steps)
-    chunk = default_chunk_size() if chunk_size is None else int(chunk_size)
-    chunk = min(chunk, max(origins.shape[0], 1))
+    chunk = min(_chunk(chunk_size), max(origins.shape[0], 1))
     blocks, _ = _ray_blocks(grid, origins, directions, t_max, chunk)
     budget = _budget(grid, steps)
 
@@ -739,9 +733,10 @@ def _carve_impl(grid, origins, points, model, valid, miss_directions, miss_range
 _RAYS = "rays"
 
 
-@functools.partial(jax.jit, static_argnames=("grid", "mesh", "max_steps", "chunk_size"))
+@functools.partial(jax.jit, static_argnames=("grid", "mesh", "max_steps", "chunk_size",
+                                             "deal_group"))
 def _carve_per_device(grid: VoxelGrid, mesh, origins, points, model, valid, miss_directions,
-                      miss_range, *, max_steps, chunk_size):
+                      miss_range, *, max_steps, chunk_size, deal_group):
     """`carve_jit` with the rays split over the devices of a 1-D mesh: (models, overflow),
     one flat model ``(size + 1,)`` per device (sharded, stacked) and its overflow flag.
 
@@ -756,15 +751,15 @@ def _carve_per_device(grid: VoxelGrid, mesh, origins, points, model, valid, miss
     valid = jnp.asarray(valid, bool)
     n = points.shape[0]
     n_dev = mesh.devices.size
-    pad = -n % (n_dev * _GROUP)
+    pad = -n % (n_dev * deal_group)
 
     def deal(x):
         # Padding rays are invalid with a zero miss direction: zero-length segments, no point.
-        # Groups of _GROUP consecutive rays are dealt to the devices in turn, so every device
-        # gets rays from every frame (contiguous halves left one device 25 % more steps on
-        # the paper rover pass) and neighbouring rays stay together.
+        # Groups of `deal_group` consecutive rays are dealt to the devices in turn, so every
+        # device gets rays from every frame (contiguous blocks give the device that holds the
+        # longest frames more steps) and neighbouring rays stay together.
         x = jnp.pad(x, ((0, pad),) + ((0, 0),) * (x.ndim - 1))
-        x = x.reshape((-1, n_dev, _GROUP) + x.shape[1:])
+        x = x.reshape((-1, n_dev, deal_group) + x.shape[1:])
         return jnp.swapaxes(x, 0, 1).reshape((-1,) + x.shape[3:])
 
     ray_args = [deal(jnp.asarray(origins, jnp.float32)), deal(points), deal(valid)]
@@ -795,24 +790,23 @@ def _max_merge(grid: VoxelGrid, *flats):
     return out[0, : grid.size].reshape(grid.shape)
 
 
-def _carve_sharded(grid: VoxelGrid, mesh, *args, max_steps, chunk_size):
+def _carve_sharded(grid: VoxelGrid, mesh, *args, max_steps, chunk_size, deal_group):
     """Carve over the mesh's devices, then merge the per-device models on the first device:
     (model, overflow). The merge copies each device's model to the first one (a memcpy on a
-    CPU) and takes one max: measured ~4x cheaper than a max over the sharded stack inside
-    the jitted computation (18 ms on the paper grid, a cross-device reduction)."""
+    CPU) and takes one max, which is cheaper than a max over the sharded stack inside the
+    jitted computation (a cross-device reduction)."""
     from jax.sharding import NamedSharding
     from jax.sharding import PartitionSpec as P
 
     # Every input replicated on the mesh (host arrays, and arrays committed to one device such
     # as a model from an earlier call): each device then slices its own rays locally, with no
-    # cross-device gather inside the computation (measured 2-4 ms of all-gathers otherwise).
+    # cross-device gather inside the computation.
     everywhere = NamedSharding(mesh, P())
     args = [a if a is None or isinstance(a, int | float) else jax.device_put(a, everywhere)
             for a in args]
-    compile_loops_on_one_core(_carve_per_device, grid, mesh, *args, max_steps=max_steps,
-                              chunk_size=chunk_size)
-    models, overflow = _carve_per_device(grid, mesh, *args, max_steps=max_steps,
-                                         chunk_size=chunk_size)
+    kw = dict(max_steps=max_steps, chunk_size=chunk_size, deal_group=deal_group)
+    models, overflow = execution.compiled(_carve_per_device, grid, mesh, *args, **kw)(
+        grid, mesh, *args, **kw)
     first = mesh.devices.flat[0]
     shards = sorted(models.addressable_shards, key=lambda sh: sh.index[0].start or 0)
     # Whole shards (no per-shard indexing op on the other device before the copy).
@@ -820,21 +814,16 @@ def _carve_sharded(grid: VoxelGrid, mesh, *args, max_steps, chunk_size):
     return _max_merge(grid, *flats), jnp.any(jax.device_put(overflow, first))
 
 
-def _carve_mesh(devices):
-    """The 1-D mesh `carve` splits its rays over, or None for one device."""
-    from skylight_jax.parallel import local_mesh
-
-    return local_mesh(devices, _RAYS)
-
-
 @functools.partial(jax.jit, static_argnames=("grid", "max_steps", "chunk_size"))
 def carve_jit(grid: VoxelGrid, origins, points, model=None, valid=None, miss_directions=None,
-              miss_range=None, *, max_steps: int | None = None, chunk_size: int | None = None):
-    """Jittable carving core (no input checks): returns (model, overflow).
+              miss_range=None, *, max_steps: int | None = None, chunk_size: int):
+    """Jittable carving kernel (no input checks): returns (model, overflow).
 
-    Same arguments as `carve` (valid must be given or None for all rays); `overflow` () bool is
-    True when some ray ran out of the `max_steps` budget. Vmappable over a leading batch axis of
-    the array arguments.
+    Same arguments as `carve` (valid None: all rays), with `chunk_size` (static int >= 1, rays
+    stepped in lockstep per chunk; `execution.policy().carve_chunk` is the machine's choice)
+    required. model: (nx, ny, nz) uint8; `overflow` () bool is True when some ray ran out of
+    the `max_steps` budget. Always returns both, inside or outside jit; vmappable over a
+    leading batch axis of the array arguments. Results do not depend on chunk_size.
     """
     if valid is None:
         valid = jnp.ones(jnp.shape(origins)[:1], bool)
@@ -857,65 +846,62 @@ def carve(grid: VoxelGrid, origins, points, model=None, valid=None, *, miss_dire
     valid: optional (n,) bool; invalid rays add no point and carve nothing unless
         `miss_directions` and `miss_range` are given: then they carve up to `miss_range`
         metres along `miss_directions` ((n, 3), any length). Off by default, as in the paper.
-    max_steps, chunk_size: static budgets (defaults: `default_max_steps`,
-        `default_chunk_size`); results do not depend on chunk_size.
+    max_steps: step budget (default `default_max_steps`, which cannot overflow).
+    chunk_size: rays stepped in lockstep per chunk (default: the execution policy's
+        `carve_chunk` for JAX's default backend); results do not depend on it.
     devices: where the rays are carved: None (every local device of JAX's default backend),
-        an int k (the first k) or a sequence of devices. With several devices the rays are
-        split over them and the per-device models merged by a max (exact, see
-        `_carve_sharded`); results do not depend on the device count. A CPU shows one device
-        unless ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` is set before JAX
-        starts (the CLI sets it to the core count); then carving uses N cores.
+        an int k (the first k) or a sequence of devices (`execution.mesh`). With several
+        devices the rays are split over them and the per-device models merged by a max
+        (exact, see `_carve_sharded`); results do not depend on the device count. A CPU shows
+        one device unless ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` is set
+        before JAX starts (the CLI sets it to the core count); then carving uses N cores.
 
-    Returns (nx, ny, nz) uint8 states. Documented results: an empty batch returns the model
-    (or an all-UNSEEN grid); a ray whose point equals its origin carves nothing.
-    Raises ValueError on NaN/inf coordinates or mismatched shapes, RuntimeError if a ray
-    overflowed a user-given `max_steps` (the default cannot overflow). Under jit/vmap the
-    checks on traced values are skipped: use `carve_jit` there to get the overflow flag.
+    Returns (nx, ny, nz) uint8 states (a jax array on the first device). Documented results:
+    an empty batch returns the model (or an all-UNSEEN grid); a ray whose point equals its
+    origin carves nothing. Raises ValueError on NaN/inf coordinates or mismatched shapes,
+    RuntimeError if a ray overflowed a user-given `max_steps`. Host wrapper: with traced
+    arguments (inside jit / vmap) it raises TypeError; use `carve_jit` there.
     """
-    traced = _is_traced(origins, points, model, valid, miss_directions, miss_range)
-    if not traced:
-        origins = _check_points("origins", origins)
-        points = _check_points("points", points)
-        if origins.shape != points.shape:
-            raise ValueError(f"origins and points must have the same shape (n, 3), got "
-                             f"{origins.shape} and {points.shape}")
-        n = origins.shape[0]
-        valid = np.ones((n,), bool) if valid is None else _check_valid(valid, n)
-        if model is not None and tuple(np.shape(model)) != grid.shape:
-            raise ValueError(f"model must have the grid shape {grid.shape}, got "
-                             f"{tuple(np.shape(model))}")
-        if (miss_directions is None) != (miss_range is None):
-            raise ValueError("miss_directions and miss_range must be given together")
-        if miss_directions is not None:
-            miss_directions = _check_points("miss_directions", miss_directions)
-            if miss_directions.shape != origins.shape:
-                raise ValueError(f"miss_directions must have shape {origins.shape}, got "
-                                 f"{miss_directions.shape}")
-            r = np.asarray(miss_range, np.float64)
-            if not (np.all(np.isfinite(r)) and np.all(r >= 0)):
-                raise ValueError(f"miss_range must be finite and >= 0, got {miss_range!r}")
-        _check_budgets(max_steps, chunk_size)
-        if n == 0:
-            if model is None:
-                return jnp.zeros(grid.shape, _STATE_DTYPE)
-            return jnp.asarray(model, _STATE_DTYPE)
-        mesh = _carve_mesh(devices)
-    else:
-        mesh = None  # under jit/vmap: the caller's transformation decides the placement
-        if valid is None:
-            valid = jnp.ones(jnp.shape(origins)[:1], bool)
+    _host_only("carve", "carve_jit", origins, points, model, valid, miss_directions,
+               miss_range)
+    origins = _check_points("origins", origins)
+    points = _check_points("points", points)
+    if origins.shape != points.shape:
+        raise ValueError(f"origins and points must have the same shape (n, 3), got "
+                         f"{origins.shape} and {points.shape}")
+    n = origins.shape[0]
+    valid = np.ones((n,), bool) if valid is None else _check_valid(valid, n)
+    if model is not None and tuple(np.shape(model)) != grid.shape:
+        raise ValueError(f"model must have the grid shape {grid.shape}, got "
+                         f"{tuple(np.shape(model))}")
+    if (miss_directions is None) != (miss_range is None):
+        raise ValueError("miss_directions and miss_range must be given together")
+    if miss_directions is not None:
+        miss_directions = _check_points("miss_directions", miss_directions)
+        if miss_directions.shape != origins.shape:
+            raise ValueError(f"miss_directions must have shape {origins.shape}, got "
+                             f"{miss_directions.shape}")
+        r = np.asarray(miss_range, np.float64)
+        if not (np.all(np.isfinite(r)) and np.all(r >= 0)):
+            raise ValueError(f"miss_range must be finite and >= 0, got {miss_range!r}")
+    _check_budgets(max_steps, chunk_size)
+    if n == 0:
+        if model is None:
+            return jnp.zeros(grid.shape, _STATE_DTYPE)
+        return jnp.asarray(model, _STATE_DTYPE)
+    pol = execution.policy()
+    chunk = pol.carve_chunk if chunk_size is None else int(chunk_size)
+    max_steps = None if max_steps is None else int(max_steps)
+    mesh = execution.mesh(devices, _RAYS)
+    args = (origins, points, model, valid, miss_directions, miss_range)
     if mesh is None:
-        args = (grid, origins, points, model, valid, miss_directions, miss_range)
-        if not traced:
-            compile_loops_on_one_core(carve_jit, *args, max_steps=max_steps,
-                                      chunk_size=chunk_size)
-        out, overflow = carve_jit(*args, max_steps=max_steps, chunk_size=chunk_size)
+        kw = dict(max_steps=max_steps, chunk_size=chunk)
+        out, overflow = execution.compiled(carve_jit, grid, *args, **kw)(grid, *args, **kw)
     else:
         # The result is one array on the first device, like the one-device result.
-        out, overflow = _carve_sharded(grid, mesh, origins, points, model, valid,
-                                       miss_directions, miss_range, max_steps=max_steps,
-                                       chunk_size=chunk_size)
-    if not traced and bool(overflow):
+        out, overflow = _carve_sharded(grid, mesh, *args, max_steps=max_steps,
+                                       chunk_size=chunk, deal_group=pol.deal_group)
+    if bool(overflow):
         raise RuntimeError(f"carve: a ray needed more than max_steps={max_steps} voxel steps; "
                            f"use the default budget {default_max_steps(grid)}")
     return out
@@ -963,8 +949,18 @@ def merge(grid: VoxelGrid, *sources, model=None, max_steps: int | None = None,
 
 
 @functools.partial(jax.jit, static_argnames=("grid", "gain", "depth", "max_steps", "chunk_size"))
-def _visible_unseen(model, grid, origins, directions, max_range, gain, depth, max_steps,
-                    chunk_size):
+def visible_unseen_jit(model, grid: VoxelGrid, origins, directions, max_range, *,
+                       gain: str = "first", depth: int = 1, max_steps: int | None = None,
+                       chunk_size: int):
+    """Jittable `visible_unseen` (no input checks): returns (ids, overflow).
+
+    Same arguments as `visible_unseen`, with `chunk_size` (static int >= 1, rays stepped in
+    lockstep; `execution.policy().score_chunk_for` is the machine's choice) required. ids:
+    (n,) int32 for gain="first", (n, depth) for gain="depth"; overflow: (n,) bool. Always
+    returns both; vmappable over origins / directions / max_range / model.
+    """
+    if gain not in ("first", "depth"):
+        raise ValueError(f"gain must be 'first' or 'depth', got {gain!r}")
     directions = jnp.asarray(directions, jnp.float32)
     norm = jnp.linalg.norm(directions, axis=-1, keepdims=True)
     # Zero directions stay zero (a zero-length segment: no voxel).
@@ -994,14 +990,16 @@ def visible_unseen(model, grid: VoxelGrid, origins, directions, max_range, *, ga
         UNSEEN, else -1; shape (n,). "depth": the first `depth` UNSEEN voxels along the ray,
         passing through UNSEEN ones and stopping at the first OCCUPIED; shape (n, depth), -1
         padded.
-    max_steps, chunk_size: static budgets; the default budget cannot overflow.
+    max_steps: step budget; the default cannot overflow. chunk_size: rays stepped in lockstep
+        (default: the execution policy's `score_chunk_for(n)`); results do not depend on it.
     return_overflow: also return the (n,) bool overflow flags.
 
-    Returns int32 flat voxel ids (-1: none) [, overflow]. Jittable and vmappable (grid, gain,
-    depth, max_steps, chunk_size and return_overflow static); ids are not deduplicated.
+    Returns int32 flat voxel ids (-1: none) [, overflow]; ids are not deduplicated.
     The walk starts in the voxel holding the origin (when inside the grid): a sensor sitting
-    in an UNSEEN voxel reports that voxel first with gain="first".
+    in an UNSEEN voxel reports that voxel first with gain="first". Host wrapper: raises
+    ValueError on bad inputs, TypeError with traced arguments (use `visible_unseen_jit`).
     """
+    _host_only("visible_unseen", "visible_unseen_jit", model, origins, directions, max_range)
     if gain not in ("first", "depth"):
         raise ValueError(f"gain must be 'first' or 'depth', got {gain!r}")
     if not (isinstance(depth, int | np.integer) and depth >= 1):
@@ -1014,14 +1012,19 @@ def visible_unseen(model, grid: VoxelGrid, origins, directions, max_range, *, ga
             np.shape(directions) != np.shape(origins):
         raise ValueError(f"origins and directions must both be (n, 3), got {np.shape(origins)} "
                          f"and {np.shape(directions)}")
-    if not _is_traced(origins, directions, max_range):
-        _check_points("origins", origins)
-        _check_points("directions", directions)
-        r = np.asarray(max_range, np.float64)
-        if np.any(np.isnan(r)) or np.any(r < 0):
-            raise ValueError(f"max_range must be >= 0 (inf allowed), got {max_range!r}")
-    ids, overflow = _visible_unseen(model, grid, origins, directions, max_range, gain,
-                                    int(depth), max_steps, chunk_size)
+    origins = _check_points("origins", origins)
+    directions = _check_points("directions", directions)
+    r = np.asarray(max_range, np.float64)
+    if np.any(np.isnan(r)) or np.any(r < 0):
+        raise ValueError(f"max_range must be >= 0 (inf allowed), got {max_range!r}")
+    chunk = (execution.policy().score_chunk_for(origins.shape[0]) if chunk_size is None
+             else int(chunk_size))
+    max_range = np.asarray(max_range, np.float32)
+    kw = dict(gain=gain, depth=int(depth), chunk_size=chunk,
+              max_steps=None if max_steps is None else int(max_steps))
+    ids, overflow = execution.compiled(visible_unseen_jit, model, grid, origins, directions,
+                                       max_range, **kw)(model, grid, origins, directions,
+                                                        max_range, **kw)
     return (ids, overflow) if return_overflow else ids
 
 
@@ -1030,37 +1033,41 @@ def visible_unseen(model, grid: VoxelGrid, origins, directions, max_range, *, ga
 # --------------------------------------------------------------------------------------------
 
 
-def _to_float(x):
-    return x if _is_traced(x) else float(x)
-
-
 def _ratio(num, den):
     den_f = jnp.asarray(den, jnp.float32)
     return jnp.where(den_f > 0, jnp.asarray(num, jnp.float32) / jnp.maximum(den_f, 1.0),
                      jnp.nan)
 
 
-def coverage(model, truth, region=None):
+@jax.jit
+def coverage_jit(model, truth, region=None):
+    """Jittable `coverage` (no shape checks): () float32, nan when the truth has no voxel in
+    the region."""
+    truth = jnp.asarray(truth, bool)
+    if region is not None:
+        truth = truth & jnp.asarray(region, bool)
+    hit = jnp.sum(truth & (jnp.asarray(model) == OCCUPIED))
+    return _ratio(hit, jnp.sum(truth))
+
+
+def coverage(model, truth, region=None) -> float:
     """Percent coverage as a fraction (paper section 4.1).
 
     The share of voxels filled in the ground truth that are also filled (OCCUPIED) in the
     model: ``|OCCUPIED & truth & region| / |truth & region|``.
 
     model: (nx, ny, nz) uint8 states; truth: (nx, ny, nz) bool; region: optional bool mask.
-    Returns a float in [0, 1]; nan when the truth has no voxel in the region.
+    Returns a Python float in [0, 1]; nan when the truth has no voxel in the region. Host
+    wrapper (TypeError with traced arguments; use `coverage_jit` inside jit).
     """
-    model = jnp.asarray(model)
-    truth = jnp.asarray(truth, bool)
-    if model.shape != truth.shape:
-        raise ValueError(f"model and truth must have the same shape, got {model.shape} and "
-                         f"{truth.shape}")
-    if region is not None:
-        region = jnp.asarray(region, bool)
-        if region.shape != truth.shape:
-            raise ValueError(f"region must have shape {truth.shape}, got {region.shape}")
-        truth = truth & region
-    hit = jnp.sum(truth & (model == OCCUPIED))
-    return _to_float(_ratio(hit, jnp.sum(truth)))
+    _host_only("coverage", "coverage_jit", model, truth, region)
+    shape = tuple(np.shape(truth))
+    if tuple(np.shape(model)) != shape:
+        raise ValueError(f"model and truth must have the same shape, got "
+                         f"{tuple(np.shape(model))} and {shape}")
+    if region is not None and tuple(np.shape(region)) != shape:
+        raise ValueError(f"region must have shape {shape}, got {tuple(np.shape(region))}")
+    return float(coverage_jit(model, truth, region))
 
 
 def region_masks(grid: VoxelGrid, pit_radius: float, pit_depth: float,
@@ -1132,20 +1139,57 @@ def _dilate(m, radius: int):
     return m
 
 
-def precision(model, truth, tolerance: int = 1):
-    """Share of OCCUPIED model voxels within `tolerance` voxels (Chebyshev) of a truth voxel.
+def false_occupied_counts(model, near_truth):
+    """Jittable counts for the false-occupied share: (occupied, false_occupied), () int32.
 
-    1 - precision is the share of spurious OCCUPIED voxels (noise, misregistration).
-    Returns a float in [0, 1]; nan when the model has no OCCUPIED voxel.
+    model: (nx, ny, nz) uint8 states; near_truth: (nx, ny, nz) bool, the truth dilated by
+    the tolerance (``dilate(truth, tolerance)``). occupied: OCCUPIED voxels; false_occupied:
+    OCCUPIED voxels outside `near_truth`. Integer counts are exact whatever the sharding;
+    turn them into the share with `false_occupied_share`.
     """
-    model = jnp.asarray(model)
-    truth = jnp.asarray(truth, bool)
-    if model.shape != truth.shape:
-        raise ValueError(f"model and truth must have the same shape, got {model.shape} and "
-                         f"{truth.shape}")
-    occ = model == OCCUPIED
-    near = dilate(truth, tolerance)
-    return _to_float(_ratio(jnp.sum(occ & near), jnp.sum(occ)))
+    occupied = jnp.asarray(model) == OCCUPIED
+    return (jnp.sum(occupied, dtype=jnp.int32),
+            jnp.sum(occupied & ~jnp.asarray(near_truth, bool), dtype=jnp.int32))
+
+
+def false_occupied_share(false_occupied, occupied):
+    """The false-occupied share from `false_occupied_counts`: false / occupied, and 0.0 for a
+    model with no OCCUPIED voxel (it holds no wrong data). Numpy, elementwise over batches;
+    returns float64 (a numpy scalar for scalar counts)."""
+    f = np.asarray(false_occupied, np.float64)
+    n = np.asarray(occupied, np.float64)
+    return np.where(n > 0, f / np.maximum(n, 1.0), 0.0)
+
+
+@functools.partial(jax.jit, static_argnames=("tolerance",))
+def _false_occupied_jit(model, truth, tolerance: int):
+    return false_occupied_counts(model, _dilate(jnp.asarray(truth, bool), tolerance))
+
+
+def false_occupied_rate(model, truth, tolerance: int = 1) -> float:
+    """Share of OCCUPIED model voxels farther than `tolerance` voxels (Chebyshev) from every
+    truth voxel: spurious data from noise or misregistration.
+
+    model: (nx, ny, nz) uint8 states; truth: (nx, ny, nz) bool on the same grid; tolerance:
+    int >= 0 (1: outside the 3x3x3 neighbourhood of the truth). Returns a Python float in
+    [0, 1]; 0.0 for a model with no OCCUPIED voxel (`false_occupied_share`). Host wrapper.
+    """
+    _host_only("false_occupied_rate", "false_occupied_counts", model, truth)
+    if not (isinstance(tolerance, int | np.integer) and tolerance >= 0):
+        raise ValueError(f"tolerance must be an integer >= 0, got {tolerance!r}")
+    if np.ndim(model) != 3 or tuple(np.shape(model)) != tuple(np.shape(truth)):
+        raise ValueError(f"model and truth must be the same 3-D shape, got "
+                         f"{tuple(np.shape(model))} and {tuple(np.shape(truth))}")
+    occupied, false = _false_occupied_jit(model, truth, int(tolerance))
+    return float(false_occupied_share(int(false), int(occupied)))
+
+
+def precision(model, truth, tolerance: int = 1) -> float:
+    """Share of OCCUPIED model voxels within `tolerance` voxels (Chebyshev) of a truth voxel:
+    ``1 - false_occupied_rate(model, truth, tolerance)``, so 1.0 for a model with no OCCUPIED
+    voxel. Returns a Python float in [0, 1]. Host wrapper."""
+    _host_only("precision", "false_occupied_counts", model, truth)
+    return 1.0 - false_occupied_rate(model, truth, tolerance)
 
 
 # --------------------------------------------------------------------------------------------

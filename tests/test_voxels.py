@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from skylight_jax import execution
 from skylight_jax import voxels as V
 from skylight_jax.grid import VoxelGrid
 
@@ -171,7 +172,7 @@ def test_traverse_batch_vmap_equals_loop_and_chunking():
     batch = jax.jit(lambda o, d, chunk_size: V.traverse_batch(GRID, o, d, 1.0, V._emit_all, buf0,
                                                               chunk_size=chunk_size),
                     static_argnames="chunk_size")
-    ids_a, ov_a = batch(origins, points - origins, chunk_size=None)
+    ids_a, ov_a = batch(origins, points - origins, chunk_size=4096)
     ids_b, ov_b = batch(origins, points - origins, chunk_size=8)
     np.testing.assert_array_equal(ids_a, ids_b)
     np.testing.assert_array_equal(ov_a, ov_b)
@@ -306,20 +307,25 @@ def test_carve_jit_vmaps_over_passes(rays):
     o2 = np.stack([origins, origins[::-1]])
     p2 = np.stack([points, points[::-1] + np.float32(0.1)])
     v2 = np.stack([valid, valid[::-1]])
-    models, overflow = jax.vmap(lambda o, p, v: V.carve_jit(GRID, o, p, None, v))(o2, p2, v2)
+    models, overflow = jax.vmap(lambda o, p, v: V.carve_jit(GRID, o, p, None, v,
+                                                            chunk_size=64))(o2, p2, v2)
     for b in range(2):
         np.testing.assert_array_equal(models[b], V.carve(GRID, o2[b], p2[b], valid=v2[b]))
     assert not np.any(overflow)
 
 
 @pytest.mark.parametrize("devices", [1, None])
-def test_carve_does_not_retrace(rays, devices):
+def test_carve_does_not_recompile(rays, devices):
     origins, points, valid = rays
+    jit_before = V.carve_jit._cache_size(), V._carve_per_device._cache_size()
     V.carve(GRID, origins, points, valid=valid, devices=devices)
-    before = V.carve_jit._cache_size(), V._carve_per_device._cache_size()
+    count = execution.compile_count
+    before = count(V.carve_jit), count(V._carve_per_device)
     V.carve(GRID, origins + np.float32(0.01), points, valid=valid, devices=devices)
-    assert (V.carve_jit._cache_size(), V._carve_per_device._cache_size()) == before
+    assert (count(V.carve_jit), count(V._carve_per_device)) == before
     assert sum(before) >= 1
+    # The host wrapper calls the cached executable, never the jit's own dispatch.
+    assert (V.carve_jit._cache_size(), V._carve_per_device._cache_size()) == jit_before
 
 
 def test_carve_over_devices_equals_one_device(rays):
@@ -426,11 +432,14 @@ def test_visible_unseen_chunk_vmap_and_flags(view_case):
     b = V.visible_unseen(model, GRID, origins, directions, np.inf, chunk_size=4)
     np.testing.assert_array_equal(a, b)
     assert a.shape == (30,) and a.dtype == jnp.int32 and not np.any(ov)
-    # vmapped over candidate views, as the planner does.
-    stacked = jax.vmap(lambda o: V.visible_unseen(model, GRID, o, directions, 2.0))(
+    # The kernel vmapped over candidate views, as the planner does.
+    stacked, _ = jax.vmap(lambda o: V.visible_unseen_jit(model, GRID, o, directions, 2.0,
+                                                         chunk_size=16))(
         jnp.stack([origins, origins + 0.25]))
     np.testing.assert_array_equal(stacked[0],
                                   V.visible_unseen(model, GRID, origins, directions, 2.0))
+    with pytest.raises(TypeError, match="visible_unseen_jit"):
+        jax.vmap(lambda o: V.visible_unseen(model, GRID, o, directions, 2.0))(origins[None])
     with pytest.raises(ValueError, match="gain"):
         V.visible_unseen(model, GRID, origins, directions, 2.0, gain="sum")
     with pytest.raises(ValueError, match="depth"):
@@ -477,6 +486,14 @@ def test_precision(truth):
     # brute force: Chebyshev distance <= 1 from (2, 2, 2)
     assert V.precision(far, shifted) == pytest.approx(2 / 4)
     assert V.precision(far, shifted, tolerance=2) == 1.0
+    # The one false-occupied share: an empty model holds no wrong data.
+    assert V.false_occupied_rate(far, shifted) == pytest.approx(2 / 4)
+    empty = np.zeros((5, 5, 5), np.uint8)
+    assert V.false_occupied_rate(empty, shifted) == 0.0 and V.precision(empty, shifted) == 1.0
+    occ, false = V.false_occupied_counts(far, V.dilate(shifted, 1))
+    assert (int(occ), int(false)) == (4, 2)
+    np.testing.assert_array_equal(V.false_occupied_share(np.array([2, 0]), np.array([4, 0])),
+                                  [0.5, 0.0])
 
 
 def test_dilate_matches_brute_force():
