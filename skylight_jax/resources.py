@@ -12,9 +12,10 @@
   planned on a flat stand-in scene), the informed rover's assumed equal to the naive
   rover's (it depends on the lander model; the greedy budget bounds it at
   ``planner.max_steps * planner.n_views``, and the index checks use that bound);
-- the peak resident memory of a run, as the largest of three moments (building the ground
-  truth, building the BVH, carving and planning), from per-element costs calibrated against
-  the measured peaks of real runs (`experiments/bench_resources.py`, docs/BENCHMARKS.md).
+- the peak resident memory of a run, as the largest of four moments (building the ground
+  truth, building the BVH, carving and planning, writing the run directory with its
+  figures), from per-element costs calibrated against the measured peaks of real runs
+  (`experiments/bench_resources.py`, docs/BENCHMARKS.md).
 
 `check(cfg)` raises `errors.ConfigError` with one line (what does not fit, the estimate, the
 nearest value of the responsible field that fits) when a configuration needs indices beyond
@@ -55,6 +56,8 @@ MODELS_HELD = 16.5
 # one carve call (its segment, walk state and sort keys on the device).
 KEPT_PER_RAY = 25
 CARVE_PER_RAY = 130
+# Writing the run directory: the figures (matplotlib) on top of the results it holds.
+FIGURES_BYTES = 250e6
 # Ground-truth voxelization: bytes per tested (triangle, voxel) pair of one chunk, and per
 # triangle inside the grid (its vertices, index boxes and pair counts).
 TRUTH_PER_PAIR = 350
@@ -202,6 +205,9 @@ def estimate(cfg) -> Estimate:
                                 scene_kept + voxels + tri * BVH_BUILD_PER_TRIANGLE),
         "carve": (BASE_BYTES + scene_kept + bvh_kept + rays_kept * KEPT_PER_RAY
                   + rays_carve * CARVE_PER_RAY + voxels * MODELS_HELD),
+        # the run directory: the truth and three models, the kept rays, the figures
+        "write": (BASE_BYTES + scene_kept + bvh_kept + rays_kept * KEPT_PER_RAY + 4 * voxels
+                  + (FIGURES_BYTES if cfg.figures else 0)),
     }
     peak = max(moments.values())
     parts = {"process": BASE_BYTES, "voxels": voxels * MODELS_HELD,
@@ -209,6 +215,8 @@ def estimate(cfg) -> Estimate:
              "rays": rays_kept * KEPT_PER_RAY + rays_carve * CARVE_PER_RAY}
     if moments["bvh"] == peak:
         parts["bvh build"] = tri * BVH_BUILD_PER_TRIANGLE
+    if moments["write"] == peak and cfg.figures:
+        parts["figures"] = FIGURES_BYTES
     return Estimate(
         grid_shape=tuple(int(s) for s in shape), voxels=voxels, model_bytes=voxels,
         models_held=MODELS_HELD, truth_work_bytes=truth_work, triangles=tri,
@@ -262,7 +270,7 @@ def _problems(est: Estimate, memory_bytes: int) -> list[tuple[str, str]]:
         parts.pop("process", None)
         top = max(parts, key=parts.get)
         field = {"voxels": _VOXELS, "scene+bvh": _TRIANGLES, "bvh build": _TRIANGLES,
-                 "rays": _RAYS}[top]
+                 "rays": _RAYS, "figures": _VOXELS}[top]
         out.append((f"~{_gb(est.peak_bytes)} of memory at the peak, more than the "
                     f"{_gb(memory_bytes)} available", field))
     return out

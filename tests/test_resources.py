@@ -136,18 +136,19 @@ from conftest import tiny_config
 from skylight_jax import experiment, resources
 cfg = tiny_config()
 est = resources.estimate(cfg)
-experiment.run(cfg, progress=False)
+experiment.write_run(experiment.run(cfg, progress=False), sys.argv[2])
 print(json.dumps({"rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
                   "est": est.peak_bytes}))
 """
 
 
-def test_estimate_is_within_a_factor_of_the_measured_peak(request):
-    """The small-preset (tiny) run's peak resident set against the estimate: within 1.5x
-    either way (the calibration of docs/BENCHMARKS.md is within 0.8-1.1x)."""
+def test_estimate_is_within_a_factor_of_the_measured_peak(request, tmp_path):
+    """A small-preset (tiny) run and its run directory, as the CLI does them: the peak
+    resident set against the estimate, within 1.5x either way (the calibration of
+    docs/BENCHMARKS.md is within 0.9-1.2x)."""
     tests_dir = str(request.path.parent)
-    p = subprocess.run([sys.executable, "-c", _CHILD, tests_dir], capture_output=True,
-                       text=True, timeout=600, check=True)
+    p = subprocess.run([sys.executable, "-c", _CHILD, tests_dir, str(tmp_path / "run")],
+                       capture_output=True, text=True, timeout=600, check=True)
     m = json.loads(p.stdout.strip().splitlines()[-1])
     assert 1 / 1.5 < m["rss"] / m["est"] < 1.5, m
 
