@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from skylight_jax import bvh as bvh_module
 from skylight_jax import raycast
 from skylight_jax.raycast import build_bvh, cast_rays
 
@@ -324,18 +325,24 @@ def test_chunk_size_invariance_and_vmap_equals_loop(zoo, rays):
 
 @pytest.mark.parametrize("devices", [1, None])
 def test_no_retrace_per_call(zoo, rays, devices):
+    from skylight_jax import execution
+
     _, bvh = zoo
     o, d = rays
 
     def sizes():
-        return raycast._cast_jit._cache_size(), raycast._cast_sharded._cache_size()
+        return (execution.compile_count(raycast._cast_jit),
+                execution.compile_count(raycast._cast_sharded),
+                raycast._cast_embree_jit._cache_size())
 
-    cast(bvh, o, d, backend="jax", devices=devices)
+    for backend in ("jax", "embree"):
+        cast(bvh, o, d, backend=backend, devices=devices)
     before = sizes()
-    for r in (1.0, 2.0, np.inf):
-        cast(bvh, o + np.float32(r), d, r, backend="jax", devices=devices)
-    cast(bvh, o[:700], d[:700], backend="jax", devices=devices)
-    assert sizes() == before and sum(before) >= 1
+    for backend in ("jax", "embree"):
+        for r in (1.0, 2.0, np.inf):
+            cast(bvh, o + np.float32(r), d, r, backend=backend, devices=devices)
+        cast(bvh, o[:700], d[:700], backend=backend, devices=devices)
+    assert sizes() == before and sum(before[:2]) >= 1 and before[2] >= 1
 
 
 def test_rays_split_over_devices_equal_one_device(zoo, rays):
@@ -374,6 +381,56 @@ def test_trace_is_jittable_and_vmappable(zoo, rays):
     np.testing.assert_array_equal(
         t[1], np.where(ref.t <= 4.0 / np.linalg.norm(d, axis=1), ref.t, np.inf)
     )
+
+
+@pytest.mark.parametrize("vmap_method", ["expand_dims", "broadcast_all", "sequential"])
+def test_embree_scene_in_jitted_vmapped_trace(zoo, rays, monkeypatch, vmap_method):
+    """`trace` on an Embree scene (a host callback) inside jit + vmap gives the JAX kernel's
+    hits, and with a batching vmap_method all members reach Embree in one host call."""
+    from skylight_jax import embree_backend
+
+    _, bvh = zoo
+    o, d = aimed(rays, "overhang")
+    calls = []
+    host = embree_backend.host_first_hits
+    monkeypatch.setattr(embree_backend, "host_first_hits",
+                        lambda *a: calls.append(np.shape(a[1])) or host(*a))
+    scene = embree_backend.scene(bvh, vmap_method=vmap_method)
+    shifts = jnp.array([[0.0, 0.0, 0.0], [0.3, -0.2, 0.0], [0.0, 0.0, 1.0]], jnp.float32)
+
+    def member(shift, r):
+        return raycast.trace(scene, jnp.asarray(o) + shift, jnp.asarray(d), r)
+
+    got = jax.jit(jax.vmap(member))(shifts, jnp.array([np.inf, 30.0, 12.0]))
+    assert len(calls) == (3 if vmap_method == "sequential" else 1)
+    for k, r in enumerate((np.inf, 30.0, 12.0)):
+        ref = cast(bvh, o + np.asarray(shifts[k]), d, r, backend="jax")
+        same = np.asarray(got.triangle[k]) == ref.triangle
+        assert same.mean() >= 0.999 and (ref.triangle >= 0).mean() > 0.2
+        np.testing.assert_allclose(np.asarray(got.t[k])[same], ref.t[same], rtol=2e-6, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(got.point[k])[same], ref.point[same], atol=1e-4)
+
+
+def test_embree_scene_lives_with_its_bvh():
+    import gc
+
+    from skylight_jax import embree_backend
+
+    mesh = heightfield(n=6)
+    bvh = build_bvh(mesh.vertices, mesh.faces)
+    scene = raycast.embree_scene(bvh)
+    assert raycast.embree_scene(bvh) == scene  # built once per BVH, a hashable handle
+    assert jax.tree_util.tree_leaves(scene) == []  # static: passes through jit as structure
+    o = np.array([[0.0, 0.0, 5.0]], np.float32)
+    d = np.array([[0.0, 0.0, -1.0]], np.float32)
+    face, verts, t = embree_backend.host_first_hits(scene.token, o, d, np.float32([10.0]))
+    assert face[0] >= 0 and np.isfinite(t[0]) and verts.shape == (1, 9)
+    del bvh
+    gc.collect()
+    with pytest.raises(ValueError, match="released"):
+        embree_backend.host_first_hits(scene.token, o, d, np.float32([10.0]))
+    with pytest.raises(ValueError, match="vmap_method"):
+        embree_backend.scene(build_bvh(mesh.vertices, mesh.faces), vmap_method="loop")
 
 
 def check_bvh(bvh, mesh, min_kids=2):
@@ -445,7 +502,7 @@ def test_sah_build_edge_cases(monkeypatch):
     same = trimesh.Trimesh(v, f, process=False)
     check_bvh(build_bvh(same.vertices, same.faces), same)
     # The median-split fallback for deep levels.
-    monkeypatch.setattr(raycast, "_SAH_MAX_LEVELS", 3)
+    monkeypatch.setattr(bvh_module, "_SAH_MAX_LEVELS", 3)
     mesh = heightfield(n=30)
     check_bvh(build_bvh(mesh.vertices, mesh.faces), mesh)
 
