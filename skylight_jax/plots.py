@@ -191,6 +191,18 @@ def scene_top_view(xs, ys, z, target_bounds, pit_radius, path, *, keepout_width=
 # --------------------------------------------------------------------------- Figs. 6, 7
 
 
+def _arrow_length(origins, longest):
+    """View-arrow length in metres: `longest`, or less where the arrows' origins are closer,
+    so that arrows from neighbouring waypoints do not run into each other."""
+    pts = np.unique(np.round(origins, 3), axis=0)
+    if len(pts) < 2:
+        return longest
+    pts = pts[:2000]  # plenty for a typical spacing
+    d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    return float(min(longest, 0.7 * np.median(d.min(axis=1))))
+
+
 def _fig_path(model, grid, path_xy, view_positions, *, title, view_arrows=None,
               pit_radius=None, keepout_width=None, order_labels=False,
               positions_label="camera positions"):
@@ -224,9 +236,10 @@ def _fig_path(model, grid, path_xy, view_positions, *, title, view_arrows=None,
     if view_arrows is not None:
         origins, dirs = (np.asarray(a, dtype=np.float64).reshape(-1, 2) for a in view_arrows)
         if len(origins):
-            length = 0.05 * max(xlim[1] - xlim[0], ylim[1] - ylim[0])
+            length = _arrow_length(origins, 0.05 * max(xlim[1] - xlim[0], ylim[1] - ylim[0]))
             ax.quiver(origins[:, 0], origins[:, 1], dirs[:, 0], dirs[:, 1], angles="xy",
-                      scale_units="xy", scale=1.0 / length, width=0.0035, zorder=6, **VIEWS)
+                      scale_units="xy", scale=1.0 / length,
+                      width=0.0025 if len(origins) > 60 else 0.0035, zorder=6, **VIEWS)
             handles.append(Line2D([], [], marker=r"$\rightarrow$", ms=13, ls="none", **VIEWS,
                                   label=f"view directions ({len(origins)} views)"))
     if order_labels and len(vp) <= 80:
@@ -276,6 +289,7 @@ def _fig_point_clouds(models: dict, grid):
     n = len(models)
     fig, axes = plt.subplots(2, n, figsize=(5.6 * n, 9.5), squeeze=False, layout="constrained",
                              gridspec_kw={"height_ratios": [1, 2]})
+    fig.get_layout_engine().set(h_pad=0.12)  # room between a row's x labels and the next titles
     lo, hi = grid.lower, grid.upper
     tops = {name: top_height(m, grid) for name, m in models.items()}
     finite = np.concatenate([t[np.isfinite(t)] for t in tops.values()] + [np.zeros(0)])
