@@ -38,7 +38,7 @@ import threading
 
 import jax
 import numpy as np
-from jax.sharding import Mesh
+from jax.sharding import Mesh, SingleDeviceSharding
 
 from skylight_jax.errors import ConfigError
 
@@ -203,15 +203,24 @@ def _static_params(fn) -> tuple[frozenset, frozenset]:
 
 
 def _leaf_key(x):
+    """One argument's part of the signature: what the compiled executable depends on."""
     if isinstance(x, jax.core.Tracer):
         raise TypeError("execution.compiled takes concrete arguments; inside jit call the "
                         "jitted function itself")
     if isinstance(x, jax.Array):
-        return ("array", x.shape, x.dtype, x.weak_type, x.sharding)
+        sharding = x.sharding
+        if isinstance(sharding, SingleDeviceSharding) and \
+                sharding.device_set == {_default_device()}:
+            sharding = None  # where a numpy argument goes too: one executable for both
+        return ("array", x.shape, x.dtype, x.weak_type, sharding)
     if isinstance(x, np.ndarray | np.generic):
-        return ("numpy", x.shape, x.dtype)
+        return ("array", x.shape, jax.dtypes.canonicalize_dtype(x.dtype), False, None)
     # A Python scalar passed as a dynamic argument: a weakly typed 0-d array of its kind.
     return ("scalar", type(x))
+
+
+def _default_device():
+    return jax.config.jax_default_device or jax.local_devices()[0]
 
 
 class Executable:
@@ -250,7 +259,8 @@ def compiled(fn, *args, **kwargs) -> Executable:
     """The executable of the jitted `fn` for these arguments, compiled once per signature.
 
     The signature is the function, the static arguments (by value), the pytree structure and,
-    per array, its shape, dtype, weak type and sharding (Python scalars: their type). The
+    per array, its shape, dtype, weak type and placement (numpy arrays and jax arrays on the
+    default device share one; Python scalars: their type). The
     first call for a signature compiles ahead of time (`fn.lower(...).compile()`), under the
     CPU compile trick when the policy of JAX's default backend uses it; later calls return
     the cached executable. Compile errors propagate. Call the result with the same

@@ -87,7 +87,11 @@ def test_compiled_compiles_once_per_signature_and_runs_the_cached_executable():
     exe = execution.compiled(f, x, k=3)
     assert execution.compile_count(f) == 1 and len(traces) == 1
     assert execution.compiled(f, x + 1, k=3) is exe  # same signature: the same executable
-    assert execution.compiled(f, jnp.asarray(x), k=3) is not exe  # a jax array: its own
+    assert execution.compiled(f, jnp.asarray(x), k=3) is exe  # numpy or jax array alike
+    assert execution.compile_count(f) == 1
+    on_second = jax.device_put(x, jax.local_devices()[1])  # another placement: its own
+    np.testing.assert_array_equal(execution.compiled(f, on_second, k=3)(on_second, k=3),
+                                  f(x, k=3))
     assert execution.compile_count(f) == 2
     for _ in range(3):
         got = exe(x + 1, k=3)
