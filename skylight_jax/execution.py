@@ -72,7 +72,7 @@ class Policy:
     score_chunk_min: the smallest lockstep chunk `score_chunk_for` gives.
     deal_group: rays are dealt to the devices in turn in groups of this many consecutive
         rays (every device gets rays of every frame; neighbouring rays stay together).
-    compile_on_one_core: compile loop kernels with the compiling thread on one CPU
+    compile_on_one_core: compile loop kernels with the process on one CPU for the compile
         (XLA:CPU only; see the module docstring).
     """
 
