@@ -12,10 +12,11 @@ device count or the CPU set. The host wrappers and the runner ask this module in
   policy's compile trick, caches the executable and returns it; the caller calls that
   executable, so the trick never depends on JAX's own caches.
 
-The CPU compile trick. XLA:CPU splits memory-bound ops into parallel tasks according to the
-CPUs it may use when it compiles. Inside a loop kernel (a carving walk, a BVH traversal) that
-split sends part of every step's gather and scatter to another core and back, once per step,
-which costs more than it gains at these sizes. `compiled` therefore compiles such kernels with
+The CPU compile trick. What XLA:CPU makes of a loop kernel (a carving walk, a BVH traversal)
+depends on the CPUs it may use while it compiles: compiled with more than one, each step's
+small memory-bound ops are split into parallel tasks, which costs more than it gains at these
+sizes, once per step (the split is not visible in the optimized HLO text; the measured effect
+is in docs/BENCHMARKS.md). `compiled` therefore compiles such kernels with
 the process restricted to one CPU, for the duration of the compile only (not while lowering,
 never while running), and then gives every thread its own CPU set back exactly; threads
 started during the compile get the calling thread's set. The whole process is restricted,
