@@ -1,75 +1,21 @@
 """Ray-casting benchmark on the paper scene: JAX kernel vs Embree, in one run, same machine.
 
 Prints: BVH build time; JAX compile time (separately); JAX and Embree rays/s and their ratio
-on 64 lander + 64 rover frames of 128 x 128; agreement of the two (hit masks, t); mean
-traversal steps per ray (every 8th ray); peak RSS;
-and the time per ray when the triangle count is doubled (it should grow like a logarithm).
+on 64 lander + 64 rover frames of 128 x 128; Embree's host query alone beside the whole
+Embree path (the hits finished by the kernel's triangle test in a jitted program); agreement
+of the two (hit masks, t); mean traversal steps per ray (every 8th ray); peak RSS; the time
+per ray when the triangle count is doubled (it should grow like a logarithm); and the time per
+member of a sensitivity batch whose members move the sensors (quick preset), with the members'
+rays cast by the Embree host callback and by the JAX kernel, in the same process.
 
     .venv/bin/python experiments/bench_raycast.py            # the issue's figures
     .venv/bin/python experiments/bench_raycast.py --sweep    # + the design-variant table
     .venv/bin/python experiments/bench_raycast.py --frames 8 --no-double   # quick look
     .venv/bin/python experiments/bench_raycast.py --method morton          # the older tree
+    .venv/bin/python experiments/bench_raycast.py --frames 8 --no-double --members 4
 
-Design measurements, 12 Dec 2026, on the 2-core CPU shared with other engineers' jobs (load
-average 7-9, so absolute timings are noisy; each comparison below was made within one process,
-interleaved). W = BVH width, L = lanes, R = traversal steps per refill.
-
-    | idea (kept unless noted)                                | measured                    |
-    |---------------------------------------------------------|-----------------------------|
-    | first try: lax.map over chunks of vmap(while), small     | 1.4e4-2e4 rays/s, ~1% of    |
-    |   reductions (max/argmin/sum over 3..W) in the step      |   Embree                    |
-    | slab test per axis with elementwise max/min              | 440 -> 41 ns per lane       |
-    | unrolled argmin / rank / push over the width             | step 487 -> 241 ns per lane |
-    | refilled lane pool instead of waiting for the slowest    | 1.4e4 -> 6.5e4 rays/s       |
-    | stack push by scatter instead of select over all slots   | 3.1e4 -> 7.0e4 rays/s       |
-    | R = 8 steps per refill instead of 1                      | 2.2e4 -> 4.5-4.9e4 rays/s   |
-    | optimization_barrier around the two tests (dropped)      | no change                   |
-    | W = 8 instead of 4 (dropped: no gain)                    | 0.032-0.048 vs 0.042-0.053  |
-    | L = 2048 / 4096 / 16384                                  | same / same / 3.6x slower   |
-    | pop looking at the top two entries only (dropped)        | no gain over the full scan  |
-
-Tree and kernel measurements, 12 Dec 2026 (later), pinned to one core (`taskset -c 1`) while
-the other core ran another engineer's benchmarks (interleaved comparisons vary by +-15 %
-between runs; steps per ray are exact). Steps: lander / rover mean traversal steps per ray
-(node visits, 8 + 8 frames).
-
-    | idea (kept unless noted)                                 | measured                   |
-    |----------------------------------------------------------|----------------------------|
-    | top-down SAH over the Morton order, collapsed to 4-wide, | steps 49.4 / 54.8 -> 19.6 /|
-    |   instead of bottom-up grouping (every split position)   |   21.8; 6.9e4 -> 1.7e5     |
-    |                                                          |   rays/s; build 4.4 -> 31 s|
-    | candidates every m/256 triangles in large segments       | steps 25.6 / 28.2: a split |
-    |   (dropped)                                              |   off a curve jump hurts   |
-    | candidates at Morton-cell boundaries 9 bits below the    | steps 18.6 / 21.3, build   |
-    |   segment prefix, every position up to 256 triangles     |   20 s                     |
-    | ... 3 bits, every position up to 16 (kept; 1-6 bits and  | steps 17.2 / 20.3 (others  |
-    |   8-64 triangles: 17.1-17.5 / 20.2-20.7)                 |   within 0.3), build 11-16s|
-    | SAH on triangle counts, not leaf counts (dropped)        | steps 17.15 / 20.27 but    |
-    |                                                          |   1.47 M nodes, not 1.27 M |
-    | collapse: open the child with most triangles / largest   | steps 17.7 / 20.9 and      |
-    |   area x triangles, not largest area (dropped)           |   17.4 / 20.7              |
-    | visits split: leaves 2.2 / 2.5, inner nodes 15.0 / 17.9  | so testing a leaf beside   |
-    |   per ray (max stack use 14 of 40)                       |   each inner step: <= 13 % |
-    | short 16-entry stack, overflowing rays re-traced with    | steps 5-10 % cheaper in a  |
-    |   the full one (dropped)                                 |   fixed-step test, but pool|
-    |                                                          |   1.28-1.30e5 vs 1.34e5/s  |
-    | one 4-index scatter per stack array, not 4 (dropped)     | 1.37e5 vs 1.66e5 rays/s    |
-    | L, R = 2048 / 4096 / 8192, 4 / 8 / 16 on 0.5 M rays      | 4096, 8 best (2048, 8 wins |
-    |                                                          |   only on 65 k-ray calls)  |
-    | rays to the sky (rover, 18 %): an early-out (not tried)  | 9.1 steps vs 22.8 for hits:|
-    |                                                          |   8 % of rover steps       |
-
-Full runs (this script, defaults: SAH build, W 4, L 4096, R 8), pinned to core 1, two runs a
-few minutes apart with the other core busy:
-
-    paper scene 2,940,002 triangles: BVH build 10.9 / 14.9 s (depth 13, 1,273,979 nodes);
-    JAX compile 2-3 s; lander 184,067 / 139,902 rays/s vs Embree 1,366,921 / 1,111,377
-    (0.135 / 0.126); rover 176,631 / 130,061 vs 1,507,079 / 1,332,108 (0.117 / 0.098); all
-    2,097,152 rays ratio 0.126 / 0.111; 17.2 / 18.9 steps per ray (lander / rover); hit masks
-    agree on 100.000% of rays, t within 1e-4 t + 1e-4 on 100.000%; peak RSS 2.3 GB.
-    doubled 5,887,612 triangles: BVH build 26.6 / 38.4 s; ratio 0.139 / 0.123; 17.7 / 20.1
-    steps per ray; JAX time per ray x1.19 / x0.87 (log2 growth x1.05, linear x2.00); peak
-    RSS 4.6 GB.
+The design measurements and full runs behind the kernel are in docs/BENCHMARKS.md
+("Ray casting").
 
 (`--sweep` reruns the width, lanes and pool-vs-chunk rows on the current machine.)
 """
@@ -183,6 +129,15 @@ def run_embree(bvh, o, d, max_range):
     return timed(lambda: raycast.cast_rays(bvh, o, d, max_range, backend="embree").t, repeats=2)
 
 
+def run_embree_host(bvh, o, d, max_range):
+    """Seconds of Embree's host query alone (no triangle-test refinement, no JAX)."""
+    from skylight_jax import embree_backend
+
+    scene = raycast.embree_scene(bvh)
+    tl = (max_range / np.linalg.norm(d, axis=1)).astype(np.float32)
+    return timed(lambda: embree_backend.host_first_hits(scene.token, o, d, tl)[0], repeats=2)[0]
+
+
 def agreement(a, b):
     ha, hb = np.asarray(a.triangle) >= 0, np.asarray(b.triangle) >= 0
     both = ha & hb
@@ -219,6 +174,11 @@ def bench_scene(cfg, n_frames, chunk, label, width=4, method="sah"):
         t_compile, t_jax, hits_jax = run_jax(bvh, o, d, spec.max_range, chunk)
         t_emb, _ = run_embree(bvh, o, d, spec.max_range)
         hits_emb = raycast.cast_rays(bvh, o, d, spec.max_range, backend="embree")
+        if hasattr(raycast, "embree_scene"):  # absent before the Embree scene handle
+            t_host = run_embree_host(bvh, o, d, spec.max_range)
+            print(f"[{label}] {name:6s} Embree host query {len(o) / t_host:,.0f} rays/s, whole "
+                  f"Embree path {len(o) / t_emb:,.0f} rays/s (finishing the hits: "
+                  f"{1e3 * (t_emb - t_host):.0f} ms)", flush=True)
         mask_agree, t_agree = agreement(hits_jax, hits_emb)
         steps = steps_per_ray(bvh, o, d, spec.max_range)
         n = len(o)
@@ -309,6 +269,47 @@ def sweep(bvh, scene, n_frames):
         )
 
 
+def bench_members(n_members: int, backends, max_frames=None, vmap_methods=()):
+    """Seconds per member of a sensitivity batch whose members move the sensors (quick
+    preset, every frame of every source), each backend timed twice in this process (the
+    first call compiles); `vmap_methods` adds Embree rows batched other ways."""
+    from skylight_jax import embree_backend, experiment, parallel, sweeps
+
+    t0 = time.perf_counter()
+    base = experiment.run(experiment.preset("quick"), progress=False)
+    frames = {k: int(np.shape(p.pan)[0]) for k, p in (
+        ("lander", base.artifacts["lander"].mission["lander"].poses),
+        ("rover", base.artifacts["rover"].mission["rover"].poses),
+        ("informed", base.artifacts["plan"].views))}
+    print(f"\n[members] quick preset run {time.perf_counter() - t0:.1f} s; frames per member "
+          f"{frames}, {len(jax.devices())} device(s)", flush=True)
+    params = sweeps.batch_params(n_members, pointing_std_deg=0.5,
+                                 lander_pos_std=0.5, seed=np.arange(n_members))
+    for backend in backends:
+        times = []
+        for _ in range(2):
+            t0 = time.perf_counter()
+            out = sweeps.sensitivity(base, params, backend=backend, max_frames=max_frames)
+            times.append(time.perf_counter() - t0)
+        print(f"[members] {backend:6s} {n_members} moving-sensor members: first call (compile + "
+              f"run) {times[0]:.1f} s, second {times[1]:.2f} s = {times[1] / n_members:.2f} s "
+              f"per member; combined coverage {np.round(out['combined_coverage'], 4).tolist()}; "
+              f"peak RSS {peak_rss_mb():,.0f} MB", flush=True)
+    for method in vmap_methods:
+        f, static = sweeps.member_and_inputs(base, params, max_frames=max_frames,
+                                             backend="embree")
+        static = (embree_backend.scene(base.artifacts["bvh"], vmap_method=method),) + static[1:]
+        mesh = parallel.batch_mesh()
+        batch = sweeps._batch_fn(f, len(static), mesh=mesh)
+        times = []
+        for _ in range(2):
+            t0 = time.perf_counter()
+            parallel.sharded_map(batch, params, mesh=mesh, static=static)
+            times.append(time.perf_counter() - t0)
+        print(f"[members] embree vmap_method={method}: first call {times[0]:.1f} s, second "
+              f"{times[1]:.2f} s = {times[1] / n_members:.2f} s per member", flush=True)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--frames", type=int, default=64, help="lander and rover frames (each)")
@@ -317,9 +318,16 @@ def main(argv=None):
     p.add_argument("--sweep", action="store_true", help="also print the design-variant table")
     p.add_argument("--width", type=int, default=4, help="BVH width")
     p.add_argument("--method", default="sah", choices=("sah", "morton"), help="BVH build")
+    p.add_argument("--members", type=int, default=0,
+                   help="also time a batch of this many moving-sensor members (quick preset)")
+    p.add_argument("--member-backends", default="embree,jax",
+                   help="backends of the member casts, comma-separated")
+    p.add_argument("--vmap-methods", default="",
+                   help="extra Embree batchings to time, e.g. sequential,broadcast_all")
+    p.add_argument("--no-paper", action="store_true", help="skip the paper-scene ray casts")
     args = p.parse_args(argv)
-    if args.frames < 1:
-        print("--frames must be >= 1", file=sys.stderr)
+    if args.frames < 1 or args.members < 0:
+        print("--frames must be >= 1 and --members >= 0", file=sys.stderr)
         return 2
     chunk = args.chunk or raycast.default_chunk_size()
     print(
@@ -327,6 +335,12 @@ def main(argv=None):
         f"lanes {chunk}",
         flush=True,
     )
+    if args.members:
+        bench_members(args.members, [b for b in args.member_backends.split(",") if b],
+                      vmap_methods=[m for m in args.vmap_methods.split(",") if m])
+    if args.no_paper:
+        print(f"peak RSS {peak_rss_mb():,.0f} MB")
+        return 0
     base = SceneConfig()
     n1, tj1, te1, bvh, scene = bench_scene(
         base, args.frames, chunk, "paper", args.width, args.method

@@ -65,7 +65,8 @@ def embree_available() -> bool:
     return True
 
 
-# token -> (Embree scene, shift (3,) float64, triangles (n_faces, 9) float32 in input order)
+# token -> (Embree scene, shift (3,) float32, triangles (n_faces + 1, 9) float32 in input
+# order, then an all-zero row that misses gather)
 _SCENES: dict[int, tuple] = {}
 # id(bvh.nodes) -> (weakref to bvh.nodes, token)
 _BY_BVH: dict[int, tuple] = {}
@@ -103,7 +104,10 @@ def scene(bvh: Bvh, *, vmap_method: str = "expand_dims") -> EmbreeScene:
         np.arange(len(verts), dtype=np.int32).reshape(-1, 3))
     token = next(_TOKENS)
     with _LOCK:
-        _SCENES[token] = (es, shift, np.ascontiguousarray(tris.reshape(-1, 9)))
+        # The shift is a float32 vertex coordinate: a float32 subtraction of it is correctly
+        # rounded, as the float64 subtraction rounded to float32 would be.
+        padded = np.concatenate([tris.reshape(-1, 9), np.zeros((1, 9), np.float32)])
+        _SCENES[token] = (es, shift.astype(np.float32), padded)
         _BY_BVH[key] = (weakref.ref(bvh.nodes), token)
     weakref.finalize(bvh.nodes, _release, key, token)
     return EmbreeScene(token, bvh.n_faces, vmap_method)
@@ -118,47 +122,53 @@ def host_first_hits(token: int, origins, directions, t_limit):
     vertices (..., 9) float32 of that face, zero on a miss; t (...) float32, Embree's
     distance, inf on a miss).
     """
+    lead = np.broadcast_shapes(np.shape(origins)[:-1], np.shape(directions)[:-1],
+                               np.shape(t_limit))
+    out = (np.empty(lead, np.int32), np.empty(lead + (9,), np.float32),
+           np.empty(lead, np.float32))
+    _first_hits_into(token, origins, directions, t_limit, *out)
+    return out
+
+
+def _first_hits_into(token, origins, directions, t_limit, face, verts, t) -> None:
+    """`host_first_hits` writing into preallocated C-contiguous outputs face (...), verts
+    (..., 9), t (...) (for the callback: XLA's own output buffers, no copies)."""
     entry = _SCENES.get(token)
     if entry is None:
         raise ValueError("this EmbreeScene was released with its BVH; call "
                          "raycast.embree_scene(bvh) again")
     es, shift, tris = entry
-    lead = np.broadcast_shapes(np.shape(origins)[:-1], np.shape(directions)[:-1],
-                               np.shape(t_limit))
-    o = np.broadcast_to(np.asarray(origins, np.float32), lead + (3,)).reshape(-1, 3)
-    d = np.broadcast_to(np.asarray(directions, np.float32), lead + (3,)).reshape(-1, 3)
-    tl = np.broadcast_to(np.asarray(t_limit, np.float32), lead).reshape(-1)
-    n = tl.shape[0]
-    face = np.full(n, -1, np.int32)
-    verts = np.zeros((n, 9), np.float32)
-    t = np.full(n, np.inf, np.float32)
+    lead = face.shape
+    o = np.ascontiguousarray(np.broadcast_to(np.asarray(origins, np.float32), lead + (3,)))
+    d = np.ascontiguousarray(np.broadcast_to(np.asarray(directions, np.float32), lead + (3,)))
+    tl = np.ascontiguousarray(np.broadcast_to(np.asarray(t_limit, np.float32), lead))
+    o, d, tl = o.reshape(-1, 3), d.reshape(-1, 3), tl.reshape(-1)
+    face, verts, t = face.reshape(-1), verts.reshape(-1, 9), t.reshape(-1)
     ok = (np.isfinite(o).all(axis=1) & np.isfinite(d).all(axis=1) & (d != 0).any(axis=1)
           & (tl > 0))
-    idx = np.flatnonzero(ok)
-    if idx.size:
-        res = es.run(
-            np.ascontiguousarray((o[idx].astype(np.float64) - shift).astype(np.float32)),
-            np.ascontiguousarray(d[idx]),
-            dists=np.ascontiguousarray(np.minimum(tl[idx], 1e37), np.float32),
-            output=1,
-        )
-        prim = np.asarray(res["primID"], np.int64)
+    every = bool(ok.all())
+    idx = None if every else np.flatnonzero(ok)
+    face.fill(-1)
+    t.fill(np.inf)
+    if every or idx.size:
+        sel = slice(None) if every else idx
+        res = es.run(o[sel] - shift, d if every else np.ascontiguousarray(d[idx]),
+                     dists=np.minimum(tl[sel], np.float32(1e37)), output=1)
+        prim = np.asarray(res["primID"], np.int32)
         hit = prim >= 0
-        rows = idx[hit]
-        face[rows] = prim[hit]
-        verts[rows] = tris[prim[hit]]
-        t[rows] = np.asarray(res["tfar"], np.float32)[hit]
-    return face.reshape(lead), verts.reshape(lead + (9,)), t.reshape(lead)
+        face[sel] = np.where(hit, prim, -1)
+        t[sel] = np.where(hit, np.asarray(res["tfar"], np.float32), np.float32(np.inf))
+    # Misses (and rays not cast, face -1) gather the all-zero last row.
+    np.take(tris, np.where(face >= 0, face, len(tris) - 1), axis=0, out=verts, mode="clip")
 
 
 def _write_first_hits(token: int, ctx, out, origins, directions, t_limit) -> None:
-    """The buffer callback: `host_first_hits` on XLA's own input buffers (no copies), its
-    results written into the output buffers."""
+    """The buffer callback: Embree on XLA's own input buffers, its results written into the
+    output buffers (no copies)."""
     del ctx
-    for buf, value in zip(out, host_first_hits(token, np.asarray(origins),
-                                               np.asarray(directions), np.asarray(t_limit)),
-                          strict=True):
-        np.asarray(buf)[...] = value
+    face, verts, t = (np.asarray(b) for b in out)
+    _first_hits_into(token, np.asarray(origins), np.asarray(directions),
+                     np.asarray(t_limit), face, verts, t)
 
 
 def first_hits(scene: EmbreeScene, origins, directions, t_limit):

@@ -599,9 +599,13 @@ def cast_rays(
         depend on it.
 
     A ray with a non-finite origin or direction, or a zero direction, is a miss. This entry
-    validates on the host; inside `jit` / `vmap` call `trace` instead. Returns `RayHits` of
-    jax arrays.
+    validates on the host and raises TypeError with traced arguments; inside `jit` / `vmap`
+    call `trace` instead. Returns `RayHits` of jax arrays.
     """
+    if any(isinstance(x, jax.core.Tracer)
+           for x in jax.tree_util.tree_leaves((bvh, origins, directions, max_range))):
+        raise TypeError("raycast.cast_rays is a host function (it checks its inputs and picks "
+                        "backend and devices); inside jit or vmap call raycast.trace")
     if not isinstance(bvh, Bvh):
         raise ValueError(f"cast_rays.bvh must be a Bvh from build_bvh, got {type(bvh).__name__}")
     o_shape, d_shape = np.shape(origins), np.shape(directions)

@@ -304,6 +304,8 @@ def test_bad_input_errors(zoo):
         build_bvh(np.full((3, 3), np.nan), np.array([[0, 1, 2]]))
     with pytest.raises(ValueError, match="width"):
         build_bvh(np.zeros((3, 3)), np.array([[0, 1, 2]]), width=1)
+    with pytest.raises(TypeError, match="raycast.trace"):
+        jax.jit(lambda oo: cast_rays(bvh, oo, oo).t)(o)
     empty = cast_rays(bvh, np.zeros((0, 3)), np.zeros((0, 3)), backend="jax")
     assert empty.t.shape == (0,) and empty.point.shape == (0, 3)
 
@@ -392,8 +394,8 @@ def test_embree_scene_in_jitted_vmapped_trace(zoo, rays, monkeypatch, vmap_metho
     _, bvh = zoo
     o, d = aimed(rays, "overhang")
     calls = []
-    host = embree_backend.host_first_hits
-    monkeypatch.setattr(embree_backend, "host_first_hits",
+    host = embree_backend._first_hits_into
+    monkeypatch.setattr(embree_backend, "_first_hits_into",
                         lambda *a: calls.append(np.shape(a[1])) or host(*a))
     scene = embree_backend.scene(bvh, vmap_method=vmap_method)
     shifts = jnp.array([[0.0, 0.0, 0.0], [0.3, -0.2, 0.0], [0.0, 0.0, 1.0]], jnp.float32)
