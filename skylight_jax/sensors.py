@@ -274,11 +274,12 @@ def make_scanner(spec: LidarSpec, *, chunk_size: int | None = None):
 
     Returns ``scan_fn(bvh, pose, key=None) -> Scan`` for one pose (position (3,), scalar
     angles); ``key`` is needed when the spec has noise or dropout. ``chunk_size`` (static) is
-    the lane count of the caster's refilled pool (`raycast.trace`; default one frame's rays up
-    to `raycast.default_chunk_size()`); results do not depend on it.
+    the lane count of the caster's refilled pool (`raycast.trace`; default the execution
+    policy's `ray_lanes`); results do not depend on it. ``bvh`` may also be a
+    `raycast.EmbreeScene` (Embree through a host callback, for programs run on the CPU).
     """
     _check_spec(spec, "make_scanner")
-    chunk = chunk_size or min(raycast.default_chunk_size(), spec.n_rays)
+    chunk = chunk_size or raycast.default_chunk_size()
 
     def scan_fn(bvh, pose: Pose, key=None) -> Scan:
         _check_key(spec, key, "scan_fn")
@@ -318,10 +319,9 @@ def _scan_frames(bvh, flat: Pose, spec: LidarSpec, keys, backend: str) -> Scan:
     n = spec.n_rays
     d = _directions_jit(flat, spec)  # (m, n, 3)
     o = jnp.broadcast_to(flat.position[:, None, :], (m, n, 3))
-    chunk = min(raycast.default_chunk_size(), n)
-    hits = raycast.cast_rays(
-        bvh, o.reshape(-1, 3), d.reshape(-1, 3), spec.max_range, backend=backend, chunk_size=chunk
-    )
+    # All frames' rays in one call, with the policy's lanes (on an accelerator one big pool).
+    hits = raycast.cast_rays(bvh, o.reshape(-1, 3), d.reshape(-1, 3), spec.max_range,
+                             backend=backend)
     return _finish_many(spec, flat.position, d, hits.t.reshape(m, n), keys)
 
 

@@ -54,13 +54,16 @@ def batch_params(n: int, **values) -> dict[str, np.ndarray]:
     return out
 
 
-def _observe(params, key, bvh, poses, spec, scan_fn, *, lander: bool):
+def _observe(params, key, bvh, poses, spec, scan_fn, *, lander: bool, frames_per_step: int):
     """Simulate one source's frames with pointing/pose errors and LIDAR noise; the model
-    places every return along the *commanded* ray (the error the robot does not know)."""
+    places every return along the *commanded* ray (the error the robot does not know).
+
+    bvh: a `raycast.Bvh` (the JAX kernel casts `frames_per_step` frames at a time, static)
+    or a `raycast.EmbreeScene` (all frames in one host call)."""
     import jax
     import jax.numpy as jnp
 
-    from skylight_jax import noise, sensors
+    from skylight_jax import noise, raycast, sensors
 
     k_point, k_pose, k_lidar = jax.random.split(key, 3)
     actual = poses._replace(pan=poses.pan + jnp.deg2rad(params["pan_offset_deg"]),
@@ -69,7 +72,11 @@ def _observe(params, key, bvh, poses, spec, scan_fn, *, lander: bool):
     if lander:
         actual = noise.lander_pose_error(k_pose, actual, params["lander_pos_std"],
                                          jnp.deg2rad(params["lander_att_std_deg"]))
-    scans = jax.lax.map(lambda p: scan_fn(bvh, p), actual)  # frame by frame, rays vectorized
+    if isinstance(bvh, raycast.EmbreeScene):
+        # Every frame (and, under vmap, every member) reaches Embree in one host call.
+        scans = jax.vmap(lambda p: scan_fn(bvh, p))(actual)
+    else:
+        scans = jax.lax.map(lambda p: scan_fn(bvh, p), actual, batch_size=frames_per_step)
     commanded = jax.vmap(sensors.ray_directions, in_axes=(0, None))(poses, spec)
     rng = jnp.where(scans.valid, scans.range, 0.0)
     origins = jnp.broadcast_to(poses.position[:, None, :], commanded.shape)
@@ -134,7 +141,7 @@ def lidar_member_fn(grid):
     return f
 
 
-def member_fn(grid, lander_spec, rover_spec):
+def member_fn(grid, lander_spec, rover_spec, *, ray_lanes: int | None = None):
     """The single-member sensitivity function for static (grid, specs), cached.
 
     ``f(params, bvh, truth, near_truth, lander_poses, rover_poses, informed_poses)`` ->
@@ -142,8 +149,16 @@ def member_fn(grid, lander_spec, rover_spec):
     int32 voxel counts: truth voxels OCCUPIED in the model, OCCUPIED voxels, and OCCUPIED
     voxels not within one voxel of the truth. Pure JAX: vmap it over a batch of `params`
     (see `batch_params`); `sensitivity` turns the counts into rates.
+
+    bvh: a `raycast.Bvh` (the JAX kernel, any backend) or a `raycast.EmbreeScene` (Embree
+    through a host callback; for programs run on the CPU). ray_lanes (static): the JAX
+    kernel's rays in flight per member, as whole frames (default: the execution policy's
+    `ray_lanes`); results do not depend on it.
     """
-    key = (grid, lander_spec, rover_spec)
+    from skylight_jax import raycast
+
+    lanes = raycast.default_chunk_size() if ray_lanes is None else int(ray_lanes)
+    key = (grid, lander_spec, rover_spec, lanes)
     if key in _MEMBER_FNS:
         return _MEMBER_FNS[key]
 
@@ -156,17 +171,21 @@ def member_fn(grid, lander_spec, rover_spec):
 
     # noise is applied by _observe with traced magnitudes; the scanners are noise-free
     clean = {"range_noise_std": 0.0, "dropout": 0.0}
-    scan_l = sensors.make_scanner(dc.replace(lander_spec, **clean))
-    scan_r = sensors.make_scanner(dc.replace(rover_spec, **clean))
+    scan_l = sensors.make_scanner(dc.replace(lander_spec, **clean), chunk_size=lanes)
+    scan_r = sensors.make_scanner(dc.replace(rover_spec, **clean), chunk_size=lanes)
+    # Frames cast together by the JAX kernel: as many as fill the lanes (one on the CPU at
+    # the paper's resolutions, many on an accelerator).
+    fl = max(1, lanes // lander_spec.n_rays)
+    fr = max(1, lanes // rover_spec.n_rays)
 
     def f(params, bvh, truth, near_truth, lander_poses, rover_poses, informed_poses):
         k_l, k_r, k_i = jax.random.split(jax.random.PRNGKey(params["seed"]), 3)
         occ_l = voxels.occupancy(grid, *_observe(params, k_l, bvh, lander_poses, lander_spec,
-                                                 scan_l, lander=True))
+                                                 scan_l, lander=True, frames_per_step=fl))
         occ_r = voxels.occupancy(grid, *_observe(params, k_r, bvh, rover_poses, rover_spec,
-                                                 scan_r, lander=False))
+                                                 scan_r, lander=False, frames_per_step=fr))
         occ_i = voxels.occupancy(grid, *_observe(params, k_i, bvh, informed_poses, rover_spec,
-                                                 scan_r, lander=False))
+                                                 scan_r, lander=False, frames_per_step=fr))
         return {name: _stats(occ, truth, near_truth) for name, occ in (
             ("lander", occ_l), ("rover", occ_r), ("combined", jnp.maximum(occ_l, occ_i)))}
 
@@ -177,16 +196,27 @@ def member_fn(grid, lander_spec, rover_spec):
 _BATCH_FNS: dict = {}
 
 
-def _batch_fn(f, n_static: int = 6, members_per_step: int = 8):
+def _batch_fn(f, n_static: int = 6, members_per_step: int = 8, mesh=None):
     """vmap of a member function over its params, `members_per_step` members at a time
-    (`lax.map` with a batch size bounds the memory of large batches)."""
+    (`lax.map` with a batch size bounds the memory of large batches).
+
+    mesh: None, or a 1-D mesh over which the batch is split explicitly (`jax.shard_map`, the
+    static inputs replicated): every device then runs its own members start to end. Needed
+    when members call the host (an Embree scene): under automatic partitioning a callback
+    runs on one device only and the others wait for it in collectives."""
     import jax
 
-    key = (f, n_static, members_per_step)
+    key = (f, n_static, members_per_step, mesh)
     if key not in _BATCH_FNS:
         def batch(params, *static):
             return jax.lax.map(lambda p: f(p, *static), params, batch_size=members_per_step)
 
+        if mesh is not None:
+            from jax.sharding import PartitionSpec as P
+
+            axis = mesh.axis_names[0]
+            batch = jax.shard_map(batch, mesh=mesh, in_specs=(P(axis),) + (P(),) * n_static,
+                                  out_specs=P(axis), check_vma=False)
         _BATCH_FNS[key] = batch
     return _BATCH_FNS[key]
 
@@ -249,20 +279,30 @@ def _shared_scans(results, inp):
     return tuple(out)
 
 
-def member_and_inputs(results, params, *, max_frames=None, shared_cast=True):
+def member_and_inputs(results, params, *, max_frames=None, shared_cast=True, backend=None):
     """The single-member function of a batch and its static inputs: ``f(member, *static)``.
 
     A batch in which no member moves the sensors (see `sensitivity`) gets `lidar_member_fn`
-    over the run's frames cast once; any other gets `member_fn`, which casts per member.
+    over the run's frames cast once; any other gets `member_fn`, which casts per member, with
+    the BVH (JAX kernel) or its Embree scene (host callback) as the first static input, as
+    `backend` resolves (None: the run's ``config.backend``; 'auto': Embree on the CPU when
+    embreex is installed, else the JAX kernel).
     """
+    from skylight_jax import raycast
+
     inp = sensitivity_inputs(results, max_frames)
     if shared_cast and not any(np.any(np.asarray(params[k]) != 0) for k in POSE_PARAMS):
         return lidar_member_fn(inp["grid"]), inp["arrays"][1:3] + _shared_scans(results, inp)
-    return member_fn(inp["grid"], inp["lander_spec"], inp["rover_spec"]), inp["arrays"]
+    arrays = inp["arrays"]
+    chosen = raycast.resolve_backend(results.config.backend if backend is None else backend)
+    if chosen == "embree":
+        arrays = (raycast.embree_scene(arrays[0]),) + arrays[1:]
+    return member_fn(inp["grid"], inp["lander_spec"], inp["rover_spec"]), arrays
 
 
 def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=True,
-                max_frames: int | None = None, shared_cast: bool = True):
+                max_frames: int | None = None, shared_cast: bool = True,
+                backend: str | None = None):
     """Evaluate a batch of error settings on a run's planned poses: one vmapped jitted call.
 
     results: `experiment.run` output (its scene, BVH, truth and the lander, naive-rover and
@@ -271,19 +311,28 @@ def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=Tr
     max_frames: see `sensitivity_inputs`.
     shared_cast: when no member moves the sensors (every `POSE_PARAMS` column is zero), cast
       the run's frames once and let members only perturb and bin the returns; False forces
-      every member to cast its own rays with the JAX kernel.
+      every member to cast its own rays.
+    backend: how members cast their own rays: 'jax' (the BVH kernel, any device), 'embree'
+      (Embree through a host callback, `embree_backend`: for CPU programs; every device of a
+      sharded batch calls back for its members) or 'auto' (Embree on the CPU when embreex is
+      installed); None takes the run's ``config.backend``. Same results within the ray
+      casting tolerance (`raycast.cast_rays`).
     Returns dict of (b,) numpy arrays: ``<case>_coverage`` and ``<case>_false_occupied``
     (float64 fractions) and ``<case>_occupied`` (voxel counts), case in lander, rover,
     combined.
     """
-    from skylight_jax import parallel
+    from skylight_jax import parallel, raycast
 
     f, static = member_and_inputs(results, params, max_frames=max_frames,
-                                  shared_cast=shared_cast)
-    batch = _batch_fn(f, len(static))
+                                  shared_cast=shared_cast, backend=backend)
     if sharded:
+        mesh = parallel.batch_mesh() if mesh is None else mesh
+        # Members that call Embree on the host are split over the devices explicitly.
+        host_calls = isinstance(static[0], raycast.EmbreeScene)
+        batch = _batch_fn(f, len(static), mesh=mesh if host_calls else None)
         counts = parallel.sharded_map(batch, params, mesh=mesh, static=static)
     else:
+        batch = _batch_fn(f, len(static))
         import jax
 
         counts = parallel._jitted(batch)(jax.tree_util.tree_map(np.asarray, params), *static)

@@ -79,3 +79,19 @@ def test_lidar_only_batch_shares_one_cast(tiny_results):
         assert out[f"{name}_occupied"][0] == tiny_results.scenarios[name]["occupied_voxels"]
     assert out["combined_occupied"][1] > out["combined_occupied"][0]  # noise scatters returns
     assert out["lander_occupied"][2] < out["lander_occupied"][0]  # dropout loses returns
+
+
+def test_moving_sensor_members_cast_with_embree_as_with_jax(tiny_results):
+    """Members that move the sensors cast their own rays: through the Embree host callback
+    (the CPU default) or the JAX kernel, sharded over both host devices; the coverage
+    statistics agree within the ray casting tolerance (>= 99.9 % of rays hit the same face)."""
+    p = sweeps.batch_params(3, pointing_std_deg=[0.5, 2.0, 0.0], lander_pos_std=[0.0, 0.0, 1.0],
+                            seed=[0, 1, 2])
+    emb = sweeps.sensitivity(tiny_results, p, max_frames=FRAMES, backend="embree")
+    jx = sweeps.sensitivity(tiny_results, p, max_frames=FRAMES, backend="jax")
+    for k in emb:
+        if k.endswith("_occupied") and not k.endswith("false_occupied"):
+            np.testing.assert_allclose(emb[k], jx[k], rtol=2e-3, atol=2)
+        else:
+            np.testing.assert_allclose(emb[k], jx[k], atol=2e-3)
+    assert np.all(emb["combined_coverage"] > 0.1)
