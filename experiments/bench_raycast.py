@@ -12,7 +12,8 @@ rays cast by the Embree host callback and by the JAX kernel, in the same process
     .venv/bin/python experiments/bench_raycast.py --sweep    # + the design-variant table
     .venv/bin/python experiments/bench_raycast.py --frames 8 --no-double   # quick look
     .venv/bin/python experiments/bench_raycast.py --method morton          # the older tree
-    .venv/bin/python experiments/bench_raycast.py --frames 8 --no-double --members 4
+    .venv/bin/python experiments/bench_raycast.py --no-paper --members 4   # members only
+    .venv/bin/python experiments/bench_raycast.py --members 0   # no member batch
 
 The design measurements and full runs behind the kernel are in docs/BENCHMARKS.md
 ("Ray casting").
@@ -318,8 +319,9 @@ def main(argv=None):
     p.add_argument("--sweep", action="store_true", help="also print the design-variant table")
     p.add_argument("--width", type=int, default=4, help="BVH width")
     p.add_argument("--method", default="sah", choices=("sah", "morton"), help="BVH build")
-    p.add_argument("--members", type=int, default=0,
-                   help="also time a batch of this many moving-sensor members (quick preset)")
+    p.add_argument("--members", type=int, default=2,
+                   help="moving-sensor members of the timed sensitivity batch (quick preset; "
+                        "0 skips it)")
     p.add_argument("--member-backends", default="embree,jax",
                    help="backends of the member casts, comma-separated")
     p.add_argument("--vmap-methods", default="",
