@@ -141,12 +141,17 @@ STAGES = ("scene", "truth", "bvh", "lander", "rover", "informed", "evaluate")
 
 
 def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
-    """Runs the three scenarios of the paper for `cfg`; returns `Results`."""
+    """Runs the three scenarios of the paper for `cfg`; returns `Results`.
+
+    Raises `errors.ConfigError` before any work when `cfg` cannot fit int32 indices or the
+    machine's memory (`resources.check`).
+    """
     import jax
 
-    from skylight_jax import raycast, scenarios, truth
+    from skylight_jax import checks, execution, raycast, resources, scenarios, truth
     from skylight_jax.scene import make_scene
 
+    estimate = resources.check(cfg)
     t_start = time.perf_counter()
     scfg = cfg.scenario
     noisy = cfg.lander_lidar.noisy or cfg.rover_lidar.noisy
@@ -173,6 +178,8 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
             timings[f"{name}.{k}"] = v
     summary = {
         "config": config_dict(cfg),
+        "derived": checks.derived(cfg),  # the values of the config's None (derived) fields
+        "resources": estimate.to_dict(),
         "scenarios": evaluation["scenarios"],
         "paper": PAPER,
         "curves": evaluation["curves"],
@@ -182,7 +189,8 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
                   "craters": int(len(scene.craters)), "rocks": int(len(scene.rocks))},
         "timings_s": timings,
         "versions": versions(),
-        "meta": {"date": datetime.date.today().isoformat(), "machine": machine()},
+        "meta": {"date": datetime.date.today().isoformat(), "machine": machine(),
+                 "execution": dataclasses.asdict(execution.policy())},
     }
     artifacts = {"scene": scene, "grid": grid, "truth": gt, "bvh": bvh, "lander": lander,
                  "rover": rover, "combined": informed, "plan": informed.plan}

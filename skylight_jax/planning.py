@@ -4,9 +4,10 @@ Paper sections 3.3 and 4.5. The pipeline, one stage per function:
 
 1. `candidate_positions` (host): a square grid of rover positions over the area of interest,
    without the pit and its keep-out ring; `candidate_poses`: 8 pans x 2 tilts at each.
-2. `score_views` (jitted, chunked with `lax.map`): for every candidate view, the flat ids of
-   the voxels it would newly see, from ONE call per chunk into `voxels.visible_unseen` (the
-   traversal kernel of the voxel module; this module never walks voxels itself).
+2. `score_views` (host wrapper over the jitted `score_views_jit`, chunked with `lax.map`):
+   for every candidate view, the flat ids of the voxels it would newly see, from ONE call per
+   chunk into `voxels.visible_unseen_jit` (the traversal kernel of the voxel module; this
+   module never walks voxels itself).
 3. `position_voxel_ids` (jitted): each position's ids over its views, deduplicated, in a
    padded (P, K) array, with the view that first sees each id.
 4. `greedy_select` (jitted `lax.while_loop`): take the position maximising
@@ -28,9 +29,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax import paths, sensors, voxels
+from skylight_jax import execution, paths, sensors, voxels
+from skylight_jax.checks import choice, number
+from skylight_jax.errors import ConfigError
 from skylight_jax.grid import VoxelGrid
-from skylight_jax.parallel import compile_loops_on_one_core
 
 __all__ = [
     "PlannerConfig",
@@ -40,6 +42,7 @@ __all__ = [
     "candidate_poses",
     "scoring_spec",
     "score_views",
+    "score_views_jit",
     "score_views_loop",
     "position_voxel_ids",
     "greedy_select",
@@ -60,8 +63,8 @@ class PlannerConfig:
     tilts_deg: sensor elevations per pan, degrees (section 4.5 says 2 tilts but not which;
         assumption: -10 deg, which looks across the pit at the far wall and the terrain
         beyond, and -30 deg, which looks at the near ground and down the near rim).
-    mast_height_m: sensor height above the terrain, metres (assumption: a 1.5 m mast).
-    keepout_width_m: keep-out ring beyond the rim, metres (section 4.4: 7.5 m).
+    The rover's mast height and keep-out width are the vehicle's (`missions.NaiveRoverConfig`),
+    passed to `candidate_positions` / `plan_rover_views` as `rover`.
     score_resolution: rays per image side used for scoring (the lidar has 128; scoring a
         subsampled square of the same FOV is the usual next-best-view shortcut, Kruse et al.
         section 2: "a relatively small number of rays").
@@ -81,9 +84,9 @@ class PlannerConfig:
     max_steps: static budget of greedy steps (the loop's fixed output size); hitting it with
         gain left sets `overflow`.
     chunk_size: views scored per `lax.map` step (bounds memory; results do not depend on it).
-    ray_chunk: rays the voxel traversal steps in lockstep (performance only); 0 = auto: the
-        rays of one scoring view, clamped to [1024, 4096] (the fastest on a 2-core CPU at
-        32 x 32 and 64 x 64 rays a view).
+    ray_chunk: rays the voxel traversal steps in lockstep (performance only; results do not
+        depend on it); 0 = auto: the execution policy's choice for the machine
+        (`execution.Policy.score_chunk_for` the rays of one scoring view).
     ring_spacing_m: beyond the paper: also offer candidates on a circle just outside the
         keep-out disk, this far apart along it, metres (0 = off, the paper's grid only). The
         grid's cells nearest the disk lie up to a cell beyond its edge, from where less of
@@ -93,8 +96,6 @@ class PlannerConfig:
     grid_spacing_m: float = 5.0  # section 4.5
     n_pans: int = 8  # section 4.5
     tilts_deg: tuple[float, ...] = (-10.0, -30.0)  # assumption, see above
-    mast_height_m: float = 1.5  # assumption
-    keepout_width_m: float = 7.5  # section 4.4
     score_resolution: int = 32
     gain: str = "first"  # section 3.3
     depth: int = 1
@@ -108,72 +109,48 @@ class PlannerConfig:
     ring_spacing_m: float = 0.0
 
     def __post_init__(self):
+        c = "PlannerConfig"
         object.__setattr__(self, "tilts_deg", tuple(float(t) for t in self.tilts_deg))
-        _positive("PlannerConfig.grid_spacing_m", self.grid_spacing_m)
-        _positive("PlannerConfig.min_distance_m", self.min_distance_m)
-        _nonneg("PlannerConfig.mast_height_m", self.mast_height_m)
-        _nonneg("PlannerConfig.keepout_width_m", self.keepout_width_m)
-        _nonneg("PlannerConfig.ring_spacing_m", self.ring_spacing_m)
-        if not (isinstance(self.ray_chunk, int) and self.ray_chunk >= 0):
-            raise ValueError(f"PlannerConfig.ray_chunk must be an integer >= 0, got "
-                             f"{self.ray_chunk!r}")
-        for name in ("n_pans", "score_resolution", "max_steps", "chunk_size", "depth"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
-                raise ValueError(f"PlannerConfig.{name} must be an integer >= 1, got {value!r}")
-        if not (isinstance(self.min_gain, int) and self.min_gain >= 1):
-            raise ValueError(f"PlannerConfig.min_gain must be an integer >= 1, got "
-                             f"{self.min_gain!r}")
-        if not self.tilts_deg or not all(-90.0 <= t <= 90.0 for t in self.tilts_deg):
-            raise ValueError(f"PlannerConfig.tilts_deg must be 1+ angles in [-90, 90], got "
-                             f"{self.tilts_deg!r}")
-        if self.gain not in _GAINS:
-            raise ValueError(f"PlannerConfig.gain must be one of {_GAINS}, got {self.gain!r}")
+        number(c, "grid_spacing_m", self.grid_spacing_m, 0, lo_open=True, unit="metres")
+        number(c, "min_distance_m", self.min_distance_m, 0, lo_open=True, unit="metres")
+        number(c, "ring_spacing_m", self.ring_spacing_m, 0, unit="metres")
+        number(c, "ray_chunk", self.ray_chunk, 0, integer=True)
+        for name in ("n_pans", "score_resolution", "max_steps", "chunk_size", "depth",
+                     "min_gain"):
+            number(c, name, getattr(self, name), 1, integer=True)
+        if not self.tilts_deg:
+            raise ConfigError("PlannerConfig.tilts_deg must be 1+ angles in [-90, 90] degrees, "
+                              "got ()")
+        for i, t in enumerate(self.tilts_deg):
+            number(c, f"tilts_deg[{i}]", t, -90.0, 90.0, unit="degrees")
+        choice(c, "gain", self.gain, _GAINS)
         if self.gain == "first" and self.depth != 1:
-            raise ValueError(f"PlannerConfig.depth must be 1 when gain='first', got {self.depth}")
-        if self.distance not in _DISTANCES:
-            raise ValueError(f"PlannerConfig.distance must be one of {_DISTANCES}, got "
-                             f"{self.distance!r}")
-        if self.views not in _VIEW_RULES:
-            raise ValueError(f"PlannerConfig.views must be one of {_VIEW_RULES}, got "
-                             f"{self.views!r}")
+            raise ConfigError(f"PlannerConfig.depth must be 1 when gain='first', got "
+                              f"{self.depth}")
+        choice(c, "distance", self.distance, _DISTANCES)
+        choice(c, "views", self.views, _VIEW_RULES)
 
     @property
     def n_views(self) -> int:
         """Views per candidate position: pans x tilts."""
         return self.n_pans * len(self.tilts_deg)
 
-    @property
-    def traversal_chunk(self) -> int:
-        """The lockstep ray chunk used for scoring (`ray_chunk`, or its auto value)."""
-        if self.ray_chunk:
-            return self.ray_chunk
-        return min(4096, max(1024, self.score_resolution**2))
-
-
-def _positive(name, value):
-    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-
-
-def _nonneg(name, value):
-    if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-
 
 # --------------------------------------------------------------------------------------------
 # 1. candidates (host)
 
 
-def candidate_positions(scene, cfg: PlannerConfig) -> np.ndarray:
+def candidate_positions(scene, cfg: PlannerConfig, *, rover=None) -> np.ndarray:
     """Candidate rover sensor positions over the target area, outside the keep-out disk.
 
     The grid has `cfg.grid_spacing_m` squares centred in the target area
     (`scene.target_bounds`); positions with r < pit_radius + keepout_width from the pit
     centre are dropped. With `cfg.ring_spacing_m` > 0, positions on a circle just outside
     the keep-out disk follow the grid's. z is the terrain height plus the mast height.
-    Returns (P, 3) float32, metres.
+    rover: the vehicle, `missions.NaiveRoverConfig` (keepout_width_m, mast_height_m); default
+    its defaults. Returns (P, 3) float32, metres.
     """
+    rover = _rover(rover)
     (xmin, ymin), (xmax, ymax) = scene.target_bounds
     s = cfg.grid_spacing_m
     nx = max(1, int(math.floor((xmax - xmin) / s + 1e-9)))
@@ -183,7 +160,7 @@ def candidate_positions(scene, cfg: PlannerConfig) -> np.ndarray:
     ys = ymin + (ymax - ymin - ny * s) / 2 + (np.arange(ny) + 0.5) * s
     xy = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
     center = np.asarray(scene.pit_center, np.float64)[:2]
-    r_keep = paths.keepout_radius(float(scene.pit_radius), cfg.keepout_width_m)
+    r_keep = paths.keepout_radius(float(scene.pit_radius), rover.keepout_width_m)
     xy = xy[np.linalg.norm(xy - center, axis=1) >= r_keep]
     if cfg.ring_spacing_m > 0:
         r_ring = r_keep * (1 + 1e-4)
@@ -193,8 +170,15 @@ def candidate_positions(scene, cfg: PlannerConfig) -> np.ndarray:
         inside = ((ring[:, 0] >= xmin) & (ring[:, 0] <= xmax) & (ring[:, 1] >= ymin)
                   & (ring[:, 1] <= ymax))
         xy = np.concatenate([xy, ring[inside]])
-    z = np.asarray(scene.terrain_height(xy), np.float64) + cfg.mast_height_m
+    z = np.asarray(scene.terrain_height(xy), np.float64) + rover.mast_height_m
     return np.concatenate([xy, z[:, None]], axis=1).astype(np.float32)
+
+
+def _rover(rover):
+    """The rover vehicle config (`missions.NaiveRoverConfig`; None: its defaults)."""
+    from skylight_jax import missions
+
+    return missions.NaiveRoverConfig() if rover is None else rover
 
 
 def candidate_poses(positions, cfg: PlannerConfig):
@@ -231,41 +215,54 @@ def _bundle(pose, spec):
     return jnp.broadcast_to(pose.position, dirs.shape), dirs
 
 
-def _view_ids(model, pose, *, grid, spec, gain, depth):
+def _view_ids(model, pose, *, grid, spec, gain, depth, ray_chunk):
     """Flat ids of the unseen voxels ONE view would see: (n_rays * depth,) int32, -1 = none."""
     origins, dirs = _bundle(pose, spec)
-    ids = voxels.visible_unseen(model, grid, origins, dirs, spec.max_range, gain=gain,
-                                depth=depth)
+    ids, _ = voxels.visible_unseen_jit(model, grid, origins, dirs, spec.max_range, gain=gain,
+                                       depth=depth, chunk_size=ray_chunk)
     return ids.reshape(-1)
+
+
+def _ray_chunk(ray_chunk, spec) -> int:
+    if ray_chunk is None:
+        return execution.policy().score_chunk_for(spec.n_rays)
+    if not (isinstance(ray_chunk, int) and ray_chunk >= 1):
+        raise ValueError(f"ray_chunk must be an integer >= 1 or None, got {ray_chunk!r}")
+    return ray_chunk
 
 
 def score_views(model, poses, *, grid: VoxelGrid, spec, gain: str = "first", depth: int = 1,
                 chunk_size: int = 64, ray_chunk: int | None = None):
-    """Newly visible voxel ids for a batch of views, all at once.
+    """Newly visible voxel ids for a batch of views, all at once (host wrapper).
 
     model: (nx, ny, nz) uint8 voxel states; poses: `sensors.Pose` with leading shape (n,).
     spec: the (subsampled) lidar spec whose rays are cast; gain/depth: see `PlannerConfig`.
     Returns (n, n_rays * depth) int32 flat voxel ids, -1 where a ray sees nothing new.
-    The ray bundles of `chunk_size` views (vmapped) go through `voxels.visible_unseen` as
-    one batch per `lax.map` step, so memory is bounded and the result does not depend on
-    `chunk_size`. ray_chunk: rays the traversal steps in lockstep (`voxels.visible_unseen`'s
-    chunk_size; None: its default); also a pure performance knob.
-    Views are grouped by tilt before chunking (and put back in order after): rays of one
-    tilt end after similar numbers of voxel steps, so fewer lockstep steps are wasted.
-    Jittable (called inside jit it is traced as part of the caller). From the host, the
-    kernel is compiled with `parallel.compile_loops_on_one_core` (its traversal is a loop
-    of memory-bound steps).
+    chunk_size: views per `lax.map` step (bounds memory). ray_chunk: rays the traversal steps
+    in lockstep (None: the execution policy's `score_chunk_for(spec.n_rays)`). Results do not
+    depend on either. Compiled once per signature through `execution.compiled`; with traced
+    arguments (inside jit) it raises TypeError: call `score_views_jit` there.
     """
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((model, poses))):
+        raise TypeError("planning.score_views is a host function; inside jit or vmap call "
+                        "planning.score_views_jit")
     kw = dict(grid=grid, spec=spec, gain=gain, depth=depth, chunk_size=chunk_size,
-              ray_chunk=ray_chunk)
-    compile_loops_on_one_core(_score_views, model, poses, **kw)
-    return _score_views(model, poses, **kw)
+              ray_chunk=_ray_chunk(ray_chunk, spec))
+    return execution.compiled(score_views_jit, model, poses, **kw)(model, poses, **kw)
 
 
 @functools.partial(jax.jit, static_argnames=("grid", "spec", "gain", "depth", "chunk_size",
                                              "ray_chunk"))
-def _score_views(model, poses, *, grid: VoxelGrid, spec, gain: str, depth: int,
-                 chunk_size: int, ray_chunk: int | None):
+def score_views_jit(model, poses, *, grid: VoxelGrid, spec, gain: str, depth: int,
+                    chunk_size: int, ray_chunk: int):
+    """Jittable `score_views`: the same result, with `chunk_size` (views per `lax.map` step)
+    and `ray_chunk` (rays in lockstep) explicit static ints.
+
+    The ray bundles of `chunk_size` views (vmapped) go through `voxels.visible_unseen_jit`
+    as one batch per `lax.map` step. Views are grouped by tilt before chunking (and put back
+    in order after): rays of one tilt end after similar numbers of voxel steps, so fewer
+    lockstep steps are wasted.
+    """
     n = poses.pan.shape[0]
     c = max(1, min(chunk_size, n))
     n_chunks = -(-n // c)
@@ -279,35 +276,36 @@ def _score_views(model, poses, *, grid: VoxelGrid, spec, gain: str, depth: int,
 
     def one_chunk(ch):
         origins, dirs = jax.vmap(_bundle, in_axes=(0, None))(ch, spec)  # (c, n_rays, 3)
-        ids = voxels.visible_unseen(model, grid, origins.reshape(-1, 3), dirs.reshape(-1, 3),
-                                    spec.max_range, gain=gain, depth=depth,
-                                    chunk_size=ray_chunk)
+        ids, _ = voxels.visible_unseen_jit(model, grid, origins.reshape(-1, 3),
+                                           dirs.reshape(-1, 3), spec.max_range, gain=gain,
+                                           depth=depth, chunk_size=ray_chunk)
         return ids.reshape(c, -1)
 
     out = jax.lax.map(one_chunk, chunks)
     return out.reshape((n_chunks * c,) + out.shape[2:])[:n][inverse]
 
 
-@functools.partial(jax.jit, static_argnames=("grid", "spec", "gain", "depth"))
-def _one_view_jit(model, pose, *, grid, spec, gain, depth):
-    return _view_ids(model, pose, grid=grid, spec=spec, gain=gain, depth=depth)
+@functools.partial(jax.jit, static_argnames=("grid", "spec", "gain", "depth", "ray_chunk"))
+def _one_view_jit(model, pose, *, grid, spec, gain, depth, ray_chunk):
+    return _view_ids(model, pose, grid=grid, spec=spec, gain=gain, depth=depth,
+                     ray_chunk=ray_chunk)
 
 
 def score_views_loop(model, poses, *, grid: VoxelGrid, spec, gain: str = "first",
-                     depth: int = 1) -> np.ndarray:
-    """Reference / baseline: a Python loop over views, one jitted call per view.
+                     depth: int = 1, ray_chunk: int | None = None) -> np.ndarray:
+    """Reference / baseline: a Python loop over views, one compiled call per view.
 
-    Same inputs and output as `score_views`, as numpy.
+    Same inputs and output as `score_views`, as numpy (compiled through `execution.compiled`
+    like `score_views`, so the comparison is fair).
     """
     n = poses.pan.shape[0]
+    kw = dict(grid=grid, spec=spec, gain=gain, depth=depth,
+              ray_chunk=_ray_chunk(ray_chunk, spec))
     rows = []
     for i in range(n):
         pose = jax.tree_util.tree_map(lambda x, i=i: x[i], poses)
-        if i == 0:  # compiled like score_views' kernel (a fair baseline)
-            compile_loops_on_one_core(_one_view_jit, model, pose, grid=grid, spec=spec,
-                                      gain=gain, depth=depth)
-        rows.append(np.asarray(_one_view_jit(model, pose, grid=grid, spec=spec, gain=gain,
-                                             depth=depth)))
+        rows.append(np.asarray(execution.compiled(_one_view_jit, model, pose, **kw)(
+            model, pose, **kw)))
     return np.stack(rows)
 
 
@@ -469,18 +467,20 @@ class RoverPlan(NamedTuple):
 
 
 def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | None = None,
-                     *, spec=None) -> RoverPlan:
+                     *, spec=None, rover=None) -> RoverPlan:
     """Plan rover waypoints and views that fill the holes of a prior voxel model.
 
     model: (nx, ny, nz) uint8 voxel states (UNSEEN / EMPTY / OCCUPIED), e.g. the lander's.
     grid: its `VoxelGrid`; scene: the `Scene` (target bounds, pit, terrain height).
     start: (2,) or (3,) float, metres, where the rover starts (the landing site).
     cfg: `PlannerConfig`; spec: the rover lidar (default `sensors.ROVER_LIDAR`); scoring uses
-    it subsampled to `cfg.score_resolution` rays per side.
+    it subsampled to `cfg.score_resolution` rays per side. rover: the vehicle
+    (`missions.NaiveRoverConfig`: mast height, keep-out width; default its defaults).
     Returns a `RoverPlan`.
     """
     cfg = PlannerConfig() if cfg is None else cfg
     spec = sensors.ROVER_LIDAR if spec is None else spec
+    rover = _rover(rover)
     model = jnp.asarray(model)
     if model.shape != tuple(grid.shape):
         raise ValueError(f"model must have the grid's shape {grid.shape}, got {model.shape}")
@@ -489,19 +489,19 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
         raise ValueError(f"start must be 2 or 3 finite numbers, got {start!r}")
     if start.shape[0] == 2:
         z = float(np.asarray(scene.terrain_height(start[None].astype(np.float64)))[0])
-        start = np.array([start[0], start[1], z + cfg.mast_height_m], np.float32)
+        start = np.array([start[0], start[1], z + rover.mast_height_m], np.float32)
     timings = {}
     t0 = time.perf_counter()
-    cand = candidate_positions(scene, cfg)
+    cand = candidate_positions(scene, cfg, rover=rover)
     p, v = cand.shape[0], cfg.n_views
     center = np.asarray(scene.pit_center, np.float32)[:2]
-    radius = np.float32(paths.keepout_radius(float(scene.pit_radius), cfg.keepout_width_m))
+    radius = np.float32(paths.keepout_radius(float(scene.pit_radius), rover.keepout_width_m))
     poses = candidate_poses(cand, cfg)
     flat_poses = jax.tree_util.tree_map(lambda x: x.reshape((p * v,) + x.shape[2:]), poses)
     sspec = scoring_spec(spec, cfg)
     view_ids = score_views(model, flat_poses, grid=grid, spec=sspec, gain=cfg.gain,
                            depth=cfg.depth, chunk_size=cfg.chunk_size,
-                           ray_chunk=cfg.traversal_chunk)
+                           ray_chunk=cfg.ray_chunk or None)
     view_ids.block_until_ready()
     timings["score_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()

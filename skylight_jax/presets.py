@@ -13,12 +13,12 @@ import dataclasses
 import os
 
 from skylight_jax import config as _config
+from skylight_jax.checks import choice, number
 from skylight_jax.missions import LanderConfig, NaiveRoverConfig
 from skylight_jax.planning import PlannerConfig
+from skylight_jax.scenarios import BACKENDS as _BACKENDS
 from skylight_jax.scene import SceneConfig
 from skylight_jax.sensors import LANDER_LIDAR, ROVER_LIDAR, LidarSpec
-
-_BACKENDS = ("auto", "jax", "embree")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,16 +49,12 @@ class ExperimentConfig:
     exports: bool = True
 
     def __post_init__(self):
-        if not (isinstance(self.voxel_size, int | float) and 0.05 <= self.voxel_size <= 10.0):
-            raise ValueError(
-                f"ExperimentConfig.voxel_size must be in [0.05, 10] metres, got "
-                f"{self.voxel_size!r}")
-        if self.backend not in _BACKENDS:
-            raise ValueError(f"ExperimentConfig.backend must be one of {_BACKENDS}, got "
-                             f"{self.backend!r}")
-        if not (isinstance(self.seed, int) and self.seed >= 0):
-            raise ValueError(f"ExperimentConfig.seed must be an integer >= 0, got {self.seed!r}")
-        self.scenario  # noqa: B018 -- validates the combination (one keep-out zone, ...)
+        c = "ExperimentConfig"
+        number(c, "voxel_size", self.voxel_size, 0.05, 10.0, unit="metres")
+        choice(c, "backend", self.backend, _BACKENDS)
+        number(c, "frames_per_call", self.frames_per_call, 1, integer=True)
+        number(c, "seed", self.seed, 0, integer=True)
+        self.scenario  # noqa: B018 -- validates the combination (rover footprint, ...)
 
     @property
     def scenario(self):

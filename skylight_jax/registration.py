@@ -39,7 +39,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-OCCUPIED = 2  # voxels.OCCUPIED, by the DESIGN.md state contract
+from skylight_jax.checks import number
+from skylight_jax.voxels import OCCUPIED
 
 _OFFSETS27 = np.stack(np.meshgrid(*([np.arange(-1, 2)] * 3), indexing="ij"), -1).reshape(-1, 3)
 
@@ -353,7 +354,8 @@ class RegistrationConfig:
     tol_trans: metres, tol_rot_deg: degrees; converged when one outer iteration moves the pose
         by less than both.
     min_inliers: correspondences needed to move the pose at all (else it stays at the initial
-        guess and `converged` is False); min_inlier_fraction: the same as a share of the used
+        guess and `converged` is False); None (the default): 50, or max_points if fewer.
+        min_inlier_fraction: the same as a share of the used
         points (a scan mostly outside the reference is not trusted).
     prior_weight: dimensionless weight of a quadratic pull ``0.5 w |x - x0|^2`` toward the
         initial guess (both halves of the pose x in metres of point motion) added to the mean
@@ -373,33 +375,33 @@ class RegistrationConfig:
     linesearch_steps: int = 4
     tol_trans: float = 5e-4
     tol_rot_deg: float = 5e-3
-    min_inliers: int = 50
+    min_inliers: int | None = None  # derived: 50, at most max_points
     min_inlier_fraction: float = 0.0
     prior_weight: float = 0.0
     max_correction: float = math.inf
 
     def __post_init__(self):
-        for name in ("max_points", "max_outer", "inner_steps", "memory_size", "linesearch_steps",
-                     "min_inliers"):
-            v = getattr(self, name)
-            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
-                raise ValueError(f"RegistrationConfig.{name} must be an int >= 1, got {v!r}")
-        for name in ("max_dist", "huber_delta", "tol_trans", "tol_rot_deg"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise ValueError(f"RegistrationConfig.{name} must be a finite number > 0, "
-                                 f"got {v!r}")
-        for name, hi in (("min_inlier_fraction", 1.0), ("prior_weight", 1e6)):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and not isinstance(v, bool) and 0 <= v <= hi):
-                raise ValueError(f"RegistrationConfig.{name} must be a number in [0, {hi}], "
-                                 f"got {v!r}")
-        if not (isinstance(self.max_correction, int | float) and self.max_correction > 0):
-            raise ValueError(f"RegistrationConfig.max_correction must be a number > 0 (inf "
-                             f"allowed), got {self.max_correction!r}")
-        if self.min_inliers > self.max_points:
-            raise ValueError(f"RegistrationConfig.min_inliers must be <= max_points="
-                             f"{self.max_points}, got {self.min_inliers}")
+        c = "RegistrationConfig"
+        for name in ("max_points", "max_outer", "inner_steps", "memory_size",
+                     "linesearch_steps"):
+            number(c, name, getattr(self, name), 1, integer=True)
+        for name, unit in (("max_dist", "metres"), ("huber_delta", "metres"),
+                           ("tol_trans", "metres"), ("tol_rot_deg", "degrees")):
+            number(c, name, getattr(self, name), 0, lo_open=True, unit=unit)
+        number(c, "min_inlier_fraction", self.min_inlier_fraction, 0, 1)
+        number(c, "prior_weight", self.prior_weight, 0, 1e6)
+        if self.max_correction != math.inf:
+            number(c, "max_correction", self.max_correction, 0, lo_open=True,
+                   unit="metres (or inf)")
+        if self.min_inliers is not None:
+            number(c, "min_inliers", self.min_inliers, 1, self.max_points, integer=True,
+                   unit="(max_points)")
+
+    def resolved(self) -> RegistrationConfig:
+        """This config with `min_inliers` set (None: min(50, max_points))."""
+        if self.min_inliers is not None:
+            return self
+        return dataclasses.replace(self, min_inliers=min(50, self.max_points))
 
 
 class Registration(NamedTuple):
@@ -491,7 +493,7 @@ def _register_one(ref: Reference, points, valid, rotvec0, trans0, cfg: Registrat
 
     def enough_inliers(w):
         nw = jnp.sum(w)
-        return (nw >= cfg.min_inliers) & (nw >= cfg.min_inlier_fraction * count)
+        return (nw >= cfg.resolved().min_inliers) & (nw >= cfg.min_inlier_fraction * count)
 
     def cond(c):
         x, it, done = c
@@ -542,7 +544,8 @@ def _register_sequence_jit(ref, points, valid, rotvec0, trans0, *, cfg):
         res = _register_one(ref, a[0], a[1], rv, tr, cfg)
         # A scan without enough correspondences passes its initial guess on; one that hit
         # max_outer still passes its (improved) estimate.
-        ok = ((res.inliers >= cfg.min_inliers) & (res.inlier_fraction >= cfg.min_inlier_fraction)
+        ok = ((res.inliers >= cfg.resolved().min_inliers)
+              & (res.inlier_fraction >= cfg.min_inlier_fraction)
               & jnp.isfinite(res.residual))
         rv = jnp.where(ok, res.rotvec, rv)
         tr = jnp.where(ok, res.translation, tr)

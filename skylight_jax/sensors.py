@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from skylight_jax import noise, raycast
+from skylight_jax.checks import number
 
 __all__ = [
     "Pose",
@@ -102,8 +103,7 @@ def _resolution_shape(name: str, resolution) -> tuple[int, int]:
 
 
 def _check_fov(name: str, fov_deg) -> None:
-    if not (isinstance(fov_deg, int | float) and 0 < fov_deg < 180):
-        raise ValueError(f"{name}.fov_deg must be in (0, 180) degrees, got {fov_deg!r}")
+    number(name, "fov_deg", fov_deg, 0, 180, lo_open=True, hi_open=True, unit="degrees")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,18 +150,10 @@ class LidarSpec(CameraSpec):
 
     def __post_init__(self):
         super().__post_init__()
-        if not (isinstance(self.max_range, int | float) and 0 < self.max_range < math.inf):
-            raise ValueError(
-                f"LidarSpec.max_range must be a finite number > 0, got {self.max_range!r}"
-            )
-        if not (
-            isinstance(self.range_noise_std, int | float) and 0 <= self.range_noise_std < math.inf
-        ):
-            raise ValueError(
-                f"LidarSpec.range_noise_std must be finite and >= 0, got {self.range_noise_std!r}"
-            )
-        if not (isinstance(self.dropout, int | float) and 0 <= self.dropout < 1):
-            raise ValueError(f"LidarSpec.dropout must be in [0, 1), got {self.dropout!r}")
+        c = type(self).__name__
+        number(c, "max_range", self.max_range, 0, lo_open=True, unit="metres")
+        number(c, "range_noise_std", self.range_noise_std, 0, unit="metres")
+        number(c, "dropout", self.dropout, 0, 1, hi_open=True)
         for name in ("max_range", "range_noise_std", "dropout"):
             object.__setattr__(self, name, float(getattr(self, name)))
 

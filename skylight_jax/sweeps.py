@@ -15,20 +15,23 @@ import dataclasses
 
 import numpy as np
 
+from skylight_jax.checks import NOISE_BOUNDS
 from skylight_jax.errors import ConfigError
 
 # --------------------------------------------------------------------------- sensitivity
 
-# Shape-preserving parameters of the vmapped batch: name -> (low, high, unit, meaning).
+# Shape-preserving parameters of the vmapped batch: name -> (low, high, unit, meaning). The
+# error magnitudes take their bounds from `checks.NOISE_BOUNDS` (as `noise.NoiseConfig` does).
+_NB = NOISE_BOUNDS
 BATCH_PARAMS = {
-    "range_std": (0.0, 100.0, "m", "constant LIDAR range noise (std)"),
-    "range_frac": (0.0, 1.0, "", "range-proportional LIDAR noise (std / range)"),
-    "dropout": (0.0, 0.999, "", "probability a LIDAR return is lost"),
-    "pointing_std_deg": (0.0, 30.0, "deg", "random pan/tilt error per frame (std)"),
+    "range_std": (*_NB["range_std"], "constant LIDAR range noise (std)"),
+    "range_frac": (*_NB["range_frac"], "range-proportional LIDAR noise (std / range)"),
+    "dropout": (*_NB["dropout"], "probability a LIDAR return is lost"),
+    "pointing_std_deg": (*_NB["pointing_std_deg"], "random pan/tilt error per frame (std)"),
     "pan_offset_deg": (-30.0, 30.0, "deg", "systematic pan bias of every frame"),
     "tilt_offset_deg": (-30.0, 30.0, "deg", "systematic tilt bias of every frame"),
-    "lander_pos_std": (0.0, 100.0, "m", "lander position error per frame (std)"),
-    "lander_att_std_deg": (0.0, 30.0, "deg", "lander attitude error per frame (std)"),
+    "lander_pos_std": (*_NB["lander_pos_std"], "lander position error per frame (std)"),
+    "lander_att_std_deg": (*_NB["lander_att_std_deg"], "lander attitude error per frame (std)"),
     "seed": (0, 2**31 - 1, "", "random seed of the member"),
 }
 
@@ -101,10 +104,9 @@ def _stats(occ, truth, near_truth):
 
     from skylight_jax import voxels
 
-    occupied = occ == voxels.OCCUPIED
-    return {"covered": jnp.sum(occupied & truth, dtype=jnp.int32),
-            "occupied": jnp.sum(occupied, dtype=jnp.int32),
-            "false_occupied": jnp.sum(occupied & ~near_truth, dtype=jnp.int32)}
+    occupied, false = voxels.false_occupied_counts(occ, near_truth)
+    return {"covered": jnp.sum((occ == voxels.OCCUPIED) & truth, dtype=jnp.int32),
+            "occupied": occupied, "false_occupied": false}
 
 
 def lidar_member_fn(grid):
@@ -127,7 +129,7 @@ def lidar_member_fn(grid):
         o, p, v = scan
         p, v = noise.apply_lidar_noise(k, o, p, v, params["range_std"], params["range_frac"],
                                        params["dropout"])
-        return voxels.occupancy(grid, p, v)
+        return voxels.occupancy_jit(grid, p, v)
 
     def f(params, truth, near_truth, lander_scan, rover_scan, informed_scan):
         k_l, k_r, k_i = jax.random.split(jax.random.PRNGKey(params["seed"]), 3)
@@ -180,12 +182,12 @@ def member_fn(grid, lander_spec, rover_spec, *, ray_lanes: int | None = None):
 
     def f(params, bvh, truth, near_truth, lander_poses, rover_poses, informed_poses):
         k_l, k_r, k_i = jax.random.split(jax.random.PRNGKey(params["seed"]), 3)
-        occ_l = voxels.occupancy(grid, *_observe(params, k_l, bvh, lander_poses, lander_spec,
-                                                 scan_l, lander=True, frames_per_step=fl))
-        occ_r = voxels.occupancy(grid, *_observe(params, k_r, bvh, rover_poses, rover_spec,
-                                                 scan_r, lander=False, frames_per_step=fr))
-        occ_i = voxels.occupancy(grid, *_observe(params, k_i, bvh, informed_poses, rover_spec,
-                                                 scan_r, lander=False, frames_per_step=fr))
+        occ_l = voxels.occupancy_jit(grid, *_observe(params, k_l, bvh, lander_poses, lander_spec,
+                                                     scan_l, lander=True, frames_per_step=fl))
+        occ_r = voxels.occupancy_jit(grid, *_observe(params, k_r, bvh, rover_poses, rover_spec,
+                                                     scan_r, lander=False, frames_per_step=fr))
+        occ_i = voxels.occupancy_jit(grid, *_observe(params, k_i, bvh, informed_poses, rover_spec,
+                                                     scan_r, lander=False, frames_per_step=fr))
         return {name: _stats(occ, truth, near_truth) for name, occ in (
             ("lander", occ_l), ("rover", occ_r), ("combined", jnp.maximum(occ_l, occ_i)))}
 
@@ -321,7 +323,7 @@ def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=Tr
     (float64 fractions) and ``<case>_occupied`` (voxel counts), case in lander, rover,
     combined.
     """
-    from skylight_jax import parallel, raycast
+    from skylight_jax import parallel, raycast, voxels
 
     f, static = member_and_inputs(results, params, max_frames=max_frames,
                                   shared_cast=shared_cast, backend=backend)
@@ -341,6 +343,7 @@ def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=Tr
     out = {}
     for name, c in counts.items():
         out[f"{name}_coverage"] = c["covered"] / max(n_truth, 1)
-        out[f"{name}_false_occupied"] = c["false_occupied"] / np.maximum(c["occupied"], 1)
+        out[f"{name}_false_occupied"] = voxels.false_occupied_share(c["false_occupied"],
+                                                                    c["occupied"])
         out[f"{name}_occupied"] = c["occupied"]
     return out

@@ -97,5 +97,8 @@ def test_presets_and_errors():
         experiment.preset("fast")
     with pytest.raises(ValueError, match="voxel_size must be in"):
         experiment.apply_set(experiment.preset("paper"), "voxel_size=0")
-    with pytest.raises(ValueError, match="keepout_width_m"):
-        experiment.apply_set(experiment.preset("paper"), "rover.keepout_width_m=3")
+    # The keep-out width is the rover's alone (planner.keepout_width_m is not a key).
+    with pytest.raises(ConfigError, match="unknown config key 'planner.keepout_width_m'"):
+        experiment.apply_set(experiment.preset("paper"), "planner.keepout_width_m=3")
+    assert experiment.apply_set(experiment.preset("paper"),
+                                "rover.keepout_width_m=3").rover.keepout_width_m == 3.0

@@ -125,12 +125,13 @@ from types import SimpleNamespace  # noqa: E402
 
 import jax  # noqa: E402
 
-from skylight_jax import sensors, voxels  # noqa: E402
+from skylight_jax import missions, sensors, voxels  # noqa: E402
 from skylight_jax.grid import VoxelGrid  # noqa: E402
 
 GRID = VoxelGrid((-20.0, -20.0, -2.0), 0.5, (80, 80, 10))
 SPEC = sensors.LidarSpec(fov_deg=45.0, resolution=128, max_range=40.0)
-CFG = planning.PlannerConfig(score_resolution=24, chunk_size=16, keepout_width_m=1.0)
+CFG = planning.PlannerConfig(score_resolution=24, chunk_size=16)
+ROVER = missions.NaiveRoverConfig(keepout_width_m=1.0)  # the vehicle: keep-out and mast
 
 
 def _flat_model():
@@ -160,7 +161,7 @@ def test_first_position_is_the_nearest_that_sees_the_patch(patch_model):
     model, pid = patch_model
     scene = _scene()
     start = np.array([-18.0, -18.0, 1.5], np.float32)
-    plan = planning.plan_rover_views(model, GRID, scene, start, CFG, spec=SPEC)
+    plan = planning.plan_rover_views(model, GRID, scene, start, CFG, spec=SPEC, rover=ROVER)
     # Which candidates see the patch (score_views equals a Python loop over views: tested
     # below).
     cand = planning.candidate_poses(plan.candidates, CFG)
@@ -190,7 +191,7 @@ def test_first_position_is_the_nearest_that_sees_the_patch(patch_model):
 def test_nothing_unseen_nothing_planned():
     model, _ = _flat_model()
     plan = planning.plan_rover_views(model, GRID, _scene(), np.array([-18.0, -18.0]), CFG,
-                                     spec=SPEC)
+                                     spec=SPEC, rover=ROVER)
     assert len(plan.waypoints) == 0 and plan.path_length_m == 0.0 and not plan.overflow
 
 
@@ -239,7 +240,7 @@ def test_depth_gain_extends_the_first_gain(holes_model, some_views):
 
 def test_plan_on_holes_is_consistent(holes_model):
     plan = planning.plan_rover_views(holes_model, GRID, _scene(), np.array([-18.0, -18.0]),
-                                     CFG, spec=SPEC)
+                                     CFG, spec=SPEC, rover=ROVER)
     n = len(plan.waypoints)
     assert n >= 2 and not plan.overflow
     g = plan.records["gain"]
