@@ -143,10 +143,14 @@ def test_unperturbed_scan_stays_in_place(world, batch):
 
 
 def _same(a, b):
-    # The loop stops on a tolerance (5e-4 m per step), so float reassociation under vmap can
-    # end it some steps apart: poses agree to the tolerance, flags exactly.
-    np.testing.assert_allclose(np.asarray(a.rotvec), np.asarray(b.rotvec), atol=1e-4)
-    np.testing.assert_allclose(np.asarray(a.translation), np.asarray(b.translation), atol=5e-4)
+    # The loop stops when one outer step moves the pose by less than the tolerances (5e-4 m,
+    # 5e-3 deg = 8.7e-5 rad), so float reassociation under vmap can end it a step apart:
+    # poses agree to two steps of the tolerance (seen: 1.1e-4 rad, 6.7e-4 m), flags exactly.
+    cfg = registration.RegistrationConfig()
+    np.testing.assert_allclose(np.asarray(a.rotvec), np.asarray(b.rotvec),
+                               atol=2 * np.deg2rad(cfg.tol_rot_deg))
+    np.testing.assert_allclose(np.asarray(a.translation), np.asarray(b.translation),
+                               atol=2 * cfg.tol_trans)
     np.testing.assert_allclose(np.asarray(a.residual), np.asarray(b.residual), atol=1e-3)
     np.testing.assert_array_equal(np.asarray(a.converged), np.asarray(b.converged))
 

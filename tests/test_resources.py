@@ -130,15 +130,17 @@ def test_cli_refuses_voxel_005_in_seconds(tmp_path):
 
 
 _CHILD = r"""
-import json, resource, sys
+import json, sys
 sys.path.insert(0, sys.argv[1])
 from conftest import tiny_config
 from skylight_jax import experiment, resources
 cfg = tiny_config()
 est = resources.estimate(cfg)
 experiment.write_run(experiment.run(cfg, progress=False), sys.argv[2])
-print(json.dumps({"rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
-                  "est": est.peak_bytes}))
+# VmHWM, not getrusage: ru_maxrss keeps the high-water mark of the process that forked
+# this one (pytest's, gigabytes late in the suite) across exec; VmHWM is this image's own.
+hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:"))
+print(json.dumps({"rss": hwm * 1024, "est": est.peak_bytes}))
 """
 
 
