@@ -33,6 +33,18 @@ BATCH_AXIS = "batch"
 _initialized = False
 
 
+def _int_setting(name: str, value) -> int:
+    """`value`, or the environment variable `name`, as an int; ConfigError when missing/bad."""
+    if value is None:
+        value = os.environ.get(name)
+        if value is None:
+            raise ConfigError(f"{name} must be set (an integer) when SKYLIGHT_COORDINATOR is")
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be an integer, got {value!r}") from None
+
+
 def init_distributed(coordinator: str | None = None, num_processes: int | None = None,
                      process_id: int | None = None) -> bool:
     """Joins a multi-process JAX job when asked to (arguments or SKYLIGHT_* variables).
@@ -45,8 +57,8 @@ def init_distributed(coordinator: str | None = None, num_processes: int | None =
         return jax.process_count() > 1
     if _initialized:
         return True
-    num_processes = int(num_processes or os.environ["SKYLIGHT_NUM_PROCESSES"])
-    process_id = int(process_id if process_id is not None else os.environ["SKYLIGHT_PROCESS_ID"])
+    num_processes = _int_setting("SKYLIGHT_NUM_PROCESSES", num_processes)
+    process_id = _int_setting("SKYLIGHT_PROCESS_ID", process_id)
     if num_processes < 1 or not 0 <= process_id < num_processes:
         raise ConfigError(
             f"process_id must be in [0, {num_processes}), got {process_id}")

@@ -229,3 +229,19 @@ def test_values_with_leading_minus_reach_the_parser():
     args = cli._parser().parse_args(cli.normalize_argv(
         ["sensitivity", "--param", "pan_offset_deg", "--values", "-1,-0.5", "--out", "x"]))
     assert args.values == ["-1,-0.5"]
+
+
+@pytest.mark.parametrize("env, needle", [
+    # XLA_FLAGS cleared: the test process's forced device count would take precedence
+    ({"SKYLIGHT_HOST_DEVICES": "abc", "XLA_FLAGS": ""},
+     "SKYLIGHT_HOST_DEVICES must be an integer"),
+    ({"SKYLIGHT_COORDINATOR": "127.0.0.1:1", "SKYLIGHT_NUM_PROCESSES": "x"},
+     "SKYLIGHT_NUM_PROCESSES must be an integer"),
+    ({"SKYLIGHT_COORDINATOR": "127.0.0.1:1", "SKYLIGHT_NUM_PROCESSES": "2"},
+     "SKYLIGHT_PROCESS_ID must be set"),
+])
+def test_bad_environment_is_one_line(tmp_path, env, needle):
+    p = _cli("sensitivity", "--param", "range_std", "--values", "0", "--out",
+             str(tmp_path / "out"), cwd=tmp_path, env=env)
+    _assert_one_line_error(p, needle)
+    assert not (tmp_path / "out").exists() and not _leftovers(tmp_path)
