@@ -123,10 +123,14 @@ def _extent_xy(grid):
 
 
 def _draw_model(ax, model, grid, *, cmap, norm=None):
-    """Top-height raster of a model on `ax`; returns the AxesImage (for a colour bar)."""
-    ax.set_facecolor(NO_VOXEL)
+    """Top-height raster of a model on `ax`; returns the AxesImage (for a colour bar).
+
+    Columns of the grid without an occupied voxel are drawn in NO_VOXEL; outside the grid
+    the axes stay white (the model says nothing there)."""
+    cm = (matplotlib.colormaps[cmap] if isinstance(cmap, str) else cmap).copy()
+    cm.set_bad(NO_VOXEL)
     return ax.imshow(top_height(model, grid), origin="lower", extent=_extent_xy(grid),
-                     cmap=cmap, norm=norm, interpolation="nearest")
+                     cmap=cm, norm=norm, interpolation="nearest")
 
 
 # --------------------------------------------------------------------------- Fig. 3
