@@ -127,8 +127,8 @@ def _draw_model(ax, model, grid, *, cmap, norm=None):
 
     Columns of the grid without an occupied voxel are drawn in NO_VOXEL; outside the grid
     the axes stay white (the model says nothing there)."""
-    cm = (matplotlib.colormaps[cmap] if isinstance(cmap, str) else cmap).copy()
-    cm.set_bad(NO_VOXEL)
+    cm = (matplotlib.colormaps[cmap] if isinstance(cmap, str) else cmap).with_extremes(
+        bad=NO_VOXEL)
     return ax.imshow(top_height(model, grid), origin="lower", extent=_extent_xy(grid),
                      cmap=cm, norm=norm, interpolation="nearest")
 
