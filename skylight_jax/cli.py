@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
 import itertools
 import json
 import os
@@ -141,10 +140,11 @@ def _point_name(assign: dict[str, str]) -> str:
 
 
 def check_fits(cfg) -> None:
-    """Refuses a configuration that cannot fit memory or int32 indices (`resources.check`,
-    when that module is installed) before any work."""
-    if importlib.util.find_spec("skylight_jax.resources") is not None:
-        importlib.import_module("skylight_jax.resources").check(cfg)
+    """Refuses a configuration that cannot fit memory or int32 indices (`resources.check`)
+    before anything is staged."""
+    from skylight_jax import resources
+
+    resources.check(cfg)
 
 
 # ------------------------------------------------------------------ commands

@@ -16,7 +16,7 @@ import types
 import typing
 from typing import Any
 
-from skylight_jax.errors import ConfigError  # re-exported: config.ConfigError
+from skylight_jax.errors import ConfigError, one_line  # ConfigError re-exported
 
 
 def _fields(cls_or_obj) -> dict[str, dataclasses.Field]:
@@ -140,7 +140,7 @@ def from_dict(cls, data: dict, *, base=None, prefix: str = ""):
     except ConfigError:
         raise
     except (TypeError, ValueError) as e:
-        raise ConfigError(_one_line(e)) from None
+        raise ConfigError(one_line(e)) from None
 
 
 def override(cfg, dotted: str, value: Any):
@@ -197,7 +197,7 @@ def load_file(path: str | pathlib.Path) -> dict:
     except OSError as e:
         raise ConfigError(f"config file {str(path)!r} cannot be read: {e.strerror}") from None
     except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ConfigError(f"config file {str(path)!r} is not valid: {_one_line(e)}") from None
+        raise ConfigError(f"config file {str(path)!r} is not valid: {one_line(e)}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {str(path)!r} must hold a table of keys at the top "
                           f"level, got a {type(data).__name__}")
@@ -230,7 +230,3 @@ def get_path(cfg, dotted: str):
         obj = getattr(obj, part)
         walked.append(part)
     return obj
-
-
-def _one_line(e: Exception) -> str:
-    return " ".join(str(e).split())

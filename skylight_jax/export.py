@@ -25,11 +25,6 @@ __all__ = ["save_model_npz", "load_model_npz", "save_ply", "load_ply_points",
 _FORMAT = "skylight_jax.voxel_model/1"
 
 
-def _atomic_path(path, suffix: str):
-    """A temporary path next to `path`, moved onto it (mode 0644 less umask) on success."""
-    return io.atomic_path(path, suffix)
-
-
 def _check_model(model, grid: VoxelGrid) -> np.ndarray:
     if not isinstance(grid, VoxelGrid):
         raise ValueError(f"grid must be a VoxelGrid, got {type(grid).__name__}")
@@ -65,7 +60,7 @@ def save_model_npz(path, model, grid: VoxelGrid, **meta) -> None:
     except TypeError as err:
         raise ValueError(f"meta must be JSON-serializable: {err}") from None
     header = json.dumps({"format": _FORMAT, "grid": grid.to_dict()})
-    with _atomic_path(path, ".npz") as tmp, open(tmp, "wb") as f:
+    with io.atomic_path(path, ".npz") as tmp, open(tmp, "wb") as f:
         np.savez_compressed(f, model=m, header=np.array(header), meta=np.array(meta_json))
 
 
@@ -96,7 +91,7 @@ def save_ply(path, model, grid: VoxelGrid, *, binary: bool = True) -> int:
     header = (f"ply\nformat {fmt} 1.0\ncomment skylight_jax occupied voxel centres, "
               f"voxel_size {grid.voxel_size} m\nelement vertex {n}\nproperty float x\n"
               f"property float y\nproperty float z\nend_header\n")
-    with _atomic_path(path, ".ply") as tmp, open(tmp, "wb") as f:
+    with io.atomic_path(path, ".ply") as tmp, open(tmp, "wb") as f:
         f.write(header.encode("ascii"))
         if binary:
             f.write(pts.tobytes())
@@ -156,7 +151,7 @@ def save_octomap_bt(path, model, grid: VoxelGrid, *, include_free: bool = True) 
                              lazy_eval=True)
             written += len(centres)
     tree.updateInnerOccupancy()
-    with _atomic_path(path, ".bt") as tmp:
+    with io.atomic_path(path, ".bt") as tmp:
         if not tree.writeBinary(tmp.encode()):
             raise OSError(f"octomap failed to write {path}")
     return written

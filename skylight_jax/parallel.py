@@ -26,7 +26,6 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from skylight_jax import execution
 from skylight_jax.errors import ConfigError
 
 BATCH_AXIS = "batch"
@@ -105,12 +104,6 @@ def use_host_cores(n: int | None = None) -> int | None:
         return None
     os.environ["XLA_FLAGS"] = f"{flags} {_HOST_FLAG}={n}".strip()
     return n
-
-
-def local_mesh(devices=None, axis: str = BATCH_AXIS) -> Mesh | None:
-    """A 1-D mesh over local devices for splitting one call's rays, or None for one device
-    (`execution.mesh`, with this module's default axis name)."""
-    return execution.mesh(devices, axis)
 
 
 def gather_to_first(mesh: Mesh, tree):

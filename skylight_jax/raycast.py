@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax import embree_backend, execution
+from skylight_jax import embree_backend, execution, parallel
 from skylight_jax.bvh import Bvh, build_bvh, bvh_triangles
 from skylight_jax.embree_backend import EmbreeScene, embree_available
 from skylight_jax.errors import ConfigError
@@ -655,4 +655,4 @@ def _cast_jax(bvh, origins, directions, value, chunk_size, devices) -> RayHits:
     o, d = (jax.device_put(x, NamedSharding(mesh, P(_RAYS))) for x in (o, d))
     args = (_replicated(bvh, mesh), mesh, o, d, jnp.float32(value))
     hits = execution.compiled(_cast_sharded, *args, chunk_size=lanes)(*args, chunk_size=lanes)
-    return jax.device_put(hits, mesh.devices.flat[0])  # gathered on the first device
+    return parallel.gather_to_first(mesh, hits)

@@ -1180,7 +1180,7 @@ def false_occupied_rate(model, truth, tolerance: int = 1) -> float:
     if np.ndim(model) != 3 or tuple(np.shape(model)) != tuple(np.shape(truth)):
         raise ValueError(f"model and truth must be the same 3-D shape, got "
                          f"{tuple(np.shape(model))} and {tuple(np.shape(truth))}")
-    occupied, false = _false_occupied_jit(model, truth, int(tolerance))
+    occupied, false = jax.device_get(_false_occupied_jit(model, truth, int(tolerance)))
     return float(false_occupied_share(int(false), int(occupied)))
 
 
