@@ -266,13 +266,19 @@ def _sanitize(o, d, ok):
     return jnp.where(ok, o, 0.0), jnp.where(ok, d, jnp.array([0.0, 0.0, 1.0], d.dtype))
 
 
-def _finish_hit(bvh: Bvh, o, d, t, slot):
-    """(t, triangle, point) of one ray from its final traversal state."""
-    hit = slot >= 0
+def _hit_record(o, o_safe, d_safe, ok, hit, t):
+    """(t, point) of one ray, for every backend: t where it hit (else inf); the point on the
+    ray at t, the (sanitized) origin on a miss, the input origin for an invalid ray (0 where
+    not finite)."""
     t_out = jnp.where(hit, t, jnp.inf)
-    tri = jnp.where(hit, bvh.tri_ids[jnp.maximum(slot, 0)], -1)
-    point = jnp.where(hit, o + jnp.where(hit, t, 0.0) * d, o)
-    return t_out, tri, jnp.where(jnp.isfinite(point), point, 0.0)
+    point = jnp.where(hit, o_safe + jnp.where(hit, t, 0.0) * d_safe, o_safe)
+    point = jnp.where(jnp.isfinite(point), point, 0.0)
+    return t_out, jnp.where(ok, point, jnp.where(jnp.isfinite(o), o, 0.0))
+
+
+def _triangle_of(bvh: Bvh, slot):
+    """Mesh triangle id of a traversal's final slot (-1: no hit)."""
+    return jnp.where(slot >= 0, bvh.tri_ids[jnp.maximum(slot, 0)], -1)
 
 
 def _cast_one(bvh: Bvh, o, d, t_limit):
@@ -287,8 +293,8 @@ def _cast_one(bvh: Bvh, o, d, t_limit):
     st = jax.lax.while_loop(
         lambda st: st.node >= 0, lambda st: _step(bvh, ray, st), _init_state(bvh, ok, t_limit)
     )
-    t, tri, point = _finish_hit(bvh, o_safe, d_safe, st.t, st.slot)
-    return t, tri, jnp.where(ok, point, jnp.where(jnp.isfinite(o), o, 0.0))
+    t, point = _hit_record(o, o_safe, d_safe, ok, st.slot >= 0, st.t)
+    return t, _triangle_of(bvh, st.slot), point
 
 
 def _cast_pool(bvh: Bvh, origins, directions, t_limit, lanes: int, steps_per_iter: int = 8):
@@ -383,11 +389,8 @@ def _cast_chunked(
     t, slot = _cast_pool(bvh, origins, directions, t_limit, lanes, steps_per_iter)
     ok = jax.vmap(_ray_ok)(origins, directions, t_limit)
     o_safe, d_safe = jax.vmap(_sanitize)(origins, directions, ok)
-    t, tri, point = jax.vmap(lambda o, d, tt, sl: _finish_hit(bvh, o, d, tt, sl))(
-        o_safe, d_safe, t, slot
-    )
-    point = jnp.where(ok[:, None], point, jnp.where(jnp.isfinite(origins), origins, 0.0))
-    return RayHits(t=t, triangle=tri, point=point)
+    t, point = jax.vmap(_hit_record)(origins, o_safe, d_safe, ok, slot >= 0, t)
+    return RayHits(t=t, triangle=_triangle_of(bvh, slot), point=point)
 
 
 def _t_limit(directions, max_range):
@@ -424,10 +427,7 @@ def _embree_hits(scene: EmbreeScene, origins, directions, t_limit) -> RayHits:
     # distance then.
     t = jnp.where(jnp.isfinite(t), t, t_embree)
     hit = ok & (prim >= 0) & (t < t_limit)
-    t = jnp.where(hit, t, jnp.inf)
-    point = jnp.where(hit[:, None], o_safe + jnp.where(hit, t, 0.0)[:, None] * d_safe, o_safe)
-    point = jnp.where(jnp.isfinite(point), point, 0.0)
-    point = jnp.where(ok[:, None], point, jnp.where(jnp.isfinite(origins), origins, 0.0))
+    t, point = jax.vmap(_hit_record)(origins, o_safe, d_safe, ok, hit, t)
     return RayHits(t=t, triangle=jnp.where(hit, prim, -1).astype(jnp.int32), point=point)
 
 
