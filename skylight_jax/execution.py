@@ -48,6 +48,7 @@ __all__ = [
     "policy",
     "mesh",
     "compiled",
+    "host_only",
     "Executable",
     "compile_count",
     "clear_cache",
@@ -142,6 +143,14 @@ def _policy(platform: str, n_devices: int, _env: str) -> Policy:
     sizes = _CPU_SIZES if platform == "cpu" else _ACCELERATOR_SIZES
     return Policy(platform=platform, n_devices=n_devices,
                   compile_on_one_core=_one_core_wanted(platform), **sizes)
+
+
+def host_only(name: str, kernel: str, *xs, why: str = "") -> None:
+    """Raises TypeError when the host wrapper `name` gets traced arguments (inside jit or
+    vmap), naming the jittable `kernel` to call there; host wrappers never change behaviour
+    under jit."""
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs)):
+        raise TypeError(f"{name} is a host function{why}; inside jit or vmap call {kernel}")
 
 
 def mesh(devices=None, axis: str = RAYS) -> Mesh | None:

@@ -243,9 +243,7 @@ def score_views(model, poses, *, grid: VoxelGrid, spec, gain: str = "first", dep
     depend on either. Compiled once per signature through `execution.compiled`; with traced
     arguments (inside jit) it raises TypeError: call `score_views_jit` there.
     """
-    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((model, poses))):
-        raise TypeError("planning.score_views is a host function; inside jit or vmap call "
-                        "planning.score_views_jit")
+    execution.host_only("planning.score_views", "planning.score_views_jit", model, poses)
     kw = dict(grid=grid, spec=spec, gain=gain, depth=depth, chunk_size=chunk_size,
               ray_chunk=_ray_chunk(ray_chunk, spec))
     return execution.compiled(score_views_jit, model, poses, **kw)(model, poses, **kw)

@@ -602,10 +602,8 @@ def cast_rays(
     validates on the host and raises TypeError with traced arguments; inside `jit` / `vmap`
     call `trace` instead. Returns `RayHits` of jax arrays.
     """
-    if any(isinstance(x, jax.core.Tracer)
-           for x in jax.tree_util.tree_leaves((bvh, origins, directions, max_range))):
-        raise TypeError("raycast.cast_rays is a host function (it checks its inputs and picks "
-                        "backend and devices); inside jit or vmap call raycast.trace")
+    execution.host_only("raycast.cast_rays", "raycast.trace", bvh, origins, directions,
+                        max_range, why=" (it checks its inputs and picks backend and devices)")
     if not isinstance(bvh, Bvh):
         raise ValueError(f"cast_rays.bvh must be a Bvh from build_bvh, got {type(bvh).__name__}")
     o_shape, d_shape = np.shape(origins), np.shape(directions)

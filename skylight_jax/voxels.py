@@ -167,9 +167,8 @@ def default_max_steps(grid: VoxelGrid) -> int:
 
 def _host_only(where: str, kernel: str, *xs) -> None:
     """Raises TypeError when a host wrapper gets traced arguments (inside jit / vmap)."""
-    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs)):
-        raise TypeError(f"voxels.{where} is a host function (it checks its inputs and returns "
-                        f"host values); inside jit or vmap call voxels.{kernel}")
+    execution.host_only(f"voxels.{where}", f"voxels.{kernel}", *xs,
+                        why=" (it checks its inputs and returns host values)")
 
 
 # --------------------------------------------------------------------------------------------
