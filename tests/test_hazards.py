@@ -1,0 +1,446 @@
+"""Hazard maps (hazards.py): thresholds on synthetic slopes, steps, rocks and unknown cells,
+the keep-out disk, vmap over thresholds and maps, the voxel and scene surfaces, and the
+scene's rocks as an independent reference."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from skylight_jax import checks, hazards, paths, voxels
+from skylight_jax.errors import ConfigError
+from skylight_jax.grid import VoxelGrid
+from skylight_jax.hazards import (
+    FLAG_KEEPOUT,
+    FLAG_SLOPE,
+    FLAG_STEP,
+    FLAG_UNKNOWN,
+    HazardMap,
+    MapFrame,
+    TerrainConfig,
+)
+
+N = 40
+CELL = 0.5
+FRAME = MapFrame(x0=0.25, y0=0.25, cell=CELL, nx=N, ny=N)
+CFG = TerrainConfig()
+FAR = (1e3, 1e3)  # a keep-out disk off the map
+XY = FRAME.centers()
+FIT_K, FOOT_K = hazards.window_cells(CFG, CELL)
+INTERIOR = (slice(FIT_K, N - FIT_K), slice(FIT_K, N - FIT_K))
+
+
+def _map(height, known=None, cfg=CFG, *, center=FAR, radius=1.0, q=0.0) -> HazardMap:
+    known = np.ones(FRAME.shape, bool) if known is None else known
+    return hazards.hazard_map(height, known, FRAME, cfg, keepout_center=center,
+                              keepout_radius=radius, quantization_m=q)
+
+
+# The kernel with the default windows, for maps the host wrapper refuses (nothing passable).
+_kernel = functools.partial(hazards.hazard_map_jit, frame=FRAME, fit_k=FIT_K, foot_k=FOOT_K,
+                            unknown_impassable=False)
+
+
+def _kernel_map(height, slope=20.0, step=0.25, unknown_cost=2.0, q=0.0):
+    return _kernel(np.float32(height), np.ones(FRAME.shape, bool), slope, step, unknown_cost,
+                   q, jnp.asarray(FAR, jnp.float32), 1.0)
+
+
+def _plane(deg, azimuth):
+    g = np.tan(np.radians(deg))
+    return g * (np.cos(azimuth) * XY[..., 0] + np.sin(azimuth) * XY[..., 1])
+
+
+def test_window_cells_round_to_odd_cells():
+    assert hazards.window_cells(CFG, 0.5) == (2, 1)  # 2.5 m -> 5 cells, 1 m -> 3 cells
+    assert hazards.window_cells(CFG, 0.25) == (5, 2)  # 2.5 m -> 11 cells, 1 m -> 5 cells
+    assert hazards.window_cells(TerrainConfig(slope_window_m=0.1), 1.0) == (1, 1)
+
+
+def test_flat_ground_has_no_flags_and_unit_cost():
+    hm = _map(np.full(FRAME.shape, 3.7))
+    assert not np.asarray(hm.flags).any()
+    np.testing.assert_allclose(np.asarray(hm.cost), 1.0)
+    np.testing.assert_allclose(np.asarray(hm.slope_deg), 0.0, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(hm.step_m), 0.0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(hm.height), 3.7, rtol=1e-6)
+
+
+@pytest.mark.parametrize("azimuth", [0.0, 0.7, 2.5])
+def test_inclined_planes_slope_and_flag(azimuth):
+    for deg, flagged in ((10.0, False), (30.0, True)):
+        hm = _kernel_map(_plane(deg, azimuth))
+        slope = np.asarray(hm.slope_deg)
+        np.testing.assert_allclose(slope, deg, atol=0.5)
+        flags = np.asarray(hm.flags)
+        assert np.all(((flags & FLAG_SLOPE) > 0) == flagged)
+        assert not (flags & FLAG_STEP).any()  # a plane is no step at any slope
+        cost = np.asarray(hm.cost)
+        if flagged:
+            assert np.all(np.isinf(cost))
+        else:
+            np.testing.assert_allclose(cost, 1 / np.cos(np.radians(deg)), rtol=1e-3)
+
+
+@pytest.mark.parametrize("azimuth", [0.0, 1.1])
+def test_step_on_a_slope_is_measured_against_the_slope(azimuth):
+    # 15 deg ground (a raw max - min over 1.5 m would read 0.4 m) with a 0.3 m ledge at x = 10
+    z = _plane(15.0, azimuth) + np.where(XY[..., 0] > 10.0, 0.3, 0.0)
+    hm = _map(z)
+    step = np.asarray(hm.flags)[:, N // 2] & FLAG_STEP
+    assert set(np.flatnonzero(step)) == {19, 20}
+
+
+@pytest.mark.parametrize(("height", "flagged"), [(0.3, True), (0.2, False)])
+def test_single_step_edge(height, flagged):
+    edge = 20  # cells i >= 20 are raised
+    z = np.where(np.arange(N)[:, None] >= edge, height, 0.0) * np.ones((1, N))
+    hm = _map(z)
+    flags = np.asarray(hm.flags)
+    step_cols = set(np.flatnonzero((flags & FLAG_STEP).any(axis=1)))
+    if flagged:
+        # the cells whose footprint (3 cells at 0.5 m) straddles the edge, and no others
+        assert step_cols == {edge - 1, edge}
+        assert np.all(flags[edge - 1:edge + 1] & FLAG_STEP)
+        np.testing.assert_allclose(np.asarray(hm.step_m)[edge - 1:edge + 1], height,
+                                   atol=1e-5)
+        assert np.all(np.isinf(np.asarray(hm.cost)[edge - 1:edge + 1]))
+    else:
+        assert not step_cols
+    assert not (flags & FLAG_SLOPE).any()
+
+
+@pytest.mark.parametrize(("height", "flagged"), [(0.3, True), (0.2, False)])
+def test_single_box_rock(height, flagged):
+    z = np.zeros(FRAME.shape)
+    z[18:20, 24:26] = height  # a 1 m x 1 m box
+    flags = np.asarray(_map(z).flags)
+    step = (flags & FLAG_STEP) > 0
+    if flagged:
+        expect = np.zeros(FRAME.shape, bool)
+        expect[18 - FOOT_K:20 + FOOT_K, 24 - FOOT_K:26 + FOOT_K] = True
+        np.testing.assert_array_equal(step, expect)
+    else:
+        assert not step.any()
+    assert not (flags & FLAG_SLOPE).any()
+
+
+@pytest.mark.parametrize("policy", ["cost", "impassable"])
+def test_unknown_cells(policy):
+    cfg = TerrainConfig(unknown=policy, unknown_cost=3.0)
+    z = _plane(10.0, 0.3)
+    known = np.ones(FRAME.shape, bool)
+    known[10:14, 20:23] = False
+    z_in = np.where(known, z, np.nan)  # nan in unknown cells is allowed
+    hm = _map(z_in, known, cfg)
+    flags = np.asarray(hm.flags)
+    np.testing.assert_array_equal((flags & FLAG_UNKNOWN) > 0, ~known)
+    assert not (flags & (FLAG_SLOPE | FLAG_STEP)).any()
+    hole = ~known
+    # slope and height of the hole from its known neighbours (the plane)
+    np.testing.assert_allclose(np.asarray(hm.slope_deg)[hole], 10.0, atol=0.5)
+    np.testing.assert_allclose(np.asarray(hm.height)[hole], z[hole], atol=1e-3)
+    cost = np.asarray(hm.cost)
+    sec = 1 / np.cos(np.radians(10.0))
+    if policy == "cost":
+        np.testing.assert_allclose(cost[hole], 3.0 * sec, rtol=1e-3)
+    else:
+        assert np.all(np.isinf(cost[hole]))
+    np.testing.assert_allclose(cost[known], sec, rtol=1e-3)
+    assert not np.asarray(hm.known)[hole].any()
+
+
+def test_unknown_far_from_data_is_nan_height_and_unknown_plane_cells():
+    known = np.zeros(FRAME.shape, bool)
+    known[0:6, 0:6] = True
+    known[30, 30] = True  # an isolated cell: no plane can be fitted around it
+    hm = _map(np.zeros(FRAME.shape), known)
+    assert np.isnan(np.asarray(hm.height)[20, 20])
+    flags = np.asarray(hm.flags)
+    assert flags[30, 30] & FLAG_UNKNOWN
+    assert not flags[2, 2] & FLAG_UNKNOWN
+
+
+def test_all_unknown_impassable_is_refused():
+    cfg = TerrainConfig(unknown="impassable")
+    with pytest.raises(ConfigError, match=r"no passable cell.*1600 unknown"):
+        _map(np.zeros(FRAME.shape), np.zeros(FRAME.shape, bool), cfg)
+    # with the cost policy the same map is usable
+    hm = _map(np.zeros(FRAME.shape), np.zeros(FRAME.shape, bool))
+    np.testing.assert_allclose(np.asarray(hm.cost), CFG.unknown_cost)
+
+
+def test_keepout_disk():
+    center, radius = (7.3, 11.1), 4.2
+    hm = _map(np.zeros(FRAME.shape), center=center, radius=radius)
+    inside = np.hypot(XY[..., 0] - center[0], XY[..., 1] - center[1]) < radius
+    flags = np.asarray(hm.flags)
+    np.testing.assert_array_equal((flags & FLAG_KEEPOUT) > 0, inside)
+    np.testing.assert_array_equal(np.isinf(np.asarray(hm.cost)), inside)
+    assert inside.sum() > 150
+
+
+def test_unknown_map():
+    r = paths.keepout_radius(3.0, 2.0)
+    hm = hazards.unknown_map(FRAME, CFG, keepout_center=(10.0, 10.0), keepout_radius=r)
+    inside = np.hypot(XY[..., 0] - 10.0, XY[..., 1] - 10.0) < r
+    flags = np.asarray(hm.flags)
+    assert np.all(flags & FLAG_UNKNOWN)
+    np.testing.assert_array_equal((flags & FLAG_KEEPOUT) > 0, inside)
+    cost = np.asarray(hm.cost)
+    np.testing.assert_array_equal(cost[~inside], 1.0)
+    assert np.all(np.isinf(cost[inside]))
+    with pytest.raises(ConfigError, match="no passable cell"):
+        hazards.unknown_map(FRAME, CFG, keepout_center=(10.0, 10.0), keepout_radius=100.0)
+
+
+def _rough_scene_map(seed=0):
+    rng = np.random.default_rng(seed)
+    z = _plane(12.0, 0.4) + 0.05 * rng.standard_normal(FRAME.shape)
+    z[rng.random(FRAME.shape) < 0.01] += 0.4  # rocks
+    return z
+
+
+def test_vmap_over_thresholds_equals_separate_calls():
+    z = np.float32(_rough_scene_map())
+    known = np.ones(FRAME.shape, bool)
+    known[5:8, 5:30] = False
+    slopes = jnp.asarray([10.0, 15.0, 25.0])
+    steps = jnp.asarray([0.1, 0.25, 0.5])
+    costs = jnp.asarray([1.0, 2.0, 4.0])
+    center = jnp.asarray([10.0, 10.0], jnp.float32)
+    batched = jax.vmap(_kernel, in_axes=(None, None, 0, 0, 0, None, None, None))(
+        z, known, slopes, steps, costs, 0.0, center, 3.0)
+    flag_sets = set()
+    for b in range(3):
+        one = _kernel(z, known, slopes[b], steps[b], costs[b], 0.0, center, 3.0)
+        for name, x, y in zip(HazardMap._fields, batched, one, strict=True):
+            # float32 round-off may differ between the fused batched and single programs
+            np.testing.assert_allclose(np.asarray(x)[b], np.asarray(y), rtol=1e-5, atol=1e-6,
+                                       err_msg=name)
+        flag_sets.add(np.asarray(one.flags).tobytes())
+    assert len(flag_sets) == 3  # the thresholds really differ in effect
+
+
+def test_host_wrapper_does_not_retrace_per_threshold():
+    z = _rough_scene_map(1)
+    _map(z)
+    before = hazards.hazard_map_jit._cache_size()
+    for slope in (12.0, 18.0, 30.0):
+        _map(z, cfg=TerrainConfig(max_slope_deg=slope, max_step_m=slope / 60))
+    assert hazards.hazard_map_jit._cache_size() == before
+
+
+GRID = VoxelGrid((0.0, 0.0, -2.0), CELL, (N, N, 16))
+
+
+def _voxelize(height):
+    """A voxel model whose surface voxel in each column holds `height` (nan: none)."""
+    model = np.full(GRID.shape, voxels.UNSEEN, np.uint8)
+    k = np.floor((height - GRID.origin[2]) / CELL)
+    ok = np.isfinite(k)
+    i, j = np.nonzero(ok)
+    kk = k[ok].astype(int)
+    model[i, j, kk] = voxels.OCCUPIED
+    below = np.arange(GRID.shape[2])[None, None, :] < np.where(ok, k, -1)[..., None]
+    model[below & (model == voxels.UNSEEN)] = voxels.OCCUPIED  # the ground beneath
+    return model
+
+
+def test_surface_from_model_hand_built():
+    model = np.full((3, 2, 5), voxels.UNSEEN, np.uint8)
+    model[0, 0, 1] = voxels.OCCUPIED
+    model[0, 1, [0, 3]] = voxels.OCCUPIED  # the highest OCCUPIED counts
+    model[0, 1, 4] = voxels.EMPTY
+    model[1, 0, :] = voxels.EMPTY  # seen empty: still no surface
+    model[2, 1, 4] = voxels.OCCUPIED
+    grid = VoxelGrid((-1.0, 2.0, 10.0), 0.5, (3, 2, 5))
+    height, known = jax.device_get(hazards.surface_from_model(jnp.asarray(model), grid))
+    expect = np.array([[10.75, 11.75], [np.nan, np.nan], [np.nan, 12.25]], np.float32)
+    np.testing.assert_array_equal(known, np.isfinite(expect))
+    np.testing.assert_allclose(height, expect)
+    assert height.dtype == np.float32
+    # bool ground truth reads the same
+    h_bool, k_bool = hazards.surface_from_model(jnp.asarray(model == voxels.OCCUPIED), grid)
+    np.testing.assert_array_equal(np.asarray(k_bool), known)
+    # vmapped over a batch of models
+    batch = np.stack([model, np.roll(model, 1, axis=0)])
+    hb, kb = jax.vmap(lambda m: hazards.surface_from_model(m, grid))(jnp.asarray(batch))
+    np.testing.assert_allclose(np.asarray(hb)[1], np.roll(expect, 1, axis=0))
+    with pytest.raises(ConfigError, match="grid's shape"):
+        hazards.surface_from_model(jnp.asarray(model[:2]), grid)
+
+
+def test_quantization_allowance_on_voxel_planes():
+    rng = np.random.default_rng(3)
+    raw_steps = 0
+    for _ in range(6):
+        deg, az, off = rng.uniform(2.0, 18.0), rng.uniform(0, 2 * np.pi), rng.uniform(0, 0.5)
+        z = _plane(deg, az) * 0.5 + off  # stays inside the grid's 8 m of z
+        model = _voxelize(z)
+        hm = hazards.model_hazard_map(model, GRID, CFG, keepout_center=FAR, keepout_radius=1.0)
+        assert not (np.asarray(hm.flags) & FLAG_STEP).any()
+        height, known = hazards.surface_from_model(jnp.asarray(model), GRID)
+        raw = _map(np.asarray(height), np.asarray(known), q=0.0)
+        raw_steps += int(np.count_nonzero(np.asarray(raw.flags) & FLAG_STEP))
+    assert raw_steps > 0  # without the allowance the voxel staircase reads as steps
+
+
+def test_model_hazard_map_sees_a_voxel_high_rock():
+    z = np.full(FRAME.shape, 0.1)
+    z[20, 20] = 1.1  # two voxels above the ground
+    hm = hazards.model_hazard_map(_voxelize(z), GRID, CFG, keepout_center=FAR,
+                                  keepout_radius=1.0)
+    flags = np.asarray(hm.flags)
+    assert flags[20, 20] & FLAG_STEP and flags[21, 19] & FLAG_STEP
+    assert not flags[23, 20] & FLAG_STEP
+
+
+@pytest.fixture(scope="module")
+def small_scene():
+    from skylight_jax.scene import SceneConfig, make_scene
+
+    # flat ground with rocks only (no roughness, no craters), so the rocks are the only steps;
+    # the paper's 0.5 m lattice, and rocks of D <= 1 m, which raise their own post only
+    return make_scene(SceneConfig.small(spacing=0.5, rock_d_max=1.0, roughness_rms=0.0,
+                                        crater_a=0.0))
+
+
+def _scene_frame(scene, cell):
+    (xmin, ymin), (xmax, ymax) = scene.target_bounds
+    return MapFrame(xmin + cell / 2, ymin + cell / 2, cell, int(round((xmax - xmin) / cell)),
+                    int(round((ymax - ymin) / cell)))
+
+
+def test_surface_from_scene(small_scene):
+    scene = small_scene
+    frame = _scene_frame(scene, 0.5)
+    height, known = hazards.surface_from_scene(scene, frame)
+    assert known.all() and height.shape == frame.shape and height.dtype == np.float32
+    c = frame.centers()
+    dist = np.hypot(c[..., 0] - scene.pit_center[0], c[..., 1] - scene.pit_center[1])
+    out = dist > scene.pit_radius + frame.cell
+    # outside the rim: the terrain's maximum over the cell, never below its centre sample
+    centre = scene.terrain.sample(c[..., 0], c[..., 1])
+    assert np.all(height[out] >= centre[out] - 1e-5)
+    # a rock on a lattice post at a cell corner raises every cell around that corner
+    usable = frame.inside(scene.rocks[:, :2]) & out[tuple(frame.cell_of(scene.rocks[:, :2]).T)]
+    rock = scene.rocks[np.argmax(np.where(usable, scene.rocks[:, 2], 0.0))]
+    for dx in (-0.25, 0.25):
+        for dy in (-0.25, 0.25):
+            i, j = frame.cell_of(rock[:2] + (dx, dy))
+            assert height[i, j] >= scene.terrain.sample(rock[0], rock[1]) - 1e-5
+    # inside the rim: the pit floor
+    assert np.all(height[dist < scene.pit_radius - frame.cell] < -scene.pit_depth / 2)
+
+
+def test_truth_map_flags_exactly_the_tall_rocks(small_scene):
+    """Independent reference: the scene's rock list. Rocks are snapped to lattice posts and
+    (at D <= 1 m on the 0.5 m lattice) raise that post only, by 0.5 D, so on a map whose cells
+    have the lattice's size every post taller than max_step must make a STEP at the cell of
+    the rock's centre, and no STEP may lie farther than the footprint from such a post."""
+    scene = small_scene
+    h = scene.config.lattice_spacing
+    frame = _scene_frame(scene, h)
+    r = paths.keepout_radius(scene.pit_radius, 7.5)
+    hm = hazards.truth_hazard_map(scene, frame, CFG, keepout_center=scene.pit_center,
+                                  keepout_radius=r)
+    posts, inverse = np.unique(np.rint(scene.rocks[:, :2] / h).astype(int), axis=0,
+                               return_inverse=True)
+    post_height = np.bincount(inverse.ravel(), weights=scene.config.rock_height_ratio
+                              * scene.rocks[:, 2])
+    post_xy = posts * h
+    rim = scene.pit_radius + 3 * h
+    on_map = frame.inside(post_xy) & (np.hypot(*(post_xy - scene.pit_center).T) > rim)
+    flags = np.asarray(hm.flags)
+    tall = on_map & (post_height > CFG.max_step_m + 0.02)
+    assert tall.sum() >= 5
+    ij = frame.cell_of(post_xy[tall])
+    hit = flags[ij[:, 0], ij[:, 1]] & FLAG_STEP
+    assert np.all(hit), post_xy[tall][hit == 0]
+    # no false STEP: each STEP cell off the rim has a tall post within its footprint window
+    c = frame.centers()
+    step_cells = c[((flags & FLAG_STEP) > 0)
+                   & (np.hypot(c[..., 0] - scene.pit_center[0], c[..., 1]
+                               - scene.pit_center[1]) > rim + 2 * h)]
+    near = post_xy[post_height > CFG.max_step_m - 0.02]
+    reach = (FOOT_K + 0.5) * h + 1e-6
+    cheb = np.max(np.abs(step_cells[:, None, :] - near[None, :, :]), axis=-1)
+    assert np.all(cheb.min(axis=1) <= reach)
+    assert len(step_cells) >= 4 * tall.sum()  # the 2 x 2 cells around each tall post
+    assert not (flags & FLAG_SLOPE)[np.isfinite(np.asarray(hm.height))].all()
+
+
+def test_bad_inputs_name_the_field():
+    z = np.zeros(FRAME.shape)
+    with pytest.raises(ConfigError, match="height must be finite in known cells"):
+        bad = z.copy()
+        bad[3, 3] = np.nan
+        _map(bad)
+    with pytest.raises(ConfigError, match=r"height must have the frame's shape \(40, 40\)"):
+        _map(np.zeros((40, 39)), np.ones((40, 39), bool))
+    with pytest.raises(ConfigError, match="known must be a bool"):
+        _map(z, np.ones(FRAME.shape, np.uint8))
+    with pytest.raises(ConfigError, match="keepout_center"):
+        _map(z, center=(np.nan, 0.0))
+    with pytest.raises(ConfigError, match="keepout_radius"):
+        _map(z, radius=-1.0)
+    with pytest.raises(ConfigError, match="quantization_m"):
+        _map(z, q=np.inf)
+    with pytest.raises(ConfigError, match="must be a TerrainConfig"):
+        hazards.hazard_map(z, np.ones(FRAME.shape, bool), FRAME, {"max_slope_deg": 3},
+                           keepout_center=FAR, keepout_radius=1.0)
+    with pytest.raises(TypeError, match="hazard_map_jit"):
+        jax.jit(lambda h: _map(h))(z)
+
+
+@pytest.mark.parametrize(("field", "value"), [
+    ("max_slope_deg", float("nan")), ("max_slope_deg", 0.0), ("max_slope_deg", 91.0),
+    ("max_step_m", float("inf")), ("max_step_m", 0.0), ("footprint_m", -1.0),
+    ("slope_window_m", 0.0), ("slope_window_m", float("nan")), ("unknown", "maybe"),
+    ("unknown_cost", 0.5), ("unknown_cost", float("nan")), ("connectivity", 4),
+    ("connectivity", True), ("connectivity", 8.0), ("detection_range_m", 0.0),
+    ("snap_radius_m", -0.1), ("execute", "yes"),
+])
+def test_terrain_config_validation(field, value):
+    with pytest.raises(ConfigError, match=f"TerrainConfig.{field} must be") as info:
+        TerrainConfig(**{field: value})
+    assert "\n" not in str(info.value)
+
+
+def test_terrain_config_resolved():
+    cfg = TerrainConfig()
+    assert cfg.slope_window_m is None
+    assert cfg.resolved().slope_window_m == hazards.SLOPE_WINDOW_MIN_M
+    assert TerrainConfig(footprint_m=3.0).resolved().slope_window_m == 3.0
+    assert TerrainConfig(slope_window_m=1.0).resolved().slope_window_m == 1.0
+    assert checks.derived(cfg) == {"slope_window_m": 2.5}
+    r = cfg.resolved()
+    assert r.resolved() is r and hash(r) == hash(TerrainConfig(slope_window_m=2.5))
+    assert TerrainConfig(connectivity=8).connectivity == 8
+
+
+def test_map_frame():
+    grid = VoxelGrid((-10.0, 4.0, -3.0), 0.5, (8, 6, 3))
+    f = MapFrame.from_grid(grid)
+    assert f == MapFrame(-9.75, 4.25, 0.5, 8, 6) and hash(f) == hash(MapFrame(-9.75, 4.25,
+                                                                              0.5, 8, 6))
+    c = f.centers()
+    assert c.shape == (8, 6, 2) and c.dtype == np.float64
+    np.testing.assert_allclose(c[:, 0, 0], grid.centers(0))
+    np.testing.assert_allclose(c[0, :, 1], grid.centers(1))
+    ij = np.array([[0, 0], [7, 5], [3, 2]])
+    np.testing.assert_array_equal(f.cell_of(f.to_xy(ij)), ij)
+    np.testing.assert_array_equal(f.cell_of(f.to_xy(ij) + 0.24), ij)
+    pts = np.array([[-10.0, 4.0], [-6.01, 6.99], [-6.0, 5.0], [-10.01, 5.0]])
+    np.testing.assert_array_equal(f.inside(pts), [True, True, False, False])
+    np.testing.assert_array_equal(f.cell_of(pts), [[0, 0], [7, 5], [7, 2], [0, 2]])
+    assert f.cell_of(pts).dtype == np.int64
+    with pytest.raises(ConfigError, match="MapFrame.cell"):
+        MapFrame(0.0, 0.0, 0.0, 3, 3)
+    with pytest.raises(ConfigError, match="MapFrame.nx"):
+        MapFrame(0.0, 0.0, 1.0, 0, 3)
