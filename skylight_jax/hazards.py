@@ -20,16 +20,19 @@ slope: a least-squares plane ``z = a x + b y + c`` fitted to the known cells of 
     ``(2 fit_k + 1)^2`` window around the cell: the window is ``slope_window_m`` wide,
     rounded to an odd number of cells, at least 3 (``fit_k = max(1, round((slope_window_m /
     cell - 1) / 2))``, halves up); ``slope_deg = atan(hypot(a, b))``. The window sums are
-    separable sums of shifted arrays (O(cells x fit_k), no loop over cells, jittable). An
-    unknown cell gets the slope of its known neighbours (used in its cost), never a SLOPE
-    flag of its own. A known cell whose window holds too few known cells to determine a plane
-    (fewer than three, or all on one line) counts as UNKNOWN: nothing can be said of its tilt.
+    separable sums of ``u^p v^q`` times the known mask and heights (u, v the cell offsets in
+    the window: local coordinates keep float32 exact), O(cells x fit_k), jittable, no loop
+    over cells. An unknown cell gets the slope of its known neighbours (used in its cost),
+    never a SLOPE flag of its own. A known cell whose window holds too few known cells to
+    determine a plane (fewer than three, or all on one line) counts as UNKNOWN: nothing can
+    be said of its tilt.
     Why a window wider than the footprint: a voxel model's heights are a staircase of
-    voxel-high treads, and a plane fitted over 3 cells reads that staircase as slope (on the
-    paper scene a 1.5 m window flags 33 % of the voxel map as too steep where the true
-    terrain has 9 %); from 2.5 m (5 cells of 0.5 m) the voxel map's steep share matches the
-    truth's and it flags < 1 % of the truly safe cells (the measurement is in the report of
-    issue 13; `TerrainConfig.slope_window_m`).
+    voxel-high treads, and a plane fitted over 3 cells reads the staircase as slope. On the
+    paper scene (0.5 m voxels, ground-truth voxels against the true terrain, outside the
+    keep-out) a 3-cell (1.5 m) window makes 33 % of the voxel map too steep where the true
+    terrain has 9 %; with 5 cells (2.5 m) the shares are 6.3 % and 5.7 % and the voxel map
+    flags 0.7 % of the cells the true map calls safe; wider windows lower that to 0.1 % but
+    flatten the crater walls (the true steep share falls to 3 % at 9 cells).
 step: the range (max - min), over the footprint window ``(2 foot_k + 1)^2`` (``footprint_m``
     rounded to an odd number of cells the same way, at least 3), of the known heights minus
     the plane through the cell with the local gradient (below), less ``quantization_m``
@@ -338,32 +341,46 @@ def surface_from_scene(scene, frame: MapFrame, samples: int = 3) -> tuple[np.nda
 
 
 def _shift(x, t: int, axis: int):
-    """y[i] = x[i + t] along `axis`, zero outside (static t)."""
+    """y[i] = x[i + t] along `axis`, zero (False) outside (static t)."""
     n = x.shape[axis]
     if abs(t) >= n:
         return jnp.zeros_like(x)
     pad = [(0, 0)] * x.ndim
     pad[axis] = (max(0, -t), max(0, t))
-    xp = jnp.pad(x, pad)
     start = max(0, t)
-    return jax.lax.slice_in_dim(xp, start, start + n, axis=axis)
+    return jax.lax.slice_in_dim(jnp.pad(x, pad), start, start + n, axis=axis)
 
 
-def _window_sum(x, lo: int, hi: int, power: int, axis: int):
-    """sum_{t=lo..hi} t^power x[i + t] along `axis` (zero outside): a 1-D pass of a
-    separable window sum of local moments."""
-    out = jnp.zeros_like(x)
+def _pass(xs, lo: int, hi: int, powers, axis: int):
+    """One separable pass: ``{p: sum_{t=lo..hi} t^p xs[..., i + t, ...]}`` along `axis` (of
+    the last two), zero outside. The array is padded once and the shifts are static slices,
+    which XLA fuses into one loop (cheap to compile, O(cells x window))."""
+    n = xs.shape[axis]
+    pad = [(0, 0)] * xs.ndim
+    pad[axis] = (max(0, -lo), max(0, hi))
+    xp = jnp.pad(xs, pad)
+    out = {p: jnp.zeros_like(xs) for p in powers}
     for t in range(lo, hi + 1):
-        if power and t == 0:
-            continue
-        out = out + (float(t) ** power) * _shift(x, t, axis)
+        sl = jax.lax.slice_in_dim(xp, t + max(0, -lo), t + max(0, -lo) + n, axis=axis)
+        for p in powers:
+            if p == 0 or t != 0:
+                out[p] = out[p] + (float(t) ** p) * sl
     return out
 
 
-def _moments(x, k: int, powers):
-    """{(p, q): sum over the (2k+1)^2 window of u^p v^q x}, u, v the cell offsets."""
-    rows = {p: _window_sum(x, -k, k, p, 0) for p in {p for p, _ in powers}}
-    return {(p, q): _window_sum(rows[p], -k, k, q, 1) for p, q in powers}
+def _window_sums(xs, xr: tuple[int, int], yr: tuple[int, int], moments) -> dict:
+    """``{(p, q): sum over u in xr, v in yr (inclusive) of u^p v^q xs[..., i + u, j + v]}``.
+
+    xs: (..., nx, ny) float32; u, v are cell offsets (local coordinates keep float32 exact
+    for the integer-valued mask sums). Separable: one pass along x per power p, then along
+    y, no loop over cells.
+    """
+    rows = _pass(xs, *xr, sorted({p for p, _ in moments}), xs.ndim - 2)
+    out = {}
+    for p in sorted({p for p, _ in moments}):
+        cols = _pass(rows[p], *yr, sorted({q for pp, q in moments if pp == p}), xs.ndim - 1)
+        out.update({(p, q): cols[q] for q in cols})
+    return out
 
 
 @functools.partial(jax.jit, static_argnames=("frame", "fit_k", "foot_k", "unknown_impassable"))
@@ -391,8 +408,8 @@ def hazard_map_jit(height, known, max_slope_deg, max_step_m, unknown_cost, quant
 
     # --- least-squares plane over the fit window, in cell units (u, v integer offsets)
     k = fit_k
-    mw = _moments(w, k, [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)])
-    mz = _moments(w * z, k, [(0, 0), (1, 0), (0, 1)])
+    mw = _window_sums(w, (-k, k), (-k, k), [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)])
+    mz = _window_sums(w * z, (-k, k), (-k, k), [(0, 0), (1, 0), (0, 1)])
     s00, s10, s01 = mw[0, 0], mw[1, 0], mw[0, 1]
     s20, s11, s02 = mw[2, 0], mw[1, 1], mw[0, 2]
     z00, z10, z01 = mz[0, 0], mz[1, 0], mz[0, 1]
@@ -424,22 +441,25 @@ def hazard_map_jit(height, known, max_slope_deg, max_step_m, unknown_cost, quant
     okx = known & _shift(known, 1, 0) & (jnp.abs(dzx) <= rise)
     oky = known & _shift(known, 1, 1) & (jnp.abs(dzy) <= rise)
     # differences between cells u and u + 1 lie in the window for u in [-k, k - 1]
-    k = fit_k
-    nx_ok = _window_sum(_window_sum(okx.astype(f32), -k, k - 1, 0, 0), -k, k, 0, 1)
-    sx = _window_sum(_window_sum(jnp.where(okx, dzx, 0.0), -k, k - 1, 0, 0), -k, k, 0, 1)
-    ny_ok = _window_sum(_window_sum(oky.astype(f32), -k, k, 0, 0), -k, k - 1, 0, 1)
-    sy = _window_sum(_window_sum(jnp.where(oky, dzy, 0.0), -k, k, 0, 0), -k, k - 1, 0, 1)
+    nx_ok, sx = _window_sums(jnp.stack([okx.astype(f32), jnp.where(okx, dzx, 0.0)]),
+                             (-k, k - 1), (-k, k), [(0, 0)])[0, 0]
+    ny_ok, sy = _window_sums(jnp.stack([oky.astype(f32), jnp.where(oky, dzy, 0.0)]),
+                             (-k, k), (-k, k - 1), [(0, 0)])[0, 0]
     gx = jnp.where(nx_ok > 0, sx / jnp.maximum(nx_ok, 1.0), a)
     gy = jnp.where(ny_ok > 0, sy / jnp.maximum(ny_ok, 1.0), b)
 
     # --- step: residual range over the footprint, never more than the raw range (module doc)
+    f = foot_k
+    nx, ny = z.shape
+    zp = jnp.pad(z, f)
+    kp = jnp.pad(known, f)
     hi = jnp.full(z.shape, -jnp.inf, f32)
     lo = jnp.full(z.shape, jnp.inf, f32)
     raw_hi, raw_lo = hi, lo
-    for u in range(-foot_k, foot_k + 1):
-        zu, ku = _shift(z, u, 0), _shift(known, u, 0)
-        for v in range(-foot_k, foot_k + 1):
-            zv, kv = _shift(zu, v, 1), _shift(ku, v, 1)
+    for u in range(-f, f + 1):
+        for v in range(-f, f + 1):
+            zv = jax.lax.slice(zp, (f + u, f + v), (f + u + nx, f + v + ny))
+            kv = jax.lax.slice(kp, (f + u, f + v), (f + u + nx, f + v + ny))
             r = zv - (gx * u + gy * v)
             hi = jnp.where(kv, jnp.maximum(hi, r), hi)
             lo = jnp.where(kv, jnp.minimum(lo, r), lo)

@@ -55,6 +55,22 @@ def _plane(deg, azimuth):
     return g * (np.cos(azimuth) * XY[..., 0] + np.sin(azimuth) * XY[..., 1])
 
 
+GRID = VoxelGrid((0.0, 0.0, -2.0), CELL, (N, N, 16))
+
+
+def _voxelize(height):
+    """A voxel model whose surface voxel in each column holds `height` (nan: none)."""
+    model = np.full(GRID.shape, voxels.UNSEEN, np.uint8)
+    k = np.floor((height - GRID.origin[2]) / CELL)
+    ok = np.isfinite(k)
+    i, j = np.nonzero(ok)
+    kk = k[ok].astype(int)
+    model[i, j, kk] = voxels.OCCUPIED
+    below = np.arange(GRID.shape[2])[None, None, :] < np.where(ok, k, -1)[..., None]
+    model[below & (model == voxels.UNSEEN)] = voxels.OCCUPIED  # the ground beneath
+    return model
+
+
 def test_window_cells_round_to_odd_cells():
     assert hazards.window_cells(CFG, 0.5) == (2, 1)  # 2.5 m -> 5 cells, 1 m -> 3 cells
     assert hazards.window_cells(CFG, 0.25) == (5, 2)  # 2.5 m -> 11 cells, 1 m -> 5 cells
@@ -226,6 +242,26 @@ def test_vmap_over_thresholds_equals_separate_calls():
     assert len(flag_sets) == 3  # the thresholds really differ in effect
 
 
+def test_vmap_over_models_equals_separate_calls():
+    models = np.stack([_voxelize(_rough_scene_map(s) * 0.3 + 1.0) for s in (4, 5)])
+    models[1, 10:15, 10:20] = voxels.EMPTY  # unknown columns in one of them
+    center = jnp.asarray(FAR, jnp.float32)
+
+    def one(model):
+        height, known = hazards.surface_from_model(model, GRID)
+        return _kernel(height, known, 20.0, 0.25, 2.0, CELL, center, 1.0)
+
+    batched = jax.vmap(one)(jnp.asarray(models))
+    for b in range(2):
+        single = hazards.model_hazard_map(models[b], GRID, CFG, keepout_center=FAR,
+                                          keepout_radius=1.0)
+        for name, x, y in zip(HazardMap._fields, batched, single, strict=True):
+            np.testing.assert_allclose(np.asarray(x)[b], np.asarray(y), rtol=1e-5, atol=1e-6,
+                                       err_msg=name)
+    assert np.asarray(batched.flags)[1, 12, 15] & FLAG_UNKNOWN
+    assert not np.asarray(batched.flags)[0, 12, 15] & FLAG_UNKNOWN
+
+
 def test_host_wrapper_does_not_retrace_per_threshold():
     z = _rough_scene_map(1)
     _map(z)
@@ -233,22 +269,6 @@ def test_host_wrapper_does_not_retrace_per_threshold():
     for slope in (12.0, 18.0, 30.0):
         _map(z, cfg=TerrainConfig(max_slope_deg=slope, max_step_m=slope / 60))
     assert hazards.hazard_map_jit._cache_size() == before
-
-
-GRID = VoxelGrid((0.0, 0.0, -2.0), CELL, (N, N, 16))
-
-
-def _voxelize(height):
-    """A voxel model whose surface voxel in each column holds `height` (nan: none)."""
-    model = np.full(GRID.shape, voxels.UNSEEN, np.uint8)
-    k = np.floor((height - GRID.origin[2]) / CELL)
-    ok = np.isfinite(k)
-    i, j = np.nonzero(ok)
-    kk = k[ok].astype(int)
-    model[i, j, kk] = voxels.OCCUPIED
-    below = np.arange(GRID.shape[2])[None, None, :] < np.where(ok, k, -1)[..., None]
-    model[below & (model == voxels.UNSEEN)] = voxels.OCCUPIED  # the ground beneath
-    return model
 
 
 def test_surface_from_model_hand_built():
