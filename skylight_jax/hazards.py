@@ -238,6 +238,7 @@ class MapFrame:
 
     @property
     def shape(self) -> tuple[int, int]:
+        """(nx, ny): the shape of every HazardMap field on this frame."""
         return (self.nx, self.ny)
 
     def centers(self) -> np.ndarray:
