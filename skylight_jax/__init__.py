@@ -12,14 +12,19 @@ __version__ = "0.1.0"
 
 from skylight_jax import (  # modules; render.render and render.sun_direction draw images
     accuracy,
+    driving,
     export,
+    geodesic,
+    hazards,
     noise,
     registration,
     render,
+    tours,
 )
 from skylight_jax.accuracy import false_occupied_rate, pose_error_stats, surface_error
 from skylight_jax.experiment import ExperimentConfig, Results, preset, run, write_run
 from skylight_jax.grid import VoxelGrid
+from skylight_jax.hazards import HazardMap, MapFrame, TerrainConfig
 from skylight_jax.missions import (
     LanderConfig,
     NaiveRoverConfig,
@@ -102,4 +107,5 @@ __all__ = [
     "Reference", "build_reference", "reference_from_model", "register", "register_many",
     "register_sequence", "apply_corrections", "false_occupied_rate", "surface_error",
     "pose_error_stats",
+    "driving", "geodesic", "hazards", "tours", "TerrainConfig", "MapFrame", "HazardMap",
 ]

@@ -65,6 +65,9 @@ def evaluate(scene, grid, truth, cfg, lander, rover, informed) -> dict:
                      "frames": int(np.shape(res.poses.pan)[0])}
         if key != "lander":
             scen[key]["path_length_m"] = res.path_length_m
+    terrain, paths_out = _terrain_record(scene, grid, cfg, rover, informed)
+    for key in ("rover", "combined"):
+        scen[key].update(terrain[key])
     scen["combined"]["rover_frames"] = int(np.sum(informed.source == 1))
     scen["combined"]["waypoints"] = int(len(informed.plan.waypoints))
     curves = {}
@@ -73,7 +76,7 @@ def evaluate(scene, grid, truth, cfg, lander, rover, informed) -> dict:
         rpos = np.asarray(rover.poses.position)
         o, p, v = rover.scans
         lengths, cov = coverage_curve(grid, truth, p, v, np.arange(len(v)) // n_r,
-                                      _cumulative_length(landing, rpos, center, radius))
+                                      _view_distances(rover, landing, rpos, center, radius))
         curves["naive"] = {"length_m": lengths, "coverage": cov}
         ipos = np.asarray(informed.plan.views.position).reshape(-1, 3)
         o, p, v = informed.scans
@@ -81,7 +84,7 @@ def evaluate(scene, grid, truth, cfg, lander, rover, informed) -> dict:
         frame = np.concatenate([np.full(n_lander_rays, -1),
                                 np.arange(len(v) - n_lander_rays) // n_r])
         lengths, cov = coverage_curve(grid, truth, p, v, frame,
-                                      _cumulative_length(landing, ipos, center, radius))
+                                      _view_distances(informed, landing, ipos, center, radius))
         curves["informed"] = {"length_m": lengths, "coverage": cov}
     plan = informed.plan
     plan_summary = {
@@ -93,7 +96,63 @@ def evaluate(scene, grid, truth, cfg, lander, rover, informed) -> dict:
         "greedy_order_path_length_m": float(plan.greedy_path_length_m),
         "records": {k: np.asarray(v).tolist() for k, v in plan.records.items()},
     }
-    return {"scenarios": scen, "curves": curves, "plan": plan_summary}
+    if plan.terrain is not None:
+        plan_summary["terrain"] = {"candidates_dropped": plan.terrain["dropped"],
+                                   "candidates_snapped": plan.terrain["snapped"]}
+    return {"scenarios": scen, "curves": curves, "plan": plan_summary, "paths": paths_out}
+
+
+def _view_distances(res, start, positions, center, radius) -> np.ndarray:
+    """Metres driven at each rover view: along the executed drive when there is one, else
+    along the keep-out-aware legs between the view positions."""
+    ex = res.execution
+    if ex is None:
+        return _cumulative_length(start, positions, center, radius)
+    return np.asarray(ex["drive"].stop_distance_m, np.float64)[ex["pose_waypoint"]]
+
+
+def _terrain_record(scene, grid, cfg, rover, informed):
+    """Per rover scenario: the planned and executed path facts of the terrain-aware rover
+    (issue 13), and the executed (or planned) polylines. Plans that were not executed are
+    still checked against the true hazard map: `hazard_cells_crossed` then counts the true
+    hazard cells the paper's straight legs run through."""
+    from skylight_jax import driving, hazards, paths
+
+    center = np.asarray(scene.pit_center, np.float64)[:2]
+    radius = paths.keepout_radius(float(scene.pit_radius), cfg.rover.keepout_width_m)
+    frame = driving.rover_frame(grid, rover.path[:1])
+    true_map = None
+    out, polylines = {}, {}
+    for key, res in (("rover", rover), ("combined", informed)):
+        ex = res.execution
+        rec = {}
+        if ex is not None:
+            d = ex["drive"]
+            true_map = ex["true_map"]
+            rec.update(planned_path_length_m=d.planned_length_m,
+                       predicted_coverage=ex["predicted_coverage"],
+                       hazard_cells_crossed=d.hazard_cells_crossed, reroutes=d.reroutes,
+                       views_skipped=ex["views_skipped"],
+                       waypoints_snapped=int(d.snapped.sum()),
+                       waypoints_skipped=int((~d.reached).sum()),
+                       start_in_hazard=d.start_in_hazard, executed=True)
+        else:
+            if true_map is None:
+                true_map = hazards.truth_hazard_map(scene, frame, cfg.terrain.resolved(),
+                                                    keepout_center=center,
+                                                    keepout_radius=radius)
+            rec.update(planned_path_length_m=res.path_length_m,
+                       predicted_coverage=res.coverage,
+                       hazard_cells_crossed=driving.hazard_cells_crossed(
+                           res.path, frame, true_map.cost, skip_first=True),
+                       reroutes=0, views_skipped=0, waypoints_snapped=0,
+                       waypoints_skipped=0, executed=False)
+        tour = res.plan.tour if res.plan is not None else None
+        rec["tour"] = ({k: tour[k] for k in ("nn_m", "optimized_m", "reference_m")} if tour
+                       else None)
+        out[key] = rec
+        polylines[key] = np.asarray(res.path, np.float64).round(3).tolist()
+    return out, polylines
 
 
 def results_table(summary: dict) -> str:
@@ -120,6 +179,31 @@ def results_table(summary: dict) -> str:
             f"| {label} | {100 * paper['coverage']:.0f}% | {100 * ours['coverage']:.1f}% | "
             + (f"{paper['path_length_m']:.0f} | {ours['path_length_m']:.0f} |" if has_path
                else "- | - |"))
+    executed = bool(sc["rover"].get("executed") or sc["combined"].get("executed"))
+    if executed:
+        lines[2] = lines[2].replace("| scenario |", "| scenario (rovers executed on the true "
+                                                    "terrain) |")
+        lines += ["", "| rover | planned path m | executed path m | predicted coverage | "
+                  "executed coverage | hazard cells crossed | re-routes | views skipped |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for label, key in (("naive rover", "rover"),
+                           ("informed rover (planned on the lander model)", "combined")):
+            r = sc[key]
+            lines.append(f"| {label} | {r['planned_path_length_m']:.0f} | "
+                         f"{r['path_length_m']:.0f} | {100 * r['predicted_coverage']:.1f}% | "
+                         f"{100 * r['coverage']:.1f}% | {r['hazard_cells_crossed']} | "
+                         f"{r['reroutes']} | {r['views_skipped']} |")
+    elif "hazard_cells_crossed" in sc["rover"]:
+        lines += ["", "True hazard cells the planned paths cross (a point rover on a plane, "
+                  f"not executed): naive {sc['rover']['hazard_cells_crossed']}, informed "
+                  f"{sc['combined']['hazard_cells_crossed']}."]
+    tour = sc["combined"].get("tour") or {}
+    if tour.get("optimized_m") is not None:
+        ref = tour.get("reference_m")
+        lines += ["", f"Informed tour: nearest neighbour {tour['nn_m']:.0f} m, 2-opt + Or-opt "
+                  f"{tour['optimized_m']:.0f} m"
+                  + (f", fast-tsp reference {ref:.0f} m" if ref is not None else "")
+                  + " (planning distances)."]
     if sc["rover"].get("path_length_m"):
         ratio = sc["combined"]["path_length_m"] / sc["rover"]["path_length_m"]
         lines.append("")

@@ -53,6 +53,7 @@ __all__ = [
     "compile_count",
     "clear_cache",
     "RAYS",
+    "GEODESIC_BACKENDS",
 ]
 
 # The mesh axis one call's rays are split along.
@@ -76,6 +77,14 @@ class Policy:
         rays (every device gets rays of every frame; neighbouring rays stay together).
     compile_on_one_core: compile loop kernels with the process on one CPU for the compile
         (XLA:CPU only; see the module docstring).
+    geodesic: who computes the rover's geodesic fields and distance matrices on the host
+        path (`geodesic.distance_field`, `geodesic.distance_matrix` with backend=...):
+        "scipy" (Dijkstra, scipy.sparse.csgraph) on the CPU, where one field of the 200 x 250
+        mission map takes ~5 ms against ~0.3 s for the JAX label-correcting kernel (it needs
+        12-20 whole-map sweeps on a map full of rocks, docs/BENCHMARKS.md); "jax" on
+        accelerators, where the kernel's whole-map array steps and a vmapped batch of sources
+        are what the device is good at. ``SKYLIGHT_GEODESIC=jax|scipy`` overrides it.
+    geodesic_batch: sources per vmapped call of the JAX distance matrix.
     """
 
     platform: str
@@ -86,6 +95,8 @@ class Policy:
     score_chunk_min: int
     deal_group: int
     compile_on_one_core: bool
+    geodesic: str
+    geodesic_batch: int
 
     def score_chunk_for(self, rays_per_view: int) -> int:
         """The lockstep ray chunk for scoring views of `rays_per_view` rays each: the rays of
@@ -98,9 +109,12 @@ class Policy:
 # the device and to amortise the kernel launches of each loop step; these are GPU defaults
 # chosen for a GPU, not measured on one (docs/BENCHMARKS.md says so).
 _CPU_SIZES = dict(ray_lanes=4096, carve_chunk=4096, score_chunk=4096, score_chunk_min=1024,
-                  deal_group=8)
+                  deal_group=8, geodesic="scipy", geodesic_batch=16)
 _ACCELERATOR_SIZES = dict(ray_lanes=1 << 18, carve_chunk=1 << 17, score_chunk=1 << 17,
-                          score_chunk_min=1 << 17, deal_group=8)
+                          score_chunk_min=1 << 17, deal_group=8, geodesic="jax",
+                          geodesic_batch=128)
+_ENV_GEODESIC = "SKYLIGHT_GEODESIC"
+GEODESIC_BACKENDS = ("jax", "scipy")
 _PLATFORMS = ("cpu", "gpu", "tpu")
 
 
@@ -123,7 +137,7 @@ def policy(platform: str | None = None, n_devices: int | None = None) -> Policy:
     """The execution policy for `platform` (default: JAX's default backend) and `n_devices`
     (default: that backend's local device count; 1 when the backend is not present).
 
-    Cached per (platform, device count, SKYLIGHT_ONE_CORE_COMPILE). Raises ConfigError for an
+    Cached per (platform, device count, SKYLIGHT_ONE_CORE_COMPILE, SKYLIGHT_GEODESIC). Raises ConfigError for an
     unknown platform or a device count < 1.
     """
     platform = jax.default_backend() if platform is None else str(platform).lower()
@@ -135,12 +149,18 @@ def policy(platform: str | None = None, n_devices: int | None = None) -> Policy:
         n_devices = _local_device_count(platform)
     if not (isinstance(n_devices, int | np.integer) and n_devices >= 1):
         raise ConfigError(f"n_devices must be an integer >= 1, got {n_devices!r}")
-    return _policy(platform, int(n_devices), os.environ.get(_ENV_ONE_CORE, "1").strip())
+    geo = os.environ.get(_ENV_GEODESIC, "").strip().lower()
+    if geo and geo not in GEODESIC_BACKENDS:
+        raise ConfigError(f"{_ENV_GEODESIC} must be one of {GEODESIC_BACKENDS} or unset, "
+                          f"got {geo!r}")
+    return _policy(platform, int(n_devices), os.environ.get(_ENV_ONE_CORE, "1").strip(), geo)
 
 
 @functools.cache
-def _policy(platform: str, n_devices: int, _env: str) -> Policy:
-    sizes = _CPU_SIZES if platform == "cpu" else _ACCELERATOR_SIZES
+def _policy(platform: str, n_devices: int, _env: str, geodesic: str) -> Policy:
+    sizes = dict(_CPU_SIZES if platform == "cpu" else _ACCELERATOR_SIZES)
+    if geodesic:
+        sizes["geodesic"] = geodesic
     return Policy(platform=platform, n_devices=n_devices,
                   compile_on_one_core=_one_core_wanted(platform), **sizes)
 

@@ -184,6 +184,7 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
         "paper": PAPER,
         "curves": evaluation["curves"],
         "plan": evaluation["plan"],
+        "paths": evaluation["paths"],
         "grid": grid.to_dict(),
         "scene": {"triangles": int(len(scene.mesh.faces)), "truth_voxels": int(gt.sum()),
                   "craters": int(len(scene.craters)), "rocks": int(len(scene.rocks))},

@@ -72,11 +72,13 @@ def write_figures(results, fdir) -> list[pathlib.Path]:
         xs, ys, z, scene.target_bounds, scene.pit_radius, fdir / "fig3_scene_top.png",
         keepout_width=cfg.rover.keepout_width_m,
         landing_site=np.asarray(lander.mission["lander"].landing_site)))
-    naive = rover.mission["rover"]
+    executed = rover.execution is not None
     out.append(plots.path_over_model(
-        rover.model, grid, naive.path, np.asarray(naive.poses.position)[:, :2],
+        rover.model, grid, rover.path, np.asarray(rover.poses.position)[:, :2],
         fdir / "fig6_naive_path.png",
-        title=f"Naive rover path ({rover.path_length_m:.0f} m) over the rover model",
+        title=(f"Naive rover path ({rover.path_length_m:.0f} m"
+               + (", executed on the true terrain" if executed else "")
+               + ") over the rover model"),
         pit_radius=scene.pit_radius, keepout_width=cfg.rover.keepout_width_m,
         positions_label="scan positions"))
     out.append(plots.path_over_model(
@@ -99,6 +101,7 @@ def write_figures(results, fdir) -> list[pathlib.Path]:
                                       PAPER["rover"]["coverage"]),
                       "lander + informed rover": (PAPER["combined"]["path_length_m"],
                                                   PAPER["combined"]["coverage"])}))
+    out += _terrain_figures(plots, fdir, art, cfg, scene, grid)
     # Fig. 5: a rover's-eye camera image of the skylight edge, and a lander view. The sun is
     # 25 deg up in the east-north-east, behind the rover (which looks west across the pit),
     # so the far wall is lit down to where the near rim's shadow falls.
@@ -135,3 +138,37 @@ def _view_arrows(plan) -> tuple[np.ndarray, np.ndarray]:
     _, first = np.unique(key, axis=0, return_index=True)
     first = np.sort(first)
     return xy[first], np.column_stack([np.cos(pan[first]), np.sin(pan[first])])
+
+
+def _terrain_figures(plots, fdir, art, cfg, scene, grid) -> list[pathlib.Path]:
+    """The terrain-aware rover's figures: each executed drive over its planning hazard map
+    (true hazards found on the ground marked), and the tour before / after optimisation."""
+    out = []
+    for key, label in (("combined", "Informed rover, planned on the lander model's hazard "
+                                    "map"),
+                       ("rover", "Naive rover (no prior map)")):
+        ex = art[key].execution
+        if ex is None:
+            continue
+        d = ex["drive"]
+        pm, tm = ex["plan_map"], ex["true_map"]
+        classes = plots.hazard_classes(pm.flags, pm.cost, tm.cost)
+        f = ex["frame"]
+        extent = (f.x0 - f.cell / 2, f.x0 + (f.nx - 0.5) * f.cell, f.y0 - f.cell / 2,
+                  f.y0 + (f.ny - 0.5) * f.cell)
+        out.append(plots.hazard_drive(
+            classes, extent, fdir / f"terrain_{'informed' if key == 'combined' else 'naive'}"
+            ".png", planned=d.planned_path, executed=d.path, reroutes=d.reroute_xy,
+            stops=d.stops, title=f"{label}: planned vs executed ({d.hazard_cells_crossed} "
+            "true hazard cells crossed)"))
+    tour = art["plan"].tour
+    if tour and "optimized" in tour.get("orders", {}):
+        orders = {"nearest neighbour (paper)": (tour["orders"]["nn"], tour["nn_m"]),
+                  "2-opt + Or-opt": (tour["orders"]["optimized"], tour["optimized_m"])}
+        ref = tour.get("reference_m")
+        out.append(plots.tour_plot(
+            tour["points"], orders, fdir / "tour.png",
+            title="Informed rover tour before / after optimisation"
+            + (f" (fast-tsp: {ref:.0f} m)" if ref is not None else ""),
+            pit_radius=scene.pit_radius, keepout_width=cfg.rover.keepout_width_m))
+    return out

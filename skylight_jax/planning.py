@@ -50,7 +50,8 @@ __all__ = [
 ]
 
 _GAINS = ("first", "depth")
-_DISTANCES = ("straight", "keepout")
+_DISTANCES = ("straight", "keepout", "terrain")
+_TOURS = ("nn", "opt")
 _VIEW_RULES = ("seeing", "all")
 
 
@@ -77,8 +78,15 @@ class PlannerConfig:
         unseen voxels are visible").
     min_distance_m: distance floor in the metric gain / distance, metres, so a candidate at
         the current position does not divide by zero.
-    distance: "straight" (the paper's metric: straight-line distance) or "keepout" (the
-        tangent-arc-tangent path length around the keep-out disk).
+    distance: "straight" (the paper's metric: straight-line distance), "keepout" (the
+        tangent-arc-tangent path length around the keep-out disk) or "terrain" (beyond the
+        paper: geodesic distance on the prior model's hazard map, `hazards` and `geodesic`;
+        candidates are moved to the nearest passable, reachable cell within
+        `TerrainConfig.snap_radius_m` or dropped, and score from the model's surface height
+        there plus the mast; the route follows the geodesics).
+    tour: "nn" (the paper: the chosen positions in greedy nearest-neighbour order from the
+        start) or "opt" (that order improved by 2-opt and Or-opt, `tours.optimize`, on the
+        same distances).
     views: "seeing" (keep a chosen position's views that contribute at least one newly seen
         voxel) or "all" (keep all 16).
     max_steps: static budget of greedy steps (the loop's fixed output size); hitting it with
@@ -107,6 +115,7 @@ class PlannerConfig:
     chunk_size: int = 128
     ray_chunk: int = 0
     ring_spacing_m: float = 0.0
+    tour: str = "nn"  # section 3.3: nearest neighbour
 
     def __post_init__(self):
         c = "PlannerConfig"
@@ -129,6 +138,7 @@ class PlannerConfig:
                               f"{self.depth}")
         choice(c, "distance", self.distance, _DISTANCES)
         choice(c, "views", self.views, _VIEW_RULES)
+        choice(c, "tour", self.tour, _TOURS)
 
     @property
     def n_views(self) -> int:
@@ -361,8 +371,9 @@ class GreedyResult(NamedTuple):
 
 
 @functools.partial(jax.jit, static_argnames=("n_voxels", "n_views", "max_steps", "keepout"))
-def greedy_select(ids, view_of, positions, start, center, radius, min_gain, min_distance, *,
-                  n_voxels: int, n_views: int, max_steps: int, keepout: bool = False):
+def greedy_select(ids, view_of, positions, start, center, radius, min_gain, min_distance,
+                  dist_rows=None, *, n_voxels: int, n_views: int, max_steps: int,
+                  keepout: bool = False):
     """Greedy next-best-view selection over padded per-position voxel ids.
 
     ids: (P, K) int32 distinct flat voxel ids per position (-1 = padding), ids < n_voxels.
@@ -371,6 +382,9 @@ def greedy_select(ids, view_of, positions, start, center, radius, min_gain, min_
     center (2,), radius: the keep-out disk, used when `keepout` (else straight distances).
     min_gain: int, stop when no position newly sees this many voxels.
     min_distance: float, metres, the distance floor of the metric.
+    dist_rows: optional (P + 1, P) float distances, metres: row 0 from the start, row i + 1
+        from position i (e.g. geodesics on a hazard map, `geodesic.distance_matrix`); used
+        instead of straight / keep-out distances when given. +inf: unreachable (never chosen).
     Returns a `GreedyResult`.
     """
     p, _ = ids.shape
@@ -382,23 +396,25 @@ def greedy_select(ids, view_of, positions, start, center, radius, min_gain, min_
     def gains(marked):
         return jnp.sum(~marked[safe], axis=1, dtype=jnp.int32)
 
-    def dists(cur):
+    def dists(cur, row):
+        if dist_rows is not None:
+            return jnp.asarray(dist_rows, jnp.float32)[row]
         if keepout:
             return paths.path_lengths_from(cur, pos, center, radius)
         return jnp.linalg.norm(pos - cur, axis=1)
 
     def cond(state):
-        step, _, _, done, _ = state
+        step, _, _, _, done, _ = state
         return (step < max_steps) & ~done
 
     def body(state):
-        step, marked, cur, _, rec = state
+        step, marked, cur, row, _, rec = state
         g = gains(marked)
-        d = dists(cur)
+        d = dists(cur, row)
         metric = g / jnp.maximum(d, min_distance)
-        metric = jnp.where(g >= min_gain, metric, -jnp.inf)
+        metric = jnp.where((g >= min_gain) & jnp.isfinite(d), metric, -jnp.inf)
         best = jnp.argmax(metric)
-        ok = g[best] >= min_gain
+        ok = (g[best] >= min_gain) & jnp.isfinite(metric[best])
         new = ~marked[safe[best]]
         view_gain = jnp.zeros(n_views, jnp.int32).at[vsafe[best]].add(new.astype(jnp.int32))
         marked = marked.at[safe[best]].set(marked[safe[best]] | ok)
@@ -410,7 +426,8 @@ def greedy_select(ids, view_of, positions, start, center, radius, min_gain, min_
             rec[4].at[step].set(jnp.where(ok, view_gain, 0)),
         )
         cur = jnp.where(ok, pos[best], cur)
-        return step + ok.astype(jnp.int32), marked, cur, ~ok, rec
+        row = jnp.where(ok, best + 1, row).astype(jnp.int32)
+        return step + ok.astype(jnp.int32), marked, cur, row, ~ok, rec
 
     rec0 = (
         jnp.full(max_steps, -1, jnp.int32),
@@ -419,9 +436,9 @@ def greedy_select(ids, view_of, positions, start, center, radius, min_gain, min_
         jnp.zeros(max_steps, jnp.float32),
         jnp.zeros((max_steps, n_views), jnp.int32),
     )
-    state = (jnp.int32(0), marked0, jnp.asarray(start, jnp.float32)[:2], jnp.bool_(p == 0),
-             rec0)
-    step, marked, _, _, rec = jax.lax.while_loop(cond, body, state)
+    state = (jnp.int32(0), marked0, jnp.asarray(start, jnp.float32)[:2], jnp.int32(0),
+             jnp.bool_(p == 0), rec0)
+    step, marked, _, _, _, rec = jax.lax.while_loop(cond, body, state)
     overflow = (step >= max_steps) & (jnp.max(gains(marked), initial=0) >= min_gain)
     return GreedyResult(rec[0], rec[1], rec[2], rec[3], rec[4], step, overflow,
                         marked[:n_voxels])
@@ -462,10 +479,12 @@ class RoverPlan(NamedTuple):
     predicted_seen: int
     overflow: bool
     timings: dict
+    tour: dict | None = None
+    terrain: dict | None = None
 
 
 def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | None = None,
-                     *, spec=None, rover=None) -> RoverPlan:
+                     *, spec=None, rover=None, terrain=None, hazard_map=None) -> RoverPlan:
     """Plan rover waypoints and views that fill the holes of a prior voxel model.
 
     model: (nx, ny, nz) uint8 voxel states (UNSEEN / EMPTY / OCCUPIED), e.g. the lander's.
@@ -474,7 +493,13 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
     cfg: `PlannerConfig`; spec: the rover lidar (default `sensors.ROVER_LIDAR`); scoring uses
     it subsampled to `cfg.score_resolution` rays per side. rover: the vehicle
     (`missions.NaiveRoverConfig`: mast height, keep-out width; default its defaults).
-    Returns a `RoverPlan`.
+    terrain: `hazards.TerrainConfig` for ``cfg.distance == "terrain"`` (default its
+    defaults); hazard_map: the planning `hazards.HazardMap` (default: the model's,
+    `hazards.model_hazard_map`).
+    Returns a `RoverPlan`; its `tour` holds the tour lengths {"nn_m", "optimized_m",
+    "reference_m"} (metres on the planning distances; None where not computed) and
+    "orders" {"nn", "optimized"}: permutations of [start, greedy picks...]; and, in
+    terrain mode, `terrain` holds {"map", "frame", "dropped", "snapped", "route"}.
     """
     cfg = PlannerConfig() if cfg is None else cfg
     spec = sensors.ROVER_LIDAR if spec is None else spec
@@ -491,31 +516,52 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
     timings = {}
     t0 = time.perf_counter()
     cand = candidate_positions(scene, cfg, rover=rover)
-    p, v = cand.shape[0], cfg.n_views
     center = np.asarray(scene.pit_center, np.float32)[:2]
     radius = np.float32(paths.keepout_radius(float(scene.pit_radius), rover.keepout_width_m))
+    on_terrain = None
+    if cfg.distance == "terrain":
+        on_terrain = _terrain_candidates(model, grid, scene, start, cand, rover, terrain,
+                                         hazard_map, center, float(radius))
+        cand = on_terrain["candidates"]
+        timings["terrain_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+    p, v = cand.shape[0], cfg.n_views
     poses = candidate_poses(cand, cfg)
     flat_poses = jax.tree_util.tree_map(lambda x: x.reshape((p * v,) + x.shape[2:]), poses)
     sspec = scoring_spec(spec, cfg)
-    view_ids = score_views(model, flat_poses, grid=grid, spec=sspec, gain=cfg.gain,
-                           depth=cfg.depth, chunk_size=cfg.chunk_size,
-                           ray_chunk=cfg.ray_chunk or None)
-    view_ids.block_until_ready()
+    if p:
+        view_ids = score_views(model, flat_poses, grid=grid, spec=sspec, gain=cfg.gain,
+                               depth=cfg.depth, chunk_size=cfg.chunk_size,
+                               ray_chunk=cfg.ray_chunk or None)
+        view_ids.block_until_ready()
+    else:
+        view_ids = jnp.full((0, sspec.n_rays * cfg.depth), -1, jnp.int32)
     timings["score_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     ids, view_of = position_voxel_ids(view_ids.reshape(p, v, -1))
+    rows = None if on_terrain is None else on_terrain["dmat"][:, 1:]
     res = greedy_select(ids, view_of, cand, start, center, radius, cfg.min_gain,
-                        cfg.min_distance_m, n_voxels=grid.size, n_views=v,
+                        cfg.min_distance_m, rows, n_voxels=grid.size, n_views=v,
                         max_steps=cfg.max_steps, keepout=cfg.distance == "keepout")
     res = jax.tree_util.tree_map(np.asarray, res)
     timings["greedy_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     n = int(res.n_steps)
     chosen = res.chosen[:n]
-    # Reorder by greedy nearest neighbour from the start, along keep-out-aware paths.
+    # Reorder from the start: nearest neighbour (the paper), optionally improved.
     pts = np.concatenate([start[None], cand[chosen]])
-    dmat = np.asarray(paths.pairwise_path_lengths(pts[:, :2], center, radius))
-    order = paths.nearest_neighbour_order(dmat, 0)[1:] - 1
+    if on_terrain is None:
+        dmat = np.asarray(paths.pairwise_path_lengths(pts[:, :2].astype(np.float64),
+                                                      center.astype(np.float64),
+                                                      np.float64(radius)))
+    else:
+        sel = np.concatenate([[0], chosen + 1])
+        dmat = np.asarray(on_terrain["dmat"], np.float64)[np.ix_(sel, sel)]
+    order, tour = _tour(dmat, cfg.tour)
+    tour["points"] = pts[:, :2].astype(np.float64)
+    order = order[1:] - 1
+    timings["tour_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     waypoints = cand[chosen[order]]
     view_gain = res.view_gain[:n][order]
     keep = view_gain > 0 if cfg.views == "seeing" else np.ones_like(view_gain, bool)
@@ -524,14 +570,30 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
     views = jax.tree_util.tree_map(lambda x: x[pos_idx, view_idx], poses)
     route = np.concatenate([start[None], waypoints])
     greedy_route = np.concatenate([start[None], cand[chosen]])
+    if on_terrain is None:
+        path = paths.route_polyline(route, center, float(radius))
+        path_length = paths.route_length(route, center, float(radius))
+        greedy_length = paths.route_length(greedy_route, center, float(radius))
+        terrain_info = None
+    else:
+        from skylight_jax import driving
+
+        hmap, frame, tcfg = on_terrain["map"], on_terrain["frame"], on_terrain["config"]
+        planned = driving.drive(start[:2], waypoints[:, :2], hmap, hmap, frame, tcfg,
+                                 planned_path=np.zeros((0, 2)))
+        path, path_length = planned.path, planned.path_length_m
+        legs = dmat[np.arange(n), np.arange(1, n + 1)] if n else np.zeros(0)
+        greedy_length = float(np.sum(legs))
+        terrain_info = {k: on_terrain[k] for k in ("map", "frame", "config", "dropped",
+                                                    "snapped")}
     plan = RoverPlan(
         waypoints=waypoints,
         views=views,
         view_waypoint=wp_idx.astype(np.int32),
         start=start,
-        path=paths.route_polyline(route, center, float(radius)),
-        path_length_m=paths.route_length(route, center, float(radius)),
-        greedy_path_length_m=paths.route_length(greedy_route, center, float(radius)),
+        path=path,
+        path_length_m=float(path_length),
+        greedy_path_length_m=float(greedy_length),
         records={
             "position": chosen,
             "gain": res.gain[:n],
@@ -543,6 +605,93 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
         predicted_seen=int(res.marked.sum()),
         overflow=bool(res.overflow),
         timings=timings,
+        tour=tour,
+        terrain=terrain_info,
     )
     timings["route_s"] = time.perf_counter() - t0
     return plan
+
+
+def _tour(dmat: np.ndarray, mode: str) -> tuple[np.ndarray, dict]:
+    """The visiting order (start first) and the tour record {"nn_m", "optimized_m",
+    "reference_m"} over a (n, n) distance matrix, metres."""
+    from skylight_jax import tours
+
+    nn = paths.nearest_neighbour_order(dmat, 0)
+    record = {"nn_m": tours.tour_length(dmat, nn), "optimized_m": None, "reference_m": None,
+              "orders": {"nn": nn}}
+    if mode == "nn" or len(dmat) < 4:
+        return nn, record
+    best = tours.optimize(dmat, 0)
+    record["optimized_m"] = float(best["optimized"].length)
+    record["orders"]["optimized"] = np.asarray(best["optimized"].order)
+    try:
+        record["reference_m"] = float(tours.reference(dmat, 0).length)
+    except ImportError:  # fast-tsp missing: the reference is optional at run time
+        pass
+    return np.asarray(best["optimized"].order), record
+
+
+def _terrain_candidates(model, grid, scene, start, cand, rover, terrain, hazard_map, center,
+                        radius):
+    """Candidates where the rover can stand on the model's hazard map, and the geodesic
+    distance matrix between the start and them (the "terrain" distance)."""
+    from skylight_jax import driving, geodesic, hazards
+
+    tcfg = (hazards.TerrainConfig() if terrain is None else terrain).resolved()
+    frame = driving.rover_frame(grid, start[None, :2])
+    hmap = hazard_map if hazard_map is not None else driving.model_map(
+        model, grid, frame, tcfg, keepout_center=center, keepout_radius=radius)
+    cost = np.array(hmap.cost, np.float32)
+    if np.hypot(*(start[:2] - center)) < radius:
+        raise ConfigError(f"terrain: the rover's start {start[:2].tolist()} lies inside the "
+                          f"keep-out disk (radius {radius:.1f} m); move the landing site "
+                          "(lander.landing_offset_m)")
+    s_ij = tuple(int(v) for v in frame.cell_of(start[None, :2])[0])
+    if not np.isfinite(cost[s_ij]):  # the rover stands there: it can leave its own cell
+        cost[s_ij] = 1.0
+    field = np.asarray(geodesic.distance_field(cost, np.asarray([s_ij]), cell=frame.cell,
+                                               connectivity=tcfg.connectivity, backend=None))
+    ok = np.isfinite(field)
+    cells = frame.cell_of(cand[:, :2].astype(np.float64))
+    reach = int(math.ceil(tcfg.snap_radius_m / frame.cell))
+    keep, snapped, out = [], 0, []
+    taken = set()
+    for c in cells:
+        ij = (int(c[0]), int(c[1]))
+        if not ok[ij]:
+            ij = _nearest_ok(ok, ij, reach, tcfg.snap_radius_m / frame.cell)
+            snapped += ij is not None
+        if ij is None or ij in taken or ij == s_ij:
+            keep.append(False)
+            continue
+        taken.add(ij)
+        keep.append(True)
+        out.append(ij)
+    keep = np.asarray(keep, bool)
+    cells = np.asarray(out, np.int64).reshape(-1, 2)
+    xy = frame.to_xy(cells) if len(cells) else np.zeros((0, 2))
+    z = np.asarray(hmap.height, np.float64)[cells[:, 0], cells[:, 1]] if len(cells) else \
+        np.zeros(0)
+    missing = ~np.isfinite(z)
+    if missing.any():  # no model surface near: the terrain height the scene was built on
+        z[missing] = np.asarray(scene.terrain_height(xy[missing]), np.float64)
+    new = np.concatenate([xy, (z + rover.mast_height_m)[:, None]], axis=1).astype(np.float32)
+    dmat = geodesic.distance_matrix(cost, np.concatenate([np.asarray([s_ij]), cells]),
+                                    cell=frame.cell, connectivity=tcfg.connectivity,
+                                    backend=None)
+    return {"candidates": new, "dmat": np.asarray(dmat, np.float32), "map": hmap,
+            "frame": frame, "config": tcfg, "dropped": int((~keep).sum()),
+            "snapped": int(snapped)}
+
+
+def _nearest_ok(ok: np.ndarray, ij, reach: int, radius_cells: float):
+    """The nearest True cell of `ok` within `radius_cells` of ij (None if none)."""
+    i0, j0 = ij
+    best, best_d = None, math.inf
+    for i in range(max(0, i0 - reach), min(ok.shape[0], i0 + reach + 1)):
+        for j in range(max(0, j0 - reach), min(ok.shape[1], j0 + reach + 1)):
+            d = math.hypot(i - i0, j - j0)
+            if ok[i, j] and d <= radius_cells and d < best_d:
+                best, best_d = (i, j), d
+    return best

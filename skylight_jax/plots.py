@@ -411,3 +411,128 @@ def sweep_plot(xs, series: dict, path, *, xlabel, ylabel="coverage (%)", title="
     """
     return _save(_fig_sweep(xs, series, xlabel=xlabel, ylabel=ylabel, title=title,
                             scale=scale), path)
+
+
+# --------------------------------------------------------------------------- terrain
+
+
+# Classes of a hazard-map raster, in drawing order (`hazard_classes`).
+HAZARD_CLASSES = ("passable", "unknown (passable at a cost)", "slope > limit",
+                  "step > limit (rock, crater rim)", "keep-out disk", "unknown (impassable)",
+                  "hazard found on the ground (truth only)")
+HAZARD_COLORS = ("#f2f2f2", "#cfe0f3", "#f5a742", "#c0392b", "#e8b3e8", "#7f9fbf", "#4a0d0d")
+
+
+def hazard_classes(flags, cost, true_cost=None) -> np.ndarray:
+    """(nx, ny) int8 class per cell (index into HAZARD_CLASSES) from a hazard map's flags
+    (uint8 bits 1 slope, 2 step, 4 unknown, 8 keep-out) and cost (+inf impassable);
+    with `true_cost`, cells passable on the map but impassable in truth get the last class."""
+    flags = np.asarray(flags, np.uint8)
+    finite = np.isfinite(np.asarray(cost))
+    out = np.zeros(flags.shape, np.int8)
+    out[(flags & 4) != 0] = 1
+    out[(flags & 1) != 0] = 2
+    out[(flags & 2) != 0] = 3
+    out[((flags & 4) != 0) & ~finite] = 5
+    out[(flags & 8) != 0] = 4
+    if true_cost is not None:
+        out[finite & ~np.isfinite(np.asarray(true_cost))] = 6
+    return out
+
+
+def _fig_hazard_drive(classes, extent, *, planned, executed, reroutes=None, stops=None,
+                      title=""):
+    classes = np.asarray(classes)
+    fig, ax = plt.subplots(figsize=(8, 8.6), layout="constrained")
+    cmap = ListedColormap(HAZARD_COLORS)
+    ax.imshow(classes.T, origin="lower", extent=extent, cmap=cmap, vmin=-0.5,
+              vmax=len(HAZARD_COLORS) - 0.5, interpolation="nearest")
+    present = sorted(set(np.unique(classes).tolist()))
+    handles = [Patch(fc=HAZARD_COLORS[c], ec="0.6", label=HAZARD_CLASSES[c]) for c in present]
+    planned = np.asarray(planned, np.float64).reshape(-1, 2)
+    executed = np.asarray(executed, np.float64).reshape(-1, 2)
+
+    def _len(p):
+        return float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1))) if len(p) > 1 else 0.0
+
+    if len(planned):
+        ax.plot(planned[:, 0], planned[:, 1], color="tab:blue", ls="--", lw=1.2, zorder=4)
+        handles.append(Line2D([], [], color="tab:blue", ls="--",
+                              label=f"planned path ({_len(planned):.0f} m)"))
+    if len(executed):
+        ax.plot(executed[:, 0], executed[:, 1], color="tab:orange", lw=1.6, zorder=5)
+        handles.append(Line2D([], [], color="tab:orange",
+                              label=f"executed path ({_len(executed):.0f} m)"))
+    if stops is not None and len(np.asarray(stops)):
+        st = np.asarray(stops, np.float64).reshape(-1, 2)
+        st = st[np.all(np.isfinite(st), axis=1)]
+        ax.plot(st[:, 0], st[:, 1], "o", ms=3.5, color="tab:blue", mec="k", mew=0.3,
+                zorder=6)
+        handles.append(Line2D([], [], marker="o", ms=3.5, color="tab:blue", mec="k", mew=0.3,
+                              ls="none", label=f"stops where views were taken ({len(st)})"))
+    if reroutes is not None and len(np.asarray(reroutes)):
+        rr = np.asarray(reroutes, np.float64).reshape(-1, 2)
+        ax.plot(rr[:, 0], rr[:, 1], "x", ms=6, mew=1.6, color="k", zorder=7)
+        handles.append(Line2D([], [], marker="x", ms=6, mew=1.6, color="k", ls="none",
+                              label=f"re-routes ({len(rr)})"))
+    start = executed[0] if len(executed) else (planned[0] if len(planned) else None)
+    if start is not None:
+        ax.plot(*start, zorder=8, **LANDING)
+        handles.append(Line2D([], [], **LANDING, label="landing site (start)"))
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x east (m)")
+    ax.set_ylabel("y north (m)")
+    ax.set_title(title)
+    _legend_under(ax, handles, ncol=2)
+    return fig
+
+
+def hazard_drive(classes, extent, path, *, planned, executed, reroutes=None, stops=None,
+                 title=""):
+    """A hazard map with a rover's planned (dashed) and executed (solid) paths.
+
+    classes: (nx, ny) int class per map cell (`hazard_classes`), x index first.
+    extent: (xmin, xmax, ymin, ymax) metres of the map's cell edges. planned, executed:
+    (k, 2) polylines, metres. reroutes: (r, 2) where the rover re-planned; stops: (n, 2)
+    where it took its views (nan rows: skipped).
+    """
+    return _save(_fig_hazard_drive(classes, extent, planned=planned, executed=executed,
+                                   reroutes=reroutes, stops=stops, title=title), path)
+
+
+def _fig_tour(points, orders: dict, *, title="", pit_radius=None, keepout_width=None):
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    fig, ax = plt.subplots(figsize=(7.5, 8.2), layout="constrained")
+    styles = ({"color": "0.55", "ls": "--", "lw": 1.2}, {"color": "tab:orange", "lw": 1.8},
+              {"color": "tab:green", "ls": ":", "lw": 1.4})
+    handles = []
+    for (label, (order, length)), style in zip(orders.items(), styles, strict=False):
+        o = np.asarray(order, np.int64)
+        ax.plot(pts[o, 0], pts[o, 1], zorder=4, **style)
+        handles.append(Line2D([], [], **style, label=f"{label} ({length:.0f} m)"))
+    ax.plot(pts[1:, 0], pts[1:, 1], "s", ms=4.5, color="tab:blue", mec="k", mew=0.3,
+            zorder=5)
+    handles.append(Line2D([], [], marker="s", ms=4.5, color="tab:blue", mec="k", mew=0.3,
+                          ls="none", label=f"waypoints ({len(pts) - 1})"))
+    ax.plot(*pts[0], zorder=8, **LANDING)
+    handles.append(Line2D([], [], **LANDING, label="landing site (start)"))
+    _draw_circles(ax, pit_radius, keepout_width)
+    handles += _circle_handles(pit_radius, keepout_width)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x east (m)")
+    ax.set_ylabel("y north (m)")
+    ax.set_title(title)
+    _legend_under(ax, handles, ncol=2)
+    return fig
+
+
+def tour_plot(points, orders: dict, path, *, title="", pit_radius=None, keepout_width=None):
+    """Visiting orders of the same waypoints, drawn as straight legs between them.
+
+    points: (n, 2) metres, the start first; orders: label -> ((n,) permutation starting at
+    0, tour length in metres on the planning distances).
+    """
+    return _save(_fig_tour(points, orders, title=title, pit_radius=pit_radius,
+                           keepout_width=keepout_width), path)

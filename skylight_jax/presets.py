@@ -14,6 +14,7 @@ import os
 
 from skylight_jax import config as _config
 from skylight_jax.checks import choice, number
+from skylight_jax.hazards import TerrainConfig
 from skylight_jax.missions import LanderConfig, NaiveRoverConfig
 from skylight_jax.planning import PlannerConfig
 from skylight_jax.scenarios import BACKENDS as _BACKENDS
@@ -29,6 +30,10 @@ class ExperimentConfig:
     backend: ray casting backend, "auto" (JAX on GPU, Embree on CPU when installed),
         "jax" or "embree"; outputs are the same either way.
     frames_per_call: LIDAR frames cast per call (bounds memory).
+    terrain: the rover on terrain (`hazards.TerrainConfig`): hazard thresholds, geodesic
+        graph, detection range, and `execute` (drive both plans on the true terrain). Used
+        by ``planner.distance = "terrain"`` and by ``terrain.execute``; the `paper` preset
+        uses neither (the paper's point rover on a plane), `mission` both.
     seed: seed of the random keys of noisy sensors (LidarSpec.range_noise_std / dropout);
         scene randomness is scene.seed.
     figures, exports: write figures/ and models/ in the run directory.
@@ -42,6 +47,7 @@ class ExperimentConfig:
     rover: NaiveRoverConfig = dataclasses.field(default_factory=NaiveRoverConfig)
     rover_lidar: LidarSpec = ROVER_LIDAR  # section 4.4
     planner: PlannerConfig = dataclasses.field(default_factory=PlannerConfig)
+    terrain: TerrainConfig = dataclasses.field(default_factory=TerrainConfig)
     backend: str = "auto"
     frames_per_call: int = 32
     seed: int = 0
@@ -63,7 +69,8 @@ class ExperimentConfig:
 
         return ScenarioConfig(lander=self.lander, rover=self.rover, planner=self.planner,
                               lander_lidar=self.lander_lidar, rover_lidar=self.rover_lidar,
-                              frames_per_call=self.frames_per_call, backend=self.backend)
+                              frames_per_call=self.frames_per_call, backend=self.backend,
+                              terrain=self.terrain)
 
 
 def _quick() -> ExperimentConfig:
@@ -91,12 +98,24 @@ def _small() -> ExperimentConfig:
         planner=sc.planner)
 
 
-PRESETS = {"paper": ExperimentConfig, "quick": _quick, "small": _small}
+def _mission() -> ExperimentConfig:
+    """The paper's scale and sensors with a rover that can really drive its plan: views
+    planned on geodesics of the lander model's hazard map, the tour improved by 2-opt and
+    Or-opt, and both rovers' plans executed on the true terrain (issue 13)."""
+    base = ExperimentConfig()
+    return dataclasses.replace(
+        base, name="mission",
+        planner=dataclasses.replace(base.planner, distance="terrain", tour="opt"),
+        terrain=TerrainConfig(execute=True))
+
+
+PRESETS = {"paper": ExperimentConfig, "quick": _quick, "small": _small, "mission": _mission}
 
 
 def preset(name: str) -> ExperimentConfig:
     """A named preset: ``paper`` (the paper's parameters), ``quick`` (the same pipeline,
-    coarser: minutes on a laptop CPU) or ``small`` (a 10 m pit, for tests and notebooks)."""
+    coarser: minutes on a laptop CPU), ``small`` (a 10 m pit, for tests and notebooks) or
+    ``mission`` (the paper's scale, the rover planned and driven on terrain)."""
     if name not in PRESETS:
         raise _config.ConfigError(
             f"unknown preset {name!r}; allowed: {', '.join(sorted(PRESETS))}")

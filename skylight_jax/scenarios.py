@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax import missions, planning, sensors, voxels
+from skylight_jax import hazards, missions, planning, sensors, voxels
 from skylight_jax.checks import choice, number
 from skylight_jax.errors import ConfigError
 from skylight_jax.grid import VoxelGrid
@@ -54,6 +54,9 @@ class ScenarioConfig:
     planner and the "rim" region of the coverage table all use it. Validation checks that
     the rover's desired resolution can be reached with its mast and lidar
     (`missions.rover_footprint`), so a bad combination fails here, not mid-run.
+    terrain: the rover on terrain (`hazards.TerrainConfig`): hazard thresholds, the
+    geodesic graph, and with ``terrain.execute`` the drive of both rovers' plans on the true
+    terrain (`driving.drive`), whose views are then the ones scanned.
     """
 
     lander: missions.LanderConfig = missions.LanderConfig()
@@ -64,11 +67,12 @@ class ScenarioConfig:
     frames_per_call: int = 32
     backend: str = "auto"
     keep_scans: bool = True
+    terrain: hazards.TerrainConfig = hazards.TerrainConfig()
 
     def __post_init__(self):
         types = (("lander", missions.LanderConfig), ("rover", missions.NaiveRoverConfig),
                  ("planner", planning.PlannerConfig), ("lander_lidar", sensors.LidarSpec),
-                 ("rover_lidar", sensors.LidarSpec))
+                 ("rover_lidar", sensors.LidarSpec), ("terrain", hazards.TerrainConfig))
         for name, cls in types:
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"ScenarioConfig.{name} must be a {cls.__name__}, got "
@@ -115,6 +119,11 @@ class ScenarioResult(NamedTuple):
     scans: (origins (r, 3), points (r, 3), valid (r,)) numpy arrays of every ray, frames in
         the order of `poses`, or None unless keep_scans.
     timings: dict of stage seconds.
+    execution: with ``terrain.execute``, the drive on the true terrain: {"drive":
+        `driving.Drive`, "predicted_coverage": coverage the plan's own views give (scanned
+        as planned), "views_skipped": int, "planned_poses": the plan's views, "plan_map",
+        "true_map": `hazards.HazardMap`}; `poses`, `path`, `path_length_m` and the model
+        are then the executed ones. None otherwise.
     """
 
     name: str
@@ -130,6 +139,7 @@ class ScenarioResult(NamedTuple):
     mission: dict
     scans: tuple | None
     timings: dict
+    execution: dict | None = None
 
     @property
     def points(self) -> np.ndarray:
@@ -180,7 +190,7 @@ def _region_masks(scene, grid: VoxelGrid, keepout_width: float):
 
 
 def _finish(name, scene, grid, truth, cfg, sources, poses, source_ids, *, path, waypoints,
-            path_length, plan, mission, timings):
+            path_length, plan, mission, timings, execution=None):
     t0 = time.perf_counter()
     model = np.asarray(voxels.merge(grid, *sources))
     timings["carve_s"] = time.perf_counter() - t0
@@ -195,7 +205,7 @@ def _finish(name, scene, grid, truth, cfg, sources, poses, source_ids, *, path, 
         coverage_by_region={k: float(v) for k, v in by_region.items()},
         path_length_m=float(path_length), poses=poses, source=source_ids,
         path=path, waypoints=waypoints, plan=plan, mission=mission, scans=scans,
-        timings=timings)
+        timings=timings, execution=execution)
 
 
 def _cat_poses(*poses):
@@ -246,15 +256,93 @@ def run_rover_only(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | Non
         start = missions.lander_flyover(scene, cfg.lander).landing_site[:2]
     mission = missions.naive_rover_path(scene, cfg.rover_lidar, start, cfg.rover)
     timings["path_s"] = time.perf_counter() - t0
+    poses, path, path_length, waypoints = (mission.poses, mission.path,
+                                           mission.path_length_m, mission.stops)
+    execution = None
+    if cfg.terrain.execute:
+        t0 = time.perf_counter()
+        stops = np.asarray(mission.stops, np.float64)[1:, :2]
+        fxy = np.asarray(mission.poses.position, np.float64)[:, :2]
+        stop_of = np.argmin(np.linalg.norm(fxy[:, None] - stops[None], axis=2), axis=1) if \
+            len(stops) else np.zeros(len(fxy), np.int64)
+        frame, center, radius = _map_geometry(scene, grid, cfg, start)
+        plan_map = hazards.unknown_map(frame, cfg.terrain, keepout_center=center,
+                                       keepout_radius=radius)
+        execution = _execute(scene, grid, cfg, start, stops, mission.poses, stop_of, plan_map,
+                             mission.path)
+        poses = execution["poses"]
+        path, path_length = execution["drive"].path, execution["drive"].path_length_m
+        waypoints = _stops3(scene, cfg, start, execution["drive"])
+        timings["drive_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    scans = scan_frames(bvh, mission.poses, cfg.rover_lidar,
+    scans = scan_frames(bvh, poses, cfg.rover_lidar,
                         frames_per_call=cfg.frames_per_call, backend=cfg.backend, key=key)
     timings["rover_scan_s"] = time.perf_counter() - t0
-    m = int(np.shape(mission.poses.pan)[0])
-    return _finish("rover", scene, grid, truth, cfg, [scans], mission.poses,
-                   np.ones(m, np.int8), path=mission.path, waypoints=mission.stops,
-                   path_length=mission.path_length_m, plan=None, mission={"rover": mission},
-                   timings=timings)
+    if execution is not None:
+        execution["predicted_coverage"] = _predicted(bvh, grid, truth, cfg, mission.poses,
+                                                     [], timings)
+    m = int(np.shape(poses.pan)[0])
+    return _finish("rover", scene, grid, truth, cfg, [scans], poses,
+                   np.ones(m, np.int8), path=path, waypoints=waypoints,
+                   path_length=path_length, plan=None, mission={"rover": mission},
+                   timings=timings, execution=execution)
+
+
+def _map_geometry(scene, grid, cfg, start):
+    """The rover's map frame (the target area and the start) and the keep-out disk
+    (centre (2,), radius metres)."""
+    from skylight_jax import driving, paths
+
+    center = np.asarray(scene.pit_center, np.float64)[:2]
+    radius = paths.keepout_radius(float(scene.pit_radius), cfg.rover.keepout_width_m)
+    frame = driving.rover_frame(grid, np.asarray(start, np.float64).reshape(1, -1))
+    return frame, center, radius
+
+
+def _execute(scene, grid, cfg, start, waypoints_xy, poses, pose_waypoint, plan_map,
+             planned_path):
+    """Drives the waypoints on the true terrain; the views of each reached waypoint move to
+    where the rover stopped (true height plus the mast), the others are skipped."""
+    from skylight_jax import driving
+
+    frame, center, radius = _map_geometry(scene, grid, cfg, start)
+    tcfg = cfg.terrain.resolved()
+    true_map = hazards.truth_hazard_map(scene, frame, tcfg, keepout_center=center,
+                                        keepout_radius=radius)
+    drive = driving.drive(np.asarray(start, np.float64)[:2], waypoints_xy, plan_map, true_map,
+                           frame, tcfg, planned_path=planned_path)
+    pose_waypoint = np.asarray(pose_waypoint, np.int64)
+    taken = drive.reached[pose_waypoint] if len(pose_waypoint) else np.zeros(0, bool)
+    xy = drive.stops[pose_waypoint[taken]]
+    z = np.asarray(scene.terrain_height(xy), np.float64) + cfg.rover.mast_height_m
+    sel = np.nonzero(taken)[0]
+    executed = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[sel]), poses)
+    executed = executed._replace(position=jnp.asarray(np.concatenate([xy, z[:, None]], 1),
+                                                      jnp.float32))
+    return {"drive": drive, "poses": executed, "views_skipped": int((~taken).sum()),
+            "planned_poses": poses, "plan_map": plan_map, "true_map": true_map, "frame": frame,
+            "pose_waypoint": pose_waypoint[taken]}
+
+
+def _stops3(scene, cfg, start, drive):
+    """(n + 1, 3) the start and the reached stops at the mast height, metres."""
+    xy = np.concatenate([np.asarray(start, np.float64)[None, :2], drive.stops[drive.reached]])
+    z = np.asarray(scene.terrain_height(xy), np.float64) + cfg.rover.mast_height_m
+    return np.concatenate([xy, z[:, None]], axis=1)
+
+
+def _predicted(bvh, grid, truth, cfg, planned_poses, prior_scans, timings):
+    """Coverage the plan's own views would give (scanned as planned, with `prior_scans`)."""
+    t0 = time.perf_counter()
+    if int(np.shape(planned_poses.pan)[0]):
+        scans = scan_frames(bvh, planned_poses, cfg.rover_lidar,
+                            frames_per_call=cfg.frames_per_call, backend=cfg.backend)
+        sources = [*prior_scans, scans]
+    else:
+        sources = list(prior_scans)
+    model = np.asarray(voxels.merge(grid, *sources))
+    timings["predicted_s"] = time.perf_counter() - t0
+    return float(voxels.coverage(model, truth))
 
 
 def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None = None,
@@ -281,21 +369,44 @@ def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None 
     timings["lander_scan_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     plan = planning.plan_rover_views(lander.model, grid, scene, lmission.landing_site[:2],
-                                     cfg.planner, spec=cfg.rover_lidar, rover=cfg.rover)
+                                     cfg.planner, spec=cfg.rover_lidar, rover=cfg.rover,
+                                     terrain=cfg.terrain)
     timings["plan_s"] = time.perf_counter() - t0
     timings.update({f"plan_{k}": v for k, v in plan.timings.items()})
+    views, path, path_length = plan.views, plan.path, plan.path_length_m
+    waypoints = np.concatenate([plan.start[None], plan.waypoints])
+    execution = None
+    if cfg.terrain.execute:
+        t0 = time.perf_counter()
+        if plan.terrain is not None:
+            plan_map = plan.terrain["map"]
+        else:
+            from skylight_jax import driving
+
+            frame, center, radius = _map_geometry(scene, grid, cfg, plan.start)
+            plan_map = driving.model_map(lander.model, grid, frame, cfg.terrain.resolved(),
+                                         keepout_center=center, keepout_radius=radius)
+        execution = _execute(scene, grid, cfg, plan.start, plan.waypoints[:, :2], plan.views,
+                             plan.view_waypoint, plan_map, plan.path)
+        views = execution["poses"]
+        path, path_length = execution["drive"].path, execution["drive"].path_length_m
+        waypoints = _stops3(scene, cfg, plan.start, execution["drive"])
+        timings["drive_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    rscans = scan_frames(bvh, plan.views, cfg.rover_lidar,
+    rscans = scan_frames(bvh, views, cfg.rover_lidar,
                          frames_per_call=cfg.frames_per_call, backend=cfg.backend, key=k_rover)
     timings["rover_scan_s"] = time.perf_counter() - t0
+    if execution is not None:
+        execution["predicted_coverage"] = _predicted(bvh, grid, truth, cfg, plan.views,
+                                                     [lscans], timings)
     ml = int(np.shape(lmission.poses.pan)[0])
-    mr = int(np.shape(plan.views.pan)[0])
-    poses = _cat_poses(lmission.poses, plan.views) if mr else lmission.poses
+    mr = int(np.shape(views.pan)[0])
+    poses = _cat_poses(lmission.poses, views) if mr else lmission.poses
     source = np.concatenate([np.zeros(ml, np.int8), np.ones(mr, np.int8)])
-    waypoints = np.concatenate([plan.start[None], plan.waypoints])
     return _finish("informed", scene, grid, truth, cfg, [lscans, rscans], poses, source,
-                   path=plan.path, waypoints=waypoints, path_length=plan.path_length_m,
-                   plan=plan, mission={"lander": lmission}, timings=timings)
+                   path=path, waypoints=waypoints, path_length=path_length,
+                   plan=plan, mission={"lander": lmission}, timings=timings,
+                   execution=execution)
 
 
 def run_all(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None = None, *,

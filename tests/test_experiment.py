@@ -93,7 +93,8 @@ def test_same_config_same_results(tiny_results):
 def test_presets_and_errors():
     assert experiment.preset("paper") == experiment.ExperimentConfig()
     assert experiment.preset("quick").voxel_size == 1.0
-    with pytest.raises(ConfigError, match="unknown preset 'fast'; allowed: paper, quick"):
+    with pytest.raises(ConfigError,
+                       match="unknown preset 'fast'; allowed: mission, paper, quick, small"):
         experiment.preset("fast")
     with pytest.raises(ValueError, match="voxel_size must be in"):
         experiment.apply_set(experiment.preset("paper"), "voxel_size=0")

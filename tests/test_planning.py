@@ -275,3 +275,27 @@ def test_candidate_grid_excludes_the_keepout_disk():
                                atol=1e-4)
     np.testing.assert_allclose(np.degrees(np.asarray(poses.tilt[0, :2])), [-10.0, -30.0],
                                atol=1e-4)
+
+
+def test_greedy_on_a_distance_matrix_equals_straight_and_skips_unreachable():
+    """`dist_rows` (the terrain mode's geodesic matrix) replaces the straight distances:
+    the same matrix of straight distances gives the same picks; an unreachable (+inf)
+    position is never taken."""
+    ids_pv, pos = _synthetic(3)
+    start = np.array([0.5, -0.5], np.float32)
+    pts = np.concatenate([start[None], pos[:, :2]]).astype(np.float64)
+    rows = np.linalg.norm(pts[:, None] - pts[None, 1:], axis=2).astype(np.float32)
+    ids, view_of = planning.position_voxel_ids(ids_pv)
+    kw = dict(n_voxels=N_VOX, n_views=ids_pv.shape[1], max_steps=64)
+    args = (ids, view_of, pos, start, np.zeros(2, np.float32), np.float32(0.0), 1, 1.0)
+    plain = planning.greedy_select(*args, **kw)
+    mat = planning.greedy_select(*args, rows, **kw)
+    n = int(plain.n_steps)
+    assert n > 2 and int(mat.n_steps) == n
+    np.testing.assert_array_equal(np.asarray(mat.chosen), np.asarray(plain.chosen))
+    first = int(plain.chosen[0])
+    blocked = rows.copy()
+    blocked[:, first] = np.inf
+    res = planning.greedy_select(*args, blocked, **kw)
+    chosen = np.asarray(res.chosen)[: int(res.n_steps)]
+    assert first not in chosen.tolist() and len(chosen) >= 1

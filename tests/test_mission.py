@@ -1,0 +1,83 @@
+"""The terrain-aware rover end to end on the tiny scene: planned on the lander model's hazard
+map, tours improved, both rovers executed on the true terrain (the `mission` preset's
+settings at test scale)."""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import tiny_config
+
+from skylight_jax import experiment, presets
+
+TERRAIN = ["planner.distance=terrain", "planner.tour=opt", "terrain.execute=true"]
+
+
+@pytest.fixture(scope="module")
+def mission(tmp_path_factory):
+    res = experiment.run(tiny_config(*TERRAIN), progress=False)
+    out = tmp_path_factory.mktemp("runs") / "mission"
+    experiment.write_run(res, out)
+    return res, out
+
+
+def test_mission_preset_is_the_paper_on_terrain():
+    m, p = presets.preset("mission"), presets.preset("paper")
+    assert (m.planner.distance, m.planner.tour, m.terrain.execute) == ("terrain", "opt", True)
+    assert (p.planner.distance, p.planner.tour, p.terrain.execute) == ("straight", "nn", False)
+    assert m.scene == p.scene and m.voxel_size == p.voxel_size and m.lander == p.lander
+
+
+def test_executed_fields(mission):
+    res, out = mission
+    sc = json.loads((out / "results.json").read_text())["scenarios"]
+    for key in ("rover", "combined"):
+        r = sc[key]
+        assert r["executed"] is True
+        assert r["hazard_cells_crossed"] == 0
+        assert np.isfinite(r["path_length_m"]) and r["path_length_m"] > 0
+        assert r["planned_path_length_m"] > 0 and 0 < r["predicted_coverage"] <= 1
+        for name in ("reroutes", "views_skipped", "waypoints_snapped", "waypoints_skipped"):
+            assert isinstance(r[name], int) and r[name] >= 0
+    tour = sc["combined"]["tour"]
+    assert tour["optimized_m"] <= tour["nn_m"] + 1e-6
+    assert tour["reference_m"] is not None
+    assert sc["rover"]["tour"] is None  # the naive rover's order is the paper's
+
+
+def test_paths_are_the_executed_polylines(mission):
+    res, out = mission
+    summary = json.loads((out / "results.json").read_text())
+    for key, scen in (("rover", "rover"), ("combined", "combined")):
+        poly = np.asarray(summary["paths"][key])
+        assert poly.ndim == 2 and poly.shape[1] == 2 and len(poly) >= 2
+        length = float(np.sum(np.linalg.norm(np.diff(poly, axis=0), axis=1)))
+        assert length == pytest.approx(summary["scenarios"][scen]["path_length_m"], rel=1e-3)
+
+
+def test_views_are_taken_where_the_rover_stopped(mission):
+    res, _ = mission
+    comb = res.artifacts["combined"]
+    d = comb.execution["drive"]
+    rover_xy = np.asarray(comb.poses.position)[comb.source == 1][:, :2]
+    stops = d.stops[d.reached]
+    gap = np.min(np.linalg.norm(rover_xy[:, None] - stops[None], axis=2), axis=1)
+    assert gap.max() < 1e-3
+    n_planned = int(np.shape(res.artifacts["plan"].views.pan)[0])
+    assert len(rover_xy) + comb.execution["views_skipped"] == n_planned
+
+
+def test_terrain_figures_and_table(mission):
+    _, out = mission
+    figs = {p.name for p in (out / "figures").glob("*.png")}
+    assert {"terrain_informed.png", "terrain_naive.png", "tour.png"} <= figs
+    table = (out / "table.md").read_text()
+    assert "executed on the true terrain" in table and "hazard cells crossed" in table
+
+
+def test_paper_preset_reports_the_hazards_its_straight_paths_cross(tiny_results):
+    sc = tiny_results.scenarios
+    for key in ("rover", "combined"):
+        assert sc[key]["executed"] is False
+        assert sc[key]["hazard_cells_crossed"] >= 0
+        assert sc[key]["planned_path_length_m"] == sc[key]["path_length_m"]
