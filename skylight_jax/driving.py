@@ -253,9 +253,18 @@ class _Rover:
         if self.clear(line):
             return line, {goal}
         cost = self.cost_for_paths()
-        self.fields += 1
-        dist = np.asarray(geodesic.distance_field(cost, np.asarray([goal]), cell=self.cell,
-                                                  connectivity=self.conn, backend=None))
+        # A search bounded by twice the straight distance plus 20 m (half way round the
+        # keep-out disk is ~1.6x its diameter) keeps short legs cheap on the big map; only when
+        # the rover lies beyond it is the whole field computed.
+        bound = 2.0 * self.cell * math.hypot(goal[0] - self.cur[0], goal[1] - self.cur[1]) + 20.0
+        dist = None
+        for limit in (bound, None):
+            self.fields += 1
+            dist = np.asarray(geodesic.distance_field(cost, np.asarray([goal]), cell=self.cell,
+                                                      connectivity=self.conn, backend=None,
+                                                      limit=limit))
+            if np.isfinite(dist[self.cur]):
+                break
         if not np.isfinite(dist[self.cur]):
             return None
         path = [tuple(int(v) for v in c) for c in geodesic.extract_path(

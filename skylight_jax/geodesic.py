@@ -310,7 +310,7 @@ def _check_backend(backend) -> str:
 
 
 def distance_field(cost, sources, *, cell: float, connectivity: int = 16,
-                   backend: str = "jax") -> jax.Array | np.ndarray:
+                   backend: str = "jax", limit: float | None = None) -> jax.Array | np.ndarray:
     """Geodesic distance field from sources over the cost map (host wrapper, validated).
 
     cost: (nx, ny) float, metres per metre, > 0 or +inf.
@@ -320,6 +320,8 @@ def distance_field(cost, sources, *, cell: float, connectivity: int = 16,
     backend: "jax" (`distance_field_jit`, a jax.Array), "scipy" (Dijkstra on `to_csgraph`'s
         graph, the same graph: a numpy array; initial distances other than 0 / inf need
         "jax"), or None: the execution policy's choice (`execution.Policy.geodesic`).
+    limit: metres or None; distances above it are returned as +inf (Dijkstra stops its search
+        there, which makes short legs on a big map cheap; the JAX field is masked to match).
     Returns (nx, ny) float32 distance, metres, +inf where unreachable or impassable.
     Raises ConfigError on NaN / non-positive cost, a source outside the map or on an
     impassable cell, a bad connectivity, cell or backend.
@@ -329,14 +331,20 @@ def distance_field(cost, sources, *, cell: float, connectivity: int = 16,
     backend = _check_backend(backend)
     c = _check_cost(cost)
     init = _init_from(sources, c)
+    if limit is not None:
+        from skylight_jax import checks
+
+        limit = checks.number("geodesic", "limit", limit, 0.0, lo_open=True, unit="metres")
     if backend == "scipy":
         zero = (init == 0) & np.isfinite(c)
         if not np.all((init == 0) | np.isinf(init)):
             raise ConfigError("sources with head starts (initial distances other than 0 and "
                               "inf) need backend='jax'")
-        d = _dijkstra(c, np.flatnonzero(zero), cell, connectivity).min(axis=0)
+        d = _dijkstra(c, np.flatnonzero(zero), cell, connectivity,
+                      limit=np.inf if limit is None else limit).min(axis=0)
         return d.reshape(c.shape).astype(np.float32)
-    return distance_field_jit(c, init, cell=cell, connectivity=connectivity)
+    d = distance_field_jit(c, init, cell=cell, connectivity=connectivity)
+    return d if limit is None else jnp.where(d <= limit, d, jnp.inf)
 
 
 def default_batch() -> int:
@@ -541,8 +549,46 @@ def to_csgraph(cost, *, cell: float, connectivity: int = 16):
     return _csgraph(_check_cost(cost), cell, connectivity)
 
 
-def _dijkstra(c: np.ndarray, sources: np.ndarray, cell: float, connectivity: int):
-    """(k, nx * ny) float64 Dijkstra distances from each flat source index (scipy)."""
+@functools.lru_cache(maxsize=8)
+def _structure(nx: int, ny: int, connectivity: int):
+    """The map's edge slots, sorted by start node: (src, dst, side_a, side_b, length_cells,
+    indptr); every in-bounds move is a slot (its weight is inf when it is not an edge), so one
+    CSR structure serves every cost map of this shape."""
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    parts = []
+    for p, q in _OFFSETS_8 if connectivity == 8 else _OFFSETS_16:
+        i0, i1 = max(0, -p), nx - max(0, p)
+        j0, j1 = max(0, -q), ny - max(0, q)
+        if i0 >= i1 or j0 >= j1:
+            continue
+        ii, jj = np.meshgrid(np.arange(i0, i1), np.arange(j0, j1), indexing="ij")
+        ii, jj = ii.ravel(), jj.ravel()
+        sides = _side_cells(p, q) or ((0, 0), (0, 0))
+        parts.append((idx[ii, jj], idx[ii + p, jj + q],
+                      idx[ii + sides[0][0], jj + sides[0][1]],
+                      idx[ii + sides[1][0], jj + sides[1][1]],
+                      np.full(ii.size, math.hypot(p, q), np.float32)))
+    src, dst, sa, sb, ln = (np.concatenate(x) for x in zip(*parts, strict=True))
+    order = np.argsort(src, kind="stable")
+    src, dst, sa, sb, ln = src[order], dst[order], sa[order], sb[order], ln[order]
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(src, minlength=nx * ny))])
+    return src, dst, sa, sb, ln, indptr
+
+
+def _dijkstra(c: np.ndarray, sources: np.ndarray, cell: float, connectivity: int,
+              limit: float = np.inf):
+    """(k, nx * ny) float64 Dijkstra distances from each flat source index (scipy), on the
+    graph of `to_csgraph` (the same weights; the slots that are not edges carry inf, which
+    Dijkstra never relaxes through)."""
+    from scipy import sparse
     from scipy.sparse.csgraph import dijkstra
 
-    return dijkstra(_csgraph(c, cell, connectivity), directed=True, indices=sources)
+    nx, ny = c.shape
+    src, dst, sa, sb, ln, indptr = _structure(nx, ny, connectivity)
+    flat = c.reshape(-1)
+    scale = ln * np.float32(cell) * np.float32(0.5)
+    with np.errstate(invalid="ignore"):
+        w = scale * (flat[src] + flat[dst])
+    w[~(np.isfinite(flat[sa]) & np.isfinite(flat[sb]))] = np.inf
+    g = sparse.csr_matrix((w.astype(np.float64), dst, indptr), shape=(nx * ny, nx * ny))
+    return dijkstra(g, directed=True, indices=sources, limit=limit)

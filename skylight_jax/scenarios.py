@@ -279,8 +279,9 @@ def run_rover_only(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | Non
                         frames_per_call=cfg.frames_per_call, backend=cfg.backend, key=key)
     timings["rover_scan_s"] = time.perf_counter() - t0
     if execution is not None:
-        execution["predicted_coverage"] = _predicted(bvh, grid, truth, cfg, mission.poses,
-                                                     [], timings)
+        execution["predicted_coverage"], execution["predicted_rescanned"] = \
+            _predicted(bvh, grid, truth, cfg, mission.poses, [], timings,
+                       executed=(poses, scans))
     m = int(np.shape(poses.pan)[0])
     return _finish("rover", scene, grid, truth, cfg, [scans], poses,
                    np.ones(m, np.int8), path=path, waypoints=waypoints,
@@ -331,18 +332,52 @@ def _stops3(scene, cfg, start, drive):
     return np.concatenate([xy, z[:, None]], axis=1)
 
 
-def _predicted(bvh, grid, truth, cfg, planned_poses, prior_scans, timings):
-    """Coverage the plan's own views would give (scanned as planned, with `prior_scans`)."""
+def _same_views(planned, executed, tol_m: float = 1e-3) -> np.ndarray:
+    """(m_planned,) int index of an executed view identical to each planned one (same pan and
+    tilt, position within tol_m), -1 where there is none."""
+    pp = np.asarray(planned.position, np.float64)
+    ep = np.asarray(executed.position, np.float64)
+    out = np.full(len(pp), -1, np.int64)
+    if not len(pp) or not len(ep):
+        return out
+    same = ((np.linalg.norm(pp[:, None] - ep[None], axis=2) <= tol_m)
+            & (np.asarray(planned.pan)[:, None] == np.asarray(executed.pan)[None])
+            & (np.asarray(planned.tilt)[:, None] == np.asarray(executed.tilt)[None]))
+    hit = same.any(axis=1)
+    out[hit] = np.argmax(same[hit], axis=1)
+    return out
+
+
+def _predicted(bvh, grid, truth, cfg, planned_poses, prior_scans, timings, executed=None):
+    """Coverage the plan's own views would give (scanned as planned, with `prior_scans`).
+
+    executed: (poses, scans) of the executed views: a planned view the rover took unchanged
+    (`_same_views`) reuses that frame instead of being scanned again (same pose, same rays);
+    only the moved and skipped views are scanned.
+    Returns (coverage, views scanned again).
+    """
     t0 = time.perf_counter()
-    if int(np.shape(planned_poses.pan)[0]):
-        scans = scan_frames(bvh, planned_poses, cfg.rover_lidar,
-                            frames_per_call=cfg.frames_per_call, backend=cfg.backend)
-        sources = [*prior_scans, scans]
+    m = int(np.shape(planned_poses.pan)[0])
+    sources = list(prior_scans)
+    if m:
+        n = cfg.rover_lidar.n_rays
+        same = _same_views(planned_poses, executed[0]) if executed is not None else \
+            np.full(m, -1, np.int64)
+        if (same >= 0).any():
+            rows = (same[same >= 0][:, None] * n + np.arange(n)[None]).reshape(-1)
+            sources.append(tuple(np.asarray(a)[rows] for a in executed[1]))
+        rest = np.nonzero(same < 0)[0]
+        if len(rest):
+            moved = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[rest]),
+                                           planned_poses)
+            sources.append(scan_frames(bvh, moved, cfg.rover_lidar,
+                                       frames_per_call=cfg.frames_per_call,
+                                       backend=cfg.backend))
     else:
-        sources = list(prior_scans)
+        rest = ()
     model = np.asarray(voxels.merge(grid, *sources))
     timings["predicted_s"] = time.perf_counter() - t0
-    return float(voxels.coverage(model, truth))
+    return float(voxels.coverage(model, truth)), int(len(rest))
 
 
 def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None = None,
@@ -397,8 +432,9 @@ def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None 
                          frames_per_call=cfg.frames_per_call, backend=cfg.backend, key=k_rover)
     timings["rover_scan_s"] = time.perf_counter() - t0
     if execution is not None:
-        execution["predicted_coverage"] = _predicted(bvh, grid, truth, cfg, plan.views,
-                                                     [lscans], timings)
+        execution["predicted_coverage"], execution["predicted_rescanned"] = \
+            _predicted(bvh, grid, truth, cfg, plan.views, [lscans], timings,
+                       executed=(views, rscans))
     ml = int(np.shape(lmission.poses.pan)[0])
     mr = int(np.shape(views.pan)[0])
     poses = _cat_poses(lmission.poses, views) if mr else lmission.poses
