@@ -39,6 +39,7 @@ CELL = 0.5  # metres, the paper's voxel size
 N = 200  # cells per side: the 100 m target area
 FIELD_TARGET_S = 0.050  # issue 13: field <= 50 ms steady state (and <= scipy's Dijkstra)
 MATRIX_TARGET_S = 5.0  # issue 13: the candidates' distance matrix <= 5 s
+SYNTH_KEEPOUT_M = 37.5  # the paper's keep-out radius: 30 m pit + 7.5 m ring (section 4.4)
 
 
 def _best(fn, repeats):
@@ -79,7 +80,7 @@ def _synthetic_map(seed=0):
     frame = hazards.MapFrame(-50 + CELL / 2, -50 + CELL / 2, CELL, N, N)
     xy = frame.centers()
     cost = 1.0 + 0.3 * rng.random((N, N))
-    blocked = np.hypot(xy[..., 0], xy[..., 1]) < 37.5
+    blocked = np.hypot(xy[..., 0], xy[..., 1]) < SYNTH_KEEPOUT_M
     for cx, cy in rng.uniform(-50, 50, (40, 2)):  # clusters of rocks around 40 centres
         for rx, ry in rng.normal((cx, cy), 2.0, (15, 2)):
             blocked |= np.hypot(xy[..., 0] - rx, xy[..., 1] - ry) < rng.uniform(0.3, 1.0)
@@ -104,6 +105,7 @@ def _candidates(cost, frame, scene):
     else:
         s = np.arange(2.5, 100, 5.0) - 50
         xy = np.stack(np.meshgrid(s, s, indexing="ij"), -1).reshape(-1, 2)
+        xy = xy[np.hypot(xy[:, 0], xy[:, 1]) >= SYNTH_KEEPOUT_M]  # as candidate_positions
     ij = frame.cell_of(xy)
     bad = ~np.isfinite(cost[ij[:, 0], ij[:, 1]])
     free = np.argwhere(np.isfinite(cost))
@@ -152,9 +154,8 @@ def main(argv=None):
         first, best, d = _best(lambda c=conn: geodesic.distance_field_jit(
             cost_j, init_j, cell=CELL, connectivity=c).block_until_ready(), reps)
         d = np.asarray(d)
-        tg0 = time.perf_counter()
-        graph = geodesic.to_csgraph(cost, cell=CELL, connectivity=conn)
-        t_graph = time.perf_counter() - tg0
+        _, t_graph, graph = _best(lambda c=conn: geodesic.to_csgraph(cost, cell=CELL,
+                                                                      connectivity=c), mreps)
         _, t_sp, ref = _best(lambda g=graph: csgraph.dijkstra(g, directed=True, indices=idx),
                              reps)
         rel, same_inf = _rel(d.ravel(), ref)
@@ -162,7 +163,7 @@ def main(argv=None):
         print(f"{f'ours distance_field_jit, {conn}-conn':44s} {first:9.2f} {best * 1e3:10.2f}"
               f"  first call = compile + one run")
         print(f"{f'scipy dijkstra, {conn}-conn (graph prebuilt)':44s} {'':9s} "
-              f"{t_sp * 1e3:10.2f}  graph build {t_graph:.2f} s ({graph.nnz} edges); "
+              f"{t_sp * 1e3:10.2f}  graph build {t_graph:.2f} s steady ({graph.nnz} edges); "
               f"max rel diff to ours {rel:.1e}, same inf cells: {same_inf}")
 
     try:
