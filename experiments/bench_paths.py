@@ -9,7 +9,8 @@ Prints, measured in the same run on the same map:
 
 1. the distance field: ours (`distance_field_jit`, 8 and 16 neighbours; first call with
    compile, then best-of-N steady state) against `scipy.sparse.csgraph.dijkstra` on the same
-   graph (`to_csgraph`; one source, graph build timed separately) and their agreement;
+   graph (`to_csgraph`; one source, graph build timed separately) and their agreement; also
+   the wrappers' own scipy backend (``backend="scipy"``, what the CPU policy uses);
 2. scikit-fmm's `travel_time` (speed = 1 / cost, impassable cells masked): the continuous
    (eikonal) version of the same field, its time and its difference to ours;
 3. the distance matrix between the candidates of the paper's 5 m grid over the target
@@ -159,12 +160,17 @@ def main(argv=None):
         _, t_sp, ref = _best(lambda g=graph: csgraph.dijkstra(g, directed=True, indices=idx),
                              reps)
         rel, same_inf = _rel(d.ravel(), ref)
-        rows[conn] = {"ours": best, "scipy": t_sp, "field": d}
+        _, t_be, dbe = _best(lambda c=conn: geodesic.distance_field(
+            cost, src, cell=CELL, connectivity=c, backend="scipy"), reps)
+        rows[conn] = {"ours": best, "scipy": t_sp, "field": d, "backend": t_be}
         print(f"{f'ours distance_field_jit, {conn}-conn':44s} {first:9.2f} {best * 1e3:10.2f}"
               f"  first call = compile + one run")
         print(f"{f'scipy dijkstra, {conn}-conn (graph prebuilt)':44s} {'':9s} "
               f"{t_sp * 1e3:10.2f}  graph build {t_graph:.2f} s steady ({graph.nnz} edges); "
               f"max rel diff to ours {rel:.1e}, same inf cells: {same_inf}")
+        print(f"{f'distance_field(backend=scipy), {conn}-conn':44s} {'':9s} "
+              f"{t_be * 1e3:10.2f}  the package's CPU backend, graph from a cached structure "
+              f"included; max rel diff to ours {_rel(dbe, d)[0]:.1e}")
 
     try:
         import skfmm
@@ -201,9 +207,13 @@ def main(argv=None):
     cidx = cells[:, 0] * N + cells[:, 1]
     _, t_spm, refm = _best(lambda: csgraph.dijkstra(graph, directed=True, indices=cidx), mreps)
     rel, same_inf = _rel(dm, refm[:, cidx])
+    _, t_bem, dbem = _best(lambda: geodesic.distance_matrix(cost, cells, cell=CELL,
+                                                            backend="scipy"), mreps)
     print(f"{'ours distance_matrix':44s} {first:9.2f} {best * 1e3:10.1f}")
     print(f"{'scipy dijkstra, indices = the candidates':44s} {'':9s} {t_spm * 1e3:10.1f}"
           f"  max rel diff to ours {rel:.1e}, same inf pairs: {same_inf}")
+    print(f"{'distance_matrix(backend=scipy)':44s} {'':9s} {t_bem * 1e3:10.1f}"
+          f"  the package's CPU backend; max rel diff to ours {_rel(dbem, dm)[0]:.1e}")
 
     print("\n## targets (issue 13; steady state, this machine)")
     for conn in (16, 8):
@@ -215,6 +225,9 @@ def main(argv=None):
     print(f"matrix ({n} cells) <= {MATRIX_TARGET_S:.0f} s: ours {best:.2f} s steady "
           f"({first:.2f} s with compile), scipy {t_spm:.2f} s -> "
           f"{'PASS' if best <= MATRIX_TARGET_S else 'FAIL'}")
+    print(f"(for reference, the scipy backend of the wrappers: field 16-conn "
+          f"{rows[16]['backend'] * 1e3:.2f} ms, matrix {t_bem:.2f} s; the targets above are "
+          f"the JAX kernel's)")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak RSS {rss:.0f} MB")
 

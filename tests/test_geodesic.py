@@ -1,5 +1,6 @@
 """Geodesic distances (geodesic.py) against an independent graph and scipy's Dijkstra, the
-analytic keep-out detour of paths.py, path extraction, distance matrices, vmap and bad input.
+analytic keep-out detour of paths.py, path extraction, distance matrices, vmap and bad input
+(the JAX kernel, and the scipy backend of the host wrappers against the same reference).
 
 The reference graph is built here from the module doc's rule with plain loops over cells and
 moves (nothing of geodesic.py is reused), so a kernel rewrite is checked against the graph's
@@ -166,6 +167,26 @@ def test_field_matches_scipy_dijkstra(graph, rmap):
     init[tuple(SOURCES[1])] = 0.0
     single = np.asarray(geodesic.distance_field(rmap, init, cell=CELL, connectivity=conn))
     _assert_close(single, _dijkstra(ref_graph, SOURCES[1:2], NY).reshape(NX, NY))
+
+
+def test_scipy_backend_and_limit(graph, rmap):
+    conn, _, ref_graph = graph
+    ref = _dijkstra(ref_graph, SOURCES, NY).reshape(NX, NY)
+    sp = geodesic.distance_field(rmap, SOURCES, cell=CELL, connectivity=conn, backend="scipy")
+    _assert_close(sp, ref)
+    lim = 20.0
+    for backend in ("jax", "scipy"):
+        d = np.asarray(geodesic.distance_field(rmap, SOURCES, cell=CELL, connectivity=conn,
+                                               backend=backend, limit=lim))
+        _assert_close(d, np.where(ref <= lim, ref, np.inf))
+    cells = np.concatenate([SOURCES, [[72, 12], [78, 18]]])
+    idx = cells[:, 0] * NY + cells[:, 1]
+    dm = geodesic.distance_matrix(rmap, cells, cell=CELL, connectivity=conn, backend="scipy")
+    _assert_close(dm, csgraph.dijkstra(ref_graph, directed=True, indices=idx)[:, idx])
+    with pytest.raises(ConfigError, match="backend"):
+        geodesic.distance_field(rmap, SOURCES, cell=CELL, backend="fmm")
+    with pytest.raises(ConfigError, match="limit"):
+        geodesic.distance_field(rmap, SOURCES, cell=CELL, limit=0.0)
 
 
 # ----------------------------------------------------------------------------- (b) keep-out
