@@ -137,8 +137,8 @@ def policy(platform: str | None = None, n_devices: int | None = None) -> Policy:
     """The execution policy for `platform` (default: JAX's default backend) and `n_devices`
     (default: that backend's local device count; 1 when the backend is not present).
 
-    Cached per (platform, device count, SKYLIGHT_ONE_CORE_COMPILE, SKYLIGHT_GEODESIC). Raises ConfigError for an
-    unknown platform or a device count < 1.
+    Cached per (platform, device count, SKYLIGHT_ONE_CORE_COMPILE, SKYLIGHT_GEODESIC). Raises
+    ConfigError for an unknown platform, a device count < 1 or an unknown SKYLIGHT_GEODESIC.
     """
     platform = jax.default_backend() if platform is None else str(platform).lower()
     if platform == "cuda" or platform == "rocm":
