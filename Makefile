@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 RUN_DIR ?= runs/quick-$(shell date +%Y%m%d-%H%M%S)
 PRESET ?= quick
 
-.PHONY: run test lint paper bench notebook clean
+.PHONY: run test lint paper mission bench notebook clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +29,9 @@ run: $(VENV)/.installed
 
 paper: $(VENV)/.installed
 	$(BIN)/skylight-jax run --preset paper --out runs/paper-$(shell date +%Y%m%d-%H%M%S)
+
+mission: $(VENV)/.installed
+	$(BIN)/skylight-jax run --preset mission --out runs/mission-$(shell date +%Y%m%d-%H%M%S)
 
 notebook: $(VENV)/.installed-notebooks
 	$(BIN)/jupyter lab notebooks/

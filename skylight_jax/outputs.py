@@ -169,6 +169,7 @@ def _terrain_figures(plots, fdir, art, cfg, scene, grid) -> list[pathlib.Path]:
         out.append(plots.tour_plot(
             tour["points"], orders, fdir / "tour.png",
             title="Informed rover tour before / after optimisation"
-            + (f" (fast-tsp: {ref:.0f} m)" if ref is not None else ""),
+            + (f" (fast-tsp: {ref:.0f} m)" if ref is not None else "")
+            + "\nlegs drawn straight, lengths along the planning map's geodesics",
             pit_radius=scene.pit_radius, keepout_width=cfg.rover.keepout_width_m))
     return out
