@@ -15,8 +15,10 @@ drive happens on the ground-truth map (`hazards.truth_hazard_map`, from the true
    cell within `TerrainConfig.snap_radius_m` (counted as *snapped*); if there is none, or
    the waypoint cannot be reached on the known map, it is skipped with its views (counted:
    never a silent drop, never an infinite path).
-4. The views of a reached waypoint are taken where the rover really stops: the centre of
-   the cell it stopped in, at the true terrain height plus the mast.
+4. The views of a reached waypoint are taken where the rover really stops, at the true
+   terrain height plus the mast: the waypoint itself when its own cell was reached (the
+   rover drives the last fraction of a cell to it; the path's vertices are cell centres, so
+   its length leaves out that <= 0.36 m), the centre of the cell it was snapped to otherwise.
 
 Every move is between cells the rover has seen (the detection range is larger than a
 move), so the executed path crosses no true hazard cell; `hazard_cells_crossed` counts them
@@ -346,7 +348,7 @@ def drive(start_xy, waypoints_xy, plan_map, true_map, frame, cfg, *,
             rover.vertex()
             reached[w] = True
             snapped[w] = goal != target
-            stops[w] = frame.to_xy(np.asarray(goal))
+            stops[w] = wp[w] if goal == target else frame.to_xy(np.asarray(goal))
             stop_distance[w] = rover.driven
     cells = np.asarray(rover.visited, np.int64)
     path = frame.to_xy(np.asarray(rover.vertices, np.int64))
