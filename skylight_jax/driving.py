@@ -97,7 +97,8 @@ class Drive(NamedTuple):
         planned_length_m its length (the route as planned, before anything was seen).
     stops: (n, 2) float64 where each waypoint's views were taken (nan for a skipped one).
     stop_distance_m: (n,) float64 metres driven when each waypoint was reached (nan if not).
-    reached: (n,) bool per waypoint. snapped: (n,) bool, the waypoint was moved.
+    reached: (n,) bool per waypoint. snapped: (n,) bool, the waypoint was moved (to the
+        nearest safe cell, or to the map's border cell when it lies off the map).
     reroutes: int, re-plans because a newly seen hazard blocked the path.
     reroute_xy: (r, 2) float64 where they happened. moves: int, cells entered.
     hazard_cells_crossed: int, cells of the executed path impassable on the truth map.
@@ -320,6 +321,7 @@ def drive(start_xy, waypoints_xy, plan_map, true_map, frame, cfg, *,
     reached = np.zeros(n, bool)
     snapped = np.zeros(n, bool)
     reroutes = 0
+    inside = frame.inside(wp) if n else np.zeros(0, bool)
     for w in range(n):
         target = tuple(int(v) for v in frame.cell_of(wp[w][None])[0])
         goal = rover.settle(target, snap_cells)
@@ -347,8 +349,11 @@ def drive(start_xy, waypoints_xy, plan_map, true_map, frame, cfg, *,
         if goal is not None and rover.cur == goal:
             rover.vertex()
             reached[w] = True
-            snapped[w] = goal != target
-            stops[w] = wp[w] if goal == target else frame.to_xy(np.asarray(goal))
+            # A waypoint off the map (the naive lanes run past the target area) is driven to
+            # the map's border cell: moved, so counted as snapped.
+            exact = goal == target and bool(inside[w])
+            snapped[w] = not exact
+            stops[w] = wp[w] if exact else frame.to_xy(np.asarray(goal))
             stop_distance[w] = rover.driven
     cells = np.asarray(rover.visited, np.int64)
     path = frame.to_xy(np.asarray(rover.vertices, np.int64))

@@ -59,6 +59,17 @@ def test_unseen_wall_forces_a_reroute_and_is_never_crossed():
     assert d.planned_length_m == pytest.approx(15.0, rel=1e-6)  # straight on the plan map
 
 
+def test_waypoint_off_the_map_stops_on_the_border_and_is_counted():
+    m = _map(_free())
+    inside = _xy(10, 10) + np.array([0.1, -0.2])  # in its cell, off the cell centre
+    off = np.array([_xy(30, 0)[0], -3.0])  # 3 m south of the map
+    d = driving.drive(_xy(2, 2), [inside, off], m, m, FRAME, CFG)
+    assert d.reached.all() and d.snapped.tolist() == [False, True]
+    np.testing.assert_allclose(d.stops[0], inside)  # the waypoint itself, not the centre
+    np.testing.assert_allclose(d.stops[1], _xy(30, 0))  # the border cell below it
+    assert FRAME.inside(d.stops).all()
+
+
 def test_waypoint_in_a_hazard_is_snapped_or_skipped_and_counted():
     truth = _free()
     truth[30, 30] = np.inf  # a rock on the waypoint: nearest safe cell is one cell away
