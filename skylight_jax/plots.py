@@ -57,6 +57,17 @@ def _legend_below(fig, handles, ncol=3):
                       fontsize=8, frameon=False)
 
 
+def _map_axes(ax, xlim, ylim, title, handles):
+    """Limits, equal aspect, east / north labels, title and the legend under a map."""
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x east (m)")
+    ax.set_ylabel("y north (m)")
+    ax.set_title(title)
+    _legend_under(ax, handles, ncol=2)
+
+
 def _legend_under(ax, handles, ncol=2):
     """A legend just below one axes, clear of its tick labels and x label."""
     anchor = transforms.offset_copy(ax.transAxes, fig=ax.figure, y=-34, units="points")
@@ -259,13 +270,7 @@ def _fig_path(model, grid, path_xy, view_positions, *, title, view_arrows=None,
     if len(path_xy):
         ax.plot(*path_xy[0], zorder=8, **LANDING)
         handles.append(Line2D([], [], **LANDING, label="landing site (start)"))
-    ax.set_xlim(*xlim)
-    ax.set_ylim(*ylim)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x east (m)")
-    ax.set_ylabel("y north (m)")
-    ax.set_title(title)
-    _legend_under(ax, handles, ncol=2)
+    _map_axes(ax, xlim, ylim, title, handles)
     return fig
 
 
@@ -479,13 +484,7 @@ def _fig_hazard_drive(classes, extent, *, planned, executed, reroutes=None, stop
     if start is not None:
         ax.plot(*start, zorder=8, **LANDING)
         handles.append(Line2D([], [], **LANDING, label="landing site (start)"))
-    ax.set_xlim(extent[0], extent[1])
-    ax.set_ylim(extent[2], extent[3])
-    ax.set_aspect("equal")
-    ax.set_xlabel("x east (m)")
-    ax.set_ylabel("y north (m)")
-    ax.set_title(title)
-    _legend_under(ax, handles, ncol=2)
+    _map_axes(ax, extent[:2], extent[2:], title, handles)
     return fig
 
 

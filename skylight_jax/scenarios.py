@@ -270,18 +270,10 @@ def run_rover_only(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | Non
                                        keepout_radius=radius)
         execution = _execute(scene, grid, cfg, start, stops, mission.poses, stop_of, plan_map,
                              mission.path)
-        poses = execution["poses"]
-        path, path_length = execution["drive"].path, execution["drive"].path_length_m
-        waypoints = _stops3(scene, cfg, start, execution["drive"])
+        poses, path, path_length, waypoints = _driven(scene, cfg, start, execution)
         timings["drive_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    scans = scan_frames(bvh, poses, cfg.rover_lidar,
-                        frames_per_call=cfg.frames_per_call, backend=cfg.backend, key=key)
-    timings["rover_scan_s"] = time.perf_counter() - t0
-    if execution is not None:
-        execution["predicted_coverage"], execution["predicted_rescanned"] = \
-            _predicted(bvh, grid, truth, cfg, mission.poses, [], timings,
-                       executed=(poses, scans))
+    scans = _scan_rover(bvh, grid, truth, cfg, poses, key, execution, mission.poses, [],
+                        timings)
     m = int(np.shape(poses.pan)[0])
     return _finish("rover", scene, grid, truth, cfg, [scans], poses,
                    np.ones(m, np.int8), path=path, waypoints=waypoints,
@@ -323,6 +315,25 @@ def _execute(scene, grid, cfg, start, waypoints_xy, poses, pose_waypoint, plan_m
     return {"drive": drive, "poses": executed, "views_skipped": int((~taken).sum()),
             "planned_poses": poses, "plan_map": plan_map, "true_map": true_map, "frame": frame,
             "pose_waypoint": pose_waypoint[taken]}
+
+
+def _driven(scene, cfg, start, execution):
+    """(executed poses, path, path length, stops (n + 1, 3)) of an `_execute` result."""
+    d = execution["drive"]
+    return execution["poses"], d.path, d.path_length_m, _stops3(scene, cfg, start, d)
+
+
+def _scan_rover(bvh, grid, truth, cfg, poses, key, execution, planned, prior, timings):
+    """Scans the rover's (executed) poses; for an executed plan also records the coverage
+    its planned views would have given (`_predicted`) in `execution`."""
+    t0 = time.perf_counter()
+    scans = scan_frames(bvh, poses, cfg.rover_lidar,
+                        frames_per_call=cfg.frames_per_call, backend=cfg.backend, key=key)
+    timings["rover_scan_s"] = time.perf_counter() - t0
+    if execution is not None:
+        execution["predicted_coverage"], execution["predicted_rescanned"] = _predicted(
+            bvh, grid, truth, cfg, planned, prior, timings, executed=(poses, scans))
+    return scans
 
 
 def _stops3(scene, cfg, start, drive):
@@ -423,18 +434,10 @@ def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None 
                                          keepout_center=center, keepout_radius=radius)
         execution = _execute(scene, grid, cfg, plan.start, plan.waypoints[:, :2], plan.views,
                              plan.view_waypoint, plan_map, plan.path)
-        views = execution["poses"]
-        path, path_length = execution["drive"].path, execution["drive"].path_length_m
-        waypoints = _stops3(scene, cfg, plan.start, execution["drive"])
+        views, path, path_length, waypoints = _driven(scene, cfg, plan.start, execution)
         timings["drive_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    rscans = scan_frames(bvh, views, cfg.rover_lidar,
-                         frames_per_call=cfg.frames_per_call, backend=cfg.backend, key=k_rover)
-    timings["rover_scan_s"] = time.perf_counter() - t0
-    if execution is not None:
-        execution["predicted_coverage"], execution["predicted_rescanned"] = \
-            _predicted(bvh, grid, truth, cfg, plan.views, [lscans], timings,
-                       executed=(views, rscans))
+    rscans = _scan_rover(bvh, grid, truth, cfg, views, k_rover, execution, plan.views,
+                         [lscans], timings)
     ml = int(np.shape(lmission.poses.pan)[0])
     mr = int(np.shape(views.pan)[0])
     poses = _cat_poses(lmission.poses, views) if mr else lmission.poses
