@@ -1,0 +1,552 @@
+"""Sun geometry, shadow maps of the surface cells (truth and voxel models), shadow metrics.
+
+The paper's motivation (introduction): at low sun "even small rocks cast long shadows", and
+the 3-D models are meant to predict where those shadows fall. This module asks a model that
+question and compares its answer with the true mesh (issue 15, items 1-3).
+
+Frame: x east, y north, z up, metres (`grid.py`). Angles are degrees at the API edge and
+radians inside.
+
+Sun geometry
+------------
+`sun_direction(azimuth_deg, elevation_deg)`: the unit vector toward the sun, azimuth measured
+from north (y) clockwise (toward east, x), elevation above the horizon; the sun must be above
+the horizon. The vector itself comes from `render.sun_direction` (one formula in the package),
+whose azimuth is counter-clockwise from east: ``render_azimuth = 90 - azimuth``.
+
+`sun_track(latitude_deg, n)`: the sun over one synodic month at a site (module doc of the
+function gives the model: uniform hour angle, sinusoidal declination within the 1.54 deg
+obliquity of the lunar equator to the ecliptic).
+
+Shadow maps
+-----------
+Cells are the columns of the voxel grid over the target area (`hazards.MapFrame.from_grid`);
+each cell gets one point, ``offset`` metres above its top surface at the cell centre
+(`cell_points`; the offset is the caller's choice, e.g. the height of a rover's solar panel;
+any offset > 0 leaves the cell's own triangles behind, and the voxelization error below falls
+steeply as the offset grows beside the voxel). One ray per (sun, cell) runs
+from that point toward the sun.
+
+* Truth (`truth_shadow_map`): the rays against the true mesh with `raycast.cast_rays`; lit
+  when nothing is hit. ``within=grid`` counts only hits before the ray leaves the grid's box,
+  the region the voxel models describe (terrain beyond the target area, which no model holds,
+  then casts no shadow); without it the whole scene casts shadows.
+* A model (`shadow_map_jit`, host wrapper `model_shadow_map`): the same rays through the
+  voxel model with the package's one traversal kernel (`voxels.traverse_batch`) and a new
+  reduction (`_shadow_reduce`): the first OCCUPIED voxel ends the ray in shadow. UNSEEN voxels
+  are, by the static ``unseen`` policy:
+
+  - "empty": ignored (the ray passes through);
+  - "occupied": they end the ray in shadow like OCCUPIED ones;
+  - "unknown": the ray is UNKNOWN (-1) when it meets an UNSEEN voxel and no OCCUPIED voxel
+    anywhere along its path; an OCCUPIED voxel anywhere (before or after the UNSEEN ones)
+    makes it a certain SHADOW. (The brief's wording stops at the first UNSEEN voxel; walking
+    on to an OCCUPIED one is strictly more informative: whatever the UNSEEN voxels hold, a
+    known surface on the path shadows the cell.) Consequences, exact and tested: a cell is lit
+    under "unknown" iff it is lit under "occupied", and in shadow under "unknown" iff it is in
+    shadow under "empty"; the lit shares order empty >= unknown (counting unknown as lit) >=
+    occupied.
+
+  Where the ray starts in the model (self-occlusion): a voxel model's surface is rounded to
+  the voxel, so a point ``offset`` above the true surface can lie inside the cell's own top
+  OCCUPIED voxel, or below the top of the voxel layer its flat neighbours fill, and a low sun
+  would then be blocked by the ground itself. The model's ray therefore starts ``offset``
+  above the TOP FACE of the highest OCCUPIED voxel in the point's column (at least a hair,
+  1e-3 voxel, above it): ``z0 = z_top_face + max(offset, 1e-3 voxel)``. Its x, y are the
+  point's (the cell centre in both maps). Why the top face and not the voxel centre (the
+  height of `hazards.surface_from_model`): an OCCUPIED voxel blocks over its full height, so
+  obstacles in the model reach the top faces of their voxels; measured from the top faces,
+  the model's height differences between the cell and an obstacle are unbiased estimates of
+  the true ones (both rounded the same way), while from the centre every obstacle would be
+  half a voxel too tall. The column's own voxels then never block its ray (a rising ray
+  stays above them). A column with no OCCUPIED voxel keeps the given point (the model knows
+  no surface there; under "unknown" such a cell is usually UNKNOWN).
+
+  Voxelization error (what "the truth up to voxelization" means): a model equal to the
+  ground-truth voxels still rounds every height to the voxel, so at a sun elevation e a
+  height error of one voxel moves a shadow edge by up to ``voxel / tan(e)`` (9.5 m for 0.5 m
+  voxels at 3 deg). The tests bound the measured mismatch; the benchmark prints it.
+
+Encoding: int8 per (sun, cell): LIT = 1, SHADOW = 0, UNKNOWN = -1.
+
+Metrics (`shadow_metrics`): per sun, accuracy, IoU of the shadow masks, false-lit rate (cells
+the model calls lit that are in shadow in truth, over the cells in shadow in truth),
+false-shadow rate, unknown share (definitions in the function's docstring).
+
+`shadow_map_jit` is the jittable kernel (static grid, policy, chunk size); `sun_direction`,
+`sun_track`, `cell_points`, `truth_shadow_map`, `model_shadow_map` and `shadow_metrics` are
+host functions that validate their inputs (one-line `ConfigError`).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from skylight_jax import execution, raycast, render, voxels
+from skylight_jax.checks import choice, number
+from skylight_jax.errors import ConfigError
+from skylight_jax.grid import VoxelGrid
+from skylight_jax.hazards import MapFrame
+
+__all__ = [
+    "LIT",
+    "SHADOW",
+    "UNKNOWN",
+    "UNSEEN_POLICIES",
+    "SYNODIC_MONTH_DAYS",
+    "ECLIPSE_YEAR_DAYS",
+    "LUNAR_OBLIQUITY_DEG",
+    "SunTrack",
+    "sun_direction",
+    "sun_track",
+    "cell_points",
+    "grid_exit_distance",
+    "truth_shadow_map",
+    "shadow_map_jit",
+    "model_shadow_map",
+    "shadow_metrics",
+]
+
+LIT, SHADOW, UNKNOWN = 1, 0, -1  # int8 values of a shadow map
+UNSEEN_POLICIES = ("empty", "occupied", "unknown")
+
+SYNODIC_MONTH_DAYS = 29.530589  # one lunar day: sunrise to sunrise at a site
+# The sun's declination in the Moon's frame returns with the eclipse (draconic) year: the
+# Moon's spin axis precesses with its orbital node (Cassini's laws).
+ECLIPSE_YEAR_DAYS = 346.62
+LUNAR_OBLIQUITY_DEG = 1.54  # lunar equator to the ecliptic
+
+# The model's ray starts at least this many voxels above the top face of its column's highest
+# OCCUPIED voxel (half-open voxels put a point on the face in the voxel above; the margin
+# keeps it there after float32 rounding).
+_LIFT_EPS = 1e-3
+
+
+# --------------------------------------------------------------------------------------------
+# Sun geometry
+# --------------------------------------------------------------------------------------------
+
+
+def _angles(name: str, value) -> np.ndarray:
+    a = np.asarray(value, dtype=np.float64)
+    if not np.issubdtype(np.asarray(value).dtype, np.number) or np.asarray(value).dtype == bool:
+        raise ConfigError(f"{name} must be a number or an array of numbers (degrees), "
+                          f"got {value!r}")
+    return a
+
+
+def sun_direction(azimuth_deg, elevation_deg) -> np.ndarray:
+    """Unit vector(s) from the surface toward the sun (x east, y north, z up).
+
+    azimuth_deg: () or (m,) float, degrees clockwise from north (0 north, 90 east); finite.
+    elevation_deg: () or (m,) float, degrees above the horizon, in (0, 90].
+    Returns (3,) float32 for scalars, (m, 3) float32 for arrays (broadcast together). The
+    vector is `render.sun_direction`'s (azimuth there counter-clockwise from east, so
+    ``90 - azimuth_deg``). Raises ConfigError (one line naming the field) for a sun on or
+    below the horizon, NaN or inf.
+    """
+    az = _angles("sun_direction.azimuth_deg", azimuth_deg)
+    el = _angles("sun_direction.elevation_deg", elevation_deg)
+    if not np.all(np.isfinite(az)):
+        raise ConfigError(f"sun_direction.azimuth_deg must be finite degrees, got "
+                          f"{int(np.sum(~np.isfinite(az)))} non-finite value(s)")
+    bad = ~(np.isfinite(el) & (el > 0) & (el <= 90))
+    if np.any(bad):
+        first = el.reshape(-1)[np.argmax(bad.reshape(-1))]
+        raise ConfigError(f"sun_direction.elevation_deg must be in (0, 90] degrees (the sun "
+                          f"above the horizon), got {int(bad.sum())} value(s) outside, e.g. "
+                          f"{float(first)!r}")
+    az, el = np.broadcast_arrays(az, el)
+    flat = [render.sun_direction(float(90.0 - a), float(e))
+            for a, e in zip(az.reshape(-1), el.reshape(-1), strict=True)]
+    out = np.asarray(flat, np.float32).reshape(az.shape + (3,))
+    return out
+
+
+class SunTrack(NamedTuple):
+    """The sun over one lunar day at a site; every field (n,) float64.
+
+    t_days: time since the start (local midnight), days. hour_angle_deg: degrees, 0 at local
+    noon, growing westward (afternoon). declination_deg: the sun's declination in the Moon's
+    equatorial frame, degrees. azimuth_deg: clockwise from north, in (-180, 180].
+    elevation_deg: above the horizon, degrees (<= 0: night).
+    """
+
+    t_days: np.ndarray
+    hour_angle_deg: np.ndarray
+    declination_deg: np.ndarray
+    azimuth_deg: np.ndarray
+    elevation_deg: np.ndarray
+
+    def above(self, min_elevation_deg: float = 0.0) -> SunTrack:
+        """The samples with elevation > min_elevation_deg (daylight: the default)."""
+        number("SunTrack.above", "min_elevation_deg", min_elevation_deg, -90.0, 90.0,
+               unit="degrees")
+        keep = self.elevation_deg > min_elevation_deg
+        return SunTrack(*(np.asarray(f)[keep] for f in self))
+
+    def directions(self) -> np.ndarray:
+        """(n, 3) float32 unit vectors toward the sun (`sun_direction`); every sample must be
+        above the horizon (use `above` first)."""
+        return sun_direction(self.azimuth_deg, self.elevation_deg).reshape(-1, 3)
+
+
+def sun_track(latitude_deg: float, n: int, *, obliquity_deg: float = LUNAR_OBLIQUITY_DEG,
+              declination_deg: float | None = None, season: float = 0.0) -> SunTrack:
+    """The sun's azimuth and elevation at a lunar site over one synodic month (29.53 d).
+
+    A simple model, no ephemeris: the Moon turns once per synodic month relative to the sun,
+    so the local hour angle grows uniformly; the sun's declination moves sinusoidally within
+    the lunar obliquity over the eclipse year (346.62 d). For samples k = 0 .. n-1:
+
+        t_k = k T / n,                     T = 29.530589 d (synodic month)
+        H_k = -180 deg + 360 deg * k / n   (local midnight at k = 0, noon at H = 0)
+        delta_k = declination_deg if given, else
+                  obliquity_deg * sin(2 pi (season + t_k / 346.62 d))
+        sin(el) = sin(phi) sin(delta) + cos(phi) cos(delta) cos(H)
+        the vector (east, north, up) = (-cos(delta) sin(H),
+                                        sin(delta) cos(phi) - cos(delta) sin(phi) cos(H),
+                                        sin(el)),  azimuth = atan2(east, north)
+
+    with phi the latitude. Libration, parallax and the sun's 0.53 deg disc are ignored (the
+    sun is a point: hard shadows).
+
+    latitude_deg: site latitude, degrees in [-90, 90] (north positive).
+    n: samples over the month, integer >= 1.
+    obliquity_deg: degrees in [0, 90] (default 1.54, the lunar equator to the ecliptic).
+    declination_deg: a fixed declination, degrees in [-90, 90] (None: the seasonal model).
+    season: the phase of the eclipse year at the start, a fraction (0: declination 0,
+        rising; 0.25: +obliquity, the northern summer solstice).
+    Returns a SunTrack (night samples included; `SunTrack.above` keeps the day). Raises
+    ConfigError with a one-line message naming the field for bad input.
+    """
+    phi = math.radians(number("sun_track", "latitude_deg", latitude_deg, -90.0, 90.0,
+                              unit="degrees"))
+    n = number("sun_track", "n", n, 1, 10_000_000, integer=True)
+    eps = number("sun_track", "obliquity_deg", obliquity_deg, 0.0, 90.0, unit="degrees")
+    season = number("sun_track", "season", season, unit="(fraction of the eclipse year)")
+    k = np.arange(n, dtype=np.float64)
+    t = k * SYNODIC_MONTH_DAYS / n
+    hour = -180.0 + 360.0 * k / n
+    if declination_deg is None:
+        dec = eps * np.sin(2.0 * np.pi * (season + t / ECLIPSE_YEAR_DAYS))
+    else:
+        dec = np.full(n, number("sun_track", "declination_deg", declination_deg, -90.0, 90.0,
+                                unit="degrees"))
+    h, d = np.radians(hour), np.radians(dec)
+    east = -np.cos(d) * np.sin(h)
+    north = np.sin(d) * math.cos(phi) - np.cos(d) * math.sin(phi) * np.cos(h)
+    up = np.sin(d) * math.sin(phi) + np.cos(d) * math.cos(phi) * np.cos(h)
+    el = np.degrees(np.arcsin(np.clip(up, -1.0, 1.0)))
+    az = np.degrees(np.arctan2(east, north))
+    return SunTrack(t, hour, dec, az, el)
+
+
+def _check_suns(name: str, suns) -> np.ndarray:
+    """(m, 3) float32 unit vectors toward the sun from (m, 3) or (3,) input; ConfigError for
+    NaN/inf, zero vectors or a sun on or below the horizon."""
+    s = np.asarray(suns, dtype=np.float64)
+    if s.ndim == 1:
+        s = s[None]
+    if s.ndim != 2 or s.shape[1] != 3 or s.shape[0] < 1:
+        raise ConfigError(f"{name}.suns must have shape (m, 3) with m >= 1 (vectors toward "
+                          f"the sun), got {np.shape(suns)}")
+    if not np.all(np.isfinite(s)):
+        raise ConfigError(f"{name}.suns must be finite, got {int(np.sum(~np.isfinite(s)))} "
+                          f"non-finite value(s)")
+    norm = np.linalg.norm(s, axis=1)
+    if np.any(norm == 0):
+        raise ConfigError(f"{name}.suns must be non-zero vectors, got {int(np.sum(norm == 0))} "
+                          f"zero vector(s)")
+    s = s / norm[:, None]
+    if np.any(s[:, 2] <= 0):
+        raise ConfigError(f"{name}.suns must point above the horizon (z > 0, elevation in "
+                          f"(0, 90] degrees), got {int(np.sum(s[:, 2] <= 0))} at or below it")
+    return s.astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# Cell points and the truth
+# --------------------------------------------------------------------------------------------
+
+
+def cell_points(height, frame: MapFrame, offset: float) -> np.ndarray:
+    """The ray origins of the surface cells: (nx * ny, 3) float32 metres, cell ``[i, j]`` at
+    row ``i * ny + j`` (reshape maps to (m, nx, ny)).
+
+    height: (nx, ny) float metres, the top surface (`hazards.surface_from_scene` for the
+    truth; its max over the cell keeps the point above the cell's own triangles), finite.
+    frame: the cells' MapFrame (`MapFrame.from_grid(grid)`). offset: metres >= 0 above it.
+    """
+    if not isinstance(frame, MapFrame):
+        raise ConfigError(f"cell_points.frame must be a MapFrame, got {type(frame).__name__}")
+    h = np.asarray(height, dtype=np.float64)
+    if h.shape != frame.shape:
+        raise ConfigError(f"cell_points.height must have the frame's shape {frame.shape}, "
+                          f"got {h.shape}")
+    if not np.all(np.isfinite(h)):
+        raise ConfigError(f"cell_points.height must be finite, got "
+                          f"{int(np.sum(~np.isfinite(h)))} non-finite value(s)")
+    off = number("cell_points", "offset", offset, 0.0, unit="metres")
+    c = frame.centers()
+    return np.concatenate([c, (h + off)[..., None]], axis=-1).reshape(-1, 3).astype(np.float32)
+
+
+def grid_exit_distance(grid: VoxelGrid, points, suns) -> np.ndarray:
+    """(m, n) float64: the distance, metres, from each point along each unit sun vector to
+    where the ray leaves the grid's box (0 for a point outside the box). Host, numpy.
+
+    points: (n, 3) metres; suns: (m, 3) unit vectors.
+    """
+    p = np.asarray(points, np.float64)[None]
+    d = np.asarray(suns, np.float64)[:, None]
+    lo, hi = grid.lower, grid.upper
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_hi = np.where(d > 0, (hi - p) / d, np.where(d < 0, (lo - p) / d, np.inf))
+    inside = np.all((p >= lo) & (p < hi), axis=-1)
+    return np.where(inside, np.min(t_hi, axis=-1), 0.0)
+
+
+def truth_shadow_map(bvh: raycast.Bvh, points, suns, *, within: VoxelGrid | None = None,
+                     max_range: float = math.inf, backend: str = "auto") -> np.ndarray:
+    """The true shadow map: (m, n) int8, LIT where the ray from a point toward a sun hits no
+    triangle of the mesh, else SHADOW.
+
+    bvh: `raycast.Bvh` of the scene mesh. points: (n, 3) float metres (`cell_points`).
+    suns: (m, 3) or (3,) vectors toward the sun (normalized here), above the horizon.
+    within: a VoxelGrid: only hits before the ray leaves its box shadow (what the voxel
+        models describe, module doc); None: the whole mesh.
+    max_range: metres > 0, hits farther away are ignored. backend: as `raycast.cast_rays`
+        ('auto': Embree on the CPU when installed).
+    All m * n rays go to `raycast.cast_rays` in one call. Host function.
+    """
+    s = _check_suns("truth_shadow_map", suns)
+    p = _check_points("truth_shadow_map", points)
+    m, n = s.shape[0], p.shape[0]
+    origins = np.broadcast_to(p[None], (m, n, 3)).reshape(-1, 3)
+    dirs = np.broadcast_to(s[:, None], (m, n, 3)).reshape(-1, 3)
+    hits = raycast.cast_rays(bvh, origins, dirs, max_range, backend=backend)
+    t = np.asarray(hits.t, np.float64).reshape(m, n)
+    limit = np.inf if within is None else grid_exit_distance(within, p, s)
+    return np.where(t < limit, SHADOW, LIT).astype(np.int8)
+
+
+# --------------------------------------------------------------------------------------------
+# The model: one reduction over the one traversal kernel
+# --------------------------------------------------------------------------------------------
+
+
+def _shadow_reduce(unseen: str):
+    """The per-ray reduction for policy `unseen` (module doc): carry () int8, LIT at first.
+
+    OCCUPIED always ends the ray in SHADOW. "empty": UNSEEN is passed through. "occupied":
+    UNSEEN ends the ray in SHADOW. "unknown": UNSEEN marks the ray UNKNOWN and the walk goes
+    on (a later OCCUPIED voxel still makes it SHADOW).
+    """
+
+    def reduce(carry, visit: voxels.Visit):
+        occ = visit.state == voxels.OCCUPIED
+        uns = visit.state == voxels.UNSEEN
+        if unseen == "empty":
+            stop = occ
+            new = jnp.where(occ, jnp.int8(SHADOW), carry)
+        elif unseen == "occupied":
+            stop = occ | uns
+            new = jnp.where(stop, jnp.int8(SHADOW), carry)
+        else:
+            stop = occ
+            new = jnp.where(occ, jnp.int8(SHADOW), jnp.where(uns, jnp.int8(UNKNOWN), carry))
+        return new, stop
+
+    return reduce
+
+
+def _model_origins(states, grid: VoxelGrid, points, offset):
+    """(n, 3) float32 ray starts in the model (module doc: offset above the top face of the
+    column's highest OCCUPIED voxel, at least a hair; the given point where the column holds
+    no OCCUPIED voxel or lies outside the grid)."""
+    points = jnp.asarray(points, jnp.float32)
+    v = grid.voxel_size
+    nx, ny, nz = grid.shape
+    ij = jnp.floor((points[:, :2] - jnp.asarray(grid.origin[:2], jnp.float32)) / v)
+    inside = (ij[:, 0] >= 0) & (ij[:, 0] < nx) & (ij[:, 1] >= 0) & (ij[:, 1] < ny)
+    ij = jnp.where(inside[:, None], ij, 0).astype(jnp.int32)
+    k = jnp.arange(nz, dtype=jnp.int32)
+    top = jnp.max(jnp.where(states == voxels.OCCUPIED, k, -1), axis=-1)  # (nx, ny)
+    top = jnp.where(inside, top[ij[:, 0], ij[:, 1]], -1)
+    face = grid.origin[2] + (top.astype(jnp.float32) + 1.0) * v
+    lift = jnp.maximum(jnp.asarray(offset, jnp.float32), _LIFT_EPS * v)
+    z = jnp.where(top >= 0, face + lift, points[:, 2])
+    return points.at[:, 2].set(z)
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "unseen", "chunk_size", "max_steps"))
+def shadow_map_jit(model, grid: VoxelGrid, points, suns, offset, *, unseen: str = "unknown",
+                   chunk_size: int, max_steps: int | None = None):
+    """Jittable model shadow map (no input checks): returns (shadow, overflow).
+
+    model: (nx, ny, nz) uint8 voxel states on `grid` (UNSEEN / EMPTY / OCCUPIED), or bool
+        occupancy (True -> OCCUPIED, False -> EMPTY: a fully known model, e.g. the ground
+        truth).
+    grid: static VoxelGrid. points: (n, 3) float metres, the cells' points (`cell_points`).
+    suns: (m, 3) float unit vectors toward the sun. offset: () float metres, the height of
+        the ray's start above the model's surface (the top face of the column's highest
+        OCCUPIED voxel, module doc); pass the truth points' offset.
+    unseen: static policy, one of UNSEEN_POLICIES. chunk_size: static int >= 1, rays in
+        lockstep (`execution.policy().carve_chunk`). max_steps: static budget (default:
+        cannot overflow).
+    Returns shadow (m, n) int8 (LIT 1, SHADOW 0, UNKNOWN -1; UNKNOWN only with "unknown") and
+    overflow (m, n) bool. All m * n rays go through ONE `voxels.traverse_batch` call (rays are
+    sorted by length across suns there, so low and high suns share chunks without idling).
+    The result does not depend on chunk_size; vmappable over model, points, suns, offset.
+    """
+    if unseen not in UNSEEN_POLICIES:
+        raise ConfigError(f"shadow_map_jit.unseen must be one of {UNSEEN_POLICIES}, "
+                          f"got {unseen!r}")
+    model = jnp.asarray(model)
+    if model.dtype == jnp.bool_:
+        states = jnp.where(model, voxels.OCCUPIED, voxels.EMPTY).astype(jnp.uint8)
+    else:
+        states = model.astype(jnp.uint8)
+    origins = _model_origins(states, grid, points, offset)
+    suns = jnp.asarray(suns, jnp.float32)
+    m, n = suns.shape[0], origins.shape[0]
+    o = jnp.broadcast_to(origins[None], (m, n, 3)).reshape(-1, 3)
+    d = jnp.broadcast_to(suns[:, None], (m, n, 3)).reshape(-1, 3)
+    out, overflow = voxels.traverse_batch(grid, o, d, jnp.inf, _shadow_reduce(unseen),
+                                          jnp.int8(LIT), model=states, max_steps=max_steps,
+                                          chunk_size=chunk_size)
+    return out.reshape(m, n), overflow.reshape(m, n)
+
+
+def model_shadow_map(model, grid: VoxelGrid, points, suns, *, offset: float,
+                     unseen: str = "unknown", chunk_size: int | None = None) -> np.ndarray:
+    """A voxel model's shadow map: (m, n) int8, LIT / SHADOW / UNKNOWN (module doc).
+
+    model: (nx, ny, nz) uint8 states or bool occupancy on `grid` (see `shadow_map_jit`).
+    points: (n, 3) float metres, the cells' points (`cell_points`, the truth's).
+    suns: (m, 3) or (3,) vectors toward the sun (normalized here), above the horizon.
+    offset: metres >= 0, the points' height above the surface (`cell_points`' offset).
+    unseen: "empty", "occupied" or "unknown". chunk_size: rays in lockstep (default: the
+    execution policy's `carve_chunk`). Host wrapper: ConfigError on bad input, TypeError with
+    traced arguments (call `shadow_map_jit` there).
+    """
+    execution.host_only("illumination.model_shadow_map", "illumination.shadow_map_jit",
+                        model, points, suns, offset)
+    name = "model_shadow_map"
+    if not isinstance(grid, VoxelGrid):
+        raise ConfigError(f"{name}.grid must be a VoxelGrid, got {type(grid).__name__}")
+    if tuple(np.shape(model)) != grid.shape:
+        raise ConfigError(f"{name}.model must have the grid's shape {grid.shape}, got "
+                          f"{tuple(np.shape(model))}")
+    model = np.asarray(model)
+    if model.dtype != np.bool_ and model.dtype != np.uint8:
+        raise ConfigError(f"{name}.model must be uint8 voxel states or bool occupancy, got "
+                          f"{model.dtype}")
+    choice(name, "unseen", unseen, UNSEEN_POLICIES)
+    off = number(name, "offset", offset, 0.0, unit="metres")
+    s = _check_suns(name, suns)
+    p = _check_points(name, points)
+    chunk = (execution.policy().carve_chunk if chunk_size is None
+             else number(name, "chunk_size", chunk_size, 1, integer=True))
+    args = (model, grid, p, s, np.float32(off))
+    kw = dict(unseen=unseen, chunk_size=int(chunk))
+    out, overflow = execution.compiled(shadow_map_jit, *args, **kw)(*args, **kw)
+    if bool(np.any(overflow)):  # the default budget cannot overflow: a bug if it does
+        raise RuntimeError("model_shadow_map: a ray overflowed the default step budget")
+    return np.asarray(out)
+
+
+def _check_points(name: str, points) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ConfigError(f"{name}.points must have shape (n, 3), got {np.shape(points)}")
+    if not np.all(np.isfinite(p)):
+        raise ConfigError(f"{name}.points must be finite, got "
+                          f"{int(np.sum(~np.isfinite(p)))} non-finite value(s)")
+    return p.astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# Metrics
+# --------------------------------------------------------------------------------------------
+
+
+def _share(num, den):
+    num = np.asarray(num, np.float64)
+    den = np.asarray(den, np.float64)
+    return np.where(den > 0, num / np.maximum(den, 1.0), np.nan)
+
+
+def shadow_metrics(pred, truth, mask=None) -> dict[str, np.ndarray]:
+    """Per-sun agreement of a predicted shadow map with the true one.
+
+    pred: (m, ...) int8, LIT / SHADOW / UNKNOWN; truth: the same shape, LIT / SHADOW
+    (a single map without the sun axis is taken as m = 1). mask: optional bool over the
+    cells (the trailing shape, or the full shape): the cells counted (e.g. outside the pit).
+    Returns a dict of (m,) float64 arrays (nan where a denominator is 0), with S = the cells
+    in shadow in truth, L = lit in truth, N = all counted cells:
+
+    * accuracy: cells where pred == truth / N (an UNKNOWN cell is not correct);
+    * accuracy_known: the same over the cells the model does not call UNKNOWN;
+    * iou: |pred SHADOW and truth SHADOW| / |pred SHADOW or truth SHADOW| (UNKNOWN is not
+      shadow);
+    * false_lit_rate: |pred LIT and truth SHADOW| / |S|: the share of the true shadow the
+      model calls lit, the dangerous error for a solar rover (UNKNOWN cells are not lit);
+    * false_shadow_rate: |pred SHADOW and truth LIT| / |L|;
+    * unknown_share: |pred UNKNOWN| / N;
+    * lit_share, truth_lit_share: |pred LIT| / N and |L| / N;
+    * cells: N (as float).
+    """
+    p = np.asarray(pred)
+    t = np.asarray(truth)
+    if p.shape != t.shape:
+        raise ConfigError(f"shadow_metrics: pred and truth must have the same shape, got "
+                          f"{p.shape} and {t.shape}")
+    if p.ndim == 0:
+        raise ConfigError("shadow_metrics: pred must be a map (..., cells), got a scalar")
+    if p.ndim == 1:
+        p, t = p[None], t[None]
+    if not np.all(np.isin(p, (LIT, SHADOW, UNKNOWN))):
+        raise ConfigError("shadow_metrics: pred must hold only 1 (lit), 0 (shadow), "
+                          "-1 (unknown)")
+    if not np.all(np.isin(t, (LIT, SHADOW))):
+        raise ConfigError("shadow_metrics: truth must hold only 1 (lit) and 0 (shadow)")
+    m = p.shape[0]
+    if mask is None:
+        w = np.ones(p.shape, bool)
+    else:
+        w = np.asarray(mask, bool)
+        if w.shape == p.shape[1:]:
+            w = np.broadcast_to(w[None], p.shape)
+        elif w.shape != p.shape:
+            raise ConfigError(f"shadow_metrics: mask must have shape {p.shape[1:]} or "
+                              f"{p.shape}, got {w.shape}")
+    p = p.reshape(m, -1)
+    t = t.reshape(m, -1)
+    w = w.reshape(m, -1)
+
+    def count(x):
+        return np.sum(x & w, axis=1)
+
+    n = count(np.ones_like(w))
+    known = p != UNKNOWN
+    ps, ts = p == SHADOW, t == SHADOW
+    pl, tl = p == LIT, t == LIT
+    return {
+        "accuracy": _share(count(p == t), n),
+        "accuracy_known": _share(count((p == t) & known), count(known)),
+        "iou": _share(count(ps & ts), count(ps | ts)),
+        "false_lit_rate": _share(count(pl & ts), count(ts)),
+        "false_shadow_rate": _share(count(ps & tl), count(tl)),
+        "unknown_share": _share(count(~known), n),
+        "lit_share": _share(count(pl), n),
+        "truth_lit_share": _share(count(tl), n),
+        "cells": n.astype(np.float64),
+    }
