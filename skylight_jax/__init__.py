@@ -16,6 +16,7 @@ from skylight_jax import (  # modules; render.render and render.sun_direction dr
     export,
     geodesic,
     hazards,
+    illumination,
     noise,
     registration,
     render,
@@ -25,6 +26,7 @@ from skylight_jax.accuracy import false_occupied_rate, pose_error_stats, surface
 from skylight_jax.experiment import ExperimentConfig, Results, preset, run, write_run
 from skylight_jax.grid import VoxelGrid
 from skylight_jax.hazards import HazardMap, MapFrame, TerrainConfig
+from skylight_jax.illumination import ShadowConfig
 from skylight_jax.missions import (
     LanderConfig,
     NaiveRoverConfig,
@@ -108,4 +110,5 @@ __all__ = [
     "register_sequence", "apply_corrections", "false_occupied_rate", "surface_error",
     "pose_error_stats",
     "driving", "geodesic", "hazards", "tours", "TerrainConfig", "MapFrame", "HazardMap",
+    "illumination", "ShadowConfig",
 ]

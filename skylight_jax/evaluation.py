@@ -155,6 +155,32 @@ def _terrain_record(scene, grid, cfg, rover, informed):
     return out, polylines
 
 
+def _pct(v) -> str:
+    return "-" if v is None else f"{100 * v:.1f}%"
+
+
+def _shadow_lines(sh) -> list[str]:
+    """The shadow table of `results_table` (empty without a shadow record)."""
+    if not sh or not sh.get("models"):
+        return []
+    el = sh["elevations_deg"]
+    k = el.index(sh["figure_sun"]["elevation_deg"])
+    labels = {"lander": "lander model", "rover": "naive rover model",
+              "combined": "combined model"}
+    lines = ["", f"Shadows at {el[k]:g} deg sun ({len(sh['azimuths_deg'])} azimuths, "
+             f"{sh['cells']} surface cells, points {sh['offset_m']:g} m above the surface; "
+             f"truth lit share {_pct(sh['truth_lit_share'][k])}):", "",
+             "| model | false-lit rate (UNSEEN unknown) | false-lit (UNSEEN empty) | "
+             "shadow IoU (unknown) | accuracy (unknown) | unknown share |",
+             "|---|---|---|---|---|---|"]
+    for name, pol in sh["models"].items():
+        u, e = pol["unknown"], pol["empty"]
+        lines.append(f"| {labels.get(name, name)} | {_pct(u['false_lit_rate'][k])} | "
+                     f"{_pct(e['false_lit_rate'][k])} | {_pct(u['iou'][k])} | "
+                     f"{_pct(u['accuracy'][k])} | {_pct(u['unknown_share'][k])} |")
+    return lines
+
+
 def results_table(summary: dict) -> str:
     """The three-scenario table, ours beside the paper's (markdown)."""
     sc = summary["scenarios"]
@@ -204,6 +230,7 @@ def results_table(summary: dict) -> str:
                   f"{tour['optimized_m']:.0f} m"
                   + (f", fast-tsp reference {ref:.0f} m" if ref is not None else "")
                   + " (planning distances)."]
+    lines += _shadow_lines(summary.get("shadows"))
     if sc["rover"].get("path_length_m"):
         ratio = sc["combined"]["path_length_m"] / sc["rover"]["path_length_m"]
         lines.append("")

@@ -137,7 +137,18 @@ class _Stages:
             self._bar.close()
 
 
-STAGES = ("scene", "truth", "bvh", "lander", "rover", "informed", "evaluate")
+STAGES = ("scene", "truth", "bvh", "lander", "rover", "informed", "evaluate", "shadows")
+
+
+def _shadows(scene, bvh, grid, cfg, lander, rover, informed):
+    """The shadow stage (`illumination.evaluate_shadows`), None when disabled."""
+    from skylight_jax import illumination
+
+    if not cfg.shadows.enabled:
+        return None
+    models = {"lander": lander.model, "rover": rover.model, "combined": informed.model}
+    return illumination.evaluate_shadows(scene, bvh, grid, cfg.shadows, models,
+                                         backend=cfg.backend)
 
 
 def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
@@ -169,6 +180,7 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
         informed = st("informed", scenarios.run_informed, scene, bvh, grid, gt, scfg,
                       key=keys[2], lander=lander)
         evaluation = st("evaluate", evaluate, scene, grid, gt, cfg, lander, rover, informed)
+        shadows = st("shadows", _shadows, scene, bvh, grid, cfg, lander, rover, informed)
     finally:
         st.close()
     timings = dict(st.timings)
@@ -185,6 +197,7 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
         "curves": evaluation["curves"],
         "plan": evaluation["plan"],
         "paths": evaluation["paths"],
+        "shadows": None if shadows is None else shadows["record"],
         "grid": grid.to_dict(),
         "scene": {"triangles": int(len(scene.mesh.faces)), "truth_voxels": int(gt.sum()),
                   "craters": int(len(scene.craters)), "rocks": int(len(scene.rocks))},
@@ -194,5 +207,6 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
                  "execution": dataclasses.asdict(execution.policy())},
     }
     artifacts = {"scene": scene, "grid": grid, "truth": gt, "bvh": bvh, "lander": lander,
-                 "rover": rover, "combined": informed, "plan": informed.plan}
+                 "rover": rover, "combined": informed, "plan": informed.plan,
+                 "shadows": shadows}
     return Results(config=cfg, summary=summary, artifacts=artifacts)

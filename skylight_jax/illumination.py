@@ -80,6 +80,7 @@ host functions that validate their inputs (one-line `ConfigError`).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from typing import NamedTuple
@@ -111,6 +112,8 @@ __all__ = [
     "shadow_map_jit",
     "model_shadow_map",
     "shadow_metrics",
+    "ShadowConfig",
+    "evaluate_shadows",
 ]
 
 LIT, SHADOW, UNKNOWN = 1, 0, -1  # int8 values of a shadow map
@@ -550,3 +553,109 @@ def shadow_metrics(pred, truth, mask=None) -> dict[str, np.ndarray]:
         "truth_lit_share": _share(count(tl), n),
         "cells": n.astype(np.float64),
     }
+
+
+# --------------------------------------------------------------------------------------------
+# The runner's stage: every model against the truth at a set of low suns
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class ShadowConfig:
+    """The shadow evaluation of a run (`evaluate_shadows`; results.json ``shadows``).
+
+    enabled: run it (a few seconds at the paper's scale on a 2-core CPU).
+    elevations_deg: sun elevations, degrees in (0, 90): the low suns of a skylight or a polar
+        rim; every elevation is evaluated at every azimuth.
+    azimuths_deg: sun azimuths, degrees clockwise from north (finite).
+    offset_m: metres > 0: the height above the surface of the point each cell's ray starts
+        from (a rover's solar panel, ~1 m; with 0.5 m voxels an offset under one voxel makes
+        the voxel rounding dominate: a model equal to the ground-truth voxels then disagrees
+        with the mesh on ~3-10 % of the cells at 1-15 deg, 1-2 % at 1 m, bench_shadows.py).
+    figure_elevation_deg: the elevation of the shadow-map figure (one of elevations_deg).
+    """
+
+    enabled: bool = True
+    elevations_deg: tuple[float, ...] = (1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 15.0)
+    azimuths_deg: tuple[float, ...] = (45.0, 135.0, 225.0, 315.0)
+    offset_m: float = 1.0
+    figure_elevation_deg: float = 3.0
+
+    def __post_init__(self):
+        c = "ShadowConfig"
+        if not isinstance(self.enabled, bool):
+            raise ConfigError(f"{c}.enabled must be true or false, got {self.enabled!r}")
+        for name, lo, hi in (("elevations_deg", 0.0, 90.0), ("azimuths_deg", -360.0, 720.0)):
+            vals = getattr(self, name)
+            if not isinstance(vals, tuple) or not vals:
+                raise ConfigError(f"{c}.{name} must be a non-empty list of degrees, got "
+                                  f"{vals!r}")
+            for k, v in enumerate(vals):
+                number(c, f"{name}[{k}]", v, lo, hi, lo_open=name == "elevations_deg",
+                       hi_open=name == "elevations_deg", unit="degrees")
+        number(c, "offset_m", self.offset_m, 0.0, 10.0, lo_open=True, unit="metres")
+        if self.figure_elevation_deg not in self.elevations_deg:
+            raise ConfigError(f"{c}.figure_elevation_deg must be one of elevations_deg "
+                              f"{list(self.elevations_deg)}, got {self.figure_elevation_deg!r}")
+
+
+def _per_elevation(metrics: dict, n_el: int, n_az: int) -> dict:
+    """Per-sun metric arrays (el-major) -> per-elevation means over the azimuths (JSON)."""
+    out = {}
+    for k, v in metrics.items():
+        if k == "cells":
+            continue
+        a = np.asarray(v, np.float64).reshape(n_el, n_az)
+        with np.errstate(invalid="ignore"):
+            m = np.nanmean(np.where(np.isfinite(a), a, np.nan), axis=1) if np.isfinite(
+                a).any() else np.full(n_el, np.nan)
+        out[k] = [None if not np.isfinite(x) else float(x) for x in m]
+    return out
+
+
+def evaluate_shadows(scene, bvh, grid: VoxelGrid, cfg: ShadowConfig, models: dict, *,
+                     backend: str = "auto") -> dict:
+    """Shadow maps of the target area's surface cells from the truth and from each model, at
+    every (elevation, azimuth) of `cfg`, and their agreement (`shadow_metrics`).
+
+    scene: the `scene.Scene` (its true surface places the cells' points, `cell_points`);
+    bvh: its `raycast.Bvh` (the truth maps, clipped to the grid: module doc); grid: the models'
+    VoxelGrid; models: name -> (nx, ny, nz) uint8 voxel model (e.g. lander, rover, combined).
+    One traversal per model with UNSEEN as "unknown" gives all three policies exactly: "empty"
+    is that map with UNKNOWN read as LIT, "occupied" with UNKNOWN read as SHADOW (module doc).
+    Returns {"record": JSON-ready dict (results.json ``shadows``), "maps": the truth's and
+    every model's (nx, ny) int8 map at the figure sun (figure elevation, first azimuth),
+    "extent": (x0, x1, y0, y1) metres}.
+    """
+    from skylight_jax import hazards
+
+    frame = hazards.MapFrame.from_grid(grid)
+    height, _ = hazards.surface_from_scene(scene, frame)
+    points = cell_points(height, frame, cfg.offset_m)
+    el = np.asarray(cfg.elevations_deg, np.float64)
+    az = np.asarray(cfg.azimuths_deg, np.float64)
+    ee, aa = np.meshgrid(el, az, indexing="ij")
+    suns = sun_direction(aa.ravel(), ee.ravel())
+    truth = truth_shadow_map(bvh, points, suns, within=grid, backend=backend)
+    fig_sun = int(np.flatnonzero(el == cfg.figure_elevation_deg)[0]) * len(az)
+    maps = {"truth": truth[fig_sun].reshape(frame.shape)}
+    record = {"offset_m": float(cfg.offset_m), "elevations_deg": el.tolist(),
+              "azimuths_deg": az.tolist(), "cells": int(points.shape[0]),
+              "figure_sun": {"elevation_deg": float(el[fig_sun // len(az)]),
+                             "azimuth_deg": float(az[0])},
+              "truth_lit_share": _per_elevation(
+                  {"s": (truth == LIT).mean(axis=1)}, len(el), len(az))["s"],
+              "models": {}}
+    for name, model in models.items():
+        pred = model_shadow_map(model, grid, points, suns, offset=cfg.offset_m,
+                                unseen="unknown")
+        maps[name] = pred[fig_sun].reshape(frame.shape)
+        by_policy = {}
+        for policy, fill in (("unknown", None), ("empty", LIT), ("occupied", SHADOW)):
+            p = pred if fill is None else np.where(pred == UNKNOWN, fill, pred).astype(np.int8)
+            by_policy[policy] = _per_elevation(shadow_metrics(p, truth), len(el), len(az))
+        record["models"][name] = by_policy
+    x0, y0, cell = frame.x0, frame.y0, frame.cell
+    extent = (x0 - cell / 2, x0 + (frame.nx - 0.5) * cell, y0 - cell / 2,
+              y0 + (frame.ny - 0.5) * cell)
+    return {"record": record, "maps": maps, "extent": extent}

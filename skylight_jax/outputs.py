@@ -102,6 +102,7 @@ def write_figures(results, fdir) -> list[pathlib.Path]:
                       "lander + informed rover": (PAPER["combined"]["path_length_m"],
                                                   PAPER["combined"]["coverage"])}))
     out += _terrain_figures(plots, fdir, art, cfg, scene, grid)
+    out += _shadow_figures(plots, fdir, art, results.summary.get("shadows"), scene)
     # Fig. 5: a rover's-eye camera image of the skylight edge, and a lander view. The sun is
     # 25 deg up in the east-north-east, behind the rover (which looks west across the pit),
     # so the far wall is lit down to where the near rim's shadow falls.
@@ -138,6 +139,33 @@ def _view_arrows(plan) -> tuple[np.ndarray, np.ndarray]:
     _, first = np.unique(key, axis=0, return_index=True)
     first = np.sort(first)
     return xy[first], np.column_stack([np.cos(pan[first]), np.sin(pan[first])])
+
+
+def _shadow_figures(plots, fdir, art, record, scene) -> list[pathlib.Path]:
+    """shadows.png (truth vs each model at the figure sun) and false_lit.png."""
+    sh = art.get("shadows")
+    if not sh or not record:
+        return []
+    names = {"truth": "truth (mesh)", "lander": "lander model", "rover": "naive rover model",
+             "combined": "combined model"}
+    fs = record["figure_sun"]
+    out = [plots.shadow_maps(
+        {names.get(k, k): v for k, v in sh["maps"].items()}, sh["extent"],
+        fdir / "shadows.png", pit_radius=scene.pit_radius,
+        title=f"Shadows at sun elevation {fs['elevation_deg']:g} deg, azimuth "
+              f"{fs['azimuth_deg']:g} deg (models: UNSEEN voxels as unknown)")]
+    styles = {"lander": "C0", "rover": "C1", "combined": "C2"}
+    curves = {}
+    for name, pol in record["models"].items():
+        c = styles.get(name, "C3")
+        curves[f"{names.get(name, name)}, UNSEEN unknown"] = (pol["unknown"]["false_lit_rate"],
+                                                              f"{c}-")
+        curves[f"{names.get(name, name)}, UNSEEN empty"] = (pol["empty"]["false_lit_rate"],
+                                                            f"{c}--")
+    out.append(plots.false_lit_curve(
+        record["elevations_deg"], curves, fdir / "false_lit.png",
+        title=f"Shadow predicted lit, mean over {len(record['azimuths_deg'])} azimuths"))
+    return out
 
 
 def _terrain_figures(plots, fdir, art, cfg, scene, grid) -> list[pathlib.Path]:

@@ -535,3 +535,57 @@ def tour_plot(points, orders: dict, path, *, title="", pit_radius=None, keepout_
     """
     return _save(_fig_tour(points, orders, title=title, pit_radius=pit_radius,
                            keepout_width=keepout_width), path)
+
+
+SHADOW_COLORS = {1: "#f3e6a0", 0: "#2b2b3a", -1: "#9aa7b8"}  # lit, shadow, unknown
+
+
+def shadow_maps(maps: dict, extent, path, *, title="", pit_radius=None):
+    """Shadow maps side by side (the truth first): lit / shadow / unknown per surface cell.
+
+    maps: label -> (nx, ny) int8 (1 lit, 0 shadow, -1 unknown), cell [i, j] at x_i, y_j;
+    extent: (x0, x1, y0, y1) metres. Returns the written path.
+    """
+    n = len(maps)
+    fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 4.3), layout="constrained", squeeze=False)
+    cmap = ListedColormap([SHADOW_COLORS[-1], SHADOW_COLORS[0], SHADOW_COLORS[1]])
+    for ax, (label, m) in zip(axes[0], maps.items(), strict=True):
+        m = np.asarray(m)
+        ax.imshow(m.T + 1, origin="lower", extent=extent, cmap=cmap, vmin=0, vmax=2,
+                  interpolation="nearest")
+        if pit_radius:
+            ax.add_patch(Circle((0, 0), pit_radius, fill=False, ls="--", lw=0.8, color="r"))
+        known = m != -1
+        shadow = float(np.mean(m[known] == 0)) if known.any() else float("nan")
+        ax.set_title(f"{label}\nshadow {100 * shadow:.1f}% of known, unknown "
+                     f"{100 * float(np.mean(~known)):.1f}%", fontsize=9)
+        ax.set_xlabel("x east (m)")
+        ax.set_aspect("equal")
+    axes[0][0].set_ylabel("y north (m)")
+    handles = [Patch(facecolor=SHADOW_COLORS[1], edgecolor="k", lw=0.3, label="lit"),
+               Patch(facecolor=SHADOW_COLORS[0], edgecolor="k", lw=0.3, label="shadow"),
+               Patch(facecolor=SHADOW_COLORS[-1], edgecolor="k", lw=0.3,
+                     label="unknown (the ray meets only unseen voxels)")]
+    if pit_radius:
+        handles.append(Line2D([], [], ls="--", color="r", lw=0.8, label="pit rim"))
+    _legend_below(fig, handles, ncol=4)
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def false_lit_curve(elevations, curves: dict, path, *, title=""):
+    """False-lit rate against sun elevation, one line per (model, UNSEEN policy).
+
+    curves: label -> (values per elevation (None = no true shadow), line style).
+    """
+    fig, ax = plt.subplots(figsize=(6.4, 4.4), layout="constrained")
+    for label, (vals, style) in curves.items():
+        v = np.array([np.nan if x is None else 100 * x for x in vals], float)
+        ax.plot(elevations, v, style, marker="o", ms=3, label=label)
+    ax.set_xlabel("sun elevation (deg)")
+    ax.set_ylabel("false-lit rate (% of the true shadow called lit)")
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title)
+    return _save(fig, path)

@@ -15,6 +15,7 @@ import os
 from skylight_jax import config as _config
 from skylight_jax.checks import choice, number
 from skylight_jax.hazards import TerrainConfig
+from skylight_jax.illumination import ShadowConfig
 from skylight_jax.missions import LanderConfig, NaiveRoverConfig
 from skylight_jax.planning import PlannerConfig
 from skylight_jax.scenarios import BACKENDS as _BACKENDS
@@ -34,6 +35,9 @@ class ExperimentConfig:
         graph, detection range, and `execute` (drive both plans on the true terrain). Used
         by ``planner.distance = "terrain"`` and by ``terrain.execute``; the `paper` preset
         uses neither (the paper's point rover on a plane), `mission` both.
+    shadows: the shadow evaluation (`illumination.ShadowConfig`): every model's shadow map of
+        the target's surface cells at low suns against the true mesh (results.json
+        ``shadows``).
     seed: seed of the random keys of noisy sensors (LidarSpec.range_noise_std / dropout);
         scene randomness is scene.seed.
     figures, exports: write figures/ and models/ in the run directory.
@@ -48,6 +52,7 @@ class ExperimentConfig:
     rover_lidar: LidarSpec = ROVER_LIDAR  # section 4.4
     planner: PlannerConfig = dataclasses.field(default_factory=PlannerConfig)
     terrain: TerrainConfig = dataclasses.field(default_factory=TerrainConfig)
+    shadows: ShadowConfig = dataclasses.field(default_factory=ShadowConfig)
     backend: str = "auto"
     frames_per_call: int = 32
     seed: int = 0

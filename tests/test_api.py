@@ -17,7 +17,7 @@ def test_all_names_resolve():
 
 CONFIGS = [sj.SceneConfig, sj.LanderConfig, sj.NaiveRoverConfig, sj.PlannerConfig,
            sj.ScenarioConfig, sj.ExperimentConfig, noise.NoiseConfig, sj.RegistrationConfig,
-           sj.TerrainConfig]
+           sj.TerrainConfig, sj.ShadowConfig]
 
 
 @pytest.mark.parametrize("cls", CONFIGS, ids=lambda c: c.__name__)

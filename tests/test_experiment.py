@@ -36,7 +36,7 @@ def test_run_dir_has_table_figures_models(tiny_run_dir):
     figs = {p.name for p in (tiny_run_dir / "figures").glob("*.png")}
     assert {"fig3_scene_top.png", "fig5_rover_view.png", "fig6_naive_path.png",
             "fig7_planned_path.png", "fig8_point_clouds.png", "coverage_vs_path.png",
-            "lander_view.png"} <= figs
+            "lander_view.png", "shadows.png", "false_lit.png"} <= figs
     for f in (tiny_run_dir / "figures").glob("*.png"):
         assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f.stat().st_size > 5000
     for name in ("lander", "rover", "combined", "truth"):
@@ -103,3 +103,38 @@ def test_presets_and_errors():
         experiment.apply_set(experiment.preset("paper"), "planner.keepout_width_m=3")
     assert experiment.apply_set(experiment.preset("paper"),
                                 "rover.keepout_width_m=3").rover.keepout_width_m == 3.0
+
+
+def test_shadow_record(tiny_results):
+    sh = tiny_results.summary["shadows"]
+    n_el = len(sh["elevations_deg"])
+    assert sh["cells"] > 0 and len(sh["truth_lit_share"]) == n_el
+    assert set(sh["models"]) == {"lander", "rover", "combined"}
+    for name, pol in sh["models"].items():
+        assert set(pol) == {"unknown", "empty", "occupied"}
+        u, e, o = (np.array(pol[k]["lit_share"], float) for k in ("unknown", "empty",
+                                                                  "occupied"))
+        # One traversal gives all three policies: "unknown" is lit exactly where "occupied"
+        # is; "empty" calls every unknown cell lit as well.
+        np.testing.assert_allclose(u, o)
+        np.testing.assert_allclose(e, u + np.array(pol["unknown"]["unknown_share"], float))
+        fl_u = np.array(pol["unknown"]["false_lit_rate"], float)
+        fl_e = np.array(pol["empty"]["false_lit_rate"], float)
+        assert np.all(fl_e >= fl_u - 1e-12), name
+        assert np.all(np.array(pol["occupied"]["unknown_share"], float) == 0)
+    table = tiny_results.table_markdown()
+    assert f"Shadows at {sh['figure_sun']['elevation_deg']:g} deg sun" in table
+
+
+def test_shadow_config_errors():
+    from skylight_jax import illumination
+
+    for kw, word in ((dict(elevations_deg=(0.0,)), "elevations_deg"),
+                     (dict(elevations_deg=(float("nan"),)), "elevations_deg"),
+                     (dict(elevations_deg=()), "elevations_deg"),
+                     (dict(offset_m=0.0), "offset_m"),
+                     (dict(figure_elevation_deg=4.0), "figure_elevation_deg")):
+        with pytest.raises(ConfigError, match=word):
+            illumination.ShadowConfig(**kw)
+    with pytest.raises(ConfigError, match="shadows.elevations_deg|elevations_deg"):
+        experiment.apply_set(tiny_config(), "shadows.elevations_deg=[-1]")
