@@ -84,8 +84,35 @@ def model_map(model, grid, frame, cfg, *, keepout_center, keepout_radius):
     k = np.zeros(frame.shape, bool)
     h[oi:oi + base.nx, oj:oj + base.ny] = height
     k[oi:oi + base.nx, oj:oj + base.ny] = known
-    return hazards.hazard_map(h, k, frame, cfg, keepout_center=keepout_center,
-                              keepout_radius=keepout_radius, quantization_m=grid.voxel_size)
+    hm = hazards.hazard_map(h, k, frame, cfg, keepout_center=keepout_center,
+                            keepout_radius=keepout_radius, quantization_m=grid.voxel_size)
+    if cfg.shadow_elevation_deg is None:
+        return hm
+    from skylight_jax import illumination
+
+    sun = illumination.sun_direction(cfg.shadow_azimuth_deg, cfg.shadow_elevation_deg)
+    ok = k & np.isfinite(h)
+    shadow = np.zeros(frame.shape, bool)
+    if ok.any():
+        pts = np.concatenate([frame.centers()[ok], (h[ok] + cfg.panel_height_m)[:, None]],
+                             axis=1)
+        pred = illumination.model_shadow_map(model, grid, pts, sun,
+                                             offset=cfg.panel_height_m, unseen="unknown")
+        shadow[ok] = pred[0] == illumination.SHADOW
+    return hazards.with_shadows(hm, shadow)
+
+
+def truth_shadow(scene, bvh, frame, cfg) -> np.ndarray:
+    """(nx, ny) bool: the frame's cells in the mesh's shadow at the drive-time sun
+    (`TerrainConfig.shadow_elevation_deg`; rays from the panel height above the true
+    surface, against the whole scene)."""
+    from skylight_jax import hazards, illumination
+
+    height, _ = hazards.surface_from_scene(scene, frame)
+    pts = illumination.cell_points(height, frame, cfg.panel_height_m)
+    sun = illumination.sun_direction(cfg.shadow_azimuth_deg, cfg.shadow_elevation_deg)
+    lit = illumination.truth_shadow_map(bvh, pts, sun)
+    return (lit[0] == illumination.SHADOW).reshape(frame.shape)
 
 
 class Drive(NamedTuple):

@@ -96,6 +96,7 @@ from skylight_jax.execution import host_only
 
 __all__ = [
     "FLAG_KEEPOUT",
+    "FLAG_SHADOW",
     "FLAG_SLOPE",
     "FLAG_STEP",
     "FLAG_UNKNOWN",
@@ -113,6 +114,7 @@ __all__ = [
 ]
 
 FLAG_SLOPE, FLAG_STEP, FLAG_UNKNOWN, FLAG_KEEPOUT = 1, 2, 4, 8  # uint8 bits of HazardMap.flags
+FLAG_SHADOW = 16  # in shadow at the drive-time sun (TerrainConfig.shadow_elevation_deg)
 
 UNKNOWN_POLICIES = ("cost", "impassable")
 CONNECTIVITIES = (8, 16)
@@ -146,6 +148,17 @@ class TerrainConfig:
     snap_radius_m: a waypoint in a hazard moves to the nearest safe cell within this radius,
         metres, >= 0 (else it is skipped and counted).
     execute: drive the plans on the true terrain (the runner).
+    shadow_elevation_deg: None (the default: off) or the sun's elevation at the drive time,
+        degrees in (0, 90): a solar rover must not enter shadow, so the cells a map predicts
+        in shadow at that sun become impassable (FLAG_SHADOW): on the planning map those the
+        lander model shadows (`illumination.model_shadow_map`, UNSEEN as unknown: an unknown
+        cell keeps the unknown treatment), on the true map the mesh's shadows
+        (`illumination.truth_shadow_map`), which the executing rover learns within its
+        detection range like any hazard. One sun for the whole drive (a lunar day moves the
+        sun ~0.5 deg per hour).
+    shadow_azimuth_deg: the sun's azimuth, degrees clockwise from north.
+    panel_height_m: metres > 0, the height of the solar panel above the ground (the shadow
+        rays start there).
     """
 
     footprint_m: float = 1.0  # issue 13
@@ -158,9 +171,18 @@ class TerrainConfig:
     detection_range_m: float = 8.0
     snap_radius_m: float = 2.5
     execute: bool = False
+    shadow_elevation_deg: float | None = None
+    shadow_azimuth_deg: float = 90.0
+    panel_height_m: float = 1.0
 
     def __post_init__(self):
         c = "TerrainConfig"
+        if self.shadow_elevation_deg is not None:
+            number(c, "shadow_elevation_deg", self.shadow_elevation_deg, 0.0, 90.0,
+                   lo_open=True, hi_open=True, unit="degrees")
+        number(c, "shadow_azimuth_deg", self.shadow_azimuth_deg, -360.0, 720.0, unit="degrees")
+        number(c, "panel_height_m", self.panel_height_m, 0.0, 10.0, lo_open=True,
+               unit="metres")
         m = "metres"
         fp = number(c, "footprint_m", self.footprint_m, 0.0, 100.0, lo_open=True, unit=m)
         number(c, "max_slope_deg", self.max_slope_deg, 0.0, 90.0, lo_open=True,
@@ -580,6 +602,18 @@ def truth_hazard_map(scene, frame: MapFrame, cfg: TerrainConfig, *, keepout_cent
     height, known = surface_from_scene(scene, frame)
     return hazard_map(height, known, frame, cfg, keepout_center=keepout_center,
                       keepout_radius=keepout_radius)
+
+
+def with_shadows(hm: HazardMap, shadow) -> HazardMap:
+    """The map with the cells of `shadow` ((nx, ny) bool) impassable and flagged
+    FLAG_SHADOW (TerrainConfig.shadow_elevation_deg)."""
+    m = np.asarray(shadow, bool)
+    if m.shape != np.shape(hm.cost):
+        raise ConfigError(f"with_shadows: the shadow mask must have the map's shape "
+                          f"{np.shape(hm.cost)}, got {m.shape}")
+    cost = np.where(m, np.inf, np.asarray(hm.cost)).astype(np.float32)
+    flags = (np.asarray(hm.flags) | np.where(m, FLAG_SHADOW, 0)).astype(np.uint8)
+    return hm._replace(cost=cost, flags=flags)
 
 
 def unknown_map(frame: MapFrame, cfg: TerrainConfig, *, keepout_center,

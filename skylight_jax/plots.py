@@ -424,14 +424,16 @@ def sweep_plot(xs, series: dict, path, *, xlabel, ylabel="coverage (%)", title="
 # Classes of a hazard-map raster, in drawing order (`hazard_classes`).
 HAZARD_CLASSES = ("passable", "unknown (passable at a cost)", "slope > limit",
                   "step > limit (rock, crater rim)", "keep-out disk", "unknown (impassable)",
-                  "hazard found on the ground (truth only)")
-HAZARD_COLORS = ("#f2f2f2", "#cfe0f3", "#f5a742", "#c0392b", "#e8b3e8", "#7f9fbf", "#4a0d0d")
+                  "hazard found on the ground (truth only)", "shadow at the drive-time sun")
+HAZARD_COLORS = ("#f2f2f2", "#cfe0f3", "#f5a742", "#c0392b", "#e8b3e8", "#7f9fbf", "#4a0d0d",
+                 "#3b3f6b")
 
 
 def hazard_classes(flags, cost, true_cost=None) -> np.ndarray:
     """(nx, ny) int8 class per cell (index into HAZARD_CLASSES) from a hazard map's flags
-    (uint8 bits 1 slope, 2 step, 4 unknown, 8 keep-out) and cost (+inf impassable);
-    with `true_cost`, cells passable on the map but impassable in truth get the last class."""
+    (uint8 bits 1 slope, 2 step, 4 unknown, 8 keep-out, 16 shadow) and cost (+inf
+    impassable); with `true_cost`, cells passable on the map but impassable in truth get
+    class 6."""
     flags = np.asarray(flags, np.uint8)
     finite = np.isfinite(np.asarray(cost))
     out = np.zeros(flags.shape, np.int8)
@@ -439,6 +441,7 @@ def hazard_classes(flags, cost, true_cost=None) -> np.ndarray:
     out[(flags & 1) != 0] = 2
     out[(flags & 2) != 0] = 3
     out[((flags & 4) != 0) & ~finite] = 5
+    out[(flags & 16) != 0] = 7
     out[(flags & 8) != 0] = 4
     if true_cost is not None:
         out[finite & ~np.isfinite(np.asarray(true_cost))] = 6

@@ -269,7 +269,7 @@ def run_rover_only(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | Non
         plan_map = hazards.unknown_map(frame, cfg.terrain, keepout_center=center,
                                        keepout_radius=radius)
         execution = _execute(scene, grid, cfg, start, stops, mission.poses, stop_of, plan_map,
-                             mission.path)
+                             mission.path, bvh=bvh)
         poses, path, path_length, waypoints = _driven(scene, cfg, start, execution)
         timings["drive_s"] = time.perf_counter() - t0
     scans = _scan_rover(bvh, grid, truth, cfg, poses, key, execution, mission.poses, [],
@@ -293,7 +293,7 @@ def _map_geometry(scene, grid, cfg, start):
 
 
 def _execute(scene, grid, cfg, start, waypoints_xy, poses, pose_waypoint, plan_map,
-             planned_path):
+             planned_path, bvh=None):
     """Drives the waypoints on the true terrain; the views of each reached waypoint move to
     where the rover stopped (true height plus the mast), the others are skipped."""
     from skylight_jax import driving
@@ -302,6 +302,8 @@ def _execute(scene, grid, cfg, start, waypoints_xy, poses, pose_waypoint, plan_m
     tcfg = cfg.terrain.resolved()
     true_map = hazards.truth_hazard_map(scene, frame, tcfg, keepout_center=center,
                                         keepout_radius=radius)
+    if tcfg.shadow_elevation_deg is not None:  # a solar rover: true shadows are hazards
+        true_map = hazards.with_shadows(true_map, driving.truth_shadow(scene, bvh, frame, tcfg))
     drive = driving.drive(np.asarray(start, np.float64)[:2], waypoints_xy, plan_map, true_map,
                            frame, tcfg, planned_path=planned_path)
     pose_waypoint = np.asarray(pose_waypoint, np.int64)
@@ -433,7 +435,7 @@ def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None 
             plan_map = driving.model_map(lander.model, grid, frame, cfg.terrain.resolved(),
                                          keepout_center=center, keepout_radius=radius)
         execution = _execute(scene, grid, cfg, plan.start, plan.waypoints[:, :2], plan.views,
-                             plan.view_waypoint, plan_map, plan.path)
+                             plan.view_waypoint, plan_map, plan.path, bvh=bvh)
         views, path, path_length, waypoints = _driven(scene, cfg, plan.start, execution)
         timings["drive_s"] = time.perf_counter() - t0
     rscans = _scan_rover(bvh, grid, truth, cfg, views, k_rover, execution, plan.views,

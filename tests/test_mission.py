@@ -81,3 +81,30 @@ def test_paper_preset_reports_the_hazards_its_straight_paths_cross(tiny_results)
         assert sc[key]["executed"] is False
         assert sc[key]["hazard_cells_crossed"] >= 0
         assert sc[key]["planned_path_length_m"] == sc[key]["path_length_m"]
+
+
+def test_solar_rover_never_enters_true_shadow():
+    """With a drive-time sun the true shadows are hazards: the executed paths avoid them
+    (checked against the mesh's own shadow rays, not the map) and the plan map marks the
+    lander model's predicted shadow."""
+    from skylight_jax import driving, hazards, illumination
+
+    cfg = tiny_config(*TERRAIN, "terrain.shadow_elevation_deg=6", "terrain.shadow_azimuth_deg=90",
+                      "shadows.enabled=false")
+    res = experiment.run(cfg, progress=False)
+    art = res.artifacts
+    for key in ("rover", "combined"):
+        ex = art[key].execution
+        true_map, frame = ex["true_map"], ex["frame"]
+        assert np.any(np.asarray(true_map.flags) & hazards.FLAG_SHADOW)
+        assert ex["drive"].hazard_cells_crossed == 0
+        # Independent check: shadow rays from the visited cells against the mesh.
+        cells = driving.polyline_cells(ex["drive"].path, frame)[1:]
+        h, _ = hazards.surface_from_scene(art["scene"], frame)
+        pts = illumination.cell_points(h, frame, cfg.terrain.panel_height_m).reshape(
+            frame.nx, frame.ny, 3)[cells[:, 0], cells[:, 1]]
+        sun = illumination.sun_direction(90.0, 6.0)
+        lit = illumination.truth_shadow_map(art["bvh"], pts, sun)
+        assert np.all(lit == illumination.LIT)
+    plan_map = art["combined"].execution["plan_map"]
+    assert np.any(np.asarray(plan_map.flags) & hazards.FLAG_SHADOW)
