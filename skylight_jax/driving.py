@@ -39,7 +39,7 @@ from skylight_jax import geodesic
 from skylight_jax.errors import ConfigError
 
 __all__ = ["Drive", "drive", "rover_frame", "model_map", "polyline_cells",
-           "hazard_cells_crossed", "compress_polyline"]
+           "hazard_cells_crossed", "nearest_cell"]
 
 # Cells of map kept around points outside the target area (the landing site), metres.
 FRAME_MARGIN_M = 5.0
@@ -157,16 +157,17 @@ def _disk(radius_cells: float) -> np.ndarray:
     return np.stack([di[keep], dj[keep]], axis=1)
 
 
-def compress_polyline(cells_xy: np.ndarray) -> np.ndarray:
-    """Drops the interior vertices of straight runs: (k, 2) -> (k', 2), same polyline."""
-    p = np.asarray(cells_xy, np.float64)
-    if len(p) < 3:
-        return p
-    d = np.diff(p, axis=0)
-    cross = d[:-1, 0] * d[1:, 1] - d[:-1, 1] * d[1:, 0]
-    dot = np.sum(d[:-1] * d[1:], axis=1)
-    keep = np.concatenate([[True], (np.abs(cross) > 1e-9) | (dot <= 0), [True]])
-    return p[keep]
+def nearest_cell(ok: np.ndarray, ij, radius_cells: float):
+    """The nearest True cell of `ok` ((nx, ny) bool) within `radius_cells` of ij, as an
+    (i, j) tuple (ties: the first in row-major order), or None if there is none."""
+    offs = _disk(radius_cells)
+    order = np.argsort(np.hypot(offs[:, 0], offs[:, 1]), kind="stable")
+    cells = np.asarray(ij, np.int64)[None] + offs[order]
+    inside = ((cells[:, 0] >= 0) & (cells[:, 0] < ok.shape[0]) & (cells[:, 1] >= 0)
+              & (cells[:, 1] < ok.shape[1]))
+    cells = cells[inside]
+    hit = np.flatnonzero(ok[cells[:, 0], cells[:, 1]])
+    return None if not len(hit) else (int(cells[hit[0], 0]), int(cells[hit[0], 1]))
 
 
 def _length(poly: np.ndarray) -> float:
@@ -265,16 +266,7 @@ class _Rover:
     def settle(self, goal, radius_cells):
         """The goal itself if passable on the known map, else the nearest passable cell
         within the snap radius (None if there is none)."""
-        if np.isfinite(self.known[goal]):
-            return goal
-        offs = _disk(radius_cells)
-        order = np.argsort(np.hypot(offs[:, 0], offs[:, 1]), kind="stable")
-        for di, dj in offs[order]:
-            i, j = goal[0] + di, goal[1] + dj
-            if 0 <= i < self.known.shape[0] and 0 <= j < self.known.shape[1] \
-                    and np.isfinite(self.known[i, j]):
-                return (int(i), int(j))
-        return None
+        return nearest_cell(np.isfinite(self.known), goal, radius_cells)
 
     def route(self, goal):
         """(cells from the rover to `goal`, rover first; the set of vertex cells) on the

@@ -228,9 +228,6 @@ def distance_field_jit(cost, init, *, cell, connectivity: int):
     return _solve(cost, init, cell, connectivity)[0]
 
 
-_solve_jit = jax.jit(_solve, static_argnames=("connectivity",))
-
-
 # ---------------------------------------------------------------------------------------
 # Host wrappers
 
@@ -502,41 +499,6 @@ def path_cost(path_cells, cost, *, cell: float) -> float:
     return total
 
 
-def _edge_weights_np(c: np.ndarray, p: int, q: int, cell: float) -> np.ndarray:
-    """numpy twin of `_edge_weights` (float32, the same operations): weight of the edge from
-    c - (p, q) into each cell, inf where there is none."""
-    nx, ny = c.shape
-
-    def shifted(di, dj):
-        out = np.full((nx, ny), np.inf, np.float32)
-        out[max(di, 0):nx + min(di, 0), max(dj, 0):ny + min(dj, 0)] = \
-            c[max(-di, 0):nx + min(-di, 0), max(-dj, 0):ny + min(-dj, 0)]
-        return out
-
-    scale = np.float32(np.float32(math.hypot(p, q)) * np.float32(cell) * np.float32(0.5))
-    with np.errstate(invalid="ignore"):
-        w = scale * (c + shifted(p, q))
-    for si, sj in _side_cells(p, q):
-        w[~np.isfinite(shifted(p - si, q - sj))] = np.inf
-    return w
-
-
-def _csgraph(c: np.ndarray, cell: float, connectivity: int):
-    from scipy import sparse
-
-    nx, ny = c.shape
-    idx = np.arange(nx * ny).reshape(nx, ny)
-    rows, cols, vals = [], [], []
-    for p, q in _OFFSETS_8 if connectivity == 8 else _OFFSETS_16:
-        w = _edge_weights_np(c, p, q, cell)
-        ii, jj = np.nonzero(np.isfinite(w))
-        rows.append(idx[ii - p, jj - q])
-        cols.append(idx[ii, jj])
-        vals.append(w[ii, jj].astype(np.float64))
-    r, cc, v = (np.concatenate(x) for x in (rows, cols, vals))
-    return sparse.csr_matrix((v, (r, cc)), shape=(nx * ny, nx * ny))
-
-
 def to_csgraph(cost, *, cell: float, connectivity: int = 16):
     """The kernel's graph as a scipy.sparse csr_matrix (for scipy.sparse.csgraph).
 
@@ -546,7 +508,10 @@ def to_csgraph(cost, *, cell: float, connectivity: int = 16):
     """
     connectivity = _check_connectivity(connectivity)
     cell = _check_cell(cell)
-    return _csgraph(_check_cost(cost), cell, connectivity)
+    g = _graph(_check_cost(cost), cell, connectivity)
+    g.data[~np.isfinite(g.data)] = 0.0  # the slots that are not edges
+    g.eliminate_zeros()  # every weight of an edge is > 0
+    return g
 
 
 @functools.lru_cache(maxsize=8)
@@ -575,13 +540,10 @@ def _structure(nx: int, ny: int, connectivity: int):
     return src, dst, sa, sb, ln, indptr
 
 
-def _dijkstra(c: np.ndarray, sources: np.ndarray, cell: float, connectivity: int,
-              limit: float = np.inf):
-    """(k, nx * ny) float64 Dijkstra distances from each flat source index (scipy), on the
-    graph of `to_csgraph` (the same weights; the slots that are not edges carry inf, which
-    Dijkstra never relaxes through)."""
+def _graph(c: np.ndarray, cell: float, connectivity: int):
+    """The graph as a csr_matrix over `_structure`'s slots: the edge weights of
+    `_edge_weights` (float32, the same operations), inf on the slots that are not edges."""
     from scipy import sparse
-    from scipy.sparse.csgraph import dijkstra
 
     nx, ny = c.shape
     src, dst, sa, sb, ln, indptr = _structure(nx, ny, connectivity)
@@ -590,5 +552,14 @@ def _dijkstra(c: np.ndarray, sources: np.ndarray, cell: float, connectivity: int
     with np.errstate(invalid="ignore"):
         w = scale * (flat[src] + flat[dst])
     w[~(np.isfinite(flat[sa]) & np.isfinite(flat[sb]))] = np.inf
-    g = sparse.csr_matrix((w.astype(np.float64), dst, indptr), shape=(nx * ny, nx * ny))
-    return dijkstra(g, directed=True, indices=sources, limit=limit)
+    return sparse.csr_matrix((w.astype(np.float64), dst, indptr), shape=(nx * ny, nx * ny))
+
+
+def _dijkstra(c: np.ndarray, sources: np.ndarray, cell: float, connectivity: int,
+              limit: float = np.inf):
+    """(k, nx * ny) float64 Dijkstra distances from each flat source index (scipy), on the
+    graph of `to_csgraph` (the inf slots are never relaxed through)."""
+    from scipy.sparse.csgraph import dijkstra
+
+    return dijkstra(_graph(c, cell, connectivity), directed=True, indices=sources,
+                    limit=limit)

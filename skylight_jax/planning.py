@@ -654,13 +654,12 @@ def _terrain_candidates(model, grid, scene, start, cand, rover, terrain, hazard_
                                                connectivity=tcfg.connectivity, backend=None))
     ok = np.isfinite(field)
     cells = frame.cell_of(cand[:, :2].astype(np.float64))
-    reach = int(math.ceil(tcfg.snap_radius_m / frame.cell))
     keep, snapped, out = [], 0, []
     taken = set()
     for c in cells:
         ij = (int(c[0]), int(c[1]))
         if not ok[ij]:
-            ij = _nearest_ok(ok, ij, reach, tcfg.snap_radius_m / frame.cell)
+            ij = driving.nearest_cell(ok, ij, tcfg.snap_radius_m / frame.cell)
             snapped += ij is not None
         if ij is None or ij in taken or ij == s_ij:
             keep.append(False)
@@ -685,13 +684,3 @@ def _terrain_candidates(model, grid, scene, start, cand, rover, terrain, hazard_
             "snapped": int(snapped)}
 
 
-def _nearest_ok(ok: np.ndarray, ij, reach: int, radius_cells: float):
-    """The nearest True cell of `ok` within `radius_cells` of ij (None if none)."""
-    i0, j0 = ij
-    best, best_d = None, math.inf
-    for i in range(max(0, i0 - reach), min(ok.shape[0], i0 + reach + 1)):
-        for j in range(max(0, j0 - reach), min(ok.shape[1], j0 + reach + 1)):
-            d = math.hypot(i - i0, j - j0)
-            if ok[i, j] and d <= radius_cells and d < best_d:
-                best, best_d = (i, j), d
-    return best

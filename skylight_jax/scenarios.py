@@ -333,8 +333,8 @@ def _scan_rover(bvh, grid, truth, cfg, poses, key, execution, planned, prior, ti
                         frames_per_call=cfg.frames_per_call, backend=cfg.backend, key=key)
     timings["rover_scan_s"] = time.perf_counter() - t0
     if execution is not None:
-        execution["predicted_coverage"], execution["predicted_rescanned"] = _predicted(
-            bvh, grid, truth, cfg, planned, prior, timings, executed=(poses, scans))
+        execution["predicted_coverage"] = _predicted(bvh, grid, truth, cfg, planned, prior,
+                                                     timings, executed=(poses, scans))
     return scans
 
 
@@ -367,7 +367,6 @@ def _predicted(bvh, grid, truth, cfg, planned_poses, prior_scans, timings, execu
     executed: (poses, scans) of the executed views: a planned view the rover took unchanged
     (`_same_views`) reuses that frame instead of being scanned again (same pose, same rays);
     only the moved and skipped views are scanned.
-    Returns (coverage, views scanned again).
     """
     t0 = time.perf_counter()
     m = int(np.shape(planned_poses.pan)[0])
@@ -380,17 +379,15 @@ def _predicted(bvh, grid, truth, cfg, planned_poses, prior_scans, timings, execu
             rows = (same[same >= 0][:, None] * n + np.arange(n)[None]).reshape(-1)
             sources.append(tuple(np.asarray(a)[rows] for a in executed[1]))
         rest = np.nonzero(same < 0)[0]
-        if len(rest):
+        if len(rest):  # the moved and skipped views
             moved = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[rest]),
                                            planned_poses)
             sources.append(scan_frames(bvh, moved, cfg.rover_lidar,
                                        frames_per_call=cfg.frames_per_call,
                                        backend=cfg.backend))
-    else:
-        rest = ()
     model = np.asarray(voxels.merge(grid, *sources))
     timings["predicted_s"] = time.perf_counter() - t0
-    return float(voxels.coverage(model, truth)), int(len(rest))
+    return float(voxels.coverage(model, truth))
 
 
 def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None = None,
