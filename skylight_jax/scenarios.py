@@ -263,8 +263,7 @@ def run_rover_only(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | Non
         t0 = time.perf_counter()
         stops = np.asarray(mission.stops, np.float64)[1:, :2]
         fxy = np.asarray(mission.poses.position, np.float64)[:, :2]
-        stop_of = np.argmin(np.linalg.norm(fxy[:, None] - stops[None], axis=2), axis=1) if \
-            len(stops) else np.zeros(len(fxy), np.int64)
+        stop_of = _stop_of_frames(fxy, stops)
         frame, center, radius = _map_geometry(scene, grid, cfg, start)
         plan_map = hazards.unknown_map(frame, cfg.terrain, keepout_center=center,
                                        keepout_radius=radius)
@@ -279,6 +278,23 @@ def run_rover_only(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | Non
                    np.ones(m, np.int8), path=path, waypoints=waypoints,
                    path_length=path_length, plan=None, mission={"rover": mission},
                    timings=timings, execution=execution)
+
+
+def _stop_of_frames(fxy: np.ndarray, stops: np.ndarray) -> np.ndarray:
+    """(m,) int: the stop each frame of the naive path is taken at. Frames and stops are both
+    in driving order, so each frame takes the first stop at its position at or after the
+    previous frame's (the path passes some positions twice: nearest-position matching would
+    give a late frame an early stop)."""
+    out = np.zeros(len(fxy), np.int64)
+    if not len(stops):
+        return out
+    j = 0
+    for k, p in enumerate(fxy):
+        d = np.linalg.norm(stops[j:] - p, axis=1)
+        at = np.flatnonzero(d < 1e-6)
+        j = j + int(at[0] if len(at) else np.argmin(d))
+        out[k] = j
+    return out
 
 
 def _map_geometry(scene, grid, cfg, start):

@@ -108,3 +108,18 @@ def test_solar_rover_never_enters_true_shadow():
         assert np.all(lit == illumination.LIT)
     plan_map = art["combined"].execution["plan_map"]
     assert np.any(np.asarray(plan_map.flags) & hazards.FLAG_SHADOW)
+
+
+def test_frames_map_to_stops_in_driving_order():
+    from skylight_jax import scenarios
+
+    stops = np.array([[0.0, 0], [5, 0], [10, 0], [5, 0], [0, 0]])  # the path comes back
+    frames = np.array([[0.0, 0], [5, 0], [5, 0], [10, 0], [5, 0], [0, 0]])
+    assert scenarios._stop_of_frames(frames, stops).tolist() == [0, 1, 1, 2, 3, 4]
+
+
+def test_executed_coverage_curves_are_monotone_in_distance(mission):
+    res, _ = mission
+    for name in ("naive", "informed"):
+        length = np.asarray(res.summary["curves"][name]["length_m"], float)
+        assert np.all(np.diff(length) >= -1e-9), name
