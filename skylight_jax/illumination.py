@@ -573,6 +573,11 @@ class ShadowConfig:
         the voxel rounding dominate: a model equal to the ground-truth voxels then disagrees
         with the mesh on ~3-10 % of the cells at 1-15 deg, 1-2 % at 1 m, bench_shadows.py).
     figure_elevation_deg: the elevation of the shadow-map figure (one of elevations_deg).
+    latitude_deg: the site's latitude, degrees in [-90, 90], or None (not stated: the pit
+        presets). When set, every elevation must be one the sun reaches there: at most
+        ``90 - |latitude| + LUNAR_OBLIQUITY_DEG`` (the highest noon of `sun_track`'s model);
+        results.json records it, with the share of a lunar day (`sun_track`, the seasonal
+        model at its mean season) that the sun spends below each elevation.
     """
 
     enabled: bool = True
@@ -580,6 +585,7 @@ class ShadowConfig:
     azimuths_deg: tuple[float, ...] = (45.0, 135.0, 225.0, 315.0)
     offset_m: float = 1.0
     figure_elevation_deg: float = 3.0
+    latitude_deg: float | None = None
 
     def __post_init__(self):
         c = "ShadowConfig"
@@ -594,6 +600,15 @@ class ShadowConfig:
                 number(c, f"{name}[{k}]", v, lo, hi, lo_open=name == "elevations_deg",
                        hi_open=name == "elevations_deg", unit="degrees")
         number(c, "offset_m", self.offset_m, 0.0, 10.0, lo_open=True, unit="metres")
+        if self.latitude_deg is not None:
+            lat = number(c, "latitude_deg", self.latitude_deg, -90.0, 90.0, unit="degrees")
+            top = 90.0 - abs(lat) + LUNAR_OBLIQUITY_DEG
+            for k, v in enumerate(self.elevations_deg):
+                if v > top:
+                    raise ConfigError(
+                        f"{c}.elevations_deg[{k}] must be <= {top:.4g} degrees (the highest "
+                        f"sun at latitude_deg {lat:g}: 90 - |latitude| + "
+                        f"{LUNAR_OBLIQUITY_DEG}), got {v!r}")
         if self.figure_elevation_deg not in self.elevations_deg:
             raise ConfigError(f"{c}.figure_elevation_deg must be one of elevations_deg "
                               f"{list(self.elevations_deg)}, got {self.figure_elevation_deg!r}")
@@ -646,6 +661,12 @@ def evaluate_shadows(scene, bvh, grid: VoxelGrid, cfg: ShadowConfig, models: dic
               "truth_lit_share": _per_elevation(
                   {"s": (truth == LIT).mean(axis=1)}, len(el), len(az))["s"],
               "models": {}}
+    if cfg.latitude_deg is not None:
+        # how much of a lunar month the sun spends in (0, e] at the site, zero declination
+        track_el = sun_track(cfg.latitude_deg, 7200, declination_deg=0.0).elevation_deg
+        record["latitude_deg"] = float(cfg.latitude_deg)
+        record["month_share_up_to_elevation"] = [
+            float(np.mean((track_el > 0) & (track_el <= e))) for e in el]
     for name, model in models.items():
         pred = model_shadow_map(model, grid, points, suns, offset=cfg.offset_m,
                                 unseen="unknown")

@@ -16,6 +16,15 @@ of the whole mesh are the outer border of the terrain square):
   rim by `pit_undercut` (an overhanging ceiling), the floor is a heightfield disc with a
   rubble mound (a talus cone of collapsed ceiling), and zipper strips join the wall's top ring
   to the terrain's cut boundary and the wall's bottom ring to the floor's boundary.
+- a crater instead of a pit: a NEGATIVE `pit_undercut` makes the wall recede inward with depth
+  to the floor radius ``pit_radius + pit_undercut``: a bowl whose depth is quadratic in the
+  radius (a paraboloid, the bowl of `crater_profile`, truncated by the flat floor), and a
+  NEGATIVE `funnel_depth_ratio` raises the terrain toward the rim instead of lowering it (an
+  ejecta rim decaying as ``r**-3``, the flank of `crater_profile`). Together they give a
+  simple crater with a raised rim and a flat floor (the `polar` preset). The same mesh parts
+  and the same ring-indexed wall carry it; the floor heightfield (`Scene.floor`) then also
+  holds the bowl's nominal wall heights between the floor and the rim, so that `heightmap`
+  and every consumer of ``Scene.floor`` inside the rim get the top-visible surface.
 - optionally (`far_spacing`), the terrain outside a centred square of side `fine_size` is
   meshed on every k-th post only; the coarse cells along the seam are fan-triangulated
   through the fine posts on their shared edge, so there are no T-junctions (no cracks). The
@@ -90,9 +99,13 @@ class SceneConfig:
     target_size: float = 100.0  # square target area centred on the pit (metres)
     pit_radius: float = 30.0  # Fig. 3: skylight diameter 60 m
     pit_depth: float = 40.0  # Fig. 3: depth 40 m
-    pit_undercut: float = 0.0  # metres the wall recedes beneath the rim (Tranquillitatis >= 10)
+    # metres the wall recedes beneath the rim (Tranquillitatis >= 10); negative: the wall
+    # recedes INWARD, a crater's bowl (floor radius pit_radius + pit_undercut > 0), with the
+    # depth quadratic in the radius (z - z_rim ~ r^2 - pit_radius^2, like `crater_profile`)
+    pit_undercut: float = 0.0
     seed: int = 0
-    # Fraction of the pit depth over which the undercut develops (smoothstep in depth).
+    # Fraction of the pit depth over which the undercut develops (smoothstep in depth; a bowl,
+    # negative undercut, reaches the floor radius at this depth fraction: 1 for a whole bowl).
     undercut_lip: float = 0.25
     # A funnel: the terrain slopes down toward the rim over funnel_width = funnel_width_ratio *
     # pit_radius metres outside it, dropping funnel_depth = funnel_depth_ratio * pit_depth
@@ -104,6 +117,10 @@ class SceneConfig:
     # 20 m x 5 m (for the paper's 30 m x 40 m pit) lets the rover see the far wall down to the
     # floor but not the floor's centre, as the paper describes. A width ratio of 0 gives a
     # sharp rim (the depth ratio is then ignored).
+    # A negative depth ratio raises a rim instead: the terrain rises by -funnel_depth to the
+    # lip as a crater's ejecta rim, z = -funnel_depth * (rho^-3 - e^-3) / (1 - e^-3) with
+    # rho = r / pit_radius and e = 1 + funnel_width_ratio (the flank of `crater_profile`,
+    # which is this with e = CRATER_EXTENT = 2.5); Pike 1977: rim height ~0.04 D.
     # pit_depth is still measured from the undisturbed terrain (z = 0) to the floor.
     funnel_width_ratio: float | None = None  # derived: see `resolved`
     funnel_depth_ratio: float = 0.125
@@ -138,14 +155,15 @@ class SceneConfig:
         tg = number(c, "target_size", self.target_size, 0, ts, lo_open=True, unit="metres")
         r = number(c, "pit_radius", self.pit_radius, 0, lo_open=True, unit="metres")
         d = number(c, "pit_depth", self.pit_depth, 0, lo_open=True, unit="metres")
-        u = number(c, "pit_undercut", self.pit_undercut, 0, r, hi_open=True, unit="metres")
         number(c, "seed", self.seed, 0, integer=True)
-        if 2 * (r + u) >= tg:
+        number(c, "spacing", sp, 0, min(r, d) / 4, lo_open=True,
+               unit="metres (pit_radius / 4 and pit_depth / 4)")
+        u = number(c, "pit_undercut", self.pit_undercut, -(r - 2 * sp), r, hi_open=True,
+                   unit="metres (< pit_radius; a bowl's floor radius >= 2 spacings)")
+        if 2 * max(r, r + u) >= tg:
             raise ConfigError(
                 f"SceneConfig.pit_radius + pit_undercut must be < target_size / 2 = {tg / 2}, "
                 f"got {r + u}")
-        number(c, "spacing", sp, 0, min(r, d) / 4, lo_open=True,
-               unit="metres (pit_radius / 4 and pit_depth / 4)")
         n_posts = (2 * math.ceil(ts / (2 * sp) - 1e-9) + 1) ** 2
         if n_posts > _MAX_POSTS:
             raise ConfigError(
@@ -159,7 +177,7 @@ class SceneConfig:
         dmin = number(c, "crater_d_min", self.crater_d_min, 0, lo_open=True, unit="metres")
         # The largest crater's keep-out disc (pit + ejecta) must leave room on the terrain:
         # a radius of at most 1.2 half-sides leaves ~5 % of the square free.
-        dmax_hi = (1.2 * ts / 2 - r - u - 2 * sp) / (CRATER_EXTENT / 2)
+        dmax_hi = (1.2 * ts / 2 - max(r, r + u) - 2 * sp) / (CRATER_EXTENT / 2)
         rmin = number(c, "rock_d_min", self.rock_d_min, 0, lo_open=True, unit="metres")
         limits = {"funnel_width_ratio": (2.0 / 3.0, 0.0, fw_hi, ""),
                   "wall_roughness": (0.2, 0.0, sp, "metres (spacing)"),
@@ -182,7 +200,8 @@ class SceneConfig:
             else:
                 number(c, name, value, lo, hi, lo_open=name == "crater_d_max", unit=unit)
         object.__setattr__(self, "_derived", derived)
-        number(c, "funnel_depth_ratio", self.funnel_depth_ratio, 0, 0.5)
+        number(c, "funnel_depth_ratio", self.funnel_depth_ratio, -0.5, 0.5,
+               unit="(negative: a raised rim)")
         number(c, "mound_height", self.mound_height, 0, 0.5)
         number(c, "mound_radius", self.mound_radius, 0, 0.8)
         number(c, "roughness_hurst", self.roughness_hurst, 0, 1, lo_open=True)
@@ -230,7 +249,8 @@ class SceneConfig:
 
     @property
     def funnel_depth(self) -> float:
-        """metres: the drop from the undisturbed terrain to the lip of the wall."""
+        """metres: the drop from the undisturbed terrain to the lip of the wall (negative: a
+        raised rim, the lip that far above the undisturbed terrain)."""
         return (self.funnel_depth_ratio * self.pit_depth if self._value("funnel_width_ratio") > 0
                 else 0.0)
 
@@ -282,6 +302,12 @@ class SceneConfig:
         """Radius of the pit floor = the wall radius at its bottom (metres)."""
         return self.pit_radius + self.pit_undercut
 
+    @property
+    def outer_radius(self) -> float:
+        """The wall's largest radius (metres): the floor radius under an overhang, the rim
+        radius of a bowl (negative undercut)."""
+        return max(self.pit_radius, self.floor_radius)
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Heightfield:
@@ -316,11 +342,14 @@ class Scene:
 
     mesh: trimesh.Trimesh, metres, world frame.
     pit_center: (2,) float64, [0, 0]. pit_radius, pit_depth: metres (rim radius; rim-to-floor).
-    floor_radius: metres, the radius of the wall's bottom (pit_radius + pit_undercut).
+    floor_radius: metres, the radius of the wall's bottom (pit_radius + pit_undercut; less than
+        pit_radius for a crater's bowl).
     target_bounds: ((xmin, ymin), (xmax, ymax)) metres.
     craters: (n, 3) float64 [x, y, D]; rocks: (m, 3) float64 [x, y, D], metres.
     terrain: Heightfield of the terrain before the pit was cut (craters and rocks included).
-    floor: Heightfield of the pit floor (local lattice around the pit centre).
+    floor: Heightfield of the pit floor (local lattice around the pit centre); for a bowl
+        (floor_radius < pit_radius) it also holds the bowl's nominal (roughness-free) heights
+        out to the rim, so it is the top-visible surface everywhere inside the rim.
     """
 
     mesh: trimesh.Trimesh
@@ -446,7 +475,7 @@ def draw_craters(cfg: SceneConfig, rng: np.random.Generator) -> np.ndarray:
     cfg = cfg.resolved()
     n = int(rng.poisson(crater_count_mean(cfg)))
     d = _truncated_power_law(rng, n, cfg.crater_d_min, cfg.crater_d_max, 2.0)
-    keep = cfg.floor_radius + CRATER_EXTENT * d / 2 + 2 * cfg.lattice_spacing
+    keep = cfg.outer_radius + CRATER_EXTENT * d / 2 + 2 * cfg.lattice_spacing
     xy = _place_outside(rng, n, cfg.terrain_size / 2, keep)
     lo, hi = cfg.crater_depth_ratio
     ratio = rng.uniform(lo, hi, size=n)
@@ -664,8 +693,26 @@ def _wall_levels(cfg: SceneConfig, h: float) -> np.ndarray:
 
 
 def _wall_radius(cfg: SceneConfig, s):
-    """Nominal wall radius at depth fraction s: the rim radius receding by the undercut."""
-    return cfg.pit_radius + cfg.pit_undercut * _smoothstep(np.asarray(s) / cfg.undercut_lip)
+    """Nominal wall radius at depth fraction s: the rim radius receding by the undercut.
+
+    An overhang (undercut >= 0) develops as a smoothstep over `undercut_lip` of the depth (a
+    vertical lip, then the cave ceiling); a bowl (undercut < 0) has its depth fraction linear
+    in r^2 down to `undercut_lip` (a paraboloid: steepest at the rim, slope 2 H R / (R^2 -
+    R_f^2) for wall height H, rim and floor radii R, R_f; R_f = 0 is `crater_profile`'s bowl).
+    """
+    t = np.asarray(s) / cfg.undercut_lip
+    r, u = cfg.pit_radius, cfg.pit_undercut
+    if u >= 0:
+        return r + u * _smoothstep(t)
+    return np.sqrt(r * r - np.clip(t, 0.0, 1.0) * (r * r - (r + u) ** 2))
+
+
+def _bowl_depth_fraction(cfg: SceneConfig, r_xy):
+    """The inverse of `_wall_radius` on a bowl: depth fraction s at radius r_xy (clipped to
+    [0, undercut_lip]); r_xy any shape, metres."""
+    r, rf = cfg.pit_radius, cfg.floor_radius
+    t = (r * r - np.clip(r_xy, rf, r) ** 2) / (r * r - rf * rf)
+    return t * cfg.undercut_lip
 
 
 def _far_faces(n_post: int, n: int, k: int, f: int) -> np.ndarray:
@@ -763,18 +810,22 @@ def make_scene(cfg: SceneConfig | None = None) -> Scene:
     rim_theta = np.linspace(-np.pi, np.pi, 1440, endpoint=False)
     z -= terrain.sample(cfg.pit_radius * np.cos(rim_theta),
                         cfg.pit_radius * np.sin(rim_theta)).mean()
+    r_xy = np.hypot(coords[None, :], coords[:, None])
     if cfg.funnel_depth > 0:
         # quadratic in the distance from the funnel's outer edge: flat where it meets the
         # terrain, steepest (2 depth / width) at the lip
-        r_xy = np.hypot(coords[None, :], coords[:, None])
         t = np.clip((cfg.pit_radius + cfg.funnel_width - r_xy) / cfg.funnel_width, 0.0, 1.0)
         z -= cfg.funnel_depth * t * t
+    elif cfg.funnel_depth < 0:
+        # a raised (ejecta) rim: -funnel_depth at the lip, decaying as r^-3 to 0 at the edge
+        e3 = (1.0 + cfg.funnel_width / cfg.pit_radius) ** -3
+        rho3 = np.maximum(r_xy / cfg.pit_radius, 1.0) ** -3
+        z -= cfg.funnel_depth * np.maximum(rho3 - e3, 0.0) / (1.0 - e3)
     z_floor = -cfg.pit_depth
 
     # --- terrain cells: drop every cell with a corner closer than r_cut to the pit axis
-    r_post = np.hypot(coords[None, :], coords[:, None])
     r_cut = cfg.pit_radius + 0.75 * h
-    near = r_post < r_cut
+    near = r_xy < r_cut
     removed = near[:-1, :-1] | near[:-1, 1:] | near[1:, :-1] | near[1:, 1:]
     fine = np.zeros_like(removed)
     fine[n_half - f_fine:n_half + f_fine, n_half - f_fine:n_half + f_fine] = True
@@ -786,7 +837,7 @@ def make_scene(cfg: SceneConfig | None = None) -> Scene:
 
     # --- wall: rings (levels x angles), top ring on the terrain surface at the rim
     r_floor = cfg.floor_radius
-    n_theta = max(24, int(math.ceil(2 * np.pi * r_floor / h)))
+    n_theta = max(24, int(math.ceil(2 * np.pi * cfg.outer_radius / h)))
     theta = -np.pi + 2 * np.pi * np.arange(n_theta) / n_theta
     s = _wall_levels(cfg, h)
     z_top = terrain.sample(cfg.pit_radius * np.cos(theta), cfg.pit_radius * np.sin(theta))
@@ -801,7 +852,7 @@ def make_scene(cfg: SceneConfig | None = None) -> Scene:
                               np.stack([k1, l1, l0], -1).reshape(-1, 3)])
 
     # --- floor: local lattice with a rubble mound, cells fully inside r_floor - 0.75 h
-    m_half = int(math.ceil(r_floor / h)) + 1
+    m_half = int(math.ceil(cfg.outer_radius / h)) + 1
     f_coords = np.arange(-m_half, m_half + 1) * h
     fx, fy = np.meshgrid(f_coords, f_coords)
     mound_r = cfg.mound_radius * r_floor
@@ -814,8 +865,19 @@ def make_scene(cfg: SceneConfig | None = None) -> Scene:
     fz = z_floor + mound_h * bell
     fz = fz + fractal_field(rng_floor, fz.shape, 0.7, 1.0) * (
         cfg.floor_roughness + 0.05 * mound_h * bell)
+    f_r = np.hypot(fx, fy)
+    if r_floor < cfg.pit_radius:
+        # the bowl's nominal surface (not meshed here: these posts lie outside the floor's
+        # cells), out to the lattice's edge beyond the crest so that bilinear samples inside
+        # the rim never reach a floor post; z interpolates the rim height at the post's
+        # azimuth down to the floor
+        bowl = f_r > r_floor
+        ang = np.arctan2(fy[bowl], fx[bowl])
+        rim_z = terrain.sample(cfg.pit_radius * np.cos(ang), cfg.pit_radius * np.sin(ang))
+        sb = _bowl_depth_fraction(cfg, f_r[bowl])
+        fz[bowl] = rim_z + sb * (z_floor - rim_z)
     floor = Heightfield(lo=-m_half * h, h=h, z=fz)
-    f_near = np.hypot(fx, fy) <= r_floor - 0.75 * h
+    f_near = f_r <= r_floor - 0.75 * h
     kept = f_near[:-1, :-1] & f_near[:-1, 1:] & f_near[1:, :-1] & f_near[1:, 1:]
     f_faces = _grid_faces(kept)
     f_verts = np.column_stack([fx.ravel(), fy.ravel(), fz.ravel()])

@@ -74,8 +74,12 @@ def default_grid(scene, voxel_size: float = 0.5, *, margin: int = DEFAULT_MARGIN
 
 
 def check_grid_covers_pit(scene, grid: VoxelGrid) -> None:
-    """Raise ValueError unless `grid` contains the pit (its plan-view disc, rim to floor)."""
-    r = scene.floor_radius
+    """Raise ValueError unless `grid` contains the pit (its plan-view disc, rim to floor).
+
+    The disc's radius is the wall's largest: the floor radius under an overhang, the rim
+    radius of a crater's bowl (floor_radius < pit_radius).
+    """
+    r = max(float(scene.pit_radius), float(scene.floor_radius))
     lower, upper = grid.lower, grid.upper
     if lower[0] > -r or lower[1] > -r or upper[0] < r or upper[1] < r:
         raise ValueError(f"grid must contain the pit disc of radius {r} m in x and y, "

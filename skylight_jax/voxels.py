@@ -1079,19 +1079,25 @@ def region_masks(grid: VoxelGrid, pit_radius: float, pit_depth: float,
 
     * ``pit_floor``: r < pit_radius + undercut and z < -floor_fraction * pit_depth;
     * ``pit_wall``: r < pit_radius + undercut + voxel_size and z < wall_top (the rest of the
-      inside of the pit below the lip; one voxel of margin holds the wall's voxels);
+      inside of the pit below the lip; one voxel of margin holds the wall's voxels); for a
+      crater's bowl (undercut < 0: the wall recedes inward to the floor radius pit_radius +
+      undercut) everything else inside the rim crest, r < pit_radius, at any height (the bowl
+      is the only surface inside the crest, and a raised rim puts its top above z = 0);
     * ``rim``: r < pit_radius + keepout_width (the keep-out ring and the lip above wall_top);
     * ``terrain``: everything else.
 
-    pit_radius, pit_depth, keepout_width (section 4.4: 7.5 m), undercut: metres.
+    pit_radius, pit_depth, keepout_width (section 4.4: 7.5 m): metres; undercut: metres,
+    > -pit_radius (`scene.SceneConfig.pit_undercut`).
     Returns dict name -> (nx, ny, nz) bool numpy arrays; every voxel is in exactly one.
     """
     for name, v, lo in (("pit_radius", pit_radius, 0.0), ("pit_depth", pit_depth, 0.0)):
         if not (np.isfinite(v) and v > lo):
             raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-    for name, v in (("keepout_width", keepout_width), ("undercut", undercut)):
-        if not (np.isfinite(v) and v >= 0):
-            raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+    if not (np.isfinite(keepout_width) and keepout_width >= 0):
+        raise ValueError(f"keepout_width must be a finite number >= 0, got {keepout_width!r}")
+    if not (np.isfinite(undercut) and undercut > -pit_radius):
+        raise ValueError(f"undercut must be a finite number > -pit_radius = {-pit_radius:g}, "
+                         f"got {undercut!r}")
     if not (0.0 < floor_fraction < 1.0):
         raise ValueError(f"floor_fraction must be in (0, 1), got {floor_fraction!r}")
     cx, cy = (float(c) for c in pit_center)
@@ -1101,7 +1107,10 @@ def region_masks(grid: VoxelGrid, pit_radius: float, pit_depth: float,
     r = np.broadcast_to(np.hypot(x - cx, y - cy), grid.shape)
     z = np.broadcast_to(z, grid.shape)
     floor = (r < pit_radius + undercut) & (z < -floor_fraction * pit_depth)
-    wall = (r < pit_radius + undercut + grid.voxel_size) & (z < wall_top) & ~floor
+    if undercut < 0:  # a bowl: the whole inside of the rim crest
+        wall = (r < pit_radius) & ~floor
+    else:
+        wall = (r < pit_radius + undercut + grid.voxel_size) & (z < wall_top) & ~floor
     rim = (r < pit_radius + keepout_width) & ~floor & ~wall
     terrain = ~(floor | wall | rim)
     return {"pit_floor": floor, "pit_wall": wall, "rim": rim, "terrain": terrain}

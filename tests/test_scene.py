@@ -24,6 +24,16 @@ def small_undercut():
     return make_scene(SceneConfig.small(pit_undercut=4.0))
 
 
+# A crater instead of a pit: a bowl (negative undercut) with a raised rim (negative funnel).
+BOWL = dict(pit_undercut=-6.0, undercut_lip=1.0, funnel_width_ratio=1.0,
+            funnel_depth_ratio=-0.25, mound_height=0.0)
+
+
+@pytest.fixture(scope="module")
+def small_bowl():
+    return make_scene(SceneConfig.small(**BOWL))
+
+
 @pytest.fixture(scope="module", params=[
     SceneConfig(**PIT), SceneConfig(pit_undercut=15.0, **PIT),
     SceneConfig.small(pit_undercut=4.0, seed=7)], ids=["vertical", "undercut15", "small4"])
@@ -72,7 +82,9 @@ def test_defaults_are_the_papers():
     ("target_size", 700.0),  # larger than the terrain
     ("pit_radius", 0.0), ("pit_radius", 60.0),  # pit wider than the target area
     ("pit_depth", -1.0), ("pit_depth", float("nan")),
-    ("pit_undercut", 30.0), ("pit_undercut", -1.0),  # undercut >= radius, negative
+    ("pit_undercut", 30.0), ("pit_undercut", -30.0),  # undercut >= radius, <= -radius
+    ("pit_undercut", -29.5),  # a bowl's floor radius under 2 spacings
+    ("funnel_depth_ratio", -0.6),
     ("seed", -1), ("seed", 1.5), ("crater_a", -0.1), ("crater_d_min", 0.0),
     ("crater_d_max", 1.0), ("crater_depth_ratio", (0.2, 0.1)), ("crater_depth_ratio", (0.1,)),
     ("rock_density", -1.0), ("rock_d_max", 0.1), ("roughness_hurst", 0.0),
@@ -146,7 +158,7 @@ def far():
     return make_scene(SceneConfig.small(far_spacing=3.0, fine_size=70.0))
 
 
-@pytest.mark.parametrize("which", ["small", "small_undercut", "far"])
+@pytest.mark.parametrize("which", ["small", "small_undercut", "far", "small_bowl"])
 def test_mesh_is_crack_free_and_consistently_wound(which, request):
     """The only open edges are the terrain border; every inner edge is used once each way."""
     scene = request.getfixturevalue(which)
@@ -165,7 +177,7 @@ def test_mesh_is_crack_free_and_consistently_wound(which, request):
     assert len(np.unique(mesh.faces)) == len(mesh.vertices)  # no unreferenced vertices
 
 
-@pytest.mark.parametrize("which", ["small", "small_undercut", "far"])
+@pytest.mark.parametrize("which", ["small", "small_undercut", "far", "small_bowl"])
 def test_orientation_and_join_strips(which, request):
     """Terrain, floor and both join strips face up in plan view; the wall faces the axis."""
     mesh = request.getfixturevalue(which).mesh
