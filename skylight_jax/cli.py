@@ -1,4 +1,4 @@
-"""The ``skylight-jax`` command line: run, sweep, sensitivity, keys.
+"""The ``skylight-jax`` command line: run, sweep, sensitivity, trade, keys.
 
 Every command resolves its whole configuration first (`presets.resolve`: the preset, the
 ``--config`` files, then every ``--set``, validated once), then checks the output location by
@@ -30,7 +30,7 @@ import time
 
 import numpy as np
 
-from skylight_jax import config, experiment, io, outputs, presets, sweeps
+from skylight_jax import config, experiment, io, missions, outputs, presets, sweeps
 from skylight_jax.errors import ConfigError, OutputExistsError, one_line
 
 PROG = "skylight-jax"
@@ -89,6 +89,25 @@ def _parser() -> argparse.ArgumentParser:
                    help="comma-separated numbers, one --values per --param (negative ones "
                         "too: --values -1,0.1)")
     v.add_argument("--seeds", type=int, default=1, help="random seeds per parameter point")
+
+    t = sub.add_parser("trade", help="lander designs x rover budgets: delta-v against "
+                       "coverage (resumable)")
+    config_options(t)
+    output_options(t, "trade")
+    t.add_argument("--speeds", default="5,7.5,10,15,20,30", metavar="V1,V2,...",
+                   help="along-track speeds, m/s (default: %(default)s)")
+    t.add_argument("--pass-altitudes", default="60,102,150,200", metavar="H1,H2,...",
+                   help="altitudes over the pit centre, m (default: %(default)s)")
+    t.add_argument("--aims", default=",".join(missions.AIM_PATTERNS), metavar="A1,A2,...",
+                   help=f"aim patterns: {', '.join(missions.AIM_PATTERNS)} (default: all)")
+    t.add_argument("--budgets", default="250,500,1000,inf", metavar="B1,B2,...",
+                   help="rover path budgets, m; inf: the whole plan (default: %(default)s)")
+    t.add_argument("--fixed-descent-rate", action="store_true",
+                   help="keep the preset's descent rate (default: scale it with the speed, "
+                        "the same approach path flown faster or slower)")
+    t.add_argument("--isp", type=float, default=320.0, help="engine Isp, s (default 320)")
+    t.add_argument("--frame-bucket", type=int, default=8,
+                   help="pad designs to a multiple of this many frames (default 8)")
 
     k = sub.add_parser("keys", help="list every config key of a preset with its value")
     config_options(k)
@@ -185,6 +204,36 @@ def _sensitivity(args) -> int:
                             progress=not args.quiet, overwrite=args.overwrite)
     print(table)
     print(f"\nsensitivity directory: {args.out}")
+    return 0
+
+
+def _numbers(option: str, text: str) -> list[float]:
+    out = []
+    for v in _parse_values(text):
+        try:
+            out.append(float(v))
+        except ValueError:
+            raise ConfigError(f"{option} values must be numbers, got {v!r}") from None
+    return out
+
+
+def _trade(args) -> int:
+    from skylight_jax import parallel, trade
+
+    parallel.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
+    cfg = presets.resolve(args.preset, args.config, args.sets)
+    tc = trade.TradeConfig(
+        speeds_mps=tuple(_numbers("--speeds", args.speeds)),
+        pass_altitudes_m=tuple(_numbers("--pass-altitudes", args.pass_altitudes)),
+        aim_patterns=tuple(_parse_values(args.aims)),
+        budgets_m=tuple(_numbers("--budgets", args.budgets)),
+        keep_glide_slope=not args.fixed_descent_rate, isp_s=args.isp,
+        frame_bucket=args.frame_bucket)
+    res = trade.run_trade(cfg, tc, args.out, progress=not args.quiet,
+                          overwrite=args.overwrite)
+    print(res["table"])
+    print(f"\n{res['summary']['designs']} designs in {res['wall_s']:.1f} s; trade directory: "
+          f"{args.out}  (table.md, table.csv, summary.json, figures/pareto.png)")
     return 0
 
 
@@ -435,8 +484,8 @@ def _discard_stdout() -> None:
 
 def _main(argv) -> int:
     args = _parser().parse_args(argv)
-    code = {"keys": _keys, "run": _run, "sweep": _sweep,
-            "sensitivity": _sensitivity}[args.command](args)
+    code = {"keys": _keys, "run": _run, "sweep": _sweep, "sensitivity": _sensitivity,
+            "trade": _trade}[args.command](args)
     sys.stdout.flush()  # a closed pipe shows here, where it is handled, not at exit
     return code
 

@@ -26,6 +26,13 @@ __all__ = [
     "LanderMission",
     "lander_flyover",
     "lander_frame_times",
+    "lander_pass_altitude",
+    "lander_design",
+    "lander_delta_v",
+    "AIM_PATTERNS",
+    "LUNAR_G",
+    "G0",
+    "DEFAULT_ISP_S",
     "NaiveRoverConfig",
     "NaiveRoverMission",
     "RoverFootprint",
@@ -45,6 +52,12 @@ FRAME_LANE = 0
 FRAME_LANE_FILL = 1
 FRAME_RING = 2
 FRAME_FAR_WALL = 3
+
+# Pointing schedules of the lander (`LanderConfig.aim_pattern`).
+AIM_PATTERNS = ("raster", "nadir", "raster_nadir")
+LUNAR_G = 1.62  # m/s^2, lunar surface gravity (the paper's constant-velocity descent)
+G0 = 9.80665  # m/s^2, standard gravity of the rocket equation's Isp
+DEFAULT_ISP_S = 320.0  # s, a storable bipropellant lander engine (assumption)
 
 
 def _pose(position, pan, tilt):
@@ -89,9 +102,14 @@ class LanderConfig:
         lander knows the pit's depth roughly from orbital images), so views of the pit
         centre on its floor and lower walls rather than on the rim plane (assumption: half
         the 40 m depth; +1 % lander coverage over aiming at the rim plane).
-    Pointing: frame k aims at the k-th (cyclically) of the aim points that lie ahead of the
-    lander (along track); if the boresight would still point backward it is projected onto
-    the cross-track plane, so no view ever looks backward (section 4.3).
+    aim_pattern: how frames are pointed. "raster" (the default, the paper's): frame k aims at
+        the k-th (cyclically) of the aim points that lie ahead of the lander (along track); if
+        the boresight would still point backward it is projected onto the cross-track plane,
+        so no view ever looks backward (section 4.3). "nadir": the same, except that frames
+        taken while the lander's ground position is over the pit (within the pit radius of
+        its centre) look straight down, at the pit floor (a nadir view is neither forward nor
+        backward: within the paper's "forward and to the sides" rule). "raster_nadir": over
+        the pit, even frames look straight down and odd frames follow the raster.
     """
 
     start_altitude_m: float = 500.0  # section 3.2
@@ -108,6 +126,7 @@ class LanderConfig:
     landing_raster_n: int = 2
     landing_half_width_m: float = 15.0
     pit_aim_depth_m: float = 20.0
+    aim_pattern: str = "raster"  # section 4.3 (forward and to the sides)
 
     def __post_init__(self):
         c = "LanderConfig"
@@ -138,6 +157,7 @@ class LanderConfig:
         number(c, "raster_half_width_m", self.raster_half_width_m, 0.0, unit=m)
         number(c, "landing_raster_n", self.landing_raster_n, 0, integer=True)
         number(c, "landing_half_width_m", self.landing_half_width_m, 0.0, unit=m)
+        choice(c, "aim_pattern", self.aim_pattern, AIM_PATTERNS)
 
     def resolved(self) -> LanderConfig:
         """This config with the derived altitudes (left None) set to their values."""
@@ -190,6 +210,96 @@ def lander_frame_times(cfg: LanderConfig) -> tuple[np.ndarray, float]:
     return times, glide_time
 
 
+def lander_pass_altitude(cfg: LanderConfig) -> float:
+    """Altitude above the landing site at which the glide crosses over the pit centre, metres.
+
+    On the glide h = hover + w * (landing_offset - s) / v for along-track s (0 at the pit
+    centre), so the pass altitude is hover + landing_offset * w / v (the paper preset: 60 +
+    90 * 3.5 / 7.5 = 102 m, "about 100 m above the pit"). A glide that starts beyond the pit
+    centre passes it at no point: then the start altitude.
+    """
+    cfg = cfg.resolved()
+    w, v = cfg.descent_speed_mps, cfg.along_track_speed_mps
+    return min(cfg.hover_altitude_m + cfg.landing_offset_m * w / v, cfg.start_altitude_m)
+
+
+def lander_design(cfg: LanderConfig, *, along_track_speed_mps: float | None = None,
+                  pass_altitude_m: float | None = None, aim_pattern: str | None = None,
+                  keep_glide_slope: bool = True) -> LanderConfig:
+    """`cfg` flown at another along-track speed, pass altitude and aim pattern (the knobs of
+    the trade study, `skylight_jax.trade`); None keeps the field of `cfg`.
+
+    keep_glide_slope: the descent rate is scaled with the along-track speed (w = v * w0 / v0),
+        so the lander flies the same approach path, only faster or slower: the paper's trade
+        (section 3.2, "flying slowly ... requires more fuel"). False keeps the descent rate.
+    pass_altitude_m: sets the hover altitude to pass_altitude - landing_offset * w / v
+        (`lander_pass_altitude`); a derived final altitude follows it. Raises
+        `errors.ConfigError` naming the pass altitude when it is not above the glide's drop
+        from the pit to the hover point or exceeds the start altitude.
+    """
+    base = cfg.resolved()
+    v = base.along_track_speed_mps if along_track_speed_mps is None else along_track_speed_mps
+    v = number("lander_design", "along_track_speed_mps", v, 0.0, lo_open=True, unit="m/s")
+    w = base.descent_speed_mps * (v / base.along_track_speed_mps if keep_glide_slope else 1.0)
+    changes = {"along_track_speed_mps": float(v), "descent_speed_mps": float(w)}
+    if aim_pattern is not None:
+        changes["aim_pattern"] = aim_pattern
+    if pass_altitude_m is not None:
+        drop = base.landing_offset_m * w / v
+        number("lander_design", "pass_altitude_m", pass_altitude_m, drop,
+               base.start_altitude_m, lo_open=True,
+               unit=f"metres (the glide drops {drop:.4g} m from the pit to the hover point; "
+               "at most start_altitude_m)")
+        changes["hover_altitude_m"] = float(pass_altitude_m) - drop
+    return dataclasses.replace(cfg, **changes)
+
+
+def lander_delta_v(cfg: LanderConfig, *, isp_s: float = DEFAULT_ISP_S,
+                   gravity_mps2: float = LUNAR_G) -> dict:
+    """Propellant cost of the final descent in the paper's model (sections 3.2, 4.3).
+
+    The lander enters the final `start_altitude_m` (500 m) already moving at the glide's
+    velocity (along-track v, descent w) and flies at constant velocity: its thrust cancels
+    lunar gravity the whole time. It glides to the hover altitude, zeroes its along-track
+    speed there, descends vertically at w and cancels w at touchdown. With the descent rate
+    w in both phases the flight time is T = start_altitude / w, and
+
+        delta_v = g T  (gravity loss: thrust holding the constant velocity)
+                + v    (cancelling the along-track speed before the vertical descent)
+                + w    (cancelling the descent rate at touchdown)
+
+    The rocket equation gives the mass ratio m0 / m1 = exp(delta_v / (Isp g0)), g0 = 9.80665
+    m/s^2, and the propellant fraction 1 - m1 / m0. Attitude and pointing manoeuvres (the
+    slews between frames), engine throttling limits and margins are not modelled.
+
+    cfg: a `LanderConfig`. isp_s: specific impulse, seconds (default 320 s). gravity_mps2:
+    the body's surface gravity (default the Moon's 1.62 m/s^2).
+    Returns {"delta_v_mps", "flight_time_s", "mass_ratio", "propellant_fraction",
+    "gravity_loss_mps", "along_track_mps", "touchdown_mps", "isp_s"} (floats).
+    """
+    isp = number("lander_delta_v", "isp_s", isp_s, 0.0, lo_open=True, unit="seconds")
+    g = number("lander_delta_v", "gravity_mps2", gravity_mps2, 0.0, lo_open=True,
+               unit="m/s^2")
+    cfg = cfg.resolved()
+    t = cfg.start_altitude_m / cfg.descent_speed_mps
+    terms = {"gravity_loss_mps": g * t, "along_track_mps": cfg.along_track_speed_mps,
+             "touchdown_mps": cfg.descent_speed_mps}
+    dv = sum(terms.values())
+    ratio = math.exp(dv / (isp * G0))
+    return {"delta_v_mps": dv, "flight_time_s": t, "mass_ratio": ratio,
+            "propellant_fraction": 1.0 - 1.0 / ratio, **terms, "isp_s": float(isp)}
+
+
+def _nadir_frames(pattern: str, dist_m: np.ndarray, pit_radius: float) -> np.ndarray:
+    """(m,) bool: the frames `pattern` points straight down (the lander over the pit)."""
+    over = dist_m < pit_radius
+    if pattern == "nadir":
+        return over
+    if pattern == "raster_nadir":
+        return over & (np.arange(len(dist_m)) % 2 == 0)
+    return np.zeros(len(dist_m), bool)
+
+
 def lander_flyover(scene, cfg: LanderConfig | None = None) -> LanderMission:
     """Poses of the lander's flash lidar / camera over the final descent (section 4.3).
 
@@ -228,6 +338,10 @@ def lander_flyover(scene, cfg: LanderConfig | None = None) -> LanderMission:
             chosen[k] = np.array([land_xy[0], land_xy[1], z_ref])
         else:
             chosen[k] = aims3[ahead[k % ahead.size]]
+    nadir = _nadir_frames(cfg.aim_pattern, np.abs(s), float(scene.pit_radius))
+    # Straight down, onto the pit floor's aim depth below the lander.
+    chosen[nadir] = np.concatenate([xy[nadir], np.full((int(nadir.sum()), 1),
+                                                       z_ref - cfg.pit_aim_depth_m)], axis=1)
     f = chosen - pos
     u3 = np.array([u[0], u[1], 0.0])
     along = f @ u3

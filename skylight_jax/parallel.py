@@ -15,6 +15,11 @@ rays and the CPU compile trick belong to `execution`.
 Multi-host launch: set ``SKYLIGHT_COORDINATOR=host:port``, ``SKYLIGHT_NUM_PROCESSES=N`` and
 ``SKYLIGHT_PROCESS_ID=i`` (or pass them to `init_distributed`) in each process, then run the
 same command everywhere. Every process computes its slice; all of them get the whole result.
+
+Outer loops (a sweep's points, the trade study's designs) split over the processes instead:
+`process_share` gives each process its points (point i on process i % n), every process
+writes its points into one directory on a shared filesystem, and after `barrier` process 0
+(`is_first_process`) writes the aggregate.
 """
 
 from __future__ import annotations
@@ -106,6 +111,32 @@ def use_host_cores(n: int | None = None) -> int | None:
     return n
 
 
+def process_share(n_points: int) -> list[int]:
+    """The indices of `n_points` outer-loop points this process runs: i with i % n == this
+    process's index (all of them in a single-process program)."""
+    n, pid = jax.process_count(), jax.process_index()
+    return [i for i in range(int(n_points)) if i % n == pid]
+
+
+def is_first_process() -> bool:
+    """True on process 0 (the one that writes an outer loop's aggregate files)."""
+    return jax.process_index() == 0
+
+
+def barrier(name: str) -> None:
+    """Waits until every process of a `jax.distributed` job reaches the barrier `name` (a
+    no-op in a single-process program)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def local_mesh() -> Mesh:
+    """A 1-D ``batch`` mesh over this process's own devices (an outer-loop point's batch)."""
+    return batch_mesh(jax.local_devices())
+
+
 def gather_to_first(mesh: Mesh, tree):
     """Copies every (sharded) array of `tree` onto the mesh's first device, as one array."""
     first = mesh.devices.flat[0]
@@ -144,7 +175,8 @@ def sharded_map(batch_fn, params, *, mesh: Mesh | None = None, static=()):
     n_dev = mesh.devices.size
     total = -(-b // n_dev) * n_dev
     sharding = NamedSharding(mesh, P(BATCH_AXIS))
-    n_proc = jax.process_count()
+    # The processes the mesh spans (one for a `local_mesh` inside a multi-process job).
+    n_proc = len({d.process_index for d in mesh.devices.flat})
     placed = []
     for x in leaves:
         x = _pad(np.asarray(x), total)
@@ -153,7 +185,8 @@ def sharded_map(batch_fn, params, *, mesh: Mesh | None = None, static=()):
         else:
             # each process contributes the rows of its own devices
             per = total // n_proc
-            pid = jax.process_index()
+            pid = sorted({d.process_index for d in mesh.devices.flat}).index(
+                jax.process_index())
             placed.append(jax.make_array_from_process_local_data(
                 sharding, x[pid * per:(pid + 1) * per]))
     args = jax.tree_util.tree_unflatten(treedef, placed)

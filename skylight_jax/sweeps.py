@@ -7,6 +7,8 @@ sharded batch.
 - `sensitivity` (this module) evaluates many members of a shape-preserving family (LIDAR
   noise, dropout, pointing offsets, seeds) as one `jax.vmap` batch inside one jitted call,
   sharded over every device (`skylight_jax.parallel`).
+- `lander_design_member_fn` (this module) scans and carves one lander design's flyover; the
+  trade study (`skylight_jax.trade`) runs designs of one frame count as such a batch.
 """
 
 from __future__ import annotations
@@ -195,10 +197,60 @@ def member_fn(grid, lander_spec, rover_spec, *, ray_lanes: int | None = None):
     return f
 
 
+def lander_design_member_fn(grid, spec, *, ray_lanes: int | None = None,
+                            carve_chunk: int | None = None):
+    """The single-design function of a lander trade batch for static (grid, spec), cached.
+
+    ``f(member, bvh, truth) -> {"model": (nx, ny, nz) uint8, "covered": () int32,
+    "occupied": () int32, "overflow": () bool}``: the lander model of one flyover, the truth
+    voxels OCCUPIED in it and its OCCUPIED voxels. member: {"position": (m, 3), "pan": (m,),
+    "tilt": (m,) radians, "frame_valid": (m,) bool}; frames with frame_valid False are padding
+    (copies of a real frame) whose rays add nothing, so designs with different frame counts
+    share one shape. bvh: a `raycast.Bvh` (the JAX kernel) or a `raycast.EmbreeScene` (Embree
+    through a host callback, CPU programs). The spec must be noise-free. Pure JAX: vmap it
+    over designs (`batch_fn`); results equal `scenarios.run_lander_only` of each design.
+    """
+    from skylight_jax import execution, raycast
+
+    lanes = raycast.default_chunk_size() if ray_lanes is None else int(ray_lanes)
+    chunk = execution.policy().carve_chunk if carve_chunk is None else int(carve_chunk)
+    key = ("design", grid, spec, lanes, chunk)
+    if key in _MEMBER_FNS:
+        return _MEMBER_FNS[key]
+    import jax
+    import jax.numpy as jnp
+
+    from skylight_jax import sensors, voxels
+
+    if spec.noisy:
+        raise ConfigError("a lander design batch needs a noise-free lander lidar "
+                          "(range_noise_std = 0 and dropout = 0)")
+    scan_fn = sensors.make_scanner(spec, chunk_size=lanes)
+    per_step = max(1, lanes // spec.n_rays)
+
+    def f(member, bvh, truth):
+        poses = sensors.Pose(member["position"], member["pan"], member["tilt"],
+                             jnp.zeros_like(member["pan"]))
+        if isinstance(bvh, raycast.EmbreeScene):
+            scans = jax.vmap(lambda p: scan_fn(bvh, p))(poses)
+        else:
+            scans = jax.lax.map(lambda p: scan_fn(bvh, p), poses, batch_size=per_step)
+        valid = scans.valid & member["frame_valid"][:, None]
+        model, overflow = voxels.carve_jit(grid, scans.origins.reshape(-1, 3),
+                                           scans.points.reshape(-1, 3), None,
+                                           valid.reshape(-1), chunk_size=chunk)
+        occ = model == voxels.OCCUPIED
+        return {"model": model, "covered": jnp.sum(occ & truth, dtype=jnp.int32),
+                "occupied": jnp.sum(occ, dtype=jnp.int32), "overflow": overflow}
+
+    _MEMBER_FNS[key] = f
+    return f
+
+
 _BATCH_FNS: dict = {}
 
 
-def _batch_fn(f, n_static: int = 6, members_per_step: int = 8, mesh=None):
+def batch_fn(f, n_static: int = 6, members_per_step: int = 8, mesh=None):
     """vmap of a member function over its params, `members_per_step` members at a time
     (`lax.map` with a batch size bounds the memory of large batches).
 
@@ -221,6 +273,9 @@ def _batch_fn(f, n_static: int = 6, members_per_step: int = 8, mesh=None):
                                   out_specs=P(axis), check_vma=False)
         _BATCH_FNS[key] = batch
     return _BATCH_FNS[key]
+
+
+_batch_fn = batch_fn  # the earlier private name (experiments/bench_raycast.py uses it)
 
 
 def _thin(pose, max_frames):
@@ -331,10 +386,10 @@ def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=Tr
         mesh = parallel.batch_mesh() if mesh is None else mesh
         # Members that call Embree on the host are split over the devices explicitly.
         host_calls = isinstance(static[0], raycast.EmbreeScene)
-        batch = _batch_fn(f, len(static), mesh=mesh if host_calls else None)
+        batch = batch_fn(f, len(static), mesh=mesh if host_calls else None)
         counts = parallel.sharded_map(batch, params, mesh=mesh, static=static)
     else:
-        batch = _batch_fn(f, len(static))
+        batch = batch_fn(f, len(static))
         import jax
 
         counts = parallel._jitted(batch)(jax.tree_util.tree_map(np.asarray, params), *static)
