@@ -81,8 +81,11 @@ def _coerce(path: str, value: Any, current: Any, hint: Any = None) -> Any:
         except (TypeError, ValueError):
             raise ConfigError(f"{path} must be a number, got {value!r}") from None
     if isinstance(current, tuple):
-        if isinstance(value, str):
-            value = [v for v in value.replace(";", ",").split(",") if v.strip() != ""]
+        if isinstance(value, str):  # "1,2,3", "1;2;3", "[1, 2, 3]" or "(1, 2, 3)"
+            text = value.strip()
+            if text[:1] + text[-1:] in ("[]", "()"):
+                text = text[1:-1]
+            value = [v for v in text.replace(";", ",").split(",") if v.strip() != ""]
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{path} must be a list, got {value!r}")
         proto = current[0] if current else 0.0

@@ -42,6 +42,9 @@ def test_round_trip_through_json():
     ("inner.enabled", "false", False),
     ("inner.gain", "depth", "depth"),
     ("voxel_size", "0.25", 0.25),
+    ("inner.tilts_deg", "[-1, 2.5]", (-1.0, 2.5)),
+    ("inner.tilts_deg", "(3;4)", (3.0, 4.0)),
+    ("inner.tilts_deg", "-7", (-7.0,)),
 ])
 def test_override_coerces_types(key, value, expected):
     cfg = config.override(Outer(), key, value)
