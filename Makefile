@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 RUN_DIR ?= runs/quick-$(shell date +%Y%m%d-%H%M%S)
 PRESET ?= quick
 
-.PHONY: run test lint paper mission bench notebook clean
+.PHONY: run test lint paper mission polar bench notebook clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,9 @@ paper: $(VENV)/.installed
 
 mission: $(VENV)/.installed
 	$(BIN)/skylight-jax run --preset mission --out runs/mission-$(shell date +%Y%m%d-%H%M%S)
+
+polar: $(VENV)/.installed
+	$(BIN)/skylight-jax run --preset polar --out runs/polar-$(shell date +%Y%m%d-%H%M%S)
 
 notebook: $(VENV)/.installed-notebooks
 	$(BIN)/jupyter lab notebooks/

@@ -114,13 +114,51 @@ def _mission() -> ExperimentConfig:
         terrain=TerrainConfig(execute=True))
 
 
-PRESETS = {"paper": ExperimentConfig, "quick": _quick, "small": _small, "mission": _mission}
+def _polar() -> ExperimentConfig:
+    """A crater-rim site at high southern latitude (issue 15, item 4): an 80 m fresh simple
+    crater with a raised rim and a small flat floor in a 120 m target, at polar sun
+    elevations 0.5-5 deg from eight azimuths; the paper's sensors and voxel, terrain-aware
+    rover planning and execution (the `mission` rover: the rim flank slopes).
+
+    The crater (`scene.SceneConfig`, negative undercut and funnel depth): rim radius 40 m,
+    floor radius 8 m, floor 12 m below the undisturbed terrain, rim crest 3 m above it
+    (0.0375 D, Pike 1977's ~0.036 D^1.014 rim height is 2.8 m at D = 80 m) decaying as r^-3
+    to 0 at 100 m (the stamped craters' `crater_profile` flank); rim-to-floor 15 m (d/D =
+    0.19), a paraboloid bowl 38 deg steep at the crest, 9 deg at the floor's edge (a flat
+    floor: Quaide & Oberbeck 1968, a crater reaching a harder layer under the regolith).
+    This is a ~80 m crater's rim, not a km-scale one: the generator centres every feature on
+    the target, and a rim site of a km-scale crater (e.g. Shackleton's) would need the target
+    offset from the crater's centre (left for later).
+    The target is 120 m, not the paper's 100 m: the rover's keep-out disc (rim + 7.5 m) would
+    leave it only the corners of a 100 m square. The lander aims 6 m below the rim plane
+    inside the crater (half the 12 m depth, as the paper's pit preset aims half its 40 m
+    depth) and rasters +-42 m (the paper's 35 m for a 100 m target, scaled).
+    Sun: latitude -85.5 deg (the sun's highest elevation there is 6.0 deg), elevations 0.5,
+    1, 2, 3, 5 deg, azimuths every 45 deg; the shadow figure at 1 deg.
+    """
+    base = ExperimentConfig()
+    return dataclasses.replace(
+        base, name="polar",
+        scene=SceneConfig(target_size=120.0, pit_radius=40.0, pit_depth=12.0,
+                          pit_undercut=-32.0, undercut_lip=1.0, funnel_width_ratio=1.5,
+                          funnel_depth_ratio=-0.25, mound_height=0.0),
+        lander=dataclasses.replace(base.lander, pit_aim_depth_m=6.0, raster_half_width_m=42.0),
+        planner=dataclasses.replace(base.planner, distance="terrain", tour="opt"),
+        terrain=TerrainConfig(execute=True),
+        shadows=ShadowConfig(elevations_deg=(0.5, 1.0, 2.0, 3.0, 5.0),
+                             azimuths_deg=tuple(45.0 * k for k in range(8)),
+                             figure_elevation_deg=1.0, latitude_deg=-85.5))
+
+
+PRESETS = {"paper": ExperimentConfig, "quick": _quick, "small": _small, "mission": _mission,
+           "polar": _polar}
 
 
 def preset(name: str) -> ExperimentConfig:
     """A named preset: ``paper`` (the paper's parameters), ``quick`` (the same pipeline,
     coarser: minutes on a laptop CPU), ``small`` (a 10 m pit, for tests and notebooks) or
-    ``mission`` (the paper's scale, the rover planned and driven on terrain)."""
+    ``mission`` (the paper's scale, the rover planned and driven on terrain) or ``polar``
+    (an 80 m crater's raised rim at latitude -85.5 deg, suns 0.5-5 deg, the mission rover)."""
     if name not in PRESETS:
         raise _config.ConfigError(
             f"unknown preset {name!r}; allowed: {', '.join(sorted(PRESETS))}")
