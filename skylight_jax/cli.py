@@ -188,6 +188,9 @@ def _run(args) -> int:
 
 
 def _sweep(args) -> int:
+    from skylight_jax import parallel
+
+    parallel.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
     table = outer_sweep(_grid(args), args.out, preset=args.preset, config_files=args.config,
                         sets=args.sets, progress=not args.quiet, overwrite=args.overwrite)
     print(table)
@@ -304,6 +307,9 @@ def outer_sweep(grid: dict[str, list], out, *, preset: str = "quick", config_fil
       whose stored config equals the point's config, refuses one whose config differs
       (naming the keys) unless `overwrite`, which reruns every point of the grid. A directory
       this program did not write is refused. Everything is checked before any run starts.
+    Under `jax.distributed` (every process calls this with the same arguments, `out` on a
+    shared filesystem) process i runs the points j with j % n == i, and process 0 writes
+    sweep.json, table.md and the figure (`parallel.process_share`, `parallel.barrier`).
     """
     if not grid:
         raise ConfigError("a sweep needs at least one --param")
@@ -325,22 +331,30 @@ def outer_sweep(grid: dict[str, list], out, *, preset: str = "quick", config_fil
     path = io.check_output_dir(out, overwrite=True, kind="sweep")
     resume = _resume_plan(path, names, cfgs, overwrite) if path.is_dir() else [False] * len(
         names)
-    path, _ = io.open_dir(out, kind="sweep")
-    io.write_json(path / "sweep.json", {
-        "grid": grid, "preset": preset, "config_files": [str(f) for f in config_files],
-        "sets": list(sets), "base": config.to_dict(base),
-        "points": dict(zip(names, points, strict=True))})
-    rows = []
-    for assign, name, cfg, reuse in zip(points, names, cfgs, resume, strict=True):
-        pdir = path / "points" / name
-        if not reuse:
-            with io.staged_dir(pdir, overwrite=True, kind="run") as stage:
-                outputs.write_run(experiment.run(cfg, progress=progress), stage=stage)
-        rows.append((assign, io.read_json(pdir / "results.json"),
-                     "resumed" if reuse else "ran"))
+    from skylight_jax import parallel
+
+    # Under jax.distributed: process 0 opens the directory, every process runs points
+    # i % n == its index into it, and process 0 writes the table once all of them exist.
+    if parallel.is_first_process():
+        path, _ = io.open_dir(out, kind="sweep")
+        io.write_json(path / "sweep.json", {
+            "grid": grid, "preset": preset, "config_files": [str(f) for f in config_files],
+            "sets": list(sets), "base": config.to_dict(base),
+            "points": dict(zip(names, points, strict=True))})
+    parallel.barrier("sweep:opened")
+    for i in parallel.process_share(len(points)):
+        if not resume[i]:
+            with io.staged_dir(path / "points" / names[i], overwrite=True, kind="run") as stage:
+                outputs.write_run(experiment.run(cfgs[i], progress=progress), stage=stage)
+    parallel.barrier("sweep:points")
+    rows = [(assign, io.read_json(path / "points" / name / "results.json"),
+             "resumed" if reuse else "ran")
+            for assign, name, reuse in zip(points, names, resume, strict=True)]
     table = _sweep_table(rows)
-    io.write_atomic(path / "table.md", table + "\n")
-    _sweep_figure(rows, list(grid)[0], path / "figures" / "sweep.png")
+    if parallel.is_first_process():
+        io.write_atomic(path / "table.md", table + "\n")
+        _sweep_figure(rows, list(grid)[0], path / "figures" / "sweep.png")
+    parallel.barrier("sweep:written")
     return table
 
 
