@@ -146,3 +146,37 @@ def test_polar_preset_resolves_and_its_crater_builds():
     edges = np.sort(small.mesh.edges, axis=1)
     _, count = np.unique(edges, axis=0, return_counts=True)
     assert count.max() == 2 and (count == 1).sum() == 4 * round(240.0 / 2.0)
+
+
+def test_low_sun_lights_the_sun_facing_bowl_wall_only(bowl):
+    """Shadows in the bowl (the cells' points on the bowl's surface, `Scene.floor`): sun
+    from the north at 5 deg lights the upper south inner wall and leaves the north inner
+    wall dark (cells' points on the floor level instead would all be dark); the ground-truth
+    voxels as a model agree; the record carries the latitude and the month's share of each
+    elevation."""
+    from skylight_jax import illumination, raycast
+
+    grid, gt = ground_truth(bowl, voxel_size=1.0)
+    bvh = raycast.build_bvh(bowl.mesh.vertices, bowl.mesh.faces)
+    cfg = ShadowConfig(elevations_deg=(1.0, 5.0), azimuths_deg=(0.0,),
+                       figure_elevation_deg=5.0, latitude_deg=-85.5)
+    model = np.where(gt, voxels.OCCUPIED, voxels.EMPTY).astype(np.uint8)
+    out = illumination.evaluate_shadows(bowl, bvh, grid, cfg, {"truth_voxels": model},
+                                        backend="auto")
+    rec = out["record"]
+    assert rec["latitude_deg"] == -85.5
+    share = rec["month_share_up_to_elevation"]
+    assert 0 < share[0] < share[1] <= 0.501  # up half the month, never above 6 deg
+    x = grid.centers(0)[:, None]
+    y = grid.centers(1)[None, :]
+    r = np.hypot(x, y)
+    t5 = out["maps"]["truth"]
+    south = (r < 14.5) & (y < -12.0)
+    north = (r < 12.5) & (y > 5.0)  # nearer the crest a point 1 m up sees over it
+    assert south.sum() > 15 and north.sum() > 50
+    assert np.mean(t5[south] == illumination.LIT) > 0.9
+    assert np.all(t5[north] == illumination.SHADOW)
+    assert np.mean(out["maps"]["truth_voxels"][r < 14.5] == t5[r < 14.5]) > 0.9
+    m = rec["models"]["truth_voxels"]["unknown"]
+    assert rec["truth_lit_share"][0] < rec["truth_lit_share"][1]
+    assert m["accuracy"][0] > 0.9
