@@ -132,7 +132,12 @@ def _polar() -> ExperimentConfig:
     The target is 120 m, not the paper's 100 m: the rover's keep-out disc (rim + 7.5 m) would
     leave it only the corners of a 100 m square. The lander aims 6 m below the rim plane
     inside the crater (half the 12 m depth, as the paper's pit preset aims half its 40 m
-    depth) and rasters +-42 m (the paper's 35 m for a 100 m target, scaled).
+    depth; measured lander coverage 88.9 %, 88.7 % with the default 20 m, which would aim
+    below the floor) and keeps the paper's +-35 m raster (measured: 87.2, 88.2, 88.9, 88.9,
+    88.5 % for +-25, 30, 35, 38, 42 m).
+    The rover: planned as the paper's point rover on a plane (straight legs, no execution)
+    its paths cross 1029 (naive) and 187 (informed) true hazard cells on the rim flank and
+    its craters for the same coverage; planned on terrain and executed they cross none.
     Sun: latitude -85.5 deg (the sun's highest elevation there is 6.0 deg), elevations 0.5,
     1, 2, 3, 5 deg, azimuths every 45 deg; the shadow figure at 1 deg.
     """
@@ -142,7 +147,7 @@ def _polar() -> ExperimentConfig:
         scene=SceneConfig(target_size=120.0, pit_radius=40.0, pit_depth=12.0,
                           pit_undercut=-32.0, undercut_lip=1.0, funnel_width_ratio=1.5,
                           funnel_depth_ratio=-0.25, mound_height=0.0),
-        lander=dataclasses.replace(base.lander, pit_aim_depth_m=6.0, raster_half_width_m=42.0),
+        lander=dataclasses.replace(base.lander, pit_aim_depth_m=6.0),
         planner=dataclasses.replace(base.planner, distance="terrain", tour="opt"),
         terrain=TerrainConfig(execute=True),
         shadows=ShadowConfig(elevations_deg=(0.5, 1.0, 2.0, 3.0, 5.0),
