@@ -158,8 +158,8 @@ class SceneConfig:
         number(c, "seed", self.seed, 0, integer=True)
         number(c, "spacing", sp, 0, min(r, d) / 4, lo_open=True,
                unit="metres (pit_radius / 4 and pit_depth / 4)")
-        u = number(c, "pit_undercut", self.pit_undercut, -(r - 2 * sp), r, hi_open=True,
-                   unit="metres (< pit_radius; a bowl's floor radius >= 2 spacings)")
+        u = number(c, "pit_undercut", self.pit_undercut, -(r - 3 * sp), r, hi_open=True,
+                   unit="metres (< pit_radius; a bowl's floor radius >= 3 spacings)")
         if 2 * max(r, r + u) >= tg:
             raise ConfigError(
                 f"SceneConfig.pit_radius + pit_undercut must be < target_size / 2 = {tg / 2}, "

@@ -17,6 +17,9 @@ SMOOTH = dict(pit_radius=15.0, pit_depth=5.0, pit_undercut=-11.0, undercut_lip=1
               floor_roughness=0.0)
 
 
+FLAT = dict(undercut_lip=1.0, mound_height=0.0, crater_a=0.0, rock_density=0.0)
+
+
 @pytest.fixture(scope="module")
 def bowl():
     return make_scene(SceneConfig.small(**SMOOTH))
@@ -108,7 +111,7 @@ def test_region_masks_partition_and_the_wall_reaches_the_rim(bowl):
 
 @pytest.mark.parametrize("kw, match", [
     (dict(pit_undercut=-10.0), "pit_undercut must be in"),  # floor radius 0
-    (dict(pit_undercut=-9.5), "pit_undercut must be in"),  # under 2 spacings
+    (dict(pit_undercut=-7.5), "pit_undercut must be in"),  # under 3 spacings
     (dict(pit_undercut=10.0), "pit_undercut must be in"),  # overhang >= radius
     (dict(funnel_depth_ratio=-0.51), "funnel_depth_ratio must be in"),
 ])
@@ -116,7 +119,9 @@ def test_bad_bowl_values_are_one_line_config_errors(kw, match):
     with pytest.raises(ConfigError, match=match) as err:
         SceneConfig.small(**kw)
     assert "\n" not in str(err.value)
-    SceneConfig.small(pit_undercut=-8.0)  # floor radius 2 spacings: allowed
+    # floor radius 3 spacings: allowed, and it builds (a floor of 4 lattice cells)
+    mesh = make_scene(SceneConfig.small(pit_undercut=-7.0, **FLAT)).mesh
+    assert np.unique(np.sort(mesh.edges, axis=1), axis=0, return_counts=True)[1].max() == 2
 
 
 def test_shadow_latitude_limits_the_elevations():

@@ -83,7 +83,7 @@ def test_defaults_are_the_papers():
     ("pit_radius", 0.0), ("pit_radius", 60.0),  # pit wider than the target area
     ("pit_depth", -1.0), ("pit_depth", float("nan")),
     ("pit_undercut", 30.0), ("pit_undercut", -30.0),  # undercut >= radius, <= -radius
-    ("pit_undercut", -29.5),  # a bowl's floor radius under 2 spacings
+    ("pit_undercut", -29.0),  # a bowl's floor radius under 3 spacings
     ("funnel_depth_ratio", -0.6),
     ("seed", -1), ("seed", 1.5), ("crater_a", -0.1), ("crater_d_min", 0.0),
     ("crater_d_max", 1.0), ("crater_depth_ratio", (0.2, 0.1)), ("crater_depth_ratio", (0.1,)),
