@@ -94,7 +94,7 @@ def test_presets_and_errors():
     assert experiment.preset("paper") == experiment.ExperimentConfig()
     assert experiment.preset("quick").voxel_size == 1.0
     with pytest.raises(ConfigError,
-                       match="unknown preset 'fast'; allowed: mission, paper, quick, small"):
+                       match="unknown preset 'fast'; allowed: mission, paper, polar, quick, small"):
         experiment.preset("fast")
     with pytest.raises(ValueError, match="voxel_size must be in"):
         experiment.apply_set(experiment.preset("paper"), "voxel_size=0")
