@@ -137,11 +137,21 @@ def _grid_shape(scene, voxel_size: float) -> tuple[int, int, int]:
 
 def _triangles(scene) -> int:
     """Scene triangles: the terrain lattice (two a cell, the far field every k-th post) plus
-    the pit wall rings (the floor disc replaces about the cells cut out for the pit)."""
+    the pit wall rings (the floor disc replaces about the cells cut out for the pit; a bowl's
+    wall is its slope from the rim to the floor)."""
     n, h, k, f = scene.lattice
     cells = (2 * f) ** 2 + ((2 * n) ** 2 - (2 * f) ** 2) // (k * k)
-    wall = 2 * math.ceil(2 * math.pi * scene.floor_radius / h) * math.ceil(scene.pit_depth / h)
-    return int(2 * cells + wall)
+    return int(2 * cells + 2 * _wall_cells(scene, h))
+
+
+def _wall_slant(scene) -> float:
+    """The wall's length from rim to floor (metres): its depth, or a bowl's slope."""
+    return math.hypot(scene.pit_depth, scene.pit_radius - scene.floor_radius)
+
+
+def _wall_cells(scene, h: float) -> int:
+    """Cells of the wall's ring surface: angles around its widest ring x levels down it."""
+    return math.ceil(2 * math.pi * scene.outer_radius / h) * math.ceil(_wall_slant(scene) / h)
 
 
 @functools.lru_cache(maxsize=64)
@@ -191,9 +201,8 @@ def estimate(cfg) -> Estimate:
     from skylight_jax.truth import DEFAULT_CHUNK
 
     h = scene.lattice_spacing
-    tri_grid = 2 * (scene.target_size / h) ** 2 + 2 * math.ceil(
-        2 * math.pi * scene.floor_radius / h) * math.ceil(scene.pit_depth / h)
-    surface = shape[0] * shape[1] * 1.5 + (2 * math.pi * scene.floor_radius * scene.pit_depth
+    tri_grid = 2 * (scene.target_size / h) ** 2 + 2 * _wall_cells(scene, h)
+    surface = shape[0] * shape[1] * 1.5 + (2 * math.pi * scene.outer_radius * _wall_slant(scene)
                                            / cfg.voxel_size ** 2)
     truth_work = int(min(4 * surface, DEFAULT_CHUNK) * TRUTH_PER_PAIR
                      + tri_grid * TRUTH_PER_TRIANGLE)
