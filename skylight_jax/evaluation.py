@@ -1,5 +1,6 @@
 """Evaluation of a run: the scenarios' numbers, coverage-vs-path curves, the plan record and
-the results table beside the paper's."""
+the results table beside the paper's; with the achievable bound (`scenarios.oracle_bound`)
+each scenario's share of it and the coverage-vs-budget curves (`budget_curve`)."""
 
 from __future__ import annotations
 
@@ -50,7 +51,7 @@ def coverage_curve(grid, truth, points, valid, frame_of_ray, lengths):
     return np.concatenate([[0.0], np.asarray(lengths, np.float64)]), cov
 
 
-def evaluate(scene, grid, truth, cfg, lander, rover, informed) -> dict:
+def evaluate(scene, grid, truth, cfg, lander, rover, informed, *, oracle=None) -> dict:
     """The results table's numbers, coverage curves and the plan record (JSON-ready)."""
     from skylight_jax import paths
 
@@ -70,6 +71,11 @@ def evaluate(scene, grid, truth, cfg, lander, rover, informed) -> dict:
         scen[key].update(terrain[key])
     scen["combined"]["rover_frames"] = int(np.sum(informed.source == 1))
     scen["combined"]["waypoints"] = int(len(informed.plan.waypoints))
+    if oracle is not None:
+        scen["oracle"] = {k: v for k, v in oracle.items()
+                          if k not in ("view_truth_ids", "lander_truth_ids")}
+        for key in ("lander", "rover", "combined"):
+            scen[key]["of_oracle"] = scen[key]["coverage"] / max(oracle["coverage"], 1e-12)
     curves = {}
     if rover.scans is not None and informed.scans is not None:
         n_r = cfg.rover_lidar.n_rays
@@ -87,6 +93,21 @@ def evaluate(scene, grid, truth, cfg, lander, rover, informed) -> dict:
                                       _view_distances(informed, landing, ipos, center, radius))
         curves["informed"] = {"length_m": lengths, "coverage": cov}
     plan = informed.plan
+    if oracle is not None:
+        n_truth = int(np.asarray(truth, bool).sum())
+        budget = {}
+        if "naive" in curves:
+            budget["naive"] = {"budget_m": curves["naive"]["length_m"],
+                               "coverage": curves["naive"]["coverage"]}
+        seqs = {plan.mode: plan.records}
+        if plan.open_records is not None:
+            seqs["open"] = plan.open_records
+        for name in ("open", "closed"):
+            if name in seqs:
+                b, c = budget_curve(seqs[name], oracle, n_truth, cfg.planner.n_views,
+                                    cfg.planner.views)
+                budget[name] = {"budget_m": b, "coverage": c}
+        curves["budget"] = budget
     plan_summary = {
         "waypoints": np.asarray(plan.waypoints).tolist(),
         "views": int(np.shape(plan.views.pan)[0]),
@@ -95,11 +116,64 @@ def evaluate(scene, grid, truth, cfg, lander, rover, informed) -> dict:
         "path_length_m": float(plan.path_length_m),
         "greedy_order_path_length_m": float(plan.greedy_path_length_m),
         "records": {k: np.asarray(v).tolist() for k, v in plan.records.items()},
+        "mode": plan.mode,
+        "budget": _budget_record(plan, informed),
+        "closed": plan.closed,
+        "open_loop": None if plan.open_records is None else {
+            "waypoints": int(len(plan.open_records["position"])),
+            "path_length_m": (float(plan.open_records["prefix_path_m"][-1])
+                              if len(plan.open_records["position"]) else 0.0),
+            "predicted_seen_voxels": int(np.sum(plan.open_records["gain"]))},
     }
     if plan.terrain is not None:
         plan_summary["terrain"] = {"candidates_dropped": plan.terrain["dropped"],
                                    "candidates_snapped": plan.terrain["snapped"]}
     return {"scenarios": scen, "curves": curves, "plan": plan_summary, "paths": paths_out}
+
+
+def budget_curve(records: dict, oracle: dict, n_truth: int, n_views: int,
+                 views: str = "seeing") -> tuple[np.ndarray, np.ndarray]:
+    """Coverage of the lander model plus a greedy sequence's first j picks, j = 0..n, against
+    the route budget that keeps exactly them.
+
+    records: the plan's greedy records ("position", "view_gain" (n, V), "prefix_path_m");
+    the views a pick takes follow `views` ("seeing": those with a predicted gain). Their
+    real returns are the oracle's (`scenarios.oracle_bound`: every candidate view cast at
+    full resolution, the truth voxels each returns from), so this needs no casting. The
+    sequence stops before the first pick whose prefix tour exceeds the budget
+    (`planning.PlannerConfig.max_path_m`), so the budget that keeps j picks is the running
+    maximum of the prefix tours. Returns (budget_m (n + 1,), coverage (n + 1,)) fractions;
+    the first point is the lander alone at 0 m. Exact for plans not executed on terrain.
+    """
+    ids, offsets = oracle["view_truth_ids"]
+    seen = np.zeros(int(max(ids.max(initial=0), oracle["lander_truth_ids"].max(initial=0)))
+                    + 1, bool)
+    seen[oracle["lander_truth_ids"]] = True
+    count = int(seen.sum())
+    budget, cov = [0.0], [count / max(n_truth, 1)]
+    running = 0.0
+    for j, pos in enumerate(np.asarray(records["position"], np.int64)):
+        gains = np.asarray(records["view_gain"][j])
+        for w in (np.flatnonzero(gains > 0) if views == "seeing" else range(n_views)):
+            f = pos * n_views + w
+            new = ids[offsets[f]:offsets[f + 1]]
+            count += int(np.count_nonzero(~seen[new]))
+            seen[new] = True
+        running = max(running, float(records["prefix_path_m"][j]))
+        budget.append(running)
+        cov.append(count / max(n_truth, 1))
+    return np.asarray(budget), np.asarray(cov)
+
+
+def _budget_record(plan, informed) -> dict | None:
+    """The results.json budget record: None without a budget."""
+    if plan.budget is None:
+        return None
+    out = dict(plan.budget)
+    ex = informed.execution
+    out["executed_stopped"] = None if ex is None else bool(ex.get("budget_stopped", False))
+    out["path_length_m"] = float(informed.path_length_m)
+    return out
 
 
 def _view_distances(res, start, positions, center, radius) -> np.ndarray:
@@ -190,21 +264,38 @@ def results_table(summary: dict) -> str:
         ("2. rover only (naive path)", "rover", True),
         ("3. lander + informed rover", "combined", True),
     ]
+    oracle = sc.get("oracle")
     lines = [
         f"Preset `{summary['config'].get('name', '?')}`, voxel "
         f"{summary['config'].get('voxel_size')} m; {meta.get('date', '')} on "
         f"{meta.get('machine', '')}",
         "",
-        "| scenario | coverage (paper) | coverage (ours) | path m (paper) | path m (ours) |",
-        "|---|---|---|---|---|",
+        "| scenario | coverage (paper) | coverage (ours) | path m (paper) | path m (ours) |"
+        + (" of the bound |" if oracle else ""),
+        "|---|---|---|---|---|" + ("---|" if oracle else ""),
     ]
+    plan = summary.get("plan") or {}
+    if plan.get("mode", "open") != "open":
+        rows[2] = (f"3. lander + informed rover ({plan['mode']}-loop)", "combined", True)
     for label, key, has_path in rows:
         ours = sc[key]
         paper = PAPER[key]
         lines.append(
             f"| {label} | {100 * paper['coverage']:.0f}% | {100 * ours['coverage']:.1f}% | "
             + (f"{paper['path_length_m']:.0f} | {ours['path_length_m']:.0f} |" if has_path
-               else "- | - |"))
+               else "- | - |")
+            + (f" {_pct(ours.get('of_oracle'))} |" if oracle else ""))
+    if oracle:
+        reg = oracle["coverage_by_region"]
+        lines += ["", f"Achievable bound (lander + all {oracle['n_views']} candidate views at "
+                  f"{oracle['rays_per_view']} rays): {_pct(oracle['coverage'])} (pit floor "
+                  f"{_pct(reg.get('pit_floor'))}, walls {_pct(reg.get('pit_wall'))}, rim "
+                  f"{_pct(reg.get('rim'))}, terrain {_pct(reg.get('terrain'))})."]
+    if plan.get("budget"):
+        b = plan["budget"]
+        lines += ["", f"Route budget {b['max_path_m']:.0f} m: {b['waypoints']} of "
+                  f"{b['waypoints_unbudgeted']} greedy waypoints kept, path "
+                  f"{b['path_length_m']:.0f} m."]
     executed = bool(sc["rover"].get("executed") or sc["combined"].get("executed"))
     if executed:
         lines[2] = lines[2].replace("| scenario |", "| scenario (rovers executed on the true "

@@ -1,7 +1,9 @@
 """The paper's experiment as a straight line of pure stages.
 
     scene  -> ground truth -> BVH -> lander (case 1) -> naive rover (case 2)
-           -> plan from the lander model -> informed rover + lander (case 3) -> evaluation
+           -> plan from the lander model -> informed rover + lander (case 3)
+           -> the achievable bound (every candidate view, `scenarios.oracle_bound`)
+           -> evaluation -> shadows
 
 `run(config) -> Results` holds every stage's output. The configuration and presets live in
 `presets`, the numbers in `evaluation`, the run directory in `outputs` (`write_run`); their
@@ -137,7 +139,8 @@ class _Stages:
             self._bar.close()
 
 
-STAGES = ("scene", "truth", "bvh", "lander", "rover", "informed", "evaluate", "shadows")
+STAGES = ("scene", "truth", "bvh", "lander", "rover", "informed", "oracle", "evaluate",
+          "shadows")
 
 
 def _shadows(scene, bvh, grid, cfg, lander, rover, informed):
@@ -179,7 +182,10 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
                    key=keys[1], start=landing)
         informed = st("informed", scenarios.run_informed, scene, bvh, grid, gt, scfg,
                       key=keys[2], lander=lander)
-        evaluation = st("evaluate", evaluate, scene, grid, gt, cfg, lander, rover, informed)
+        oracle = st("oracle", scenarios.oracle_bound, scene, bvh, grid, gt, scfg, lander,
+                    informed.plan)
+        evaluation = st("evaluate", evaluate, scene, grid, gt, cfg, lander, rover, informed,
+                        oracle=oracle)
         shadows = st("shadows", _shadows, scene, bvh, grid, cfg, lander, rover, informed)
     finally:
         st.close()
@@ -208,5 +214,5 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
     }
     artifacts = {"scene": scene, "grid": grid, "truth": gt, "bvh": bvh, "lander": lander,
                  "rover": rover, "combined": informed, "plan": informed.plan,
-                 "shadows": shadows}
+                 "shadows": shadows, "oracle": oracle}
     return Results(config=cfg, summary=summary, artifacts=artifacts)

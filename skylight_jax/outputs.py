@@ -101,6 +101,7 @@ def write_figures(results, fdir) -> list[pathlib.Path]:
                                       PAPER["rover"]["coverage"]),
                       "lander + informed rover": (PAPER["combined"]["path_length_m"],
                                                   PAPER["combined"]["coverage"])}))
+    out += _budget_figure(plots, fdir, s)
     out += _terrain_figures(plots, fdir, art, cfg, scene, grid)
     out += _shadow_figures(plots, fdir, art, results.summary.get("shadows"), scene)
     # Fig. 5: a rover's-eye camera image of the skylight edge, and a lander view. The sun is
@@ -124,6 +125,27 @@ def write_figures(results, fdir) -> list[pathlib.Path]:
     out.append(plots.image(img, fdir / "lander_view.png",
                            title=f"Lander camera view, frame {i} (15 deg FOV)"))
     return out
+
+
+def _budget_figure(plots, fdir, summary) -> list[pathlib.Path]:
+    """budget.png: coverage within a route budget for the naive rover (alone) and the
+    open- and closed-loop informed plans (with the lander), with the lander alone and the
+    achievable bound (needs the oracle stage)."""
+    curves = summary["curves"].get("budget")
+    if not curves:
+        return []
+    labels = {"naive": "naive rover (rover alone)",
+              "open": "lander + informed rover, open loop (paper)",
+              "closed": "lander + informed rover, closed loop"}
+    sc = summary["scenarios"]
+    levels = {"lander alone": (sc["lander"]["coverage"], "tab:gray"),
+              "achievable bound (all candidate views)": (sc["oracle"]["coverage"], "k")}
+    budget = (summary["plan"].get("budget") or {}).get("max_path_m")
+    return [plots.budget_curves(
+        {labels.get(k, k): (c["budget_m"], c["coverage"]) for k, c in curves.items()},
+        fdir / "budget.png", levels=levels,
+        title="Coverage against the rover's route budget (planned routes)"
+        + (f", curves up to the run's {budget:.0f} m budget" if budget is not None else ""))]
 
 
 def _view_arrows(plan) -> tuple[np.ndarray, np.ndarray]:

@@ -15,6 +15,11 @@ Paper sections 3.3 and 4.5. The pipeline, one stage per function:
    voxels or the static `max_steps` budget runs out (then `overflow` is set).
 5. `plan_rover_views` (host driver): the stages above, then the nearest-neighbour reordering
    of the chosen positions from the start, the keep-out-aware route and its length.
+
+Beyond the paper (issue 14): ``mode="closed"`` re-plans after every waypoint (`_closed_loop`:
+the rover's real scans there are carved into the model and the candidates re-scored before
+the next greedy choice), and ``max_path_m`` stops the greedy sequence before the first
+waypoint whose route would exceed the budget (`_budget_keep`).
 """
 
 from __future__ import annotations
@@ -53,6 +58,8 @@ _GAINS = ("first", "depth")
 _DISTANCES = ("straight", "keepout", "terrain")
 _TOURS = ("nn", "opt")
 _VIEW_RULES = ("seeing", "all")
+_MODES = ("open", "closed")
+_RESCORES = ("changed", "all")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,6 +106,18 @@ class PlannerConfig:
         keep-out disk, this far apart along it, metres (0 = off, the paper's grid only). The
         grid's cells nearest the disk lie up to a cell beyond its edge, from where less of
         the far wall shows over the near rim.
+    mode: "open" (the paper: planned once from the lander model) or "closed" (beyond the
+        paper: after each chosen waypoint the rover's real scans there are carved into the
+        model and the remaining candidates re-scored before the next greedy choice).
+    rescore: closed loop only: "changed" (re-score only the views whose predicted voxels
+        changed state, and re-check the chosen position exactly before taking it: the same
+        choices as "all", see `_closed_loop`) or "all" (re-score every view after each step).
+    max_path_m: route budget, metres (None = unlimited): the greedy sequence stops before
+        the first waypoint whose route (nearest-neighbour tour of the waypoints so far,
+        along the planning distances) would exceed it; the executed drive is cut the same way
+        where the plan is executed on the true terrain.
+    oracle: compute the achievable bound in the run (`scenarios.oracle_bound`: the lander
+        model plus every candidate view at full lidar resolution).
     """
 
     grid_spacing_m: float = 5.0  # section 4.5
@@ -116,6 +135,10 @@ class PlannerConfig:
     ray_chunk: int = 0
     ring_spacing_m: float = 0.0
     tour: str = "nn"  # section 3.3: nearest neighbour
+    mode: str = "open"  # section 3.3: planned once from the lander model
+    rescore: str = "changed"
+    max_path_m: float | None = None
+    oracle: bool = True
 
     def __post_init__(self):
         c = "PlannerConfig"
@@ -139,6 +162,13 @@ class PlannerConfig:
         choice(c, "distance", self.distance, _DISTANCES)
         choice(c, "views", self.views, _VIEW_RULES)
         choice(c, "tour", self.tour, _TOURS)
+        choice(c, "mode", self.mode, _MODES)
+        choice(c, "rescore", self.rescore, _RESCORES)
+        if self.max_path_m is not None:
+            number(c, "max_path_m", self.max_path_m, 0, unit="metres (or None)")
+        if not isinstance(self.oracle, bool):
+            raise ConfigError(f"PlannerConfig.oracle must be true or false, got "
+                              f"{self.oracle!r}")
 
     @property
     def n_views(self) -> int:
@@ -464,6 +494,16 @@ class RoverPlan(NamedTuple):
     predicted_seen: int, voxels predicted newly seen by the plan.
     overflow: bool, the greedy budget ran out with gain left.
     timings: dict of stage seconds.
+    tour: the tour record (`plan_rover_views`); terrain: the terrain-mode record.
+    mode: "open" or "closed" (`PlannerConfig.mode`).
+    budget: None without `PlannerConfig.max_path_m`, else {"max_path_m", "stopped" (the
+        budget cut the greedy sequence), "waypoints_unbudgeted", "waypoints"}.
+    closed: the closed loop's record (`_closed_loop` info) or None.
+    open_records: in closed mode, the open-loop greedy records on the same lander model
+        (as `records`, unbudgeted), else None.
+    view_index: (m,) int64 flat candidate view (position * n_views + view) of each view.
+    records also hold "view_gain" (steps, n_views) and "prefix_path_m" (steps,): the
+    nearest-neighbour tour length of the first j picks, the length the budget is held to.
     """
 
     waypoints: np.ndarray
@@ -481,10 +521,16 @@ class RoverPlan(NamedTuple):
     timings: dict
     tour: dict | None = None
     terrain: dict | None = None
+    mode: str = "open"
+    budget: dict | None = None
+    closed: dict | None = None
+    open_records: dict | None = None
+    view_index: np.ndarray | None = None
 
 
 def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | None = None,
-                     *, spec=None, rover=None, terrain=None, hazard_map=None) -> RoverPlan:
+                     *, spec=None, rover=None, terrain=None, hazard_map=None,
+                     observe=None) -> RoverPlan:
     """Plan rover waypoints and views that fill the holes of a prior voxel model.
 
     model: (nx, ny, nz) uint8 voxel states (UNSEEN / EMPTY / OCCUPIED), e.g. the lander's.
@@ -500,8 +546,15 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
     "reference_m"} (metres on the planning distances; None where not computed) and
     "orders" {"nn", "optimized"}: permutations of [start, greedy picks...]; and, in
     terrain mode, `terrain` holds {"map", "frame", "dropped", "snapped", "route"}.
+    observe: for ``cfg.mode == "closed"`` (required there): the rover's real scans of some
+    candidate views, ``observe(poses) -> (origins (r, 3), points (r, 3), valid (r,))`` for a
+    `sensors.Pose` (k,) of one waypoint's views, k * n_rays rays in view order (e.g. cast
+    against the true mesh, `scenarios`).
     """
     cfg = PlannerConfig() if cfg is None else cfg
+    if cfg.mode == "closed" and observe is None:
+        raise ValueError("plan_rover_views: mode='closed' needs observe (the rover's real "
+                         "scans)")
     spec = sensors.ROVER_LIDAR if spec is None else spec
     rover = _rover(rover)
     model = jnp.asarray(model)
@@ -545,35 +598,124 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
                         max_steps=cfg.max_steps, keepout=cfg.distance == "keepout")
     res = jax.tree_util.tree_map(np.asarray, res)
     timings["greedy_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    geo = (cand, start, center, radius, on_terrain)
     n = int(res.n_steps)
-    chosen = res.chosen[:n]
-    # Reorder from the start: nearest neighbour (the paper), optionally improved.
-    pts = np.concatenate([start[None], cand[chosen]])
+    seq = {"position": res.chosen[:n], "gain": res.gain[:n], "metric": res.metric[:n],
+           "distance_m": res.distance[:n], "view_gain": res.view_gain[:n]}
+    overflow, closed, open_seq = bool(res.overflow), None, None
+    if cfg.mode == "closed":
+        t0 = time.perf_counter()
+        open_seq = seq
+        seq, closed = _closed_loop(model, grid, flat_poses, view_ids, geo, rows, cfg, sspec,
+                                   observe)
+        overflow = closed.pop("overflow")
+        timings["closed_s"] = time.perf_counter() - t0
+        timings.update({f"closed_{k}": s for k, s in closed.pop("timings").items()})
+    t0 = time.perf_counter()
+    for s in (seq, open_seq):
+        if s is not None:
+            s["prefix_path_m"] = _prefix_lengths(_pick_dmat(geo, s["position"]))
+    n_all = len(seq["position"])
+    keep = _budget_keep(seq["prefix_path_m"], cfg.max_path_m)
+    while True:
+        kept = {k: a[:keep] for k, a in seq.items()}
+        route = _route(kept, poses, geo, cfg)
+        if cfg.max_path_m is None or route["path_length_m"] <= cfg.max_path_m or keep == 0:
+            break
+        keep -= 1  # the route came out longer than its tour estimate: drop the last pick
+    timings["tour_s"] = time.perf_counter() - t0
+    budget = None
+    if cfg.max_path_m is not None:
+        stopped = keep < n_all or bool(closed and closed["budget_stopped"])
+        budget = {"max_path_m": float(cfg.max_path_m), "stopped": stopped,
+                  "waypoints_unbudgeted": n_all, "waypoints": keep}
+    plan = RoverPlan(
+        waypoints=route["waypoints"],
+        views=route["views"],
+        view_waypoint=route["view_waypoint"],
+        start=start,
+        path=route["path"],
+        path_length_m=float(route["path_length_m"]),
+        greedy_path_length_m=float(route["greedy_length_m"]),
+        records={k: kept[k] for k in ("position", "gain", "metric", "distance_m",
+                                      "view_gain", "prefix_path_m")},
+        candidates=cand,
+        n_candidate_views=p * v,
+        predicted_seen=int(np.sum(kept["gain"])),
+        overflow=overflow,
+        timings=timings,
+        tour=route["tour"],
+        terrain=route["terrain"],
+        mode=cfg.mode,
+        budget=budget,
+        closed=closed,
+        open_records=open_seq,
+        view_index=route["view_index"],
+    )
+    timings["route_s"] = time.perf_counter() - t0
+    return plan
+
+
+def _pick_dmat(geo, chosen) -> np.ndarray:
+    """(k + 1, k + 1) float64 planning distances, metres, between the start (row 0) and the
+    candidates `chosen` (k,) in that order: keep-out-aware legs, or the terrain geodesics."""
+    cand, start, center, radius, on_terrain = geo
+    chosen = np.asarray(chosen, np.int64)
     if on_terrain is None:
-        dmat = np.asarray(paths.pairwise_path_lengths(pts[:, :2].astype(np.float64),
-                                                      center.astype(np.float64),
+        pts = np.concatenate([start[None, :2], cand[chosen, :2]]).astype(np.float64)
+        return np.asarray(paths.pairwise_path_lengths(pts, center.astype(np.float64),
                                                       np.float64(radius)))
-    else:
-        sel = np.concatenate([[0], chosen + 1])
-        dmat = np.asarray(on_terrain["dmat"], np.float64)[np.ix_(sel, sel)]
+    sel = np.concatenate([[0], chosen + 1])
+    return np.asarray(on_terrain["dmat"], np.float64)[np.ix_(sel, sel)]
+
+
+def _prefix_lengths(dmat: np.ndarray) -> np.ndarray:
+    """(k,) metres: the nearest-neighbour tour length from the start of the first j picks,
+    j = 1..k, over a `_pick_dmat` matrix (picks in greedy order)."""
+    k = dmat.shape[0] - 1
+    return np.asarray([_nn_length(dmat[: j + 1, : j + 1]) for j in range(1, k + 1)],
+                      np.float64)
+
+
+def _nn_length(dmat: np.ndarray) -> float:
+    """Metres: the nearest-neighbour tour from row 0 over a distance matrix."""
+    from skylight_jax import tours
+
+    return float(tours.tour_length(dmat, paths.nearest_neighbour_order(dmat, 0)))
+
+
+def _budget_keep(prefix_m: np.ndarray, budget: float | None) -> int:
+    """Greedy picks kept under a route budget: the sequence stops before the first pick whose
+    prefix tour (`_prefix_lengths`) would exceed `budget` metres (None: all)."""
+    over = np.flatnonzero(np.asarray(prefix_m) > budget) if budget is not None else []
+    return int(over[0]) if len(over) else len(prefix_m)
+
+
+def _route(seq: dict, poses, geo, cfg: PlannerConfig) -> dict:
+    """The visiting order, views and route of the greedy picks `seq` (records in greedy
+    order): {"waypoints", "views", "view_waypoint", "view_index" (flat candidate view
+    index of each view), "path", "path_length_m", "greedy_length_m", "tour", "terrain"}."""
+    cand, start, center, radius, on_terrain = geo
+    chosen = np.asarray(seq["position"], np.int64)
+    n, v = len(chosen), cfg.n_views
+    dmat = _pick_dmat(geo, chosen)
+    pts = np.concatenate([start[None], cand[chosen]])
+    # Reorder from the start: nearest neighbour (the paper), optionally improved.
     order, tour = _tour(dmat, cfg.tour)
     tour["points"] = pts[:, :2].astype(np.float64)
     order = order[1:] - 1
-    timings["tour_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
     waypoints = cand[chosen[order]]
-    view_gain = res.view_gain[:n][order]
+    view_gain = np.asarray(seq["view_gain"]).reshape(n, v)[order]
     keep = view_gain > 0 if cfg.views == "seeing" else np.ones_like(view_gain, bool)
     wp_idx, view_idx = np.nonzero(keep)
     pos_idx = chosen[order][wp_idx]
     views = jax.tree_util.tree_map(lambda x: x[pos_idx, view_idx], poses)
     route = np.concatenate([start[None], waypoints])
-    greedy_route = np.concatenate([start[None], cand[chosen]])
     if on_terrain is None:
         path = paths.route_polyline(route, center, float(radius))
         path_length = paths.route_length(route, center, float(radius))
-        greedy_length = paths.route_length(greedy_route, center, float(radius))
+        greedy_length = paths.route_length(np.concatenate([start[None], cand[chosen]]),
+                                           center, float(radius))
         terrain_info = None
     else:
         from skylight_jax import driving
@@ -582,34 +724,182 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
         planned = driving.drive(start[:2], waypoints[:, :2], hmap, hmap, frame, tcfg,
                                  planned_path=np.zeros((0, 2)))
         path, path_length = planned.path, planned.path_length_m
-        legs = dmat[np.arange(n), np.arange(1, n + 1)] if n else np.zeros(0)
-        greedy_length = float(np.sum(legs))
+        greedy_length = float(np.sum(dmat[np.arange(n), np.arange(1, n + 1)])) if n else 0.0
         terrain_info = {k: on_terrain[k] for k in ("map", "frame", "config", "dropped",
                                                     "snapped")}
-    plan = RoverPlan(
-        waypoints=waypoints,
-        views=views,
-        view_waypoint=wp_idx.astype(np.int32),
-        start=start,
-        path=path,
-        path_length_m=float(path_length),
-        greedy_path_length_m=float(greedy_length),
-        records={
-            "position": chosen,
-            "gain": res.gain[:n],
-            "metric": res.metric[:n],
-            "distance_m": res.distance[:n],
-        },
-        candidates=cand,
-        n_candidate_views=p * v,
-        predicted_seen=int(res.marked.sum()),
-        overflow=bool(res.overflow),
-        timings=timings,
-        tour=tour,
-        terrain=terrain_info,
-    )
-    timings["route_s"] = time.perf_counter() - t0
-    return plan
+    return {"waypoints": waypoints, "views": views, "view_waypoint": wp_idx.astype(np.int32),
+            "view_index": (pos_idx * v + view_idx).astype(np.int64), "path": path,
+            "path_length_m": float(path_length), "greedy_length_m": float(greedy_length),
+            "tour": tour, "terrain": terrain_info}
+
+
+def _take(poses, idx):
+    """The views `idx` (k,) of flat (n,) poses, as numpy."""
+    idx = np.asarray(idx, np.int64)
+    return jax.tree_util.tree_map(lambda x: np.asarray(x)[idx], poses)
+
+
+def _score_subset(model, flat_poses, idx, kw, block: int) -> np.ndarray:
+    """`score_views` of the flat views `idx` (k,), `block` views per call (the last call
+    padded with its last view), so every call has one shape: (k, M) int32."""
+    out = []
+    for s in range(0, len(idx), block):
+        part = np.asarray(idx[s:s + block], np.int64)
+        padded = np.concatenate([part, np.repeat(part[-1:], block - len(part))])
+        out.append(np.asarray(score_views(model, _take(flat_poses, padded), **kw))[:len(part)])
+    return np.concatenate(out) if out else np.zeros((0, 0), np.int32)
+
+
+_ROW_BLOCK = 8  # positions per `position_voxel_ids` call when only some are re-scored
+
+
+def _update_rows(ids, view_of, vids, rows, v):
+    """Recomputes `ids` / `view_of` rows (in place) of the positions `rows` from the view ids
+    `vids` (P*V, M), `_ROW_BLOCK` positions per call (one compiled shape)."""
+    rows = np.asarray(rows, np.int64)
+    m = vids.shape[1]
+    for s in range(0, len(rows), _ROW_BLOCK):
+        part = rows[s:s + _ROW_BLOCK]
+        padded = np.concatenate([part, np.repeat(part[-1:], _ROW_BLOCK - len(part))])
+        block = vids.reshape(-1, v, m)[padded]
+        i, w = position_voxel_ids(jnp.asarray(block))
+        ids[part] = np.asarray(i)[:len(part)]
+        view_of[part] = np.asarray(w)[:len(part)]
+
+
+def _closed_loop(model, grid, flat_poses, view_ids, geo, rows, cfg, sspec, observe):
+    """Closed-loop greedy planning (beyond the paper): after each chosen waypoint its views
+    are really scanned (`observe`), carved into the model, and the views re-scored.
+
+    Each step takes the position maximising gain / distance (`greedy_select` for one step,
+    so the metric and its ties are the open loop's) among those not yet visited, on the
+    current model, counting only voxels no visited position's views were predicted to see
+    (as the open loop marks them: a voxel the real scan did not reach stays UNSEEN, and
+    without this every position that predicts it would be chased for it). So the closed loop
+    differs from the open one only by what the carving changed, and with scans that see
+    exactly what was predicted it makes the open loop's choices.
+    With ``cfg.rescore == "all"`` every view is re-scored after each carve. With "changed"
+    only the views holding a voxel whose state changed are: a view's ids can change
+    otherwise only when an EMPTY voxel on a ray before its stop became OCCUPIED, which only
+    removes ids, so the stale gains are upper bounds; after such a transition the views are
+    marked stale and the chosen position's views are re-scored before it is taken (a
+    lazy-greedy check). Both give the same choices.
+    Returns (seq, info): seq the greedy records (as in the open loop, numpy), info
+    {"steps", "rescore", "rescored_views", "rechecked_positions", "rechecks_changed",
+    "changed_voxels", "budget_stopped", "overflow", "timings"}.
+    """
+    cand, start, center, radius, on_terrain = geo
+    p, v = cand.shape[0], cfg.n_views
+    kw = dict(grid=grid, spec=sspec, gain=cfg.gain, depth=cfg.depth,
+              chunk_size=cfg.chunk_size, ray_chunk=cfg.ray_chunk or None)
+    model = jnp.asarray(model)
+    vids = np.array(view_ids)
+    m = vids.shape[1]
+    ids, view_of = (np.array(a) for a in position_voxel_ids(jnp.asarray(vids.reshape(p, v, m))))
+    visited = np.zeros(p, bool)
+    tried = np.zeros(grid.size + 1, bool)  # predicted seen by a visited position's views
+    tried[grid.size] = True
+    fresh = np.ones(p * v, bool)  # views whose ids are exact for the current model
+    cur, row = start, 0
+    seq = {k: [] for k in ("position", "gain", "metric", "distance_m", "view_gain")}
+    info = {"steps": 0, "rescore": cfg.rescore, "rescored_views": 0, "rechecked_positions": 0,
+            "rechecks_changed": 0, "changed_voxels": 0, "budget_stopped": False,
+            "overflow": False}
+    t = {"select_s": 0.0, "observe_s": 0.0, "carve_s": 0.0, "rescore_s": 0.0}
+    n_rays = None
+    while True:
+        t0 = time.perf_counter()
+        while True:
+            live = np.where(visited[:, None] | tried[np.where(ids >= 0, ids, grid.size)], -1,
+                            ids)
+            step = greedy_select(live, view_of, cand, cur,
+                                 center, radius, cfg.min_gain, cfg.min_distance_m,
+                                 None if rows is None else rows[row:row + 1],
+                                 n_voxels=grid.size, n_views=v, max_steps=1,
+                                 keepout=cfg.distance == "keepout")
+            best = int(step.chosen[0]) if int(step.n_steps) else None
+            if best is None or fresh[best * v:(best + 1) * v].all():
+                break
+            # Stale gains are upper bounds: re-check the chosen position exactly.
+            info["rechecked_positions"] += 1
+            own = np.arange(best * v, (best + 1) * v)
+            new = _score_subset(model, flat_poses, own, kw, v)
+            fresh[own] = True
+            if np.array_equal(new, vids[own]):
+                break
+            info["rechecks_changed"] += 1
+            vids[own] = new
+            _update_rows(ids, view_of, vids, [best], v)
+        t["select_s"] += time.perf_counter() - t0
+        if best is None:
+            break
+        if info["steps"] == cfg.max_steps:
+            info["overflow"] = True
+            break
+        if cfg.max_path_m is not None:
+            picks = np.asarray(seq["position"] + [best])
+            if _nn_length(_pick_dmat(geo, picks)) > cfg.max_path_m:
+                info["budget_stopped"] = True
+                break
+        vg = np.asarray(step.view_gain[0])
+        for k, val in (("position", best), ("gain", step.gain[0]), ("metric", step.metric[0]),
+                       ("distance_m", step.distance[0]), ("view_gain", vg)):
+            seq[k].append(np.asarray(val))
+        info["steps"] += 1
+        t0 = time.perf_counter()
+        taken = np.flatnonzero(vg > 0) if cfg.views == "seeing" else np.arange(v)
+        o, pts, ok = observe(_take(flat_poses, best * v + taken))
+        t["observe_s"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        n_rays = len(ok) // max(len(taken), 1) if n_rays is None else n_rays
+        o, pts, ok = _pad_rays(o, pts, ok, v * n_rays)  # one carve shape for every step
+        old = np.asarray(model)
+        model = voxels.carve(grid, o, pts, model=model, valid=ok)
+        new_model = np.asarray(model)
+        changed = np.flatnonzero((new_model != old).reshape(-1))
+        info["changed_voxels"] += len(changed)
+        t["carve_s"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        visited[best] = True
+        tried[ids[best][ids[best] >= 0]] = True
+        cur, row = cand[best], best + 1
+        if cfg.rescore == "all":
+            vids = np.array(score_views(model, flat_poses, **kw))
+            ids, view_of = (np.array(a) for a in position_voxel_ids(
+                jnp.asarray(vids.reshape(p, v, m))))
+            info["rescored_views"] += p * v
+        else:
+            mask = np.zeros(grid.size + 1, bool)
+            mask[changed] = True
+            hit = mask[np.where(vids >= 0, vids, grid.size)].any(axis=1)
+            hit &= ~np.repeat(visited, v)
+            idx = np.flatnonzero(hit)
+            if len(idx):
+                vids[idx] = _score_subset(model, flat_poses, idx, kw, cfg.chunk_size)
+                _update_rows(ids, view_of, vids, np.unique(idx // v), v)
+            info["rescored_views"] += len(idx)
+            if (old.reshape(-1)[changed] == voxels.EMPTY).any():  # EMPTY -> OCCUPIED
+                fresh[:] = False
+            fresh[idx] = True
+        t["rescore_s"] += time.perf_counter() - t0
+    seq = {k: np.asarray(a) for k, a in seq.items()}
+    if not info["steps"]:
+        seq = {"position": np.zeros(0, np.int32), "gain": np.zeros(0, np.int32),
+               "metric": np.zeros(0, np.float32), "distance_m": np.zeros(0, np.float32),
+               "view_gain": np.zeros((0, v), np.int32)}
+    info["timings"] = t
+    return seq, info
+
+
+def _pad_rays(origins, points, valid, n: int):
+    """Pads a scan to `n` rays with copies of its last ray (carving is idempotent and does
+    not depend on ray order, so copies change nothing)."""
+    k = len(valid)
+    if k >= n or k == 0:
+        return origins, points, valid
+    rep = np.concatenate([np.arange(k), np.full(n - k, k - 1)])
+    return (np.asarray(origins, np.float32)[rep], np.asarray(points, np.float32)[rep],
+            np.asarray(valid, bool)[rep])
 
 
 def _tour(dmat: np.ndarray, mode: str) -> tuple[np.ndarray, dict]:

@@ -361,7 +361,12 @@ def _fig_coverage(curves, *, paper_points=None, title="Coverage against rover pa
         (pt,) = ax.plot([length], [100 * cov], marker="x", ms=10, mew=2, ls="none",
                         color=colors.get(name), label=f"paper: {name}")
         handles.append(pt)
-    ax.set_xlabel("rover path length (m)")
+    return _coverage_axes(fig, ax, "rover path length (m)", title, handles)
+
+
+def _coverage_axes(fig, ax, xlabel, title, handles):
+    """Labels, 0-100 % range, grid, title and the legend below of a coverage-curve figure."""
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("coverage of ground truth (%)")
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)
@@ -379,6 +384,31 @@ def coverage_curves(curves: dict, path, *, paper_points: dict | None = None,
         the curve of the same name.
     """
     return _save(_fig_coverage(curves, paper_points=paper_points, title=title), path)
+
+
+def _fig_budget(curves, *, levels=None, title="Coverage against the rover's route budget"):
+    fig, ax = plt.subplots(figsize=(7.5, 5.4), layout="constrained")
+    handles = []
+    for name, (budget, cov) in curves.items():
+        (line,) = ax.step(np.asarray(budget), 100 * np.asarray(cov), where="post", lw=2,
+                          label=name)
+        handles.append(line)
+    for name, (value, style) in (levels or {}).items():
+        handles.append(ax.axhline(100 * value, color=style, ls="--", lw=1.2,
+                                  label=f"{name} ({100 * value:.1f}%)"))
+    return _coverage_axes(fig, ax, "rover route budget (m)", title, handles)
+
+
+def budget_curves(curves: dict, path, *, levels: dict | None = None,
+                  title="Coverage against the rover's route budget"):
+    """Coverage (fraction) reached within a route budget, as steps, for several planners.
+
+    curves: name -> (budgets (k,) metres, coverage (k,) fraction): the coverage holds from
+        each budget up to the next (a plan keeps what fits in the budget).
+    levels: name -> (coverage fraction, colour) horizontal reference lines (e.g. the lander
+        alone and the achievable bound).
+    """
+    return _save(_fig_budget(curves, levels=levels, title=title), path)
 
 
 def image(img, path, *, title=""):

@@ -4,7 +4,12 @@
 2. `run_rover_only`: the rover alone on the naive full-coverage path (4.4, result 5.2).
 3. `run_informed`: the lander flyover, then a rover whose waypoints and views are planned
    from the holes of the lander model (3.3, 4.5, result 5.3); its scans are merged with the
-   lander's.
+   lander's. With ``planner.mode = "closed"`` the planner carves the rover's real scans at
+   each chosen waypoint before choosing the next (`_observer`).
+
+`oracle_bound` (beyond the paper, issue 14): the coverage of the lander model plus every
+candidate view of the planner's grid at full rover-lidar resolution, the most any plan on
+that grid can reach.
 
 Each takes ``(scene, bvh, grid, truth, cfg)`` and returns a `ScenarioResult` with the model,
 coverage (overall and by region), the rover path length and what the figures need. Stages
@@ -34,6 +39,7 @@ __all__ = [
     "run_rover_only",
     "run_informed",
     "run_all",
+    "oracle_bound",
     "BACKENDS",
 ]
 
@@ -324,15 +330,55 @@ def _execute(scene, grid, cfg, start, waypoints_xy, poses, pose_waypoint, plan_m
                            frame, tcfg, planned_path=planned_path)
     pose_waypoint = np.asarray(pose_waypoint, np.int64)
     taken = drive.reached[pose_waypoint] if len(pose_waypoint) else np.zeros(0, bool)
-    xy = drive.stops[pose_waypoint[taken]]
-    z = np.asarray(scene.terrain_height(xy), np.float64) + cfg.rover.mast_height_m
     sel = np.nonzero(taken)[0]
     executed = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[sel]), poses)
-    executed = executed._replace(position=jnp.asarray(np.concatenate([xy, z[:, None]], 1),
-                                                      jnp.float32))
+    executed = _on_ground(scene, cfg, executed, drive.stops[pose_waypoint[taken]])
     return {"drive": drive, "poses": executed, "views_skipped": int((~taken).sum()),
             "planned_poses": poses, "plan_map": plan_map, "true_map": true_map, "frame": frame,
             "pose_waypoint": pose_waypoint[taken]}
+
+
+def _execute_within(scene, grid, cfg, plan, plan_map, bvh):
+    """`_execute` of an informed plan; with ``planner.max_path_m`` the drive stops at the
+    last waypoint reached within the budget (the drive of a prefix of the waypoints is the
+    prefix of the drive: nothing ahead is known), and `execution["budget_stopped"]` records
+    whether it had to."""
+    budget = cfg.planner.max_path_m
+    n = len(plan.waypoints)
+    while True:
+        sel = plan.view_waypoint < n
+        views = jax.tree_util.tree_map(lambda x, sel=sel: np.asarray(x)[sel], plan.views)
+        ex = _execute(scene, grid, cfg, plan.start, plan.waypoints[:n, :2], views,
+                      plan.view_waypoint[sel], plan_map, plan.path, bvh=bvh)
+        d = ex["drive"]
+        if budget is None or d.path_length_m <= budget or n == 0:
+            ex["budget_stopped"] = n < len(plan.waypoints)
+            ex["waypoints_driven"] = n
+            return ex
+        within = np.asarray(d.stop_distance_m) <= budget  # nan (not reached): False
+        over = np.flatnonzero(~within & np.asarray(d.reached))
+        n = min(n - 1, int(over[0])) if len(over) else n - 1
+
+
+def _observer(scene, bvh, cfg):
+    """The closed loop's `observe`: the rover's real scans of some candidate views, cast
+    against the true mesh from the true ground height plus the mast (as the executed plan's
+    views are, `_execute`), noise-free."""
+
+    def observe(poses):
+        poses = _on_ground(scene, cfg, poses, np.asarray(poses.position)[:, :2])
+        return scan_frames(bvh, poses, cfg.rover_lidar, frames_per_call=cfg.frames_per_call,
+                           backend=cfg.backend)
+
+    return observe
+
+
+def _on_ground(scene, cfg, poses, xy):
+    """`poses` moved to `xy` (k, 2) metres at the true terrain height plus the mast."""
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    z = np.asarray(scene.terrain_height(xy), np.float64) + cfg.rover.mast_height_m
+    return poses._replace(position=jnp.asarray(np.concatenate([xy, z[:, None]], 1),
+                                               jnp.float32))
 
 
 def _driven(scene, cfg, start, execution):
@@ -429,9 +475,10 @@ def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None 
                              key=k_lander)
     timings["lander_scan_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    observe = _observer(scene, bvh, cfg) if cfg.planner.mode == "closed" else None
     plan = planning.plan_rover_views(lander.model, grid, scene, lmission.landing_site[:2],
                                      cfg.planner, spec=cfg.rover_lidar, rover=cfg.rover,
-                                     terrain=cfg.terrain)
+                                     terrain=cfg.terrain, observe=observe)
     timings["plan_s"] = time.perf_counter() - t0
     timings.update({f"plan_{k}": v for k, v in plan.timings.items()})
     views, path, path_length = plan.views, plan.path, plan.path_length_m
@@ -447,8 +494,7 @@ def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None 
             frame, center, radius = _map_geometry(scene, grid, cfg, plan.start)
             plan_map = driving.model_map(lander.model, grid, frame, cfg.terrain.resolved(),
                                          keepout_center=center, keepout_radius=radius)
-        execution = _execute(scene, grid, cfg, plan.start, plan.waypoints[:, :2], plan.views,
-                             plan.view_waypoint, plan_map, plan.path, bvh=bvh)
+        execution = _execute_within(scene, grid, cfg, plan, plan_map, bvh)
         views, path, path_length, waypoints = _driven(scene, cfg, plan.start, execution)
         timings["drive_s"] = time.perf_counter() - t0
     rscans = _scan_rover(bvh, grid, truth, cfg, views, k_rover, execution, plan.views,
@@ -461,6 +507,75 @@ def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None 
                    path=path, waypoints=waypoints, path_length=path_length,
                    plan=plan, mission={"lander": lmission}, timings=timings,
                    execution=execution)
+
+
+def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander, plan, *,
+                 views_per_call: int | None = None) -> dict | None:
+    """The achievable bound: the lander model plus EVERY candidate view of the plan's grid.
+
+    Every candidate view of `plan` (`planning.RoverPlan`: its candidate positions, the
+    terrain-snapped ones where planned on terrain, and `cfg.planner`'s pans and tilts) is
+    cast at full `cfg.rover_lidar` resolution against the true mesh from the true ground
+    height plus the mast, `views_per_call` views at a time (default `cfg.frames_per_call`;
+    only the voxel ids of each block's returns are kept, so memory stays bounded). Coverage
+    is the share of truth voxels holding a return (of the lander or of any view): carving
+    only ever writes EMPTY to voxels without one, so it is the coverage of
+    ``voxels.merge(lander scans, all candidate scans)`` without carving 10^7-10^8 rays.
+    lander: the case-1 result. Returns None when ``cfg.planner.oracle`` is off, else
+    {"coverage", "coverage_by_region", "n_positions", "n_views", "rays_per_view",
+    "truth_voxels_seen", "time_s", "view_truth_ids": (CSR ids (q,) int64 of the truth voxels
+    each view returns from, offsets (n_views + 1,) int64; flat view = position * n_views +
+    view), "lander_truth_ids": (q_l,) int64}; the last two are for `evaluation`'s curves.
+    """
+    if not cfg.planner.oracle:
+        return None
+    t0 = time.perf_counter()
+    cand = np.asarray(plan.candidates)
+    p, v = len(cand), cfg.planner.n_views
+    poses = planning.candidate_poses(cand, cfg.planner)
+    flat = jax.tree_util.tree_map(lambda x: np.asarray(x).reshape((p * v,) + x.shape[2:]),
+                                  poses)
+    flat = _on_ground(scene, cfg, flat, flat.position[:, :2])
+    truth_flat = np.asarray(truth, bool).reshape(-1)
+    n = cfg.rover_lidar.n_rays
+    block = cfg.frames_per_call if views_per_call is None else int(views_per_call)
+    ids, offsets, base = [], [np.zeros(1, np.int64)], 0
+    for s in range(0, p * v, block):
+        e = min(s + block, p * v)
+        part = jax.tree_util.tree_map(lambda x, s=s, e=e: x[s:e], flat)
+        _, pts, ok = scan_frames(bvh, part, cfg.rover_lidar,
+                                 frames_per_call=cfg.frames_per_call, backend=cfg.backend)
+        vox, view = _truth_ids(grid, truth_flat, pts, ok, np.repeat(np.arange(s, e), n))
+        key = np.unique(view * grid.size + vox)  # sorted by view, then voxel
+        ids.append(key % grid.size)
+        offsets.append(base + np.searchsorted(key // grid.size, np.arange(s, e), side="right"))
+        base += len(key)
+    ids = np.concatenate(ids) if ids else np.zeros(0, np.int64)
+    offsets = np.concatenate(offsets).astype(np.int64)
+    lander_ids = np.flatnonzero((np.asarray(lander.model) == voxels.OCCUPIED).reshape(-1)
+                                & truth_flat)
+    model = np.zeros(grid.size, np.uint8)
+    model[lander_ids] = voxels.OCCUPIED
+    model[ids] = voxels.OCCUPIED
+    model = model.reshape(grid.shape)
+    by_region = voxels.coverage_by_region(model, truth, _region_masks(scene, grid,
+                                                                      cfg.rover.keepout_width_m))
+    return {"coverage": float(by_region["all"]),
+            "coverage_by_region": {k: float(x) for k, x in by_region.items()},
+            "n_positions": int(p), "n_views": int(p * v), "rays_per_view": int(n),
+            "truth_voxels_seen": int(np.sum(model == voxels.OCCUPIED)),
+            "time_s": time.perf_counter() - t0,
+            "view_truth_ids": (ids, offsets), "lander_truth_ids": lander_ids}
+
+
+def _truth_ids(grid, truth_flat, points, valid, tag):
+    """Flat ids of the truth voxels holding the valid `points`, with each one's `tag`."""
+    ijk = grid.index(np.asarray(points, np.float32))
+    ok = np.asarray(valid, bool) & grid.inside(ijk)
+    vox = np.zeros(len(ok), np.int64)
+    vox[ok] = grid.flat(ijk[ok])
+    ok &= truth_flat[vox]
+    return vox[ok], np.asarray(tag)[ok]
 
 
 def run_all(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None = None, *,

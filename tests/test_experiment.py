@@ -138,3 +138,25 @@ def test_shadow_config_errors():
             illumination.ShadowConfig(**kw)
     with pytest.raises(ConfigError, match="shadows.elevations_deg|elevations_deg"):
         experiment.apply_set(tiny_config(), "shadows.elevations_deg=[-1]")
+
+
+def test_oracle_mode_and_budget_fields(tiny_results, tiny_run_dir):
+    """Issue 14: the achievable bound, each scenario's share of it, the plan mode and the
+    coverage-vs-budget curves in results.json, table.md and figures/budget.png."""
+    res = json.loads((tiny_run_dir / "results.json").read_text())
+    sc, plan = res["scenarios"], res["plan"]
+    bound = sc["oracle"]
+    assert {"coverage", "coverage_by_region", "n_views", "n_positions", "rays_per_view",
+            "truth_voxels_seen", "time_s"} <= set(bound)
+    assert bound["n_views"] == plan["candidate_views"]
+    assert bound["coverage"] >= sc["combined"]["coverage"] >= sc["lander"]["coverage"]
+    for key in ("lander", "rover", "combined"):
+        assert sc[key]["of_oracle"] == pytest.approx(sc[key]["coverage"] / bound["coverage"])
+    assert plan["mode"] == "open" and plan["budget"] is None and plan["closed"] is None
+    assert "oracle" in res["timings_s"]
+    curve = res["curves"]["budget"]
+    assert set(curve) == {"naive", "open"}
+    assert curve["open"]["coverage"][0] == pytest.approx(sc["lander"]["coverage"])
+    assert curve["open"]["coverage"][-1] == pytest.approx(sc["combined"]["coverage"])
+    assert "of the bound" in (tiny_run_dir / "table.md").read_text()
+    assert (tiny_run_dir / "figures" / "budget.png").stat().st_size > 5000
