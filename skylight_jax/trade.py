@@ -286,8 +286,9 @@ def _scene_stage(cfg):
     return scene, grid, gt, bvh
 
 
-def _compute(cfg, trade, todo, named, progress):
-    """Runs the designs `todo` (indices into `named`): {index: record}."""
+def _compute(cfg, trade, todo, named, progress, write):
+    """Runs the designs `todo` (indices into `named`), calling ``write(index, record)`` as
+    each design finishes (so an interrupted study resumes from there); returns run facts."""
     from skylight_jax import experiment
 
     t0 = time.perf_counter()
@@ -304,11 +305,10 @@ def _compute(cfg, trade, todo, named, progress):
         from tqdm.auto import tqdm
 
         bar = tqdm(total=len(todo), desc="rover plans", unit="design")
-    out = {}
     for j, i in enumerate(todo):
         t1 = time.perf_counter()
         plan, length, cov = _rover_curve(scene, bvh, grid, gt, cfg, models[j], landing)
-        out[i] = {
+        write(i, {
             "name": named[i][0], "knobs": _knobs(named[i][1]),
             "fuel": missions.lander_delta_v(named[i][1], isp_s=trade.isp_s),
             "frames": int(np.shape(flights[j].poses.pan)[0]),
@@ -318,7 +318,7 @@ def _compute(cfg, trade, todo, named, progress):
                 plan.waypoints)), "views": int(np.shape(plan.views.pan)[0])},
             "curve": {"length_m": length.tolist(), "coverage": cov.tolist()},
             "timings_s": {"rover": time.perf_counter() - t1},
-        }
+        })
         if bar is not None:
             bar.update(1)
     if bar is not None:
@@ -326,7 +326,7 @@ def _compute(cfg, trade, todo, named, progress):
     meta = {"lander_batches": [{"frames": f, "designs": n, "seconds": s}
                                for f, n, s in batches],
             "lander_stage_s": t_lander, "machine": experiment.machine()}
-    return out, meta
+    return meta
 
 
 def run_trade(cfg, trade: TradeConfig, out, *, progress: bool = True,
@@ -368,9 +368,8 @@ def run_trade(cfg, trade: TradeConfig, out, *, progress: bool = True,
     mine = [i for i in parallel.process_share(len(named)) if not reuse[i]]
     meta = {}
     if mine:
-        records, meta = _compute(cfg, trade, mine, named, progress)
-        for i, rec in records.items():
-            io.write_json(ddir / f"{named[i][0]}.json", {"key": keys[i], **rec})
+        meta = _compute(cfg, trade, mine, named, progress, lambda i, rec: io.write_json(
+            ddir / f"{named[i][0]}.json", {"key": keys[i], **rec}))
     wall = time.perf_counter() - t0
     parallel.barrier("trade:designs")
     records = [io.read_json(ddir / f"{name}.json") for name, _ in named]
@@ -408,6 +407,12 @@ def _summary(records, rows) -> dict:
     top = max(cheap, key=lambda r: (r["coverage"], -r["path_m"]))
     mask = pareto_mask([r["fuel"]["delta_v_mps"] for r in rows], [r["path_m"] for r in rows],
                        [r["coverage"] for r in rows])
+    # A budget longer than the plan repeats the row of a smaller one: keep the first.
+    seen = set()
+    for i, r in enumerate(rows):
+        if (r["name"], r["path_m"]) in seen:
+            mask[i] = False
+        seen.add((r["name"], r["path_m"]))
 
     def brief(r):
         return {"name": r["name"], "delta_v_mps": r["fuel"]["delta_v_mps"],
@@ -519,18 +524,22 @@ def pareto_figure(rows, summary, path) -> pathlib.Path:
     a1.set_title("Combined coverage against lander fuel (every design x budget)")
     a1.grid(alpha=0.3)
     a1.legend(fontsize=8, loc="lower right")
-    show = {p["name"]: "preset", e["name"]: "paper-equivalent",
+    show = {p["name"]: "preset lander", e["name"]: "paper-equivalent",
             summary["best_at_or_below_preset_delta_v"]["name"]: "best at <= preset delta-v"}
+    longest = 0.0
     for name, label in show.items():
         r = next(r for r in rows if r["name"] == name)
+        longest = max(longest, r["curve"]["length_m"][-1])
+        title = label if name == p["name"] else f"{label}: {name}"
         a2.step(r["curve"]["length_m"], 100 * np.asarray(r["curve"]["coverage"]),
-                where="post", label=f"{label}: {name} ({r['fuel']['delta_v_mps']:.0f} m/s)")
+                where="post", label=f"{title} (lander {r['fuel']['delta_v_mps']:.0f} m/s)")
     for b in sorted({r["budget_m"] for r in rows if math.isfinite(r["budget_m"])}):
-        a2.axvline(b, color="0.7", lw=0.6, ls=":")
+        if b <= longest:
+            a2.axvline(b, color="0.6", lw=0.7, ls=":")
     a2.axhline(95, color="0.4", ls=":", lw=0.8)
     a2.set_xlabel("rover path (m)")
     a2.set_ylabel("combined coverage (%)")
-    a2.set_title("Combined coverage against rover path (open-loop plan)")
+    a2.set_title("Combined coverage against rover path (open-loop plan; dotted: budgets)")
     a2.grid(alpha=0.3)
     a2.legend(fontsize=8, loc="lower right")
     return plots._save(fig, path)

@@ -3,7 +3,6 @@
 import json
 import os
 import pathlib
-import socket
 import subprocess
 import sys
 
@@ -15,6 +14,8 @@ import pytest
 from skylight_jax import parallel
 
 HERE = pathlib.Path(__file__).parent
+sys.path.insert(0, str(HERE / "helpers"))
+import procs  # noqa: E402
 
 
 def _member(p):
@@ -45,31 +46,10 @@ def test_sharded_map_rejects_ragged_batches():
         parallel.sharded_map(jax.vmap(_member), {"a": np.ones(3), "b": np.ones(4)})
 
 
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_two_processes_jax_distributed(tmp_path):
-    port = _free_port()
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    procs, outs = [], []
-    for pid in range(2):
-        out = tmp_path / f"out{pid}.json"
-        outs.append(out)
-        procs.append(subprocess.Popen(
-            [sys.executable, str(HERE / "helpers" / "dist_worker.py"), str(port), str(pid),
-             str(out)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
-    logs = []
-    for p in procs:
-        try:
-            logs.append(p.communicate(timeout=120)[0].decode(errors="replace"))
-        except subprocess.TimeoutExpired:
-            for q in procs:
-                q.kill()
-            raise
-    assert all(p.returncode == 0 for p in procs), "\n".join(logs)[-3000:]
+    outs = [tmp_path / f"out{pid}.json" for pid in range(2)]
+    procs.run_workers(HERE / "helpers" / "dist_worker.py", lambda pid: [outs[pid]],
+                      timeout=120)
     ref = jax.vmap(_member)({k: jnp.asarray(v) for k, v in _params().items()})
     for out in outs:
         res = json.loads(out.read_text())
