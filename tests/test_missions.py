@@ -107,6 +107,25 @@ def test_lander_points_at_the_pit_and_the_landing_zone(aim_depth):
     assert ahead.mean() > 0.8
 
 
+@pytest.mark.parametrize("pattern", ["nadir", "raster_nadir"])
+def test_nadir_patterns_look_down_over_the_pit_and_never_backward(pattern):
+    scene = _flat_scene()
+    base = missions.lander_flyover(scene, missions.LanderConfig(frame_rate_hz=2.0))
+    m = missions.lander_flyover(scene, missions.LanderConfig(frame_rate_hz=2.0,
+                                                             aim_pattern=pattern))
+    pos = np.asarray(m.poses.position, np.float64)
+    over = np.hypot(*pos[:, :2].T) < scene.pit_radius
+    down = np.abs(m.boresight[:, 2] + 1) < 1e-5
+    expect = over if pattern == "nadir" else over & (np.arange(len(over)) % 2 == 0)
+    assert expect.sum() >= 4
+    np.testing.assert_array_equal(down, expect)
+    np.testing.assert_allclose(m.aims[expect, 2], -20.0)  # the pit aim depth below the lander
+    assert m.boresight[:, 0].min() >= -1e-5  # heading 0: never backward
+    # Every other frame keeps the raster's pointing; the trajectory is the same.
+    np.testing.assert_allclose(m.boresight[~expect], base.boresight[~expect], atol=1e-6)
+    np.testing.assert_array_equal(m.times_s, base.times_s)
+
+
 def test_lander_config_validation():
     with pytest.raises(ValueError, match="LanderConfig.frame_rate_hz"):
         missions.LanderConfig(frame_rate_hz=0.0)
