@@ -45,6 +45,7 @@ __all__ = [
     "RoverPlan",
     "candidate_positions",
     "candidate_poses",
+    "scoring_model",
     "scoring_spec",
     "score_views",
     "score_views_jit",
@@ -60,6 +61,7 @@ _TOURS = ("nn", "opt")
 _VIEW_RULES = ("seeing", "all")
 _MODES = ("open", "closed")
 _RESCORES = ("changed", "all")
+_UPDATES = ("returns", "carve")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,10 +114,21 @@ class PlannerConfig:
     rescore: closed loop only: "changed" (re-score only the views whose predicted voxels
         changed state, and re-check the chosen position exactly before taking it: the same
         choices as "all", see `_closed_loop`) or "all" (re-score every view after each step).
+    closed_update: closed loop only: how the real scans enter the planner's model:
+        "returns" (their returns are binned OCCUPIED, nothing is carved) or "carve" (as
+        `voxels.carve`: also EMPTY along each ray). Carving looks like the natural choice,
+        but the rover's grazing rays across the rim and the terrain carve surface voxels
+        they pass before their return, and the gain (the first non-EMPTY voxel) never
+        counts those again: on the `paper` preset "carve" stops after 9 waypoints at
+        88.4 % combined coverage, "returns" after 64 at 90.9 %.
     max_path_m: route budget, metres (None = unlimited): the greedy sequence stops before
         the first waypoint whose route (nearest-neighbour tour of the waypoints so far,
         along the planning distances) would exceed it; the executed drive is cut the same way
         where the plan is executed on the true terrain.
+    surface_unknown: beyond the paper: score on a model where EMPTY voxels with an OCCUPIED
+        horizontal neighbour count as UNSEEN (`scoring_model`). A prior's grazing rays
+        carve surface voxels they pass through before their return, and the paper's gain
+        (the first non-EMPTY voxel) can never count those again.
     oracle: compute the achievable bound in the run (`scenarios.oracle_bound`: the lander
         model plus every candidate view at full lidar resolution).
     """
@@ -137,7 +150,9 @@ class PlannerConfig:
     tour: str = "nn"  # section 3.3: nearest neighbour
     mode: str = "open"  # section 3.3: planned once from the lander model
     rescore: str = "changed"
+    closed_update: str = "returns"
     max_path_m: float | None = None
+    surface_unknown: bool = False
     oracle: bool = True
 
     def __post_init__(self):
@@ -164,11 +179,13 @@ class PlannerConfig:
         choice(c, "tour", self.tour, _TOURS)
         choice(c, "mode", self.mode, _MODES)
         choice(c, "rescore", self.rescore, _RESCORES)
+        choice(c, "closed_update", self.closed_update, _UPDATES)
         if self.max_path_m is not None:
             number(c, "max_path_m", self.max_path_m, 0, unit="metres (or None)")
-        if not isinstance(self.oracle, bool):
-            raise ConfigError(f"PlannerConfig.oracle must be true or false, got "
-                              f"{self.oracle!r}")
+        for name in ("oracle", "surface_unknown"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"PlannerConfig.{name} must be true or false, got "
+                                  f"{getattr(self, name)!r}")
 
     @property
     def n_views(self) -> int:
@@ -238,6 +255,18 @@ def candidate_poses(positions, cfg: PlannerConfig):
         np.broadcast_to(pan_v, (p, cfg.n_views)),
         np.broadcast_to(tilt_v, (p, cfg.n_views)),
     )
+
+
+def scoring_model(model, cfg: PlannerConfig) -> np.ndarray:
+    """The model the views are scored on (host): `model` itself, or with
+    ``cfg.surface_unknown`` its EMPTY voxels that have an OCCUPIED x or y neighbour set
+    UNSEEN. model: (nx, ny, nz) uint8. Returns (nx, ny, nz) uint8."""
+    model = np.asarray(model, np.uint8)
+    if not cfg.surface_unknown:
+        return model
+    occ = np.pad(model == voxels.OCCUPIED, ((1, 1), (1, 1), (0, 0)))
+    near = occ[:-2, 1:-1] | occ[2:, 1:-1] | occ[1:-1, :-2] | occ[1:-1, 2:]
+    return np.where((model == voxels.EMPTY) & near, voxels.UNSEEN, model).astype(np.uint8)
 
 
 def scoring_spec(spec, cfg: PlannerConfig):
@@ -583,7 +612,8 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
     flat_poses = jax.tree_util.tree_map(lambda x: x.reshape((p * v,) + x.shape[2:]), poses)
     sspec = scoring_spec(spec, cfg)
     if p:
-        view_ids = score_views(model, flat_poses, grid=grid, spec=sspec, gain=cfg.gain,
+        view_ids = score_views(jnp.asarray(scoring_model(model, cfg)), flat_poses, grid=grid,
+                               spec=sspec, gain=cfg.gain,
                                depth=cfg.depth, chunk_size=cfg.chunk_size,
                                ray_chunk=cfg.ray_chunk or None)
         view_ids.block_until_ready()
@@ -769,7 +799,8 @@ def _update_rows(ids, view_of, vids, rows, v):
 
 def _closed_loop(model, grid, flat_poses, view_ids, geo, rows, cfg, sspec, observe):
     """Closed-loop greedy planning (beyond the paper): after each chosen waypoint its views
-    are really scanned (`observe`), carved into the model, and the views re-scored.
+    are really scanned (`observe`), put into the model (their returns, or carved:
+    `PlannerConfig.closed_update`), and the views re-scored.
 
     Each step takes the position maximising gain / distance (`greedy_select` for one step,
     so the metric and its ties are the open loop's) among those not yet visited, on the
@@ -793,6 +824,7 @@ def _closed_loop(model, grid, flat_poses, view_ids, geo, rows, cfg, sspec, obser
     kw = dict(grid=grid, spec=sspec, gain=cfg.gain, depth=cfg.depth,
               chunk_size=cfg.chunk_size, ray_chunk=cfg.ray_chunk or None)
     model = jnp.asarray(model)
+    smodel = jnp.asarray(scoring_model(model, cfg))  # what the views are scored on
     vids = np.array(view_ids)
     m = vids.shape[1]
     ids, view_of = (np.array(a) for a in position_voxel_ids(jnp.asarray(vids.reshape(p, v, m))))
@@ -823,7 +855,7 @@ def _closed_loop(model, grid, flat_poses, view_ids, geo, rows, cfg, sspec, obser
             # Stale gains are upper bounds: re-check the chosen position exactly.
             info["rechecked_positions"] += 1
             own = np.arange(best * v, (best + 1) * v)
-            new = _score_subset(model, flat_poses, own, kw, v)
+            new = _score_subset(smodel, flat_poses, own, kw, v)
             fresh[own] = True
             if np.array_equal(new, vids[own]):
                 break
@@ -853,21 +885,28 @@ def _closed_loop(model, grid, flat_poses, view_ids, geo, rows, cfg, sspec, obser
         t0 = time.perf_counter()
         n_rays = len(ok) // max(len(taken), 1) if n_rays is None else n_rays
         o, pts, ok = _pad_rays(o, pts, ok, v * n_rays)  # one carve shape for every step
-        old = np.asarray(model)
+        old = np.asarray(smodel)
+        if cfg.closed_update == "returns":
+            o = pts  # zero-length rays: the returns are binned OCCUPIED, nothing is carved
         model = voxels.carve(grid, o, pts, model=model, valid=ok)
-        new_model = np.asarray(model)
-        changed = np.flatnonzero((new_model != old).reshape(-1))
+        smodel = jnp.asarray(scoring_model(model, cfg))
+        changed = np.flatnonzero((np.asarray(smodel) != old).reshape(-1))
         info["changed_voxels"] += len(changed)
         t["carve_s"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         visited[best] = True
         tried[ids[best][ids[best] >= 0]] = True
         cur, row = cand[best], best + 1
-        if cfg.rescore == "all":
-            vids = np.array(score_views(model, flat_poses, **kw))
+        # With surface_unknown an EMPTY voxel can turn UNSEEN, which can add ids anywhere:
+        # stale gains are no upper bounds then, so every view is re-scored.
+        back = cfg.surface_unknown and (np.asarray(smodel).reshape(-1)[changed]
+                                        == voxels.UNSEEN).any()
+        if cfg.rescore == "all" or back:
+            vids = np.array(score_views(smodel, flat_poses, **kw))
             ids, view_of = (np.array(a) for a in position_voxel_ids(
                 jnp.asarray(vids.reshape(p, v, m))))
             info["rescored_views"] += p * v
+            fresh[:] = True
         else:
             mask = np.zeros(grid.size + 1, bool)
             mask[changed] = True
@@ -875,7 +914,7 @@ def _closed_loop(model, grid, flat_poses, view_ids, geo, rows, cfg, sspec, obser
             hit &= ~np.repeat(visited, v)
             idx = np.flatnonzero(hit)
             if len(idx):
-                vids[idx] = _score_subset(model, flat_poses, idx, kw, cfg.chunk_size)
+                vids[idx] = _score_subset(smodel, flat_poses, idx, kw, cfg.chunk_size)
                 _update_rows(ids, view_of, vids, np.unique(idx // v), v)
             info["rescored_views"] += len(idx)
             if (old.reshape(-1)[changed] == voxels.EMPTY).any():  # EMPTY -> OCCUPIED

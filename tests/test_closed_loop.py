@@ -155,3 +155,18 @@ def test_bad_planner_values_are_one_line_config_errors(field, value):
         planning.PlannerConfig(**{field: value})
     msg = str(e.value)
     assert "\n" not in msg and f"PlannerConfig.{field}" in msg
+
+
+def test_scoring_model_marks_surface_neighbours_unknown():
+    e, o, u = voxels.EMPTY, voxels.OCCUPIED, voxels.UNSEEN
+    model = np.full((4, 3, 2), e, np.uint8)
+    model[1, 1, 0] = o
+    model[3, 0, 1] = u
+    cfg = planning.PlannerConfig(surface_unknown=True)
+    out = planning.scoring_model(model, cfg)
+    want = model.copy()
+    for ijk in ((0, 1, 0), (2, 1, 0), (1, 0, 0), (1, 2, 0)):  # x / y neighbours, same layer
+        want[ijk] = u
+    np.testing.assert_array_equal(out, want)
+    np.testing.assert_array_equal(planning.scoring_model(model, planning.PlannerConfig()),
+                                  model)
