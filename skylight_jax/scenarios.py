@@ -523,9 +523,10 @@ def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander
     ``voxels.merge(lander scans, all candidate scans)`` without carving 10^7-10^8 rays.
     lander: the case-1 result. Returns None when ``cfg.planner.oracle`` is off, else
     {"coverage", "coverage_by_region", "n_positions", "n_views", "rays_per_view",
-    "truth_voxels_seen", "time_s", "view_truth_ids": (CSR ids (q,) int64 of the truth voxels
-    each view returns from, offsets (n_views + 1,) int64; flat view = position * n_views +
-    view), "lander_truth_ids": (q_l,) int64}; the last two are for `evaluation`'s curves.
+    "truth_voxels_seen", "time_s", "scan_s" (of it, casting), "view_truth_ids": (CSR ids
+    (q,) int64 of the truth voxels each view returns from, offsets (n_views + 1,) int64;
+    flat view = position * n_views + view), "lander_truth_ids": (q_l,) int64}; the last
+    two are for `evaluation`'s curves.
     """
     if not cfg.planner.oracle:
         return None
@@ -539,12 +540,14 @@ def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander
     truth_flat = np.asarray(truth, bool).reshape(-1)
     n = cfg.rover_lidar.n_rays
     block = cfg.frames_per_call if views_per_call is None else int(views_per_call)
-    ids, offsets, base = [], [np.zeros(1, np.int64)], 0
+    ids, offsets, base, scan_s = [], [np.zeros(1, np.int64)], 0, 0.0
     for s in range(0, p * v, block):
         e = min(s + block, p * v)
         part = jax.tree_util.tree_map(lambda x, s=s, e=e: x[s:e], flat)
+        t1 = time.perf_counter()
         _, pts, ok = scan_frames(bvh, part, cfg.rover_lidar,
                                  frames_per_call=cfg.frames_per_call, backend=cfg.backend)
+        scan_s += time.perf_counter() - t1
         vox, view = _truth_ids(grid, truth_flat, pts, ok, np.repeat(np.arange(s, e), n))
         key = np.unique(view * grid.size + vox)  # sorted by view, then voxel
         ids.append(key % grid.size)
@@ -564,7 +567,7 @@ def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander
             "coverage_by_region": {k: float(x) for k, x in by_region.items()},
             "n_positions": int(p), "n_views": int(p * v), "rays_per_view": int(n),
             "truth_voxels_seen": int(np.sum(model == voxels.OCCUPIED)),
-            "time_s": time.perf_counter() - t0,
+            "time_s": time.perf_counter() - t0, "scan_s": scan_s,
             "view_truth_ids": (ids, offsets), "lander_truth_ids": lander_ids}
 
 
