@@ -201,7 +201,7 @@ def run_designs_batched(scene, bvh, grid, truth, landers, spec, *, backend="auto
     for frames, (idx, members) in _padded_members(flights, bucket).items():
         t0 = time.perf_counter()
         if sharded:
-            # members_per_step 1: a CPU device walks one design's rays at a time anyway
+            # One design at a time per device: its carving walk already fills a CPU core.
             batch = sweeps.batch_fn(f, len(static), members_per_step=1,
                                     mesh=mesh if host_calls else None)
             out = parallel.sharded_map(batch, members, mesh=mesh, static=static)
@@ -336,7 +336,9 @@ def run_trade(cfg, trade: TradeConfig, out, *, progress: bool = True,
     Resumable: a design whose ``designs/<name>.json`` holds the same settings is reused; one
     with other settings is refused (ConfigError naming it) unless `overwrite` (which reruns
     every design). Under `jax.distributed` every process must call this with the same
-    arguments. Returns {"table": markdown, "rows": [...], "summary": {...}}.
+    arguments. Returns {"table": markdown, "rows": [one dict per design x budget], "summary":
+    {...} (the preset, the paper-equivalent lander, the goal, the Pareto rows), "wall_s": this
+    process's compute seconds}.
     """
     from skylight_jax import parallel, resources
 
