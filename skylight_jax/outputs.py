@@ -141,9 +141,15 @@ def _budget_figure(plots, fdir, summary) -> list[pathlib.Path]:
     levels = {"lander alone": (sc["lander"]["coverage"], "tab:gray"),
               "achievable bound (all candidate views)": (sc["oracle"]["coverage"], "k")}
     budget = (summary["plan"].get("budget") or {}).get("max_path_m")
+    informed = [c for k, c in curves.items() if k != "naive"]
+    zoom = None
+    if informed:
+        x1 = 1.05 * max(max(c["budget_m"]) for c in informed) + 1.0
+        y0 = 100 * sc["lander"]["coverage"] - 2.0
+        zoom = ((0.0, x1), (y0, min(100.0, 100 * sc["oracle"]["coverage"] + 2.0)))
     return [plots.budget_curves(
         {labels.get(k, k): (c["budget_m"], c["coverage"]) for k, c in curves.items()},
-        fdir / "budget.png", levels=levels,
+        fdir / "budget.png", levels=levels, zoom=zoom,
         title="Coverage against the rover's route budget (planned routes)"
         + (f", curves up to the run's {budget:.0f} m budget" if budget is not None else ""))]
 

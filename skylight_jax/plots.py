@@ -386,20 +386,36 @@ def coverage_curves(curves: dict, path, *, paper_points: dict | None = None,
     return _save(_fig_coverage(curves, paper_points=paper_points, title=title), path)
 
 
-def _fig_budget(curves, *, levels=None, title="Coverage against the rover's route budget"):
-    fig, ax = plt.subplots(figsize=(7.5, 5.4), layout="constrained")
+def _fig_budget(curves, *, levels=None, zoom=None,
+                title="Coverage against the rover's route budget"):
+    """Steps of coverage against budget; with `zoom` ((x0, x1), (y0, y1) in metres and %)
+    a second panel shows that window."""
+    fig, axes = plt.subplots(1, 2 if zoom else 1, figsize=(12.5 if zoom else 7.5, 5.4),
+                             layout="constrained", squeeze=False)
     handles = []
-    for name, (budget, cov) in curves.items():
-        (line,) = ax.step(np.asarray(budget), 100 * np.asarray(cov), where="post", lw=2,
-                          label=name)
-        handles.append(line)
-    for name, (value, style) in (levels or {}).items():
-        handles.append(ax.axhline(100 * value, color=style, ls="--", lw=1.2,
-                                  label=f"{name} ({100 * value:.1f}%)"))
-    return _coverage_axes(fig, ax, "rover route budget (m)", title, handles)
+    for k, ax in enumerate(axes[0]):
+        for name, (budget, cov) in curves.items():
+            (line,) = ax.step(np.asarray(budget), 100 * np.asarray(cov), where="post", lw=2,
+                              label=name)
+            handles.append(line)
+        for name, (value, style) in (levels or {}).items():
+            handles.append(ax.axhline(100 * value, color=style, ls="--", lw=1.2,
+                                      label=f"{name} ({100 * value:.1f}%)"))
+        ax.set_xlabel("rover route budget (m)")
+        ax.set_ylabel("coverage of ground truth (%)")
+        ax.grid(alpha=0.3)
+        if k == 0:
+            ax.set_ylim(0, 100)
+            ax.set_title(title)
+        else:
+            ax.set_xlim(*zoom[0])
+            ax.set_ylim(*zoom[1])
+            ax.set_title("zoom on the informed plans")
+    _legend_below(fig, handles[: len(curves) + len(levels or {})], ncol=2)
+    return fig
 
 
-def budget_curves(curves: dict, path, *, levels: dict | None = None,
+def budget_curves(curves: dict, path, *, levels: dict | None = None, zoom=None,
                   title="Coverage against the rover's route budget"):
     """Coverage (fraction) reached within a route budget, as steps, for several planners.
 
@@ -407,8 +423,9 @@ def budget_curves(curves: dict, path, *, levels: dict | None = None,
         each budget up to the next (a plan keeps what fits in the budget).
     levels: name -> (coverage fraction, colour) horizontal reference lines (e.g. the lander
         alone and the achievable bound).
+    zoom: optional ((x0, x1) metres, (y0, y1) %) window drawn in a second panel.
     """
-    return _save(_fig_budget(curves, levels=levels, title=title), path)
+    return _save(_fig_budget(curves, levels=levels, zoom=zoom, title=title), path)
 
 
 def image(img, path, *, title=""):
