@@ -333,8 +333,10 @@ def outer_sweep(grid: dict[str, list], out, *, preset: str = "quick", config_fil
         names)
     from skylight_jax import parallel
 
-    # Under jax.distributed: process 0 opens the directory, every process runs points
+    # Under jax.distributed: every process checks the directory before process 0 opens it
+    # (a half-written marker reads as a foreign directory), every process runs points
     # i % n == its index into it, and process 0 writes the table once all of them exist.
+    parallel.barrier("sweep:checked")
     if parallel.is_first_process():
         path, _ = io.open_dir(out, kind="sweep")
         io.write_json(path / "sweep.json", {

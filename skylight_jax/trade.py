@@ -361,6 +361,7 @@ def run_trade(cfg, trade: TradeConfig, out, *, progress: bool = True,
             raise ConfigError(f"trade design {name!r} in {str(out)!r} was run with other "
                               "settings; pass --overwrite to rerun, or choose a new --out")
         reuse.append(True)
+    parallel.barrier("trade:checked")  # every process has read the directory before writes
     if parallel.is_first_process():
         path, _ = io.open_dir(out, kind="trade")
         io.write_json(path / "trade.json", {"trade": trade.to_dict(),
