@@ -72,7 +72,7 @@ class TradeConfig:
     keep_glide_slope: scale the descent rate with the speed (`missions.lander_design`).
     isp_s: engine specific impulse for the mass ratio, seconds.
     frame_bucket: designs are padded to a multiple of this many frames so that more of them
-        share a batch shape (padding frames cost traversal steps only, add nothing).
+        share a batch shape (a padding frame costs its ray cast and adds nothing).
     """
 
     speeds_mps: tuple = (5.0, 7.5, 10.0, 15.0, 20.0, 30.0)
