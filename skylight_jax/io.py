@@ -34,7 +34,7 @@ MARKER = ".skylight-jax-run"
 SCHEMA = "skylight_jax.output/1"
 # The files that make a directory of each kind complete (besides the marker).
 KINDS = {"run": ("results.json", "config.json"), "sweep": ("sweep.json",),
-         "sensitivity": ("sensitivity.json",)}
+         "sensitivity": ("sensitivity.json",), "trade": ("trade.json",)}
 
 
 def _jsonable(obj: Any) -> Any:

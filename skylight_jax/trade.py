@@ -45,8 +45,6 @@ from skylight_jax.errors import ConfigError
 __all__ = ["TradeConfig", "designs", "run_designs_batched", "run_trade", "budget_rows",
            "pareto_mask", "trade_table", "trade_csv", "pareto_figure", "PAPER_LANDER_COVERAGE"]
 
-# Registers the trade study's output kind (its complete-directory file); see io.KINDS.
-io.KINDS.setdefault("trade", ("trade.json",))
 
 PAPER_LANDER_COVERAGE = 0.46  # paper section 5.1: the lander alone
 
