@@ -128,7 +128,11 @@ class PlannerConfig:
     surface_unknown: beyond the paper: score on a model where EMPTY voxels with an OCCUPIED
         horizontal neighbour count as UNSEEN (`scoring_model`). A prior's grazing rays
         carve surface voxels they pass through before their return, and the paper's gain
-        (the first non-EMPTY voxel) can never count those again.
+        (the first non-EMPTY voxel) can never count those again (5.9 % of the truth voxels
+        of the `paper` preset's lander model are EMPTY). There the open loop then reaches
+        93.1 % (99.5 % of the achievable bound) on a 1065 m route, 93.0 % within 716 m. In
+        closed mode an EMPTY voxel can turn UNSEEN after each scan, so every view is
+        re-scored each step (slow at paper scale).
     oracle: compute the achievable bound in the run (`scenarios.oracle_bound`: the lander
         model plus every candidate view at full lidar resolution).
     """
