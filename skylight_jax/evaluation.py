@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from skylight_jax import missions
 from skylight_jax.voxels import OCCUPIED
 
 # Paper section 5 (Results) and section 6: coverage fractions and rover path lengths.
@@ -69,6 +70,9 @@ def evaluate(scene, grid, truth, cfg, lander, rover, informed, *, oracle=None) -
     terrain, paths_out = _terrain_record(scene, grid, cfg, rover, informed)
     for key in ("rover", "combined"):
         scen[key].update(terrain[key])
+    fuel = missions.lander_delta_v(cfg.lander)
+    scen["lander"]["delta_v_mps"] = fuel["delta_v_mps"]
+    scen["lander"]["fuel"] = fuel
     scen["combined"]["rover_frames"] = int(np.sum(informed.source == 1))
     scen["combined"]["waypoints"] = int(len(informed.plan.waypoints))
     if oracle is not None:
@@ -291,6 +295,12 @@ def results_table(summary: dict) -> str:
                   f"{oracle['rays_per_view']} rays): {_pct(oracle['coverage'])} (pit floor "
                   f"{_pct(reg.get('pit_floor'))}, walls {_pct(reg.get('pit_wall'))}, rim "
                   f"{_pct(reg.get('rim'))}, terrain {_pct(reg.get('terrain'))})."]
+    fuel = sc["lander"].get("fuel")
+    if fuel:
+        lines += ["", f"Lander delta-v over the final descent: {fuel['delta_v_mps']:.1f} m/s "
+                  f"({fuel['flight_time_s']:.0f} s of flight at constant velocity; propellant "
+                  f"{100 * fuel['propellant_fraction']:.2f} % of the start mass at Isp "
+                  f"{fuel['isp_s']:.0f} s)."]
     if plan.get("budget"):
         b = plan["budget"]
         lines += ["", f"Route budget {b['max_path_m']:.0f} m: {b['waypoints']} of "

@@ -65,6 +65,7 @@ def write_figures(results, fdir) -> list[pathlib.Path]:
     fdir = pathlib.Path(fdir)
     art, cfg, s = results.artifacts, results.config, results.summary
     scene, grid = art["scene"], art["grid"]
+    crater = scene.config.pit_undercut < 0  # a bowl crater (the polar preset), not a pit
     lander, rover, plan, combined = art["lander"], art["rover"], art["plan"], art["combined"]
     out = []
     xs, ys, z = scene.heightmap(spacing=max(1.0, scene.config.spacing))
@@ -97,10 +98,10 @@ def write_figures(results, fdir) -> list[pathlib.Path]:
          "lander + informed rover": (curves["informed"]["length_m"],
                                      curves["informed"]["coverage"])},
         fdir / "coverage_vs_path.png",
-        paper_points={"naive rover": (PAPER["rover"]["path_length_m"],
-                                      PAPER["rover"]["coverage"]),
-                      "lander + informed rover": (PAPER["combined"]["path_length_m"],
-                                                  PAPER["combined"]["coverage"])}))
+        paper_points=None if crater else {
+            "naive rover": (PAPER["rover"]["path_length_m"], PAPER["rover"]["coverage"]),
+            "lander + informed rover": (PAPER["combined"]["path_length_m"],
+                                        PAPER["combined"]["coverage"])}))
     out += _budget_figure(plots, fdir, s)
     out += _terrain_figures(plots, fdir, art, cfg, scene, grid)
     out += _shadow_figures(plots, fdir, art, results.summary.get("shadows"), scene)
@@ -115,7 +116,8 @@ def write_figures(results, fdir) -> list[pathlib.Path]:
     pose = make_pose([r_edge, 0.0, z_edge], 180.0, -12.0)
     img = render(bvh, pose, ROVER_CAMERA, sun, resolution=400, backend=cfg.backend)
     out.append(plots.image(img, fdir / "fig5_rover_view.png",
-                           title="Rover's-eye view of the skylight edge (Lambertian, shadows)"))
+                           title=f"Rover's-eye view of the {'crater' if crater else 'skylight'}"
+                                 " edge (Lambertian, shadows)"))
     lmission = lander.mission["lander"]
     poses = lmission.poses
     i = int(np.argmin(np.linalg.norm(np.asarray(lmission.aims)[:, :2], axis=1)

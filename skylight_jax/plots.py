@@ -79,7 +79,7 @@ def _legend_under(ax, handles, ncol=2):
 def _circle_handles(pit_radius, keepout_width):
     out = []
     if pit_radius:
-        out.append(Line2D([], [], **RIM, label=f"pit rim (r = {pit_radius:g} m)"))
+        out.append(Line2D([], [], **RIM, label=f"rim (r = {pit_radius:g} m)"))
     if pit_radius and keepout_width:
         out.append(Line2D([], [], **KEEPOUT,
                           label=f"keep-out boundary (rim + {keepout_width:g} m)"))
@@ -617,7 +617,7 @@ def shadow_maps(maps: dict, extent, path, *, title="", pit_radius=None):
                Patch(facecolor=SHADOW_COLORS[-1], edgecolor="k", lw=0.3,
                      label="unknown (the ray meets only unseen voxels)")]
     if pit_radius:
-        handles.append(Line2D([], [], ls="--", color="r", lw=0.8, label="pit rim"))
+        handles.append(Line2D([], [], ls="--", color="r", lw=0.8, label="rim"))
     _legend_below(fig, handles, ncol=4)
     fig.suptitle(title)
     return _save(fig, path)

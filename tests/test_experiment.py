@@ -27,7 +27,14 @@ def test_results_schema(tiny_run_dir):
     assert {"scene", "truth", "bvh", "lander", "rover", "informed", "total"} <= set(
         res["timings_s"])
     assert res["versions"]["jax"]
-    assert json.loads((tiny_run_dir / "config.json").read_text())["name"] == "small"
+    cfg = json.loads((tiny_run_dir / "config.json").read_text())
+    assert cfg["name"] == "small"
+    # the lander's fuel: the run's own lander, g T + v + w (section 3.2's constant-velocity model)
+    lander = experiment.config_from_dict(cfg).lander
+    t = lander.start_altitude_m / lander.descent_speed_mps
+    assert sc["lander"]["delta_v_mps"] == pytest.approx(
+        1.62 * t + lander.along_track_speed_mps + lander.descent_speed_mps, rel=1e-9)
+    assert "Lander delta-v" in (tiny_run_dir / "table.md").read_text()
 
 
 def test_run_dir_has_table_figures_models(tiny_run_dir):

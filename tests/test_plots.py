@@ -91,7 +91,7 @@ def test_path_figure_legend_is_complete_and_outside(model):
     try:
         ax = fig.axes[0]
         texts = " | ".join(_legend_texts(ax.get_legend()))
-        for want in ("rover path", "waypoints (2)", "view directions (4 views)", "pit rim",
+        for want in ("rover path", "waypoints (2)", "view directions (4 views)", "rim (r =",
                      "keep-out boundary", "landing site", "no occupied voxel",
                      "visiting order"):
             assert want in texts, (want, texts)
@@ -113,7 +113,7 @@ def test_scene_and_curve_legends_outside():
                            landing_site=(15.0, 0.0))
     try:
         (leg,) = fig.legends
-        assert _legend_texts(leg) == ["target area", "pit rim (r = 3 m)",
+        assert _legend_texts(leg) == ["target area", "rim (r = 3 m)",
                                       "keep-out boundary (rim + 1 m)", "landing site"]
         assert all(_below(fig, leg, ax) for ax in fig.axes)
     finally:
