@@ -152,14 +152,57 @@ def _first_hits_into(token, origins, directions, t_limit, face, verts, t) -> Non
     t.fill(np.inf)
     if every or idx.size:
         sel = slice(None) if every else idx
-        res = es.run(o[sel] - shift, d if every else np.ascontiguousarray(d[idx]),
-                     dists=np.minimum(tl[sel], np.float32(1e37)), output=1)
-        prim = np.asarray(res["primID"], np.int32)
+        prim, tfar = _run_threaded(es, o[sel] - shift,
+                                   d if every else np.ascontiguousarray(d[idx]),
+                                   np.minimum(tl[sel], np.float32(1e37)))
         hit = prim >= 0
         face[sel] = np.where(hit, prim, -1)
-        t[sel] = np.where(hit, np.asarray(res["tfar"], np.float32), np.float32(np.inf))
+        t[sel] = np.where(hit, tfar, np.float32(np.inf))
     # Misses (and rays not cast, face -1) gather the all-zero last row.
     np.take(tris, np.where(face >= 0, face, len(tris) - 1), axis=0, out=verts, mode="clip")
+
+
+def _run_threaded(es, o, d, dists):
+    """Embree's first hits of (n, 3) rays: (primID (n,) int32, tfar (n,) float32).
+
+    Embree releases the GIL while it traces, so the rays are split into contiguous blocks
+    over `execution.Policy.host_threads` threads (the CPUs this process may use: 2.1x on the
+    project's 2-core CPU, docs/BENCHMARKS.md); calls under `host_thread_min_rays` rays per
+    thread stay on the calling thread. The hits do not depend on the split."""
+    from skylight_jax import execution
+
+    pol = execution.policy("cpu", n_devices=1)  # host threads do not depend on devices
+    n = len(o)
+    k = int(max(1, min(pol.host_threads, n // max(pol.host_thread_min_rays, 1))))
+    prim, tfar = np.empty(n, np.int32), np.empty(n, np.float32)
+
+    def block(lo, hi):
+        res = es.run(o[lo:hi], d[lo:hi], dists=dists[lo:hi], output=1)
+        prim[lo:hi] = res["primID"]
+        tfar[lo:hi] = res["tfar"]
+
+    edges = [n * j // k for j in range(k + 1)]
+    if k == 1:
+        block(0, n)
+        return prim, tfar
+    errors = []
+
+    def guarded(lo, hi):
+        try:
+            block(lo, hi)
+        except BaseException as e:  # noqa: BLE001 -- re-raised on the calling thread
+            errors.append(e)
+
+    threads = [threading.Thread(target=guarded, args=(edges[j], edges[j + 1]))
+               for j in range(1, k)]
+    for th in threads:
+        th.start()
+    guarded(edges[0], edges[1])
+    for th in threads:
+        th.join()
+    if errors:
+        raise errors[0]
+    return prim, tfar
 
 
 def _write_first_hits(token: int, ctx, out, origins, directions, t_limit) -> None:

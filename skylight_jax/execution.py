@@ -85,6 +85,11 @@ class Policy:
         accelerators, where the kernel's whole-map array steps and a vmapped batch of sources
         are what the device is good at. ``SKYLIGHT_GEODESIC=jax|scipy`` overrides it.
     geodesic_batch: sources per vmapped call of the JAX distance matrix.
+    host_threads: threads host-side ray casting (Embree, which releases the GIL) splits one
+        call's rays over: the CPUs this process may use; ``SKYLIGHT_HOST_THREADS=k`` sets k
+        (1: the calling thread only).
+    host_thread_min_rays: the fewest rays a host thread is given (smaller calls use fewer
+        threads; thread start-up is ~0.1 ms, Embree ~1 us a ray).
     """
 
     platform: str
@@ -97,6 +102,8 @@ class Policy:
     compile_on_one_core: bool
     geodesic: str
     geodesic_batch: int
+    host_threads: int
+    host_thread_min_rays: int
 
     def score_chunk_for(self, rays_per_view: int) -> int:
         """The lockstep ray chunk for scoring views of `rays_per_view` rays each: the rays of
@@ -109,11 +116,12 @@ class Policy:
 # the device and to amortise the kernel launches of each loop step; these are GPU defaults
 # chosen for a GPU, not measured on one (docs/BENCHMARKS.md says so).
 _CPU_SIZES = dict(ray_lanes=4096, carve_chunk=4096, score_chunk=4096, score_chunk_min=1024,
-                  deal_group=8, geodesic="scipy", geodesic_batch=16)
+                  deal_group=8, geodesic="scipy", geodesic_batch=16, host_thread_min_rays=16384)
 _ACCELERATOR_SIZES = dict(ray_lanes=1 << 18, carve_chunk=1 << 17, score_chunk=1 << 17,
                           score_chunk_min=1 << 17, deal_group=8, geodesic="jax",
-                          geodesic_batch=128)
+                          geodesic_batch=128, host_thread_min_rays=16384)
 _ENV_GEODESIC = "SKYLIGHT_GEODESIC"
+_ENV_HOST_THREADS = "SKYLIGHT_HOST_THREADS"
 GEODESIC_BACKENDS = ("jax", "scipy")
 _PLATFORMS = ("cpu", "gpu", "tpu")
 
@@ -137,8 +145,9 @@ def policy(platform: str | None = None, n_devices: int | None = None) -> Policy:
     """The execution policy for `platform` (default: JAX's default backend) and `n_devices`
     (default: that backend's local device count; 1 when the backend is not present).
 
-    Cached per (platform, device count, SKYLIGHT_ONE_CORE_COMPILE, SKYLIGHT_GEODESIC). Raises
-    ConfigError for an unknown platform, a device count < 1 or an unknown SKYLIGHT_GEODESIC.
+    Cached per (platform, device count, SKYLIGHT_ONE_CORE_COMPILE, SKYLIGHT_GEODESIC,
+    SKYLIGHT_HOST_THREADS). Raises ConfigError for an unknown platform, a device count < 1,
+    an unknown SKYLIGHT_GEODESIC or a bad SKYLIGHT_HOST_THREADS.
     """
     platform = jax.default_backend() if platform is None else str(platform).lower()
     if platform == "cuda" or platform == "rocm":
@@ -153,16 +162,30 @@ def policy(platform: str | None = None, n_devices: int | None = None) -> Policy:
     if geo and geo not in GEODESIC_BACKENDS:
         raise ConfigError(f"{_ENV_GEODESIC} must be one of {GEODESIC_BACKENDS} or unset, "
                           f"got {geo!r}")
-    return _policy(platform, int(n_devices), os.environ.get(_ENV_ONE_CORE, "1").strip(), geo)
+    threads = os.environ.get(_ENV_HOST_THREADS, "").strip()
+    if threads and not (threads.isdigit() and int(threads) >= 1):
+        raise ConfigError(f"{_ENV_HOST_THREADS} must be an integer >= 1 or unset, "
+                          f"got {threads!r}")
+    return _policy(platform, int(n_devices), os.environ.get(_ENV_ONE_CORE, "1").strip(), geo,
+                   int(threads) if threads else _host_cpus())
+
+
+def _host_cpus() -> int:
+    """The CPUs this process may run on."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
 
 
 @functools.cache
-def _policy(platform: str, n_devices: int, _env: str, geodesic: str) -> Policy:
+def _policy(platform: str, n_devices: int, _env: str, geodesic: str,
+            host_threads: int) -> Policy:
     sizes = dict(_CPU_SIZES if platform == "cpu" else _ACCELERATOR_SIZES)
     if geodesic:
         sizes["geodesic"] = geodesic
     return Policy(platform=platform, n_devices=n_devices,
-                  compile_on_one_core=_one_core_wanted(platform), **sizes)
+                  compile_on_one_core=_one_core_wanted(platform), host_threads=host_threads,
+                  **sizes)
 
 
 def host_only(name: str, kernel: str, *xs, why: str = "") -> None:

@@ -521,3 +521,32 @@ def test_sah_and_morton_trees_give_the_same_hits(zoo, rays):
         # only where two faces tie (a ray through a shared edge).
         np.testing.assert_array_equal(a.t, b.t)
         assert np.mean(a.triangle == b.triangle) >= 0.99
+
+
+def test_embree_threads_split_the_rays_without_changing_a_hit(zoo, rays, monkeypatch):
+    """Embree's host casting split over 3 threads (blocks of >= 8 rays) gives the hits of one
+    thread, bit for bit; a bad SKYLIGHT_HOST_THREADS is a one-line ConfigError."""
+    import dataclasses
+
+    from skylight_jax import embree_backend, execution
+    from skylight_jax.errors import ConfigError
+
+    _, bvh = zoo
+    o, d = aimed(rays, "heightfield")
+    token = embree_backend.scene(bvh).token
+    limit = np.full(len(o), 40.0, np.float32)
+    out = {}
+    for k in ("1", "3"):
+        monkeypatch.setenv("SKYLIGHT_HOST_THREADS", k)
+        pol = execution.policy("cpu", n_devices=1)
+        assert pol.host_threads == int(k)
+        small = dataclasses.replace(pol, host_thread_min_rays=8)
+        monkeypatch.setattr(execution, "_policy", lambda *a, small=small: small)
+        out[k] = embree_backend.host_first_hits(token, o, d, limit)
+        monkeypatch.undo()
+    assert np.mean(out["1"][0] >= 0) > 0.2
+    for a, b in zip(out["1"], out["3"], strict=True):
+        np.testing.assert_array_equal(a, b)
+    monkeypatch.setenv("SKYLIGHT_HOST_THREADS", "0")
+    with pytest.raises(ConfigError, match="SKYLIGHT_HOST_THREADS must be an integer >= 1"):
+        execution.policy("cpu", n_devices=1)
