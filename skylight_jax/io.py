@@ -209,15 +209,25 @@ def check_output_dir(out: str | os.PathLike, overwrite: bool = False,
 
 
 def _make_parents(directory: pathlib.Path) -> list[pathlib.Path]:
-    """Creates `directory` and its missing parents; returns those created, deepest first."""
+    """Creates `directory` and its missing parents; returns those created, deepest first.
+
+    A directory that appears meanwhile (another process of a `jax.distributed` sweep making
+    the same parent) is used and not counted as created."""
     missing = []
     p = directory
     while not (p.exists() or p.is_symlink()) and p != p.parent:
         missing.append(p)
         p = p.parent
+    created = []
     for d in reversed(missing):
-        d.mkdir()
-    return missing
+        try:
+            d.mkdir()
+        except FileExistsError:
+            if not d.is_dir():
+                raise
+            continue
+        created.append(d)
+    return created[::-1]
 
 
 def _nearest_existing(path: pathlib.Path) -> pathlib.Path:

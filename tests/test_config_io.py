@@ -246,3 +246,27 @@ def test_write_json_handles_arrays_and_inf(tmp_path):
 
     io.write_json(tmp_path / "x.json", {"a": np.arange(3), "b": float("inf"), "c": np.float32(2)})
     assert io.read_json(tmp_path / "x.json") == {"a": [0, 1, 2], "b": None, "c": 2.0}
+
+
+def test_a_parent_made_meanwhile_by_another_process_is_used(tmp_path, monkeypatch):
+    """Two processes of a distributed sweep create the same missing parent: the loser of the
+    race uses it (not an error) and does not count it as its own to remove."""
+    import pathlib
+
+    from skylight_jax import io
+
+    real = pathlib.Path.mkdir
+    target = tmp_path / "sweep" / "points"
+
+    def racing(self, *a, **kw):
+        if self == target:
+            real(self)  # the other process got there first
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(pathlib.Path, "mkdir", racing)
+    created = io._make_parents(target)
+    assert target.is_dir() and created == [tmp_path / "sweep"]
+    monkeypatch.undo()
+    with io.staged_dir(tmp_path / "other" / "points" / "p", kind="run") as stage:
+        (stage / "x").write_text("1")
+    assert (tmp_path / "other" / "points" / "p" / "x").read_text() == "1"

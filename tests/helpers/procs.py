@@ -28,5 +28,9 @@ def run_workers(script, args_of, n: int = 2, timeout: float = 300) -> None:
         except subprocess.TimeoutExpired:
             for q in procs:
                 q.kill()
-            raise
+            tails = [f"process {i} (exit {q.wait()}):\n" + q.communicate()[0].decode(
+                errors="replace")[-2000:] for i, q in enumerate(procs)]
+            raise AssertionError(f"a worker ran past {timeout} s (a process that failed "
+                                 "leaves the others waiting at a barrier):\n"
+                                 + "\n".join(tails)) from None
     assert all(p.returncode == 0 for p in procs), "\n".join(logs)[-3000:]
