@@ -153,7 +153,7 @@ def _budget_figure(plots, fdir, summary) -> list[pathlib.Path]:
         {labels.get(k, k): (c["budget_m"], c["coverage"]) for k, c in curves.items()},
         fdir / "budget.png", levels=levels, zoom=zoom,
         title="Coverage against the rover's route budget (planned routes)"
-        + (f", curves up to the run's {budget:.0f} m budget" if budget is not None else ""))]
+        + (f"; this run's budget: {budget:.0f} m" if budget is not None else ""))]
 
 
 def _view_arrows(plan) -> tuple[np.ndarray, np.ndarray]:
