@@ -1,18 +1,18 @@
 """Benchmark: JAX carving vs OctoMap's insertPointCloud on the same rays at 0.5 m.
 
 Prints, for a lander pass and a rover pass of the paper scene: rays/s and voxel steps/s of
-`voxels.carve` and of ``octomap.OcTree(0.5).insertPointCloud`` (one call per frame, the same
+`traversal.carve` and of ``octomap.OcTree(0.5).insertPointCloud`` (one call per frame, the same
 rays), and their ratio; then carves a ~40 million-voxel grid (0.25 m over the target area and
 the pit) in a fresh subprocess and prints its peak RSS.
 
 Voxel steps are counted with the JAX traversal itself (a counting reduction over
-`voxels.traverse_batch`): the voxels each ray visits inside the grid until it stops at an
+`traversal.traverse_batch`): the voxels each ray visits inside the grid until it stops at an
 OCCUPIED voxel. OctoMap has no bounded grid and walks every beam from the sensor, so for the
 lander (sensor hundreds of metres up) it does more steps than the clipped JAX walk; both its
 own step count (estimated as the L1 length of each beam in voxels) and the rays/s of the same
 rays are printed so the comparison can be read either way.
 
-Rays come from `scene.make_scene` + `sensors.scan_many` when those modules exist, otherwise
+Rays come from `generate.make_scene` + `sensors.scan_many` when those modules exist, otherwise
 from a synthetic scene (heightfield terrain with a 30 m radius, 40 m deep cylindrical pit, ray
 cast with Embree through trimesh).
 
@@ -39,17 +39,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax import parallel, voxels
-from skylight_jax.grid import VoxelGrid
+from skylight_jax.core import parallel
+from skylight_jax.voxels import traversal
+from skylight_jax.voxels.grid import VoxelGrid
 
-try:  # the execution policy (older trees: voxels.default_chunk_size)
-    from skylight_jax import execution
+try:  # the execution policy (older trees: traversal.default_chunk_size)
+    from skylight_jax.core import execution
 
     def carve_chunk() -> int:
         return execution.policy().carve_chunk
 except ImportError:  # pragma: no cover - an older tree
     def carve_chunk() -> int:
-        return voxels.default_chunk_size()
+        return traversal.default_chunk_size()
 
 parallel.use_host_cores()  # before JAX starts: every core a host device (carve uses them all)
 
@@ -131,12 +132,16 @@ def _synthetic_passes(n_lander, n_rover, res=128):
 def _real_passes(n_lander, n_rover):
     """Frames of the paper scene: the lander flyover and the naive rover path (sections 4.3,
     4.4), evenly subsampled, scanned with the project's lidar models."""
-    from skylight_jax import missions, raycast, scene, sensors, truth
+    from skylight_jax.missions import trajectories
+    from skylight_jax.raycast import caster as raycast
+    from skylight_jax.scene import generate
+    from skylight_jax.sensing import sensors
+    from skylight_jax.voxels import truth
 
-    sc = scene.make_scene(scene.SceneConfig())
+    sc = generate.make_scene(generate.SceneConfig())
     bvh = raycast.build_bvh(np.asarray(sc.mesh.vertices), np.asarray(sc.mesh.faces))
-    lander = missions.lander_flyover(sc)
-    rover = missions.naive_rover_path(sc, sensors.ROVER_LIDAR, lander.landing_site[:2])
+    lander = trajectories.lander_flyover(sc)
+    rover = trajectories.naive_rover_path(sc, sensors.ROVER_LIDAR, lander.landing_site[:2])
     out = []
     for poses, spec, n in ((lander.poses, sensors.LANDER_LIDAR, n_lander),
                            (rover.poses, sensors.ROVER_LIDAR, n_rover)):
@@ -171,18 +176,18 @@ def target_grid(voxel_size):
 
 
 def _count_until_occupied(n, visit):
-    return n + 1, visit.state == voxels.OCCUPIED
+    return n + 1, visit.state == traversal.OCCUPIED
 
 
 _count_jit = jax.jit(
-    lambda grid, o, d, occ: voxels.traverse_batch(grid, o, d, 1.0, _count_until_occupied,
+    lambda grid, o, d, occ: traversal.traverse_batch(grid, o, d, 1.0, _count_until_occupied,
                                                   jnp.int32(0), model=occ, chunk_size=8192)[0],
     static_argnums=0)
 
 
 def voxel_steps(grid, origins, points, valid):
     """Voxels the carving walk visits (inside the grid, up to the first OCCUPIED voxel)."""
-    occ = voxels.occupancy(grid, points, valid)
+    occ = traversal.occupancy(grid, points, valid)
     d = np.where(valid[:, None], points - origins, 0.0).astype(np.float32)
     return int(jnp.sum(_count_jit(grid, origins, d, occ)))
 
@@ -195,7 +200,7 @@ def octomap_steps(origins, points, valid, voxel_size):
 
 def time_jax(grid, origins, points, valid, repeats, devices=None):
     def once():
-        return voxels.carve(grid, origins, points, valid=valid, devices=devices)
+        return traversal.carve(grid, origins, points, valid=valid, devices=devices)
 
     once().block_until_ready()  # compile
     best = np.inf
@@ -229,7 +234,7 @@ def agreement(tree, model, grid, n_sample=5000, seed=0):
 
     rng = np.random.default_rng(seed)
     out = {}
-    for state, want in ((voxels.EMPTY, False), (voxels.OCCUPIED, True)):
+    for state, want in ((traversal.EMPTY, False), (traversal.OCCUPIED, True)):
         ijk = np.argwhere(model == state)
         if len(ijk) == 0:
             out[state] = float("nan")
@@ -255,8 +260,8 @@ def bench_pass(name, frames, grid, repeats):
     t_jax = time_jax(grid, origins, points, valid, repeats)  # every local device
     t_oct, tree = time_octomap(frames, grid.voxel_size, repeats)
     o_steps = octomap_steps(origins, points, valid, grid.voxel_size)
-    model = np.asarray(voxels.carve(grid, origins, points, valid=valid))
-    same = bool(np.array_equal(model, np.asarray(voxels.carve(grid, origins, points,
+    model = np.asarray(traversal.carve(grid, origins, points, valid=valid))
+    same = bool(np.array_equal(model, np.asarray(traversal.carve(grid, origins, points,
                                                               valid=valid, devices=1))))
     return dict(name=name, frames=len(frames), rays=n, valid=int(valid.sum()), steps=steps,
                 t_jax=t_jax, t_jax1=t_jax1, t_oct=t_oct, same=same, octomap_own_steps=o_steps,
@@ -275,7 +280,7 @@ def big_grid_run(n_lander, n_rover):
     nz = max(g.shape[2], -(-40_000_000 // (g.shape[0] * g.shape[1])))
     grid = VoxelGrid(g.origin, g.voxel_size, (g.shape[0], g.shape[1], nz))
     t = time.perf_counter()
-    model = np.asarray(voxels.carve(grid, origins, points, valid=valid))
+    model = np.asarray(traversal.carve(grid, origins, points, valid=valid))
     dt = time.perf_counter() - t
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB
     counts = np.bincount(model.ravel(), minlength=3)
@@ -341,8 +346,8 @@ def main(argv=None):
               f"{r['octomap_own_steps'] / r['t_oct']:16.3g}")
         agree.append(f"{name}: {n_dev}-device model identical to the 1-device model: "
                      f"{r['same']}")
-        agree.append(f"{name}: OctoMap agrees on {100 * r['agree'][voxels.EMPTY]:.1f} % of "
-                     f"sampled EMPTY and {100 * r['agree'][voxels.OCCUPIED]:.1f} % of sampled "
+        agree.append(f"{name}: OctoMap agrees on {100 * r['agree'][traversal.EMPTY]:.1f} % of "
+                     f"sampled EMPTY and {100 * r['agree'][traversal.OCCUPIED]:.1f} % of sampled "
                      f"OCCUPIED voxels")
     print(f"# jax1 / ratio1: one JAX device (one core); jax / ratio: all {n_dev} device(s). "
           "ratio = OctoMap time / JAX time for the same rays (same steps/s basis; OctoMap is "

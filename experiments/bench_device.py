@@ -8,15 +8,15 @@ Prints one JSON object (and nothing else on stdout) with:
 
 - ``device``: platform, device kind and count, JAX version, the execution policy used
   (`execution.policy()`: lanes, chunks, dealing, compile trick);
-- ``preset``: wall seconds of `experiment.run` at the preset, first run (compiles) and second
+- ``preset``: wall seconds of `runner.run` at the preset, first run (compiles) and second
   (cached), and the three coverages;
-- ``ray_kernel``: rays/s of the JAX BVH kernel (`raycast.cast_rays(backend="jax")`) on frames
+- ``ray_kernel``: rays/s of the JAX BVH kernel (`caster.cast_rays(backend="jax")`) on frames
   of the naive rover pass of the preset's scene, on one device and on all devices;
-- ``carve``: voxel steps/s of `voxels.carve` on every ray of the naive rover pass (steps
+- ``carve``: voxel steps/s of `traversal.carve` on every ray of the naive rover pass (steps
   counted by the traversal itself: voxels visited inside the grid up to the first OCCUPIED
   one), one device and all devices;
-- ``scoring``: candidate views/s of `planning.score_views` on the lander model;
-- ``sensitivity``: seconds of a 64-member `sweeps.sensitivity` batch (range noise x seeds; the
+- ``scoring``: candidate views/s of `views.score_views` on the lander model;
+- ``sensitivity``: seconds of a 64-member `sensitivity.sensitivity` batch (range noise x seeds; the
   members share one cast of the run's frames), first call (compiles) and second;
 - ``targets``: the GPU targets of issue 12 and whether this run met them (meaningful on an
   accelerator only);
@@ -36,7 +36,7 @@ import resource
 import sys
 import time
 
-from skylight_jax import parallel
+from skylight_jax.core import parallel
 
 parallel.use_host_cores()  # before JAX starts; a no-op for the GPU's devices
 
@@ -44,15 +44,13 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from skylight_jax import (  # noqa: E402
-    execution,
-    experiment,
-    planning,
-    raycast,
-    sensors,
-    sweeps,
-    voxels,
-)
+from skylight_jax.core import execution  # noqa: E402
+from skylight_jax.experiment import runner  # noqa: E402
+from skylight_jax.planning import views  # noqa: E402
+from skylight_jax.raycast import caster  # noqa: E402
+from skylight_jax.sensing import sensors  # noqa: E402
+from skylight_jax.studies import sensitivity  # noqa: E402
+from skylight_jax.voxels import traversal  # noqa: E402
 
 TARGETS = {"ray_rays_per_s": 2e8, "carve_steps_per_s": 2e9, "paper_preset_s": 60.0}
 
@@ -68,15 +66,15 @@ def _best(fn, repeats: int) -> float:
 
 
 def _count_until_occupied(n, visit):
-    return n + 1, visit.state == voxels.OCCUPIED
+    return n + 1, visit.state == traversal.OCCUPIED
 
 
 def carve_steps(grid, origins, points, valid) -> int:
     """Voxels the carving walk visits: inside the grid, up to the first OCCUPIED voxel."""
-    occ = voxels.occupancy(grid, points, valid)
+    occ = traversal.occupancy(grid, points, valid)
     d = np.where(valid[:, None], points - origins, 0.0).astype(np.float32)
     chunk = execution.policy().carve_chunk
-    count = jax.jit(lambda o, dd, m: voxels.traverse_batch(
+    count = jax.jit(lambda o, dd, m: traversal.traverse_batch(
         grid, o, dd, 1.0, _count_until_occupied, jnp.int32(0), model=m, chunk_size=chunk)[0])
     return int(jnp.sum(count(origins, d, occ)))
 
@@ -85,7 +83,7 @@ def bench_preset(cfg, runs: int):
     walls, res = [], None
     for _ in range(runs):
         t = time.perf_counter()
-        res = experiment.run(cfg, progress=False)
+        res = runner.run(cfg, progress=False)
         walls.append(time.perf_counter() - t)
     cov = {k: round(v["coverage"], 4) for k, v in res.scenarios.items()}
     return res, dict(name=cfg.name, first_s=round(walls[0], 2),
@@ -104,7 +102,7 @@ def bench_rays(res, frames: int, repeats: int):
     o, d = np.asarray(o).reshape(-1, 3), np.asarray(d).reshape(-1, 3)
     out = dict(frames=len(sel), rays=len(o))
     for name, dev in (("1dev", 1), ("all", None)):
-        t = _best(lambda dev=dev: raycast.cast_rays(bvh, o, d, spec.max_range, backend="jax",
+        t = _best(lambda dev=dev: caster.cast_rays(bvh, o, d, spec.max_range, backend="jax",
                                                     devices=dev).t, repeats)
         out[f"s_{name}"] = round(t, 4)
         out[f"rays_per_s_{name}"] = round(len(o) / t)
@@ -117,7 +115,7 @@ def bench_carve(res, repeats: int):
     steps = carve_steps(grid, o, p, v)
     out = dict(rays=len(o), steps=steps)
     for name, dev in (("1dev", 1), ("all", None)):
-        t = _best(lambda dev=dev: voxels.carve(grid, o, p, valid=v, devices=dev), repeats)
+        t = _best(lambda dev=dev: traversal.carve(grid, o, p, valid=v, devices=dev), repeats)
         out[f"s_{name}"] = round(t, 4)
         out[f"steps_per_s_{name}"] = round(steps / t)
     return out
@@ -128,23 +126,23 @@ def bench_scoring(res, repeats: int):
     pcfg = cfg.planner
     model = res.artifacts["lander"].model
     cand = res.artifacts["plan"].candidates  # the run's own candidate positions
-    poses = planning.candidate_poses(cand, pcfg)
+    poses = views.candidate_poses(cand, pcfg)
     n = cand.shape[0] * pcfg.n_views
     flat = jax.tree_util.tree_map(lambda x: x.reshape((n,) + x.shape[2:]), poses)
-    sspec = planning.scoring_spec(cfg.rover_lidar, pcfg)
-    t = _best(lambda: planning.score_views(model, flat, grid=grid, spec=sspec, gain=pcfg.gain,
+    sspec = views.scoring_spec(cfg.rover_lidar, pcfg)
+    t = _best(lambda: views.score_views(model, flat, grid=grid, spec=sspec, gain=pcfg.gain,
                                            depth=pcfg.depth, chunk_size=pcfg.chunk_size,
                                            ray_chunk=pcfg.ray_chunk or None), repeats)
     return dict(views=n, rays_per_view=sspec.n_rays, s=round(t, 4), views_per_s=round(n / t))
 
 
 def bench_sensitivity(res, members: int, max_frames):
-    params = sweeps.batch_params(members, range_std=np.linspace(0.0, 0.5, members),
+    params = sensitivity.batch_params(members, range_std=np.linspace(0.0, 0.5, members),
                                  seed=np.arange(members))
     times = []
     for _ in range(2):
         t = time.perf_counter()
-        out = sweeps.sensitivity(res, params, max_frames=max_frames)
+        out = sensitivity.sensitivity(res, params, max_frames=max_frames)
         times.append(time.perf_counter() - t)
     return dict(members=members, max_frames=max_frames, first_s=round(times[0], 2),
                 second_s=round(times[1], 2),
@@ -167,8 +165,8 @@ def main(argv=None):
     preset = args.preset or ("quick" if args.small else "paper")
     repeats = args.repeats or (2 if args.small else 3)
     frames = args.ray_frames or (16 if args.small else 64)
-    cfg = experiment.apply_set(experiment.preset(preset), "figures=false")
-    cfg = experiment.apply_set(cfg, "exports=false")
+    cfg = runner.apply_set(runner.preset(preset), "figures=false")
+    cfg = runner.apply_set(cfg, "exports=false")
     dev = jax.devices()[0]
     out = {"device": dict(platform=jax.default_backend(),
                           kind=getattr(dev, "device_kind", dev.platform),

@@ -11,7 +11,7 @@ API that older trees of the package also have (``PYTHONPATH=/path/to/old/tree``)
 Each preset runs twice in one process: the first run includes compilation, the second shows
 the steady state (compiled executables are cached at module level). Peak RSS is reported.
 The batch varies LIDAR range noise and seeds, so its members share one cast of the run's
-frames (see `sweeps.sensitivity`). Two peers: the same jitted single-member function called
+frames (see `sensitivity.sensitivity`). Two peers: the same jitted single-member function called
 once per member (isolates what vmap + sharding buy over a Python loop), and 64 sequential
 full runs of the experiment at the measured cached per-run time (what a user without the
 batch would do: rebuild, re-plan and re-cast per setting).
@@ -26,7 +26,9 @@ import time
 import jax
 import numpy as np
 
-from skylight_jax import experiment, parallel, sweeps
+from skylight_jax.core import parallel
+from skylight_jax.experiment import runner
+from skylight_jax.studies import sensitivity
 
 parallel.use_host_cores()  # as the CLI does: every CPU core a JAX host device
 
@@ -38,10 +40,10 @@ def rss_mb():
 def stage_table(presets):
     rows, per_run = [], {}
     for name in presets:
-        cfg = experiment.apply_set(experiment.preset(name), "figures=false")
-        cfg = experiment.apply_set(cfg, "exports=false")
+        cfg = runner.apply_set(runner.preset(name), "figures=false")
+        cfg = runner.apply_set(cfg, "exports=false")
         for attempt in ("first (compiles)", "second (cached)"):
-            res = experiment.run(cfg, progress=False)
+            res = runner.run(cfg, progress=False)
             t = res.summary["timings_s"]
             rows.append((name, attempt, t))
             per_run[name] = (t["total"], res)
@@ -49,7 +51,7 @@ def stage_table(presets):
             cov = {k: f"{100 * sc[k]['coverage']:.1f}%" for k in sc}
             print(f"[{name} {attempt}] total {t['total']:.1f} s; coverage {cov}; "
                   f"peak RSS {rss_mb():.0f} MB", flush=True)
-    stages = experiment.STAGES
+    stages = runner.STAGES
     print("\n| preset | run | " + " | ".join(stages) + " | total s |")
     print("|---|---|" + "---|" * (len(stages) + 1))
     for name, attempt, t in rows:
@@ -59,14 +61,14 @@ def stage_table(presets):
 
 
 def batch_vs_sequential(res, members, max_frames, run_s):
-    params = sweeps.batch_params(members, range_std=np.linspace(0, 0.5, members),
+    params = sensitivity.batch_params(members, range_std=np.linspace(0, 0.5, members),
                                  seed=np.arange(members))
-    f, static = sweeps.member_and_inputs(res, params, max_frames=max_frames)
+    f, static = sensitivity.member_and_inputs(res, params, max_frames=max_frames)
     t0 = time.perf_counter()
-    sweeps.sensitivity(res, params, max_frames=max_frames)
+    sensitivity.sensitivity(res, params, max_frames=max_frames)
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    batch = sweeps.sensitivity(res, params, max_frames=max_frames)
+    batch = sensitivity.sensitivity(res, params, max_frames=max_frames)
     batched = time.perf_counter() - t0
     one = jax.jit(f)
     member = jax.tree_util.tree_map(lambda x: x[0], params)
@@ -101,18 +103,18 @@ def batch_vs_sequential(res, members, max_frames, run_s):
 
 def json_lines(presets):
     for name in presets:
-        cfg = experiment.apply_set(experiment.preset(name), "figures=false")
-        cfg = experiment.apply_set(cfg, "exports=false")
+        cfg = runner.apply_set(runner.preset(name), "figures=false")
+        cfg = runner.apply_set(cfg, "exports=false")
         runs = []
         for _ in range(2):
-            res = experiment.run(cfg, progress=False)
+            res = runner.run(cfg, progress=False)
             runs.append(res.summary["timings_s"])
         sc = res.scenarios
         print(json.dumps(dict(
             bench="end_to_end", preset=name, platform=jax.default_backend(),
             devices=len(jax.devices()), first_s=round(runs[0]["total"], 2),
             second_s=round(runs[1]["total"], 2),
-            stages_second={k: round(runs[1][k], 2) for k in experiment.STAGES},
+            stages_second={k: round(runs[1][k], 2) for k in runner.STAGES},
             coverage={k: round(sc[k]["coverage"], 4) for k in sc},
             peak_rss_mb=round(rss_mb()), load_average=round(os.getloadavg()[0], 2))),
             flush=True)
@@ -130,7 +132,7 @@ def main():
     if a.json:
         json_lines([s for s in a.presets.split(",") if s])
         return
-    print(f"devices: {jax.devices()}; {experiment.machine()}")
+    print(f"devices: {jax.devices()}; {runner.machine()}")
     per_run = stage_table([s for s in a.presets.split(",") if s])
     if a.batch_preset not in per_run:
         per_run.update(stage_table([a.batch_preset]))

@@ -14,7 +14,7 @@ Prints, measured in the same run on the same map:
 2. scikit-fmm's `travel_time` (speed = 1 / cost, impassable cells masked): the continuous
    (eikonal) version of the same field, its time and its difference to ours;
 3. the distance matrix between the candidates of the paper's 5 m grid over the target
-   (`planning.candidate_positions`, 228; those on impassable cells moved to the nearest
+   (`views.candidate_positions`, 228; those on impassable cells moved to the nearest
    passable cell), ours (`distance_matrix`) against
    scipy's dijkstra with ``indices`` = those cells;
 4. the issue's targets with PASS / FAIL, and the peak RSS.
@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax import geodesic
+from skylight_jax.terrain import geodesic
 
 CELL = 0.5  # metres, the paper's voxel size
 N = 200  # cells per side: the 100 m target area
@@ -58,13 +58,14 @@ def _best(fn, repeats):
 
 def _scene_map():
     """(cost (N, N) float32, frame, scene, description) of the paper scene's true terrain."""
-    from skylight_jax import hazards, missions, paths
-    from skylight_jax.scene import SceneConfig, make_scene
+    from skylight_jax.missions import trajectories
+    from skylight_jax.scene.generate import SceneConfig, make_scene
+    from skylight_jax.terrain import hazards, paths
 
     scene = make_scene(SceneConfig())
     (xmin, ymin), _ = scene.target_bounds
     frame = hazards.MapFrame(xmin + CELL / 2, ymin + CELL / 2, CELL, N, N)
-    radius = paths.keepout_radius(float(scene.pit_radius), missions.NaiveRoverConfig()
+    radius = paths.keepout_radius(float(scene.pit_radius), trajectories.NaiveRoverConfig()
                                   .keepout_width_m)
     hm = hazards.truth_hazard_map(scene, frame, hazards.TerrainConfig(),
                                   keepout_center=np.asarray(scene.pit_center)[:2],
@@ -75,7 +76,7 @@ def _scene_map():
 
 def _synthetic_map(seed=0):
     """(cost, frame, None, description): clustered obstacles and the keep-out disk."""
-    from skylight_jax import hazards
+    from skylight_jax.terrain import hazards
 
     rng = np.random.default_rng(seed)
     frame = hazards.MapFrame(-50 + CELL / 2, -50 + CELL / 2, CELL, N, N)
@@ -100,9 +101,9 @@ def _candidates(cost, frame, scene):
     """(n, 2) cells of the paper's 5 m candidate grid, those on impassable cells moved to the
     nearest passable cell (as the terrain planner snaps them); and how many were moved."""
     if scene is not None:
-        from skylight_jax import planning
+        from skylight_jax.planning import views
 
-        xy = planning.candidate_positions(scene, planning.PlannerConfig())[:, :2]
+        xy = views.candidate_positions(scene, views.PlannerConfig())[:, :2]
     else:
         s = np.arange(2.5, 100, 5.0) - 50
         xy = np.stack(np.meshgrid(s, s, indexing="ij"), -1).reshape(-1, 2)

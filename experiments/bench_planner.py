@@ -3,8 +3,8 @@
 Prints three tables:
 
 1. scoring throughput: all candidate views (positions x 8 pans x 2 tilts) scored by the
-   vectorized kernel (`planning.score_views`, chunked) against a Python loop over views
-   (`planning.score_views_loop`, one jitted call per view) in the same run, at several ray
+   vectorized kernel (`views.score_views`, chunked) against a Python loop over views
+   (`views.score_views_loop`, one jitted call per view) in the same run, at several ray
    subsamplings of the 128 x 128 rover lidar;
 2. the whole planning step (scoring + dedupe + greedy + reorder + route) per scoring
    resolution, and what the subsampling does to the chosen plan and to the coverage after
@@ -33,9 +33,13 @@ import time
 import jax
 import numpy as np
 
-from skylight_jax import planning, raycast, scenarios, sensors, voxels
-from skylight_jax import scene as scene_mod
-from skylight_jax import truth as truth_mod
+from skylight_jax.experiment import scenarios
+from skylight_jax.planning import views
+from skylight_jax.raycast import caster
+from skylight_jax.scene import generate as scene_mod
+from skylight_jax.sensing import sensors
+from skylight_jax.voxels import traversal
+from skylight_jax.voxels import truth as truth_mod
 
 PAPER = {"lander": (0.46, 0.0), "rover": (0.85, 2152.0), "informed": (0.92, 1281.0)}
 
@@ -63,18 +67,18 @@ def _best(fn, repeats):
 def json_line(scene, bvh, grid, truth, cfg, lander, repeats):
     """Scoring and planning at the config's score_resolution: prints one JSON line."""
     model, spec, pcfg = lander.model, cfg.rover_lidar, cfg.planner
-    cand = planning.candidate_positions(scene, pcfg)
-    poses = planning.candidate_poses(cand, pcfg)
+    cand = views.candidate_positions(scene, pcfg)
+    poses = views.candidate_poses(cand, pcfg)
     p, v = cand.shape[0], pcfg.n_views
     flat = jax.tree_util.tree_map(lambda x: x.reshape((p * v,) + x.shape[2:]), poses)
-    sspec = planning.scoring_spec(spec, pcfg)
+    sspec = views.scoring_spec(spec, pcfg)
     kw = dict(grid=grid, spec=sspec, gain=pcfg.gain, depth=pcfg.depth,
               chunk_size=pcfg.chunk_size, ray_chunk=_ray_chunk(pcfg))
-    t_score = _best(lambda: _block(planning.score_views(model, flat, **kw)), repeats)
+    t_score = _best(lambda: _block(views.score_views(model, flat, **kw)), repeats)
     site = lander.mission["lander"].landing_site
-    t_plan = _best(lambda: planning.plan_rover_views(model, grid, scene, site, pcfg, spec=spec),
+    t_plan = _best(lambda: views.plan_rover_views(model, grid, scene, site, pcfg, spec=spec),
                    repeats)
-    plan = planning.plan_rover_views(model, grid, scene, site, pcfg, spec=spec)
+    plan = views.plan_rover_views(model, grid, scene, site, pcfg, spec=spec)
     print(json.dumps(dict(
         bench="planner", platform=jax.default_backend(), devices=len(jax.local_devices()),
         views=p * v, rays_per_view=sspec.n_rays, score_s=round(t_score, 4),
@@ -106,7 +110,7 @@ def main(argv=None):
     cfg = scenarios.ScenarioConfig.small() if args.small else scenarios.ScenarioConfig()
     scene = scene_mod.make_scene(scfg)
     grid, truth = truth_mod.ground_truth(scene, voxel_size=0.5)
-    bvh = raycast.build_bvh(np.asarray(scene.mesh.vertices), np.asarray(scene.mesh.faces))
+    bvh = caster.build_bvh(np.asarray(scene.mesh.vertices), np.asarray(scene.mesh.faces))
     print(f"device: {jax.devices()[0].device_kind} x{len(jax.devices())}; scene + truth + "
           f"bvh {time.perf_counter() - t0:.1f} s; grid {grid.shape}, {int(truth.sum())} "
           "truth voxels")
@@ -121,8 +125,8 @@ def main(argv=None):
     spec = cfg.rover_lidar
 
     # ------------------------------------------------------------------ 1. scoring
-    cand = planning.candidate_positions(scene, cfg.planner)
-    poses = planning.candidate_poses(cand, cfg.planner)
+    cand = views.candidate_positions(scene, cfg.planner)
+    poses = views.candidate_poses(cand, cfg.planner)
     p, v = cand.shape[0], cfg.planner.n_views
     flat = jax.tree_util.tree_map(lambda x: x.reshape((p * v,) + x.shape[2:]), poses)
     n_views = p * v
@@ -139,15 +143,15 @@ def main(argv=None):
         sspec = dataclasses.replace(spec, resolution=res)
         rc = _ray_chunk(dataclasses.replace(cfg.planner, score_resolution=res))
         kw = dict(grid=grid, spec=sspec, gain=cfg.planner.gain, depth=cfg.planner.depth)
-        _block(planning.score_views(model, flat, chunk_size=cfg.planner.chunk_size,
+        _block(views.score_views(model, flat, chunk_size=cfg.planner.chunk_size,
                                     ray_chunk=rc, **kw))
         t = time.perf_counter()  # timed after a compile on the same shapes
-        ids = _block(planning.score_views(model, flat, chunk_size=cfg.planner.chunk_size,
+        ids = _block(views.score_views(model, flat, chunk_size=cfg.planner.chunk_size,
                                           ray_chunk=rc, **kw))
         t_vec = time.perf_counter() - t
-        planning.score_views_loop(model, jax.tree_util.tree_map(lambda x: x[:1], sub), **kw)
+        views.score_views_loop(model, jax.tree_util.tree_map(lambda x: x[:1], sub), **kw)
         t = time.perf_counter()
-        loop = planning.score_views_loop(model, sub, **kw)
+        loop = views.score_views_loop(model, sub, **kw)
         t_loop = time.perf_counter() - t
         same = bool(np.array_equal(np.asarray(ids)[idx], loop))
         vps, lps = n_views / t_vec, len(idx) / t_loop
@@ -161,16 +165,16 @@ def main(argv=None):
     plans = {}
     for res in args.resolutions:
         pcfg = dataclasses.replace(cfg.planner, score_resolution=res)
-        planning.plan_rover_views(model, grid, scene, lander.mission["lander"].landing_site,
+        views.plan_rover_views(model, grid, scene, lander.mission["lander"].landing_site,
                                   pcfg, spec=spec)  # compile
         t = time.perf_counter()
-        plan = planning.plan_rover_views(model, grid, scene,
+        plan = views.plan_rover_views(model, grid, scene,
                                          lander.mission["lander"].landing_site, pcfg,
                                          spec=spec)
         t_plan = time.perf_counter() - t
         rs = scenarios.scan_frames(bvh, plan.views, spec, frames_per_call=cfg.frames_per_call)
-        merged = voxels.merge(grid, lander.scans, rs)
-        cov = voxels.coverage(merged, truth)
+        merged = traversal.merge(grid, lander.scans, rs)
+        cov = traversal.coverage(merged, truth)
         plans[res] = plan
         print(f"{res * res:>10} {t_plan:>7.1f} {plan.timings['score_s']:>8.1f} "
               f"{plan.timings['greedy_s']:>9.2f} {len(plan.waypoints):>7} "

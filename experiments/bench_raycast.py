@@ -33,8 +33,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax import parallel, raycast, sensors
-from skylight_jax.scene import SceneConfig, make_scene
+from skylight_jax.core import parallel
+from skylight_jax.raycast import caster
+from skylight_jax.scene.generate import SceneConfig, make_scene
+from skylight_jax.sensing import sensors
 
 parallel.use_host_cores()  # before JAX starts: every core a host device, as the CLI does
 
@@ -90,7 +92,7 @@ def run_jax(bvh, o, d, max_range, chunk, steps=8):
     t_compile = None
     if key not in _COMPILED:
         t0 = time.perf_counter()
-        _COMPILED[key] = raycast._cast_jit.lower(
+        _COMPILED[key] = caster._cast_jit.lower(
             bvh, oj, dj, jnp.float32(max_range), chunk_size=chunk, steps_per_iter=steps
         ).compile()
         t_compile = time.perf_counter() - t0
@@ -103,18 +105,18 @@ def steps_per_ray(bvh, o, d, max_range, sample=8):
     """Mean traversal steps (node visits) per ray over every `sample`-th ray."""
     oj = jnp.asarray(o[::sample])
     dj = jnp.asarray(d[::sample])
-    tl = raycast._t_limit(dj, jnp.float32(max_range))
+    tl = caster._t_limit(dj, jnp.float32(max_range))
 
     @jax.jit
     def count(oj, dj, tl):
         def one(o1, d1, t1):
-            ok = raycast._ray_ok(o1, d1, t1)
-            o_s, d_s = raycast._sanitize(o1, d1, ok)
-            ray = raycast._prepare_ray(o_s, d_s)
-            st = raycast._init_state(bvh, ok, t1)
+            ok = caster._ray_ok(o1, d1, t1)
+            o_s, d_s = caster._sanitize(o1, d1, ok)
+            ray = caster._prepare_ray(o_s, d_s)
+            st = caster._init_state(bvh, ok, t1)
             _, k = jax.lax.while_loop(
                 lambda c: c[0].node >= 0,
-                lambda c: (raycast._step(bvh, ray, c[0]), c[1] + 1),
+                lambda c: (caster._step(bvh, ray, c[0]), c[1] + 1),
                 (st, jnp.int32(0)),
             )
             return k
@@ -126,17 +128,17 @@ def steps_per_ray(bvh, o, d, max_range, sample=8):
 
 
 def run_embree(bvh, o, d, max_range):
-    raycast.cast_rays(bvh, o[:64], d[:64], max_range, backend="embree")  # build its scene
-    return timed(lambda: raycast.cast_rays(bvh, o, d, max_range, backend="embree").t, repeats=2)
+    caster.cast_rays(bvh, o[:64], d[:64], max_range, backend="embree")  # build its scene
+    return timed(lambda: caster.cast_rays(bvh, o, d, max_range, backend="embree").t, repeats=2)
 
 
 def run_embree_host(bvh, o, d, max_range):
     """Seconds of Embree's host query alone (no triangle-test refinement, no JAX)."""
-    from skylight_jax import embree_backend
+    from skylight_jax.raycast import embree
 
-    scene = raycast.embree_scene(bvh)
+    scene = caster.embree_scene(bvh)
     tl = (max_range / np.linalg.norm(d, axis=1)).astype(np.float32)
-    return timed(lambda: embree_backend.host_first_hits(scene.token, o, d, tl)[0], repeats=2)[0]
+    return timed(lambda: embree.host_first_hits(scene.token, o, d, tl)[0], repeats=2)[0]
 
 
 def agreement(a, b):
@@ -157,7 +159,7 @@ def bench_scene(cfg, n_frames, chunk, label, width=4, method="sah"):
     t_scene = time.perf_counter() - t0
     mesh = scene.mesh
     t0 = time.perf_counter()
-    bvh = raycast.build_bvh(mesh.vertices, mesh.faces, width=width, method=method)
+    bvh = caster.build_bvh(mesh.vertices, mesh.faces, width=width, method=method)
     jax.block_until_ready(bvh.nodes)
     t_build = time.perf_counter() - t0
     print(
@@ -174,8 +176,8 @@ def bench_scene(cfg, n_frames, chunk, label, width=4, method="sah"):
         o, d = frame_rays(poses, spec)
         t_compile, t_jax, hits_jax = run_jax(bvh, o, d, spec.max_range, chunk)
         t_emb, _ = run_embree(bvh, o, d, spec.max_range)
-        hits_emb = raycast.cast_rays(bvh, o, d, spec.max_range, backend="embree")
-        if hasattr(raycast, "embree_scene"):  # absent before the Embree scene handle
+        hits_emb = caster.cast_rays(bvh, o, d, spec.max_range, backend="embree")
+        if hasattr(caster, "embree_scene"):  # absent before the Embree scene handle
             t_host = run_embree_host(bvh, o, d, spec.max_range)
             print(f"[{label}] {name:6s} Embree host query {len(o) / t_host:,.0f} rays/s, whole "
                   f"Embree path {len(o) / t_emb:,.0f} rays/s (finishing the hits: "
@@ -187,7 +189,7 @@ def bench_scene(cfg, n_frames, chunk, label, width=4, method="sah"):
         t_dev = t_jax
         if n_dev > 1:  # the same kernel with the rays split over every local device
             def cast_all(o=o, d=d, r=spec.max_range):
-                return raycast.cast_rays(bvh, o, d, r, backend="jax", chunk_size=chunk).t
+                return caster.cast_rays(bvh, o, d, r, backend="jax", chunk_size=chunk).t
 
             jax.block_until_ready(cast_all())  # compile
             t_dev, t_all = timed(cast_all)
@@ -245,7 +247,7 @@ def sweep(bvh, scene, n_frames):
             k = len(o) // chunk
             shaped = (oj.reshape(k, chunk, 3), dj.reshape(k, chunk, 3), tl.reshape(k, chunk))
             return jax.lax.map(
-                lambda x: jax.vmap(raycast._cast_one, (None, 0, 0, 0))(bvh, *x), shaped
+                lambda x: jax.vmap(caster._cast_one, (None, 0, 0, 0))(bvh, *x), shaped
             )[0]
 
         return f
@@ -255,7 +257,7 @@ def sweep(bvh, scene, n_frames):
         for steps in (1, 8):
             variants[f"refilled pool, {lanes} lanes, {steps} step(s)/refill"] = jax.jit(
                 lambda oj, dj, tl, lanes=lanes, steps=steps: (
-                    raycast._cast_chunked(bvh, oj, dj, tl, lanes, steps).t
+                    caster._cast_chunked(bvh, oj, dj, tl, lanes, steps).t
                 )
             )
     for name, f in variants.items():
@@ -274,34 +276,37 @@ def bench_members(n_members: int, backends, max_frames=None, vmap_methods=()):
     """Seconds per member of a sensitivity batch whose members move the sensors (quick
     preset, every frame of every source), each backend timed twice in this process (the
     first call compiles); `vmap_methods` adds Embree rows batched other ways."""
-    from skylight_jax import embree_backend, experiment, parallel, sweeps
+    from skylight_jax.core import parallel
+    from skylight_jax.experiment import runner
+    from skylight_jax.raycast import embree
+    from skylight_jax.studies import sensitivity
 
     t0 = time.perf_counter()
-    base = experiment.run(experiment.preset("quick"), progress=False)
+    base = runner.run(runner.preset("quick"), progress=False)
     frames = {k: int(np.shape(p.pan)[0]) for k, p in (
         ("lander", base.artifacts["lander"].mission["lander"].poses),
         ("rover", base.artifacts["rover"].mission["rover"].poses),
         ("informed", base.artifacts["plan"].views))}
     print(f"\n[members] quick preset run {time.perf_counter() - t0:.1f} s; frames per member "
           f"{frames}, {len(jax.devices())} device(s)", flush=True)
-    params = sweeps.batch_params(n_members, pointing_std_deg=0.5,
+    params = sensitivity.batch_params(n_members, pointing_std_deg=0.5,
                                  lander_pos_std=0.5, seed=np.arange(n_members))
     for backend in backends:
         times = []
         for _ in range(2):
             t0 = time.perf_counter()
-            out = sweeps.sensitivity(base, params, backend=backend, max_frames=max_frames)
+            out = sensitivity.sensitivity(base, params, backend=backend, max_frames=max_frames)
             times.append(time.perf_counter() - t0)
         print(f"[members] {backend:6s} {n_members} moving-sensor members: first call (compile + "
               f"run) {times[0]:.1f} s, second {times[1]:.2f} s = {times[1] / n_members:.2f} s "
               f"per member; combined coverage {np.round(out['combined_coverage'], 4).tolist()}; "
               f"peak RSS {peak_rss_mb():,.0f} MB", flush=True)
     for method in vmap_methods:
-        f, static = sweeps.member_and_inputs(base, params, max_frames=max_frames,
+        f, static = sensitivity.member_and_inputs(base, params, max_frames=max_frames,
                                              backend="embree")
-        static = (embree_backend.scene(base.artifacts["bvh"], vmap_method=method),) + static[1:]
+        static = (embree.scene(base.artifacts["bvh"], vmap_method=method),) + static[1:]
         mesh = parallel.batch_mesh()
-        batch = sweeps._batch_fn(f, len(static), mesh=mesh)
+        batch = sensitivity._batch_fn(f, len(static), mesh=mesh)
         times = []
         for _ in range(2):
             t0 = time.perf_counter()
@@ -331,7 +336,7 @@ def main(argv=None):
     if args.frames < 1 or args.members < 0:
         print("--frames must be >= 1 and --members >= 0", file=sys.stderr)
         return 2
-    chunk = args.chunk or raycast.default_chunk_size()
+    chunk = args.chunk or caster.default_chunk_size()
     print(
         f"jax {jax.__version__} on {jax.default_backend()} ({jax.devices()[0].device_kind}); "
         f"lanes {chunk}",

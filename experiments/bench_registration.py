@@ -1,4 +1,4 @@
-"""Benchmark scan-to-model registration (skylight_jax.registration).
+"""Benchmark scan-to-model registration (skylight_jax.localization.registration).
 
 Registers 128 x 128 rover LIDAR scans of the small scene, each perturbed by a known rigid error
 (0.5 m and 2 degrees about the sensor), against a reference built from true-mesh samples, and
@@ -20,8 +20,10 @@ import jax.numpy as jnp
 import numpy as np
 import trimesh
 
-from skylight_jax import raycast, registration, sensors
-from skylight_jax.scene import SceneConfig, make_scene
+from skylight_jax.localization import registration
+from skylight_jax.raycast import caster
+from skylight_jax.scene.generate import SceneConfig, make_scene
+from skylight_jax.sensing import sensors
 
 
 def _rot(rv):
@@ -31,7 +33,7 @@ def _rot(rv):
 def make_batch(n_scans: int, seed: int = 0):
     """Rim poses looking across the pit, their scans, known perturbations and a reference."""
     scene = make_scene(SceneConfig.small())
-    bvh = raycast.build_bvh(scene.mesh.vertices, scene.mesh.faces)
+    bvh = caster.build_bvh(scene.mesh.vertices, scene.mesh.faces)
     rng = np.random.default_rng(seed)
     ang = rng.uniform(0, 2 * np.pi, n_scans)
     rad = rng.uniform(14.0, 20.0, n_scans)

@@ -19,8 +19,8 @@ import time
 import numpy as np
 import trimesh
 
-from skylight_jax.scene import SceneConfig, make_scene
-from skylight_jax.truth import default_grid, voxelize_surface
+from skylight_jax.scene.generate import SceneConfig, make_scene
+from skylight_jax.voxels.truth import default_grid, voxelize_surface
 
 
 def peak_mb() -> float:

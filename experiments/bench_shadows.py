@@ -7,7 +7,7 @@ the 100 m target area, and 64 suns at 1-15 deg elevation around the compass:
 
 * model: `illumination.model_shadow_map` (the voxel traversal kernel, one call, all suns);
   the first call includes the compile, timed apart;
-* truth: `illumination.truth_shadow_map` through `raycast.cast_rays` with backend "auto"
+* truth: `illumination.truth_shadow_map` through `caster.cast_rays` with backend "auto"
   (Embree on the CPU when installed), the same rays, in the same run.
 
 Also printed: the mismatch of the ground-truth voxels against the truth (clipped to the grid)
@@ -41,16 +41,19 @@ def main() -> None:
 
     import jax
 
-    from skylight_jax import experiment, hazards, illumination, raycast, truth
-    from skylight_jax.scene import make_scene
+    from skylight_jax.experiment import runner
+    from skylight_jax.raycast import caster
+    from skylight_jax.scene.generate import make_scene
+    from skylight_jax.terrain import hazards, illumination
+    from skylight_jax.voxels import truth
 
     t0 = time.perf_counter()
-    cfg = experiment.preset("paper")
+    cfg = runner.preset("paper")
     scene = make_scene(cfg.scene)
     grid, gt = truth.ground_truth(scene, voxel_size=0.5)
     frame = hazards.MapFrame.from_grid(grid)
     height, _ = hazards.surface_from_scene(scene, frame)
-    bvh = raycast.build_bvh(scene.mesh.vertices, scene.mesh.faces)
+    bvh = caster.build_bvh(scene.mesh.vertices, scene.mesh.faces)
     pts = illumination.cell_points(height, frame, args.offset)
     setup = time.perf_counter() - t0
     rng = np.random.default_rng(0)
@@ -70,7 +73,7 @@ def main() -> None:
         model_map = illumination.model_shadow_map(gt, grid, pts, suns, offset=args.offset)
         model_s.append(time.perf_counter() - t)
 
-    backend = raycast.resolve_backend("auto")
+    backend = caster.resolve_backend("auto")
     truth_s = []
     for _ in range(1 + args.repeats):
         t = time.perf_counter()

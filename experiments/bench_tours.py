@@ -1,4 +1,4 @@
-"""Benchmark of the open-tour optimizer (`skylight_jax.tours`) against fast-tsp.
+"""Benchmark of the open-tour optimizer (`skylight_jax.planning.tours`) against fast-tsp.
 
 For n in (20, 60, 100, 200) random points (uniform in a 100 m square, 6 Gaussian clusters,
 and uniform outside a 15 m keep-out disk with tangent-arc path lengths), a few seeds each,
@@ -24,7 +24,8 @@ import time
 import jax
 import numpy as np
 
-from skylight_jax import paths, tours
+from skylight_jax.planning import tours
+from skylight_jax.terrain import paths
 
 
 def _euclid(pts: np.ndarray) -> np.ndarray:

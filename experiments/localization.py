@@ -31,9 +31,13 @@ import time
 import jax
 import numpy as np
 
-from skylight_jax import accuracy, noise, raycast, registration, scenarios, voxels
-from skylight_jax.scene import SceneConfig, make_scene
-from skylight_jax.truth import default_grid, voxelize_surface
+from skylight_jax.experiment import scenarios
+from skylight_jax.localization import accuracy, registration
+from skylight_jax.raycast import caster
+from skylight_jax.scene.generate import SceneConfig, make_scene
+from skylight_jax.sensing import noise
+from skylight_jax.voxels import traversal
+from skylight_jax.voxels.truth import default_grid, voxelize_surface
 
 DEFAULT_DRIFTS = (0.0, 0.01, 0.02, 0.05, 0.1)
 
@@ -74,7 +78,7 @@ def _metrics(scene, grid, truth, model, rover_points, rover_valid, true_origins,
     surf = accuracy.surface_error(flat_p[idx], scene.mesh.vertices, scene.mesh.faces,
                                   max_dist=3.0)
     pose = accuracy.pose_error_stats(true_origins, est_origins)
-    return dict(coverage=float(voxels.coverage(model, truth)),
+    return dict(coverage=float(traversal.coverage(model, truth)),
                 false_occupied=accuracy.false_occupied_rate(model, truth),
                 surf_mean=surf.mean, surf_p95=surf.p95, surf_beyond=surf.beyond,
                 pose_mean=pose.pos_mean, pose_p95=pose.pos_p95, pose_final=pose.pos_final)
@@ -83,7 +87,7 @@ def _metrics(scene, grid, truth, model, rover_points, rover_valid, true_origins,
 def run(drifts, seeds, out: pathlib.Path, n_surface: int = 20_000):
     t_start = time.perf_counter()
     scene = make_scene(SceneConfig.small())
-    bvh = raycast.build_bvh(scene.mesh.vertices, scene.mesh.faces)
+    bvh = caster.build_bvh(scene.mesh.vertices, scene.mesh.faces)
     grid = default_grid(scene, 1.0)
     truth = voxelize_surface(scene.mesh, grid)
     cfg = scenarios.ScenarioConfig.small()
@@ -129,7 +133,7 @@ def run(drifts, seeds, out: pathlib.Path, n_surface: int = 20_000):
                     sources = [(oo.reshape(-1, 3), pp.reshape(-1, 3), v.reshape(-1))]
                     if path_name == "informed":
                         sources.insert(0, lander)
-                    model = np.asarray(voxels.merge(grid, *sources))
+                    model = np.asarray(traversal.merge(grid, *sources))
                     row = dict(path=path_name, drift=drift, seed=seed, mode=mode,
                                path_length_m=res.path_length_m, frames=int(o.shape[0]))
                     row.update(_metrics(scene, grid, truth, model, pp, v, o[:, 0], oo[:, 0],

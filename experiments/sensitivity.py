@@ -5,14 +5,15 @@ all devices.
     python experiments/sensitivity.py [--preset quick] [--param range_std]
         [--values 0,0.05,0.1,0.2,0.5] [--seeds 4] [--out DIR]
 
-Parameters: see skylight_jax.sweeps.BATCH_PARAMS. Multi-host: start the same command on
+Parameters: see skylight_jax.studies.sensitivity.BATCH_PARAMS. Multi-host: start the same command on
 every host with SKYLIGHT_COORDINATOR=host:port, SKYLIGHT_NUM_PROCESSES, SKYLIGHT_PROCESS_ID.
 """
 
 import argparse
 import sys
 
-from skylight_jax import cli, parallel
+from skylight_jax import cli
+from skylight_jax.core import parallel
 
 if __name__ == "__main__":
     parallel.init_distributed()

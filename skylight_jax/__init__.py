@@ -10,33 +10,18 @@ and degrees at the config edge (fields named ``*_deg``).
 
 __version__ = "0.1.0"
 
-from skylight_jax import (  # modules; render.render and render.sun_direction draw images
-    accuracy,
-    driving,
-    export,
-    geodesic,
-    hazards,
-    illumination,
-    noise,
-    registration,
-    render,
-    tours,
+from skylight_jax.experiment.runner import ExperimentConfig, Results, preset, run, write_run
+from skylight_jax.experiment.scenarios import (
+    ScenarioConfig,
+    ScenarioResult,
+    run_all,
+    run_informed,
+    run_lander_only,
+    run_rover_only,
 )
-from skylight_jax.accuracy import false_occupied_rate, pose_error_stats, surface_error
-from skylight_jax.experiment import ExperimentConfig, Results, preset, run, write_run
-from skylight_jax.grid import VoxelGrid
-from skylight_jax.hazards import HazardMap, MapFrame, TerrainConfig
-from skylight_jax.illumination import ShadowConfig
-from skylight_jax.missions import (
-    LanderConfig,
-    NaiveRoverConfig,
-    lander_flyover,
-    naive_rover_path,
-)
-from skylight_jax.noise import NoiseConfig
-from skylight_jax.planning import PlannerConfig, RoverPlan, plan_rover_views
-from skylight_jax.raycast import Bvh, RayHits, build_bvh, cast_rays, trace
-from skylight_jax.registration import (
+from skylight_jax.localization import accuracy, registration
+from skylight_jax.localization.accuracy import false_occupied_rate, pose_error_stats, surface_error
+from skylight_jax.localization.registration import (
     Reference,
     Registration,
     RegistrationConfig,
@@ -47,16 +32,19 @@ from skylight_jax.registration import (
     register_many,
     register_sequence,
 )
-from skylight_jax.scenarios import (
-    ScenarioConfig,
-    ScenarioResult,
-    run_all,
-    run_informed,
-    run_lander_only,
-    run_rover_only,
+from skylight_jax.missions.trajectories import (
+    LanderConfig,
+    NaiveRoverConfig,
+    lander_flyover,
+    naive_rover_path,
 )
-from skylight_jax.scene import Scene, SceneConfig, make_scene
-from skylight_jax.sensors import (
+from skylight_jax.planning import tours
+from skylight_jax.planning.views import PlannerConfig, RoverPlan, plan_rover_views
+from skylight_jax.raycast.caster import Bvh, RayHits, build_bvh, cast_rays, trace
+from skylight_jax.scene.generate import Scene, SceneConfig, make_scene
+from skylight_jax.sensing import noise, render
+from skylight_jax.sensing.noise import NoiseConfig
+from skylight_jax.sensing.sensors import (
     LANDER_CAMERA,
     LANDER_LIDAR,
     ROVER_CAMERA,
@@ -71,9 +59,13 @@ from skylight_jax.sensors import (
     scan,
     scan_many,
 )
-from skylight_jax.sweeps import batch_params, sensitivity
-from skylight_jax.truth import default_grid, ground_truth, voxelize_surface
-from skylight_jax.voxels import (
+from skylight_jax.studies.sensitivity import batch_params, sensitivity
+from skylight_jax.terrain import driving, geodesic, hazards, illumination
+from skylight_jax.terrain.hazards import HazardMap, MapFrame, TerrainConfig
+from skylight_jax.terrain.illumination import ShadowConfig
+from skylight_jax.voxels import export
+from skylight_jax.voxels.grid import VoxelGrid
+from skylight_jax.voxels.traversal import (
     EMPTY,
     OCCUPIED,
     UNSEEN,
@@ -89,6 +81,7 @@ from skylight_jax.voxels import (
     traverse_batch,
     visible_unseen,
 )
+from skylight_jax.voxels.truth import default_grid, ground_truth, voxelize_surface
 
 __all__ = [
     "CameraSpec", "LidarSpec", "LANDER_CAMERA", "LANDER_LIDAR", "ROVER_CAMERA", "ROVER_LIDAR",

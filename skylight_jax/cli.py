@@ -30,8 +30,11 @@ import time
 
 import numpy as np
 
-from skylight_jax import config, experiment, io, missions, outputs, presets, sweeps
-from skylight_jax.errors import ConfigError, OutputExistsError, one_line
+from skylight_jax.core import config, files
+from skylight_jax.core.errors import ConfigError, OutputExistsError, one_line
+from skylight_jax.experiment import outputs, presets, runner
+from skylight_jax.missions import trajectories
+from skylight_jax.studies import sensitivity
 
 PROG = "skylight-jax"
 _PRESET_HELP = " | ".join(presets.PRESETS)
@@ -84,7 +87,7 @@ def _parser() -> argparse.ArgumentParser:
     config_options(v)
     output_options(v, "sensitivity")
     v.add_argument("--param", action="append", required=True, metavar="NAME",
-                   help=f"a batch parameter: {', '.join(sweeps.BATCH_PARAMS)}")
+                   help=f"a batch parameter: {', '.join(sensitivity.BATCH_PARAMS)}")
     v.add_argument("--values", action="append", required=True, metavar="V1,V2,...",
                    help="comma-separated numbers, one --values per --param (negative ones "
                         "too: --values -1,0.1)")
@@ -98,8 +101,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="along-track speeds, m/s (default: %(default)s)")
     t.add_argument("--pass-altitudes", default="60,102,150,200", metavar="H1,H2,...",
                    help="altitudes over the pit centre, m (default: %(default)s)")
-    t.add_argument("--aims", default=",".join(missions.AIM_PATTERNS), metavar="A1,A2,...",
-                   help=f"aim patterns: {', '.join(missions.AIM_PATTERNS)} (default: all)")
+    t.add_argument("--aims", default=",".join(trajectories.AIM_PATTERNS), metavar="A1,A2,...",
+                   help=f"aim patterns: {', '.join(trajectories.AIM_PATTERNS)} (default: all)")
     t.add_argument("--budgets", default="250,500,1000,inf", metavar="B1,B2,...",
                    help="rover path budgets, m; inf: the whole plan (default: %(default)s)")
     t.add_argument("--fixed-descent-rate", action="store_true",
@@ -161,7 +164,7 @@ def _point_name(assign: dict[str, str]) -> str:
 def check_fits(cfg) -> None:
     """Refuses a configuration that cannot fit memory or int32 indices (`resources.check`)
     before anything is staged."""
-    from skylight_jax import resources
+    from skylight_jax.experiment import resources
 
     resources.check(cfg)
 
@@ -179,8 +182,8 @@ def _keys(args) -> int:
 def _run(args) -> int:
     cfg = presets.resolve(args.preset, args.config, args.sets)
     check_fits(cfg)
-    with io.staged_dir(args.out, overwrite=args.overwrite, kind="run") as stage:
-        results = experiment.run(cfg, progress=not args.quiet)
+    with files.staged_dir(args.out, overwrite=args.overwrite, kind="run") as stage:
+        results = runner.run(cfg, progress=not args.quiet)
         outputs.write_run(results, stage=stage)
     print(results.table_markdown())
     print(f"\nrun directory: {args.out}  (results.json, table.md, figures/, models/)")
@@ -188,7 +191,7 @@ def _run(args) -> int:
 
 
 def _sweep(args) -> int:
-    from skylight_jax import parallel
+    from skylight_jax.core import parallel
 
     parallel.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
     table = outer_sweep(_grid(args), args.out, preset=args.preset, config_files=args.config,
@@ -199,7 +202,7 @@ def _sweep(args) -> int:
 
 
 def _sensitivity(args) -> int:
-    from skylight_jax import parallel
+    from skylight_jax.core import parallel
 
     parallel.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
     cfg = presets.resolve(args.preset, args.config, args.sets)
@@ -221,7 +224,8 @@ def _numbers(option: str, text: str) -> list[float]:
 
 
 def _trade(args) -> int:
-    from skylight_jax import parallel, trade
+    from skylight_jax.core import parallel
+    from skylight_jax.studies import trade
 
     parallel.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
     cfg = presets.resolve(args.preset, args.config, args.sets)
@@ -245,7 +249,7 @@ def _trade(args) -> int:
 
 def _comparable(cfg) -> dict:
     """A config as its run directory's config.json holds it (JSON types)."""
-    return json.loads(json.dumps(io._jsonable(config.to_dict(cfg))))
+    return json.loads(json.dumps(files._jsonable(config.to_dict(cfg))))
 
 
 def _differences(old, new, prefix: str = "") -> list[tuple[str, object, object]]:
@@ -268,7 +272,7 @@ def _resume_plan(out: pathlib.Path, names, cfgs, overwrite: bool) -> list[bool]:
         if not pdir.exists() or (pdir.is_dir() and not any(pdir.iterdir())):
             resume.append(False)
             continue
-        if io.written_kind(pdir) != "run":
+        if files.written_kind(pdir) != "run":
             raise OutputExistsError(
                 f"sweep point directory {str(pdir)!r} holds files skylight-jax did not write; "
                 "move it away or choose a new --out")
@@ -276,7 +280,7 @@ def _resume_plan(out: pathlib.Path, names, cfgs, overwrite: bool) -> list[bool]:
             resume.append(False)
             continue
         try:
-            stored = io.read_json(pdir / "config.json")
+            stored = files.read_json(pdir / "config.json")
         except (OSError, ValueError):
             stored = {"config.json": "<unreadable>"}
         diff = _differences(stored, _comparable(cfg))
@@ -297,7 +301,7 @@ def _resume_plan(out: pathlib.Path, names, cfgs, overwrite: bool) -> list[bool]:
 
 def outer_sweep(grid: dict[str, list], out, *, preset: str = "quick", config_files=(),
                 sets=(), progress: bool = True, overwrite: bool = False) -> str:
-    """Runs `experiment.run` for every point of `grid`; returns the aggregated markdown table.
+    """Runs `runner.run` for every point of `grid`; returns the aggregated markdown table.
 
     grid: config key -> list of values (strings as typed, or numbers); each point's config is
       the preset with `config_files`, `sets` and the point's assignments resolved together
@@ -328,33 +332,33 @@ def outer_sweep(grid: dict[str, list], out, *, preset: str = "quick", config_fil
                             [*sets, *(f"{k}={v}" for k, v in a.items())]) for a in points]
     for cfg in cfgs:
         check_fits(cfg)
-    path = io.check_output_dir(out, overwrite=True, kind="sweep")
+    path = files.check_output_dir(out, overwrite=True, kind="sweep")
     resume = _resume_plan(path, names, cfgs, overwrite) if path.is_dir() else [False] * len(
         names)
-    from skylight_jax import parallel
+    from skylight_jax.core import parallel
 
     # Under jax.distributed: every process checks the directory before process 0 opens it
     # (a half-written marker reads as a foreign directory), every process runs points
     # i % n == its index into it, and process 0 writes the table once all of them exist.
     parallel.barrier("sweep:checked")
     if parallel.is_first_process():
-        path, _ = io.open_dir(out, kind="sweep")
-        io.write_json(path / "sweep.json", {
+        path, _ = files.open_dir(out, kind="sweep")
+        files.write_json(path / "sweep.json", {
             "grid": grid, "preset": preset, "config_files": [str(f) for f in config_files],
             "sets": list(sets), "base": config.to_dict(base),
             "points": dict(zip(names, points, strict=True))})
     parallel.barrier("sweep:opened")
     for i in parallel.process_share(len(points)):
         if not resume[i]:
-            with io.staged_dir(path / "points" / names[i], overwrite=True, kind="run") as stage:
-                outputs.write_run(experiment.run(cfgs[i], progress=progress), stage=stage)
+            with files.staged_dir(path / "points" / names[i], overwrite=True, kind="run") as stage:
+                outputs.write_run(runner.run(cfgs[i], progress=progress), stage=stage)
     parallel.barrier("sweep:points")
-    rows = [(assign, io.read_json(path / "points" / name / "results.json"),
+    rows = [(assign, files.read_json(path / "points" / name / "results.json"),
              "resumed" if reuse else "ran")
             for assign, name, reuse in zip(points, names, resume, strict=True)]
     table = _sweep_table(rows)
     if parallel.is_first_process():
-        io.write_atomic(path / "table.md", table + "\n")
+        files.write_atomic(path / "table.md", table + "\n")
         _sweep_figure(rows, list(grid)[0], path / "figures" / "sweep.png")
     parallel.barrier("sweep:written")
     return table
@@ -377,7 +381,7 @@ def _sweep_table(rows) -> str:
 
 
 def _sweep_figure(rows, key, path):
-    from skylight_jax import plots
+    from skylight_jax.experiment import plots
 
     try:
         xs = [float(a[key]) for a, _, _ in rows]
@@ -399,12 +403,12 @@ def sensitivity_cli(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=T
     written atomically to the sensitivity directory `out` (checked before the base run)."""
     import jax
 
-    from skylight_jax import plots
+    from skylight_jax.experiment import plots
 
     for name in grid:
-        if name not in sweeps.BATCH_PARAMS:
+        if name not in sensitivity.BATCH_PARAMS:
             raise ConfigError(f"unknown sensitivity parameter {name!r}; allowed: "
-                              f"{', '.join(sweeps.BATCH_PARAMS)}")
+                              f"{', '.join(sensitivity.BATCH_PARAMS)}")
     if not (isinstance(seeds, int) and seeds >= 1):
         raise ConfigError(f"--seeds must be an integer >= 1, got {seeds!r}")
     points = _grid_points(grid)
@@ -420,12 +424,12 @@ def sensitivity_cli(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=T
             seed_col.append(s)
     if "seed" not in cols:
         cols["seed"] = seed_col
-    params = sweeps.batch_params(len(seed_col), **{k: np.asarray(v) for k, v in cols.items()})
+    params = sensitivity.batch_params(len(seed_col), **{k: np.asarray(v) for k, v in cols.items()})
     check_fits(cfg)
-    with io.staged_dir(out, overwrite=overwrite, kind="sensitivity") as stage:
-        base = experiment.run(cfg, progress=progress)
+    with files.staged_dir(out, overwrite=overwrite, kind="sensitivity") as stage:
+        base = runner.run(cfg, progress=progress)
         t0 = time.perf_counter()
-        res = sweeps.sensitivity(base, params)
+        res = sensitivity.sensitivity(base, params)
         wall = time.perf_counter() - t0
         keys = list(grid)
         head = keys + ["seeds", "lander cov %", "rover cov %", "combined cov %",
@@ -445,11 +449,11 @@ def sensitivity_cli(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=T
         table = "\n".join(lines)
         table += (f"\n\n{len(seed_col)} members in one vmapped call over "
                   f"{len(jax.devices())} device(s): {wall:.1f} s")
-        io.write_json(stage / "sensitivity.json", {
+        files.write_json(stage / "sensitivity.json", {
             "grid": grid, "seeds": seeds, "members": {k: v.tolist() for k, v in res.items()},
             "params": {k: v.tolist() for k, v in params.items()}, "summary": summary,
             "batch_wall_s": wall, "base": base.summary})
-        io.write_atomic(stage / "table.md", table + "\n")
+        files.write_atomic(stage / "table.md", table + "\n")
         xk = keys[0]
         xs = [r[xk] for r in summary]
         order = np.argsort(xs)
@@ -511,7 +515,7 @@ def main(argv=None) -> int:
     argv = normalize_argv(list(sys.argv[1:] if argv is None else argv))
     with _sigterm_as_interrupt():
         try:
-            from skylight_jax import parallel
+            from skylight_jax.core import parallel
 
             parallel.use_host_cores()  # every CPU core a JAX device (carving, sweeps)
             return _main(argv)

@@ -16,16 +16,16 @@ TINY = ["lander_lidar.resolution=24", "rover_lidar.resolution=16",
 
 
 def tiny_config(*extra):
-    from skylight_jax import experiment
+    from skylight_jax.experiment import runner
 
-    cfg = experiment.preset("small")
+    cfg = runner.preset("small")
     for s in TINY + list(extra):
-        cfg = experiment.apply_set(cfg, s)
+        cfg = runner.apply_set(cfg, s)
     return cfg
 
 
 @pytest.fixture(scope="session")
 def tiny_results():
-    from skylight_jax import experiment
+    from skylight_jax.experiment import runner
 
-    return experiment.run(tiny_config(), progress=False)
+    return runner.run(tiny_config(), progress=False)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from skylight_jax import accuracy
-from skylight_jax.sensors import make_pose
+from skylight_jax.localization import accuracy
+from skylight_jax.sensing.sensors import make_pose
 
 
 def _dilate_loop(mask):

@@ -6,7 +6,7 @@ import inspect
 import pytest
 
 import skylight_jax as sj
-from skylight_jax import noise
+from skylight_jax.sensing import noise
 
 
 def test_all_names_resolve():

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from skylight_jax import checks
-from skylight_jax.errors import ConfigError
+from skylight_jax.core import checks
+from skylight_jax.core.errors import ConfigError
 
 
 @pytest.mark.parametrize("value,kw,message", [
@@ -41,7 +41,7 @@ def test_choice():
 
 
 def test_derived_lists_the_nested_none_fields_with_their_values():
-    from skylight_jax import presets
+    from skylight_jax.experiment import presets
 
     cfg = presets.apply_set(presets.preset("paper"), "scene.terrain_size=200")
     d = checks.derived(cfg)
@@ -54,12 +54,12 @@ def test_derived_lists_the_nested_none_fields_with_their_values():
 
 
 def test_noise_bounds_are_shared_by_the_noise_config_and_the_sensitivity_batch():
-    from skylight_jax import sweeps
-    from skylight_jax.noise import NoiseConfig
+    from skylight_jax.sensing.noise import NoiseConfig
+    from skylight_jax.studies import sensitivity
 
     for name, (lo, hi, unit) in checks.NOISE_BOUNDS.items():
         NoiseConfig(**{name: hi})
         with pytest.raises(ConfigError, match=f"NoiseConfig.{name} must be in"):
             NoiseConfig(**{name: hi * 1.5 + 1})
-        if name in sweeps.BATCH_PARAMS:
-            assert sweeps.BATCH_PARAMS[name][:3] == (lo, hi, unit)
+        if name in sensitivity.BATCH_PARAMS:
+            assert sensitivity.BATCH_PARAMS[name][:3] == (lo, hi, unit)

@@ -9,7 +9,8 @@ import sys
 import pytest
 from conftest import TINY
 
-from skylight_jax import cli, io
+from skylight_jax import cli
+from skylight_jax.core import files
 
 
 def _sets(*extra):
@@ -127,13 +128,13 @@ def test_sweep_directory_guarded(tmp_path, capsys):
     run.mkdir()
     (run / "results.json").write_text("{}")
     (run / "config.json").write_text("{}")
-    io.write_marker(run, "run")
+    files.write_marker(run, "run")
     assert cli.main([*args, "--out", str(run), "--overwrite"]) == 2
     assert "is a skylight-jax run directory, not a sweep directory" in capsys.readouterr().err
     # a point directory holding a user's file stops the sweep before it runs anything
     sweep = tmp_path / "sweep"
-    io.open_dir(sweep, "sweep")
-    io.write_json(sweep / "sweep.json", {})
+    files.open_dir(sweep, "sweep")
+    files.write_json(sweep / "sweep.json", {})
     (sweep / "points" / "seed=1").mkdir(parents=True)
     (sweep / "points" / "seed=1" / "mine.txt").write_text("keep")
     assert cli.main([*args, "--out", str(sweep), "--overwrite"]) == 2
@@ -162,8 +163,8 @@ def test_sensitivity_command_writes_a_marked_directory(tmp_path, capsys):
             "range_std", "--values", "0,0.2", "--out", str(out)]
     assert cli.main(args) == 0
     assert "2 members in one vmapped call" in capsys.readouterr().out
-    assert io.written_kind(out) == "sensitivity"
-    summary = io.read_json(out / "sensitivity.json")["summary"]
+    assert files.written_kind(out) == "sensitivity"
+    summary = files.read_json(out / "sensitivity.json")["summary"]
     assert [row["range_std"] for row in summary] == [0.0, 0.2]
     assert cli.main(args) == 2  # exists: refused before the base run
     assert "--overwrite" in capsys.readouterr().err

@@ -6,9 +6,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from skylight_jax import planning, scenarios, voxels
-from skylight_jax.errors import ConfigError
-from skylight_jax.evaluation import budget_curve
+from skylight_jax.core.errors import ConfigError
+from skylight_jax.experiment import scenarios
+from skylight_jax.experiment.evaluation import budget_curve
+from skylight_jax.planning import views
+from skylight_jax.voxels import traversal
 
 
 @pytest.fixture(scope="module")
@@ -41,14 +43,14 @@ def closed_run(world):
 
 
 def _occupied_truth(model, truth):
-    return int(np.sum((np.asarray(model) == voxels.OCCUPIED) & truth))
+    return int(np.sum((np.asarray(model) == traversal.OCCUPIED) & truth))
 
 
 def _plan(world, cfg, observe=None):
     scene, bvh, grid, _, lander, _ = world
     if observe is None and cfg.planner.mode == "closed":
         observe = scenarios._observer(scene, bvh, cfg)
-    return planning.plan_rover_views(lander.model, grid, scene,
+    return views.plan_rover_views(lander.model, grid, scene,
                                      lander.mission["lander"].landing_site[:2], cfg.planner,
                                      spec=cfg.rover_lidar, rover=cfg.rover, observe=observe)
 
@@ -59,20 +61,20 @@ def test_closed_loop_with_a_perfect_prediction_is_the_open_loop(world):
     choices, in order, with the same views."""
     _, _, grid, _, lander, _ = world
     cfg = _cfg(world, mode="closed")
-    spec = planning.scoring_spec(cfg.rover_lidar, cfg.planner)
+    spec = views.scoring_spec(cfg.rover_lidar, cfg.planner)
     copy = np.array(lander.model)
     far = np.asarray(grid.origin, np.float32) - 100.0  # outside the grid: carves nothing
 
     def perfect(poses):
         k = len(poses.pan)  # padded to one shape, so score_views compiles once
         pad = type(poses)(*(np.asarray(x)[np.minimum(np.arange(16), k - 1)] for x in poses))
-        ids = np.asarray(planning.score_views(copy, pad, grid=grid, spec=spec))[:k]
+        ids = np.asarray(views.score_views(copy, pad, grid=grid, spec=spec))[:k]
         ids = ids.reshape(-1)
         pts = np.tile(far, (len(ids), 1))
         ok = ids >= 0
         ijk = np.stack(np.unravel_index(ids[ok], grid.shape), 1)
         pts[ok] = np.asarray(grid.origin) + (ijk + 0.5) * grid.voxel_size
-        copy.reshape(-1)[ids[ok]] = voxels.OCCUPIED
+        copy.reshape(-1)[ids[ok]] = traversal.OCCUPIED
         return pts.copy(), pts, ok
 
     plan = _plan(world, cfg, perfect)
@@ -100,12 +102,12 @@ def test_the_bound_is_exact_and_bounds_every_plan(tiny_results, world, open_plan
     bound = tiny_results.artifacts["oracle"]
     # Against carving every candidate view with the lander's scans (exact counts).
     p, v = len(open_plan.plan.candidates), cfg.planner.n_views
-    poses = planning.candidate_poses(open_plan.plan.candidates, cfg.planner)
+    poses = views.candidate_poses(open_plan.plan.candidates, cfg.planner)
     flat = type(poses)(*(np.asarray(x).reshape((p * v,) + np.shape(x)[2:]) for x in poses))
     every = scenarios.scan_frames(bvh, flat, cfg.rover_lidar)
-    model = np.asarray(voxels.merge(grid, lander.scans, every))
+    model = np.asarray(traversal.merge(grid, lander.scans, every))
     assert bound["truth_voxels_seen"] == _occupied_truth(model, truth)
-    assert bound["coverage"] == pytest.approx(voxels.coverage(model, truth), abs=1e-7)
+    assert bound["coverage"] == pytest.approx(traversal.coverage(model, truth), abs=1e-7)
     assert bound["n_views"] == p * v
     for res in (lander, open_plan, closed_run):
         assert _occupied_truth(res.model, truth) <= bound["truth_voxels_seen"]
@@ -137,7 +139,7 @@ def test_a_budget_is_never_exceeded(world, open_plan, mode):
 
 
 def test_closed_loop_on_terrain_executed_within_a_budget(world, open_plan):
-    from skylight_jax import hazards
+    from skylight_jax.terrain import hazards
 
     budget = 0.5 * open_plan.plan.path_length_m
     cfg = _cfg(world, hazards.TerrainConfig(execute=True), mode="closed", distance="terrain",
@@ -152,21 +154,21 @@ def test_closed_loop_on_terrain_executed_within_a_budget(world, open_plan):
                                          ("max_path_m", -1.0), ("oracle", "yes")])
 def test_bad_planner_values_are_one_line_config_errors(field, value):
     with pytest.raises(ConfigError) as e:
-        planning.PlannerConfig(**{field: value})
+        views.PlannerConfig(**{field: value})
     msg = str(e.value)
     assert "\n" not in msg and f"PlannerConfig.{field}" in msg
 
 
 def test_scoring_model_marks_surface_neighbours_unknown():
-    e, o, u = voxels.EMPTY, voxels.OCCUPIED, voxels.UNSEEN
+    e, o, u = traversal.EMPTY, traversal.OCCUPIED, traversal.UNSEEN
     model = np.full((4, 3, 2), e, np.uint8)
     model[1, 1, 0] = o
     model[3, 0, 1] = u
-    cfg = planning.PlannerConfig(surface_unknown=True)
-    out = planning.scoring_model(model, cfg)
+    cfg = views.PlannerConfig(surface_unknown=True)
+    out = views.scoring_model(model, cfg)
     want = model.copy()
     for ijk in ((0, 1, 0), (2, 1, 0), (1, 0, 0), (1, 2, 0)):  # x / y neighbours, same layer
         want[ijk] = u
     np.testing.assert_array_equal(out, want)
-    np.testing.assert_array_equal(planning.scoring_model(model, planning.PlannerConfig()),
+    np.testing.assert_array_equal(views.scoring_model(model, views.PlannerConfig()),
                                   model)

@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from skylight_jax import config, io
+from skylight_jax.core import config, files
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,28 +84,28 @@ def test_load_toml_and_json(tmp_path):
 
 def test_staged_dir_leaves_nothing_on_failure(tmp_path):
     out = tmp_path / "run"
-    with pytest.raises(KeyboardInterrupt), io.staged_dir(out) as stage:
-        io.write_json(stage / "results.json", {"a": 1})
+    with pytest.raises(KeyboardInterrupt), files.staged_dir(out) as stage:
+        files.write_json(stage / "results.json", {"a": 1})
         raise KeyboardInterrupt
     assert not out.exists()
     assert list(tmp_path.iterdir()) == []
 
 
 def _fake_run(stage, value):
-    io.write_json(stage / "results.json", {"a": value})
-    io.write_json(stage / "config.json", {})
+    files.write_json(stage / "results.json", {"a": value})
+    files.write_json(stage / "config.json", {})
 
 
 def test_staged_dir_refuses_then_overwrites(tmp_path):
     out = tmp_path / "run"
-    with io.staged_dir(out) as stage:
+    with files.staged_dir(out) as stage:
         _fake_run(stage, 1)
-    assert io.written_kind(out) == "run"
-    with pytest.raises(io.OutputExistsError, match="--overwrite"), io.staged_dir(out):
+    assert files.written_kind(out) == "run"
+    with pytest.raises(files.OutputExistsError, match="--overwrite"), files.staged_dir(out):
         pass
-    with io.staged_dir(out, overwrite=True) as stage:
+    with files.staged_dir(out, overwrite=True) as stage:
         _fake_run(stage, 2)
-    assert io.read_json(out / "results.json") == {"a": 2}
+    assert files.read_json(out / "results.json") == {"a": 2}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
 
 
@@ -114,27 +114,27 @@ def test_overwrite_replaces_only_what_this_program_wrote(tmp_path):
     user.mkdir()
     (user / "important.txt").write_text("keep")
     for overwrite in (False, True):
-        with pytest.raises(io.OutputExistsError, match="did not write"), \
-                io.staged_dir(user, overwrite=overwrite):
+        with pytest.raises(files.OutputExistsError, match="did not write"), \
+                files.staged_dir(user, overwrite=overwrite):
             pytest.fail("the block must not run")
     assert (user / "important.txt").read_text() == "keep"
     # a marker alone does not make a run: its files must be there too
-    io.write_marker(user, "run")
-    with pytest.raises(io.OutputExistsError, match="did not write"):
-        io.check_output_dir(user, overwrite=True)
+    files.write_marker(user, "run")
+    with pytest.raises(files.OutputExistsError, match="did not write"):
+        files.check_output_dir(user, overwrite=True)
     # a sweep directory is not a run directory
-    sweep, _ = io.open_dir(tmp_path / "sweep", "sweep")
-    io.write_json(sweep / "sweep.json", {})
-    with pytest.raises(io.OutputExistsError, match="sweep directory, not a run directory"):
-        io.check_output_dir(sweep, overwrite=True, kind="run")
-    assert io.open_dir(sweep, "sweep") == (sweep, True)
-    with pytest.raises(io.OutputExistsError, match="did not write"):
-        io.open_dir(user, "sweep")
+    sweep, _ = files.open_dir(tmp_path / "sweep", "sweep")
+    files.write_json(sweep / "sweep.json", {})
+    with pytest.raises(files.OutputExistsError, match="sweep directory, not a run directory"):
+        files.check_output_dir(sweep, overwrite=True, kind="run")
+    assert files.open_dir(sweep, "sweep") == (sweep, True)
+    with pytest.raises(files.OutputExistsError, match="did not write"):
+        files.open_dir(user, "sweep")
     # an empty directory may be used
     (tmp_path / "empty").mkdir()
-    with io.staged_dir(tmp_path / "empty") as stage:
+    with files.staged_dir(tmp_path / "empty") as stage:
         _fake_run(stage, 3)
-    assert io.read_json(tmp_path / "empty" / "results.json") == {"a": 3}
+    assert files.read_json(tmp_path / "empty" / "results.json") == {"a": 3}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "sweep", "user"]
 
 
@@ -146,17 +146,17 @@ def test_never_an_output_directory(out, match, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
     out = str(tmp_path / "home") if out == "~" else out
-    with pytest.raises(io.OutputExistsError, match=match):
-        io.check_output_dir(out, overwrite=True)
+    with pytest.raises(files.OutputExistsError, match=match):
+        files.check_output_dir(out, overwrite=True)
     assert [p.name for p in tmp_path.iterdir()] == ["home"]
 
 
 def test_staged_dir_checks_first_and_removes_the_parents_it_made(tmp_path):
     (tmp_path / "afile").write_text("x")
     with pytest.raises(config.ConfigError, match="cannot be written"), \
-            io.staged_dir(tmp_path / "afile" / "sub"):
+            files.staged_dir(tmp_path / "afile" / "sub"):
         pytest.fail("the block must not run")
-    with pytest.raises(RuntimeError), io.staged_dir(tmp_path / "a" / "b" / "run") as stage:
+    with pytest.raises(RuntimeError), files.staged_dir(tmp_path / "a" / "b" / "run") as stage:
         assert stage.parent == tmp_path / "a" / "b"
         raise RuntimeError
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
@@ -164,13 +164,13 @@ def test_staged_dir_checks_first_and_removes_the_parents_it_made(tmp_path):
 
 def test_something_appearing_during_the_run_is_kept(tmp_path):
     out = tmp_path / "run"
-    with pytest.raises(io.OutputExistsError, match="kept in"), io.staged_dir(out) as stage:
+    with pytest.raises(files.OutputExistsError, match="kept in"), files.staged_dir(out) as stage:
         _fake_run(stage, 1)
         out.mkdir()
         (out / "theirs.txt").write_text("keep")  # another program, mid-run
     assert (out / "theirs.txt").read_text() == "keep"
     (kept,) = tmp_path.glob("run.new-*/run")
-    assert io.read_json(kept / "results.json") == {"a": 1}
+    assert files.read_json(kept / "results.json") == {"a": 1}
     assert not list(tmp_path.glob(".run.*"))
 
 
@@ -179,20 +179,20 @@ def test_modes_honour_the_umask(tmp_path):
 
     old = os.umask(0o027)
     try:
-        io.write_atomic(tmp_path / "a.txt", "x")
-        with io.atomic_path(tmp_path / "b.bin") as tmp, open(tmp, "wb") as f:
+        files.write_atomic(tmp_path / "a.txt", "x")
+        with files.atomic_path(tmp_path / "b.bin") as tmp, open(tmp, "wb") as f:
             f.write(b"y")
-        with io.staged_dir(tmp_path / "run") as stage:
+        with files.staged_dir(tmp_path / "run") as stage:
             _fake_run(stage, 1)
     finally:
         os.umask(old)
     mode = lambda p: stat.S_IMODE(p.stat().st_mode)  # noqa: E731
     assert mode(tmp_path / "a.txt") == mode(tmp_path / "b.bin") == 0o640
-    assert mode(tmp_path / "run") == 0o750 and mode(tmp_path / "run" / io.MARKER) == 0o640
+    assert mode(tmp_path / "run") == 0o750 and mode(tmp_path / "run" / files.MARKER) == 0o640
 
 
 def test_write_run_takes_out_or_stage():
-    from skylight_jax import outputs
+    from skylight_jax.experiment import outputs
 
     with pytest.raises(TypeError, match="exactly one"):
         outputs.write_run(None)
@@ -203,7 +203,7 @@ def test_write_run_takes_out_or_stage():
 def test_resolve_merges_everything_then_validates_once(tmp_path):
     import itertools
 
-    from skylight_jax import presets
+    from skylight_jax.experiment import presets
 
     sets = ["scene.pit_radius=45", "scene.pit_undercut=15", "scene.target_size=150"]
     with pytest.raises(config.ConfigError, match="pit_radius"):  # one at a time: refused
@@ -244,8 +244,9 @@ def test_top_level_must_be_a_table(tmp_path):
 def test_write_json_handles_arrays_and_inf(tmp_path):
     import numpy as np
 
-    io.write_json(tmp_path / "x.json", {"a": np.arange(3), "b": float("inf"), "c": np.float32(2)})
-    assert io.read_json(tmp_path / "x.json") == {"a": [0, 1, 2], "b": None, "c": 2.0}
+    files.write_json(tmp_path / "x.json",
+                     {"a": np.arange(3), "b": float("inf"), "c": np.float32(2)})
+    assert files.read_json(tmp_path / "x.json") == {"a": [0, 1, 2], "b": None, "c": 2.0}
 
 
 def test_a_parent_made_meanwhile_by_another_process_is_used(tmp_path, monkeypatch):
@@ -253,7 +254,7 @@ def test_a_parent_made_meanwhile_by_another_process_is_used(tmp_path, monkeypatc
     race uses it (not an error) and does not count it as its own to remove."""
     import pathlib
 
-    from skylight_jax import io
+    from skylight_jax.core import files
 
     real = pathlib.Path.mkdir
     target = tmp_path / "sweep" / "points"
@@ -264,9 +265,9 @@ def test_a_parent_made_meanwhile_by_another_process_is_used(tmp_path, monkeypatc
         return real(self, *a, **kw)
 
     monkeypatch.setattr(pathlib.Path, "mkdir", racing)
-    created = io._make_parents(target)
+    created = files._make_parents(target)
     assert target.is_dir() and created == [tmp_path / "sweep"]
     monkeypatch.undo()
-    with io.staged_dir(tmp_path / "other" / "points" / "p", kind="run") as stage:
+    with files.staged_dir(tmp_path / "other" / "points" / "p", kind="run") as stage:
         (stage / "x").write_text("1")
     assert (tmp_path / "other" / "points" / "p" / "x").read_text() == "1"

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from skylight_jax import driving, hazards
-from skylight_jax.errors import ConfigError
+from skylight_jax.core.errors import ConfigError
+from skylight_jax.terrain import driving, hazards
 
 CFG = hazards.TerrainConfig(detection_range_m=4.0, snap_radius_m=1.5)
 FRAME = hazards.MapFrame(x0=0.25, y0=0.25, cell=0.5, nx=48, ny=48)
@@ -110,8 +110,9 @@ def test_hazard_cells_crossed_counts_a_straight_leg_through_a_wall():
 def rocky():
     """A small scene at 0.5 m with many rocks, its true hazard map, and a drive across it
     from an all-unknown prior (the naive rover's situation)."""
-    from skylight_jax import paths, truth
-    from skylight_jax.scene import SceneConfig, make_scene
+    from skylight_jax.scene.generate import SceneConfig, make_scene
+    from skylight_jax.terrain import paths
+    from skylight_jax.voxels import truth
 
     scene = make_scene(SceneConfig.small(spacing=0.5, rock_density=0.08, seed=3))
     grid = truth.default_grid(scene, 0.5)

@@ -12,10 +12,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from skylight_jax import execution, planning, sensors
-from skylight_jax import voxels as V
-from skylight_jax.errors import ConfigError
-from skylight_jax.grid import VoxelGrid
+from skylight_jax.core import execution
+from skylight_jax.core.errors import ConfigError
+from skylight_jax.planning import views as planning
+from skylight_jax.sensing import sensors
+from skylight_jax.voxels import traversal as V
+from skylight_jax.voxels.grid import VoxelGrid
 
 GRID = VoxelGrid((-1.0, -2.0, 0.5), 0.5, (6, 7, 5))
 _AFFINITY = hasattr(os, "sched_setaffinity") and len(os.sched_getaffinity(0)) >= 2

@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 from conftest import tiny_config
 
-from skylight_jax import experiment
-from skylight_jax.config import ConfigError
+from skylight_jax.core.config import ConfigError
+from skylight_jax.experiment import runner
 
 
 @pytest.fixture(scope="session")
 def tiny_run_dir(tiny_results, tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "tiny"
-    experiment.write_run(tiny_results, out)
+    runner.write_run(tiny_results, out)
     return out
 
 
@@ -30,7 +30,7 @@ def test_results_schema(tiny_run_dir):
     cfg = json.loads((tiny_run_dir / "config.json").read_text())
     assert cfg["name"] == "small"
     # the lander's fuel: the run's own lander, g T + v + w (section 3.2's constant-velocity model)
-    lander = experiment.config_from_dict(cfg).lander
+    lander = runner.config_from_dict(cfg).lander
     t = lander.start_altitude_m / lander.descent_speed_mps
     assert sc["lander"]["delta_v_mps"] == pytest.approx(
         1.62 * t + lander.along_track_speed_mps + lander.descent_speed_mps, rel=1e-9)
@@ -52,13 +52,13 @@ def test_run_dir_has_table_figures_models(tiny_run_dir):
 
 
 def test_results_round_trip(tiny_results, tiny_run_dir):
-    loaded = experiment.Results.load(tiny_run_dir)
+    loaded = runner.Results.load(tiny_run_dir)
     assert loaded.config == tiny_results.config
     assert loaded.scenarios["combined"]["coverage"] == pytest.approx(
         tiny_results.scenarios["combined"]["coverage"])
     np.testing.assert_array_equal(loaded.artifacts["model_combined"],
                                   np.asarray(tiny_results.artifacts["combined"].model))
-    again = experiment.Results.from_json(tiny_results.to_json())
+    again = runner.Results.from_json(tiny_results.to_json())
     assert again.summary["scenarios"] == json.loads(tiny_results.to_json())["scenarios"]
 
 
@@ -77,7 +77,7 @@ def test_coverage_curves_end_at_the_scenario_coverage(tiny_results):
 
 def test_coverage_curve_against_prefix_occupancy(tiny_results):
     """The first-frame bookkeeping equals binning each prefix's points from scratch."""
-    from skylight_jax import voxels
+    from skylight_jax.voxels import traversal
 
     art = tiny_results.artifacts
     grid, truth, rover = art["grid"], art["truth"], art["rover"]
@@ -85,30 +85,30 @@ def test_coverage_curve_against_prefix_occupancy(tiny_results):
     n = tiny_results.config.rover_lidar.n_rays
     m = len(v) // n
     lengths = np.arange(1, m + 1, dtype=float)
-    _, cov = experiment.coverage_curve(grid, truth, p, v, np.arange(len(v)) // n, lengths)
+    _, cov = runner.coverage_curve(grid, truth, p, v, np.arange(len(v)) // n, lengths)
     for k in (1, m // 2, m):
-        occ = np.asarray(voxels.occupancy(grid, p[:k * n], v[:k * n]))
-        assert cov[k] == pytest.approx(voxels.coverage(occ, truth), abs=1e-6)
+        occ = np.asarray(traversal.occupancy(grid, p[:k * n], v[:k * n]))
+        assert cov[k] == pytest.approx(traversal.coverage(occ, truth), abs=1e-6)
 
 
 def test_same_config_same_results(tiny_results):
-    again = experiment.run(tiny_config(), progress=False)
+    again = runner.run(tiny_config(), progress=False)
     for name in ("lander", "rover", "combined"):
         assert again.scenarios[name]["coverage"] == tiny_results.scenarios[name]["coverage"]
 
 
 def test_presets_and_errors():
-    assert experiment.preset("paper") == experiment.ExperimentConfig()
-    assert experiment.preset("quick").voxel_size == 1.0
+    assert runner.preset("paper") == runner.ExperimentConfig()
+    assert runner.preset("quick").voxel_size == 1.0
     with pytest.raises(ConfigError,
                        match="unknown preset 'fast'; allowed: mission, paper, polar, quick, small"):
-        experiment.preset("fast")
+        runner.preset("fast")
     with pytest.raises(ValueError, match="voxel_size must be in"):
-        experiment.apply_set(experiment.preset("paper"), "voxel_size=0")
+        runner.apply_set(runner.preset("paper"), "voxel_size=0")
     # The keep-out width is the rover's alone (planner.keepout_width_m is not a key).
     with pytest.raises(ConfigError, match="unknown config key 'planner.keepout_width_m'"):
-        experiment.apply_set(experiment.preset("paper"), "planner.keepout_width_m=3")
-    assert experiment.apply_set(experiment.preset("paper"),
+        runner.apply_set(runner.preset("paper"), "planner.keepout_width_m=3")
+    assert runner.apply_set(runner.preset("paper"),
                                 "rover.keepout_width_m=3").rover.keepout_width_m == 3.0
 
 
@@ -134,7 +134,7 @@ def test_shadow_record(tiny_results):
 
 
 def test_shadow_config_errors():
-    from skylight_jax import illumination
+    from skylight_jax.terrain import illumination
 
     for kw, word in ((dict(elevations_deg=(0.0,)), "elevations_deg"),
                      (dict(elevations_deg=(float("nan"),)), "elevations_deg"),
@@ -144,7 +144,7 @@ def test_shadow_config_errors():
         with pytest.raises(ConfigError, match=word):
             illumination.ShadowConfig(**kw)
     with pytest.raises(ConfigError, match="shadows.elevations_deg|elevations_deg"):
-        experiment.apply_set(tiny_config(), "shadows.elevations_deg=[-1]")
+        runner.apply_set(tiny_config(), "shadows.elevations_deg=[-1]")
 
 
 def test_oracle_mode_and_budget_fields(tiny_results, tiny_run_dir):

@@ -7,9 +7,9 @@ import os
 import numpy as np
 import pytest
 
-from skylight_jax import export
-from skylight_jax import voxels as V
-from skylight_jax.grid import VoxelGrid
+from skylight_jax.voxels import export
+from skylight_jax.voxels import traversal as V
+from skylight_jax.voxels.grid import VoxelGrid
 
 GRID = VoxelGrid((-1.0, -2.0, 0.5), 0.5, (4, 5, 3))
 
@@ -146,7 +146,7 @@ def test_run_models_directory(tmp_path, model):
     import stat
     import types
 
-    from skylight_jax import outputs
+    from skylight_jax.experiment import outputs
 
     truth = model == V.OCCUPIED
     art = {"grid": GRID, "truth": truth}

@@ -18,8 +18,8 @@ import pytest
 from scipy import sparse
 from scipy.sparse import csgraph
 
-from skylight_jax import geodesic, paths
-from skylight_jax.errors import ConfigError
+from skylight_jax.core.errors import ConfigError
+from skylight_jax.terrain import geodesic, paths
 
 NX, NY = 96, 64  # one shape for every map; large enough for a keep-out disk of 20 cells
 CELL = 0.5  # metres, the paper's voxel size

@@ -11,10 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from skylight_jax import checks, hazards, paths, voxels
-from skylight_jax.errors import ConfigError
-from skylight_jax.grid import VoxelGrid
-from skylight_jax.hazards import (
+from skylight_jax.core import checks
+from skylight_jax.core.errors import ConfigError
+from skylight_jax.terrain import hazards, paths
+from skylight_jax.terrain.hazards import (
     FLAG_KEEPOUT,
     FLAG_SLOPE,
     FLAG_STEP,
@@ -23,6 +23,8 @@ from skylight_jax.hazards import (
     MapFrame,
     TerrainConfig,
 )
+from skylight_jax.voxels import traversal
+from skylight_jax.voxels.grid import VoxelGrid
 
 N = 40
 CELL = 0.5
@@ -60,14 +62,14 @@ GRID = VoxelGrid((0.0, 0.0, -2.0), CELL, (N, N, 16))
 
 def _voxelize(height):
     """A voxel model whose surface voxel in each column holds `height` (nan: none)."""
-    model = np.full(GRID.shape, voxels.UNSEEN, np.uint8)
+    model = np.full(GRID.shape, traversal.UNSEEN, np.uint8)
     k = np.floor((height - GRID.origin[2]) / CELL)
     ok = np.isfinite(k)
     i, j = np.nonzero(ok)
     kk = k[ok].astype(int)
-    model[i, j, kk] = voxels.OCCUPIED
+    model[i, j, kk] = traversal.OCCUPIED
     below = np.arange(GRID.shape[2])[None, None, :] < np.where(ok, k, -1)[..., None]
-    model[below & (model == voxels.UNSEEN)] = voxels.OCCUPIED  # the ground beneath
+    model[below & (model == traversal.UNSEEN)] = traversal.OCCUPIED  # the ground beneath
     return model
 
 
@@ -244,7 +246,7 @@ def test_vmap_over_thresholds_equals_separate_calls():
 
 def test_vmap_over_models_equals_separate_calls():
     models = np.stack([_voxelize(_rough_scene_map(s) * 0.3 + 1.0) for s in (4, 5)])
-    models[1, 10:15, 10:20] = voxels.EMPTY  # unknown columns in one of them
+    models[1, 10:15, 10:20] = traversal.EMPTY  # unknown columns in one of them
     center = jnp.asarray(FAR, jnp.float32)
 
     def one(model):
@@ -272,12 +274,12 @@ def test_host_wrapper_does_not_retrace_per_threshold():
 
 
 def test_surface_from_model_hand_built():
-    model = np.full((3, 2, 5), voxels.UNSEEN, np.uint8)
-    model[0, 0, 1] = voxels.OCCUPIED
-    model[0, 1, [0, 3]] = voxels.OCCUPIED  # the highest OCCUPIED counts
-    model[0, 1, 4] = voxels.EMPTY
-    model[1, 0, :] = voxels.EMPTY  # seen empty: still no surface
-    model[2, 1, 4] = voxels.OCCUPIED
+    model = np.full((3, 2, 5), traversal.UNSEEN, np.uint8)
+    model[0, 0, 1] = traversal.OCCUPIED
+    model[0, 1, [0, 3]] = traversal.OCCUPIED  # the highest OCCUPIED counts
+    model[0, 1, 4] = traversal.EMPTY
+    model[1, 0, :] = traversal.EMPTY  # seen empty: still no surface
+    model[2, 1, 4] = traversal.OCCUPIED
     grid = VoxelGrid((-1.0, 2.0, 10.0), 0.5, (3, 2, 5))
     height, known = jax.device_get(hazards.surface_from_model(jnp.asarray(model), grid))
     expect = np.array([[10.75, 11.75], [np.nan, np.nan], [np.nan, 12.25]], np.float32)
@@ -285,7 +287,7 @@ def test_surface_from_model_hand_built():
     np.testing.assert_allclose(height, expect)
     assert height.dtype == np.float32
     # bool ground truth reads the same
-    h_bool, k_bool = hazards.surface_from_model(jnp.asarray(model == voxels.OCCUPIED), grid)
+    h_bool, k_bool = hazards.surface_from_model(jnp.asarray(model == traversal.OCCUPIED), grid)
     np.testing.assert_array_equal(np.asarray(k_bool), known)
     # vmapped over a batch of models
     batch = np.stack([model, np.roll(model, 1, axis=0)])
@@ -322,7 +324,7 @@ def test_model_hazard_map_sees_a_voxel_high_rock():
 
 @pytest.fixture(scope="module")
 def small_scene():
-    from skylight_jax.scene import SceneConfig, make_scene
+    from skylight_jax.scene.generate import SceneConfig, make_scene
 
     # flat ground with rocks only (no roughness, no craters), so the rocks are the only steps;
     # the paper's 0.5 m lattice, and rocks of D <= 1 m, which raise their own post only

@@ -13,10 +13,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from skylight_jax import execution, hazards, illumination, raycast, truth, voxels
-from skylight_jax.errors import ConfigError
-from skylight_jax.grid import VoxelGrid
-from skylight_jax.illumination import LIT, SHADOW, UNKNOWN
+from skylight_jax.core import execution
+from skylight_jax.core.errors import ConfigError
+from skylight_jax.raycast import caster
+from skylight_jax.terrain import hazards, illumination
+from skylight_jax.terrain.illumination import LIT, SHADOW, UNKNOWN
+from skylight_jax.voxels import traversal, truth
+from skylight_jax.voxels.grid import VoxelGrid
 
 # --------------------------------------------------------------------------------------------
 # A plane with one box
@@ -40,7 +43,7 @@ def _box_scene():
     c = FRAME.centers()
     on_box = (c[..., 0] > lo) & (c[..., 0] < hi) & (c[..., 1] > lo) & (c[..., 1] < hi)
     height = np.where(on_box, top, PLANE_Z)
-    return mesh, raycast.build_bvh(mesh.vertices, mesh.faces), height
+    return mesh, caster.build_bvh(mesh.vertices, mesh.faces), height
 
 
 @pytest.mark.parametrize("elevation", [22.0, 35.0])
@@ -89,14 +92,14 @@ AZIMUTHS = np.array([30.0, 120.0, 200.0, 300.0])
 
 @functools.cache
 def _scene():
-    from skylight_jax.scene import SceneConfig, make_scene
+    from skylight_jax.scene.generate import SceneConfig, make_scene
 
     sc = make_scene(SceneConfig.small(target_size=30.0, terrain_size=60.0, pit_radius=5.0,
                                       pit_depth=6.0))
     grid, gt = truth.ground_truth(sc, voxel_size=0.5)
     frame = hazards.MapFrame.from_grid(grid)
     height, _ = hazards.surface_from_scene(sc, frame)
-    bvh = raycast.build_bvh(sc.mesh.vertices, sc.mesh.faces)
+    bvh = caster.build_bvh(sc.mesh.vertices, sc.mesh.faces)
     return sc, grid, gt, frame, height, bvh
 
 
@@ -121,7 +124,7 @@ def test_truth_against_embree_shadow_rays():
     # terrain outside the target area.
     assert np.all(inside[ours == LIT] == LIT)
     assert np.sum(inside != ours) > 0
-    hits = raycast.cast_rays(bvh, o.astype(np.float32), d.astype(np.float32), backend="jax")
+    hits = caster.cast_rays(bvh, o.astype(np.float32), d.astype(np.float32), backend="jax")
     t = np.asarray(hits.t).reshape(m, n)
     exit_t = illumination.grid_exit_distance(grid, pts, suns)
     np.testing.assert_array_equal(inside == SHADOW, t < exit_t)
@@ -153,9 +156,9 @@ def _holey_model(gt, seed=0):
     """The ground truth as states with a share of the voxels UNSEEN (some OCCUPIED ones
     too)."""
     rng = np.random.default_rng(seed)
-    states = np.where(gt, voxels.OCCUPIED, voxels.EMPTY).astype(np.uint8)
+    states = np.where(gt, traversal.OCCUPIED, traversal.EMPTY).astype(np.uint8)
     hole = rng.random(gt.shape) < 0.15
-    states[hole] = voxels.UNSEEN
+    states[hole] = traversal.UNSEEN
     return states
 
 

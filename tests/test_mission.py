@@ -8,16 +8,16 @@ import numpy as np
 import pytest
 from conftest import tiny_config
 
-from skylight_jax import experiment, presets
+from skylight_jax.experiment import presets, runner
 
 TERRAIN = ["planner.distance=terrain", "planner.tour=opt", "terrain.execute=true"]
 
 
 @pytest.fixture(scope="module")
 def mission(tmp_path_factory):
-    res = experiment.run(tiny_config(*TERRAIN), progress=False)
+    res = runner.run(tiny_config(*TERRAIN), progress=False)
     out = tmp_path_factory.mktemp("runs") / "mission"
-    experiment.write_run(res, out)
+    runner.write_run(res, out)
     return res, out
 
 
@@ -87,11 +87,11 @@ def test_solar_rover_never_enters_true_shadow():
     """With a drive-time sun the true shadows are hazards: the executed paths avoid them
     (checked against the mesh's own shadow rays, not the map) and the plan map marks the
     lander model's predicted shadow."""
-    from skylight_jax import driving, hazards, illumination
+    from skylight_jax.terrain import driving, hazards, illumination
 
     cfg = tiny_config(*TERRAIN, "terrain.shadow_elevation_deg=6", "terrain.shadow_azimuth_deg=90",
                       "shadows.enabled=false")
-    res = experiment.run(cfg, progress=False)
+    res = runner.run(cfg, progress=False)
     art = res.artifacts
     for key in ("rover", "combined"):
         ex = art[key].execution
@@ -111,7 +111,7 @@ def test_solar_rover_never_enters_true_shadow():
 
 
 def test_frames_map_to_stops_in_driving_order():
-    from skylight_jax import scenarios
+    from skylight_jax.experiment import scenarios
 
     stops = np.array([[0.0, 0], [5, 0], [10, 0], [5, 0], [0, 0]])  # the path comes back
     frames = np.array([[0.0, 0], [5, 0], [5, 0], [10, 0], [5, 0], [0, 0]])

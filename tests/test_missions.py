@@ -6,7 +6,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from skylight_jax import missions, sensors
+from skylight_jax.missions import trajectories
+from skylight_jax.sensing import sensors
 
 
 def _flat_scene(pit_radius=30.0, half=50.0):
@@ -51,8 +52,8 @@ def _seen_by(poses, spec, pts):
 
 @pytest.mark.parametrize("heading", [0.0, 35.0])
 def test_lander_never_looks_backward(heading):
-    cfg = missions.LanderConfig(heading_deg=heading, frame_rate_hz=2.0)
-    m = missions.lander_flyover(_flat_scene(), cfg)
+    cfg = trajectories.LanderConfig(heading_deg=heading, frame_rate_hz=2.0)
+    m = trajectories.lander_flyover(_flat_scene(), cfg)
     f, _, _ = sensors.pose_axes(m.poses)
     u = np.array([math.cos(math.radians(heading)), math.sin(math.radians(heading)), 0.0])
     along = np.asarray(f) @ u
@@ -63,11 +64,11 @@ def test_lander_never_looks_backward(heading):
 
 
 def test_lander_trajectory_follows_the_glide_then_descends_vertically():
-    cfg = missions.LanderConfig().resolved()
+    cfg = trajectories.LanderConfig().resolved()
     assert (cfg.hover_altitude_m, cfg.final_altitude_m) == (60.0, 10.0)  # the derived values
-    m = missions.lander_flyover(_flat_scene(), cfg)
+    m = trajectories.lander_flyover(_flat_scene(), cfg)
     pos = np.asarray(m.poses.position, np.float64)
-    glide = m.phase == missions.PHASE_GLIDE
+    glide = m.phase == trajectories.PHASE_GLIDE
     dt = np.diff(m.times_s)
     np.testing.assert_allclose(dt, 1.0 / cfg.frame_rate_hz, rtol=1e-6)
     vel = np.diff(pos, axis=0) / dt[:, None]
@@ -91,7 +92,7 @@ def test_lander_trajectory_follows_the_glide_then_descends_vertically():
 @pytest.mark.parametrize("aim_depth", [0.0, 20.0])
 def test_lander_points_at_the_pit_and_the_landing_zone(aim_depth):
     scene = _flat_scene()
-    m = missions.lander_flyover(scene, missions.LanderConfig(pit_aim_depth_m=aim_depth))
+    m = trajectories.lander_flyover(scene, trajectories.LanderConfig(pit_aim_depth_m=aim_depth))
     pos = np.asarray(m.poses.position, np.float64)
     near_pit = np.hypot(*m.aims[:, :2].T) < 50
     near_landing = np.hypot(*(m.aims[:, :2] - m.landing_site[:2]).T) < 25
@@ -110,8 +111,8 @@ def test_lander_points_at_the_pit_and_the_landing_zone(aim_depth):
 @pytest.mark.parametrize("pattern", ["nadir", "raster_nadir"])
 def test_nadir_patterns_look_down_over_the_pit_and_never_backward(pattern):
     scene = _flat_scene()
-    base = missions.lander_flyover(scene, missions.LanderConfig(frame_rate_hz=2.0))
-    m = missions.lander_flyover(scene, missions.LanderConfig(frame_rate_hz=2.0,
+    base = trajectories.lander_flyover(scene, trajectories.LanderConfig(frame_rate_hz=2.0))
+    m = trajectories.lander_flyover(scene, trajectories.LanderConfig(frame_rate_hz=2.0,
                                                              aim_pattern=pattern))
     pos = np.asarray(m.poses.position, np.float64)
     over = np.hypot(*pos[:, :2].T) < scene.pit_radius
@@ -128,28 +129,28 @@ def test_nadir_patterns_look_down_over_the_pit_and_never_backward(pattern):
 
 def test_lander_config_validation():
     with pytest.raises(ValueError, match="LanderConfig.frame_rate_hz"):
-        missions.LanderConfig(frame_rate_hz=0.0)
+        trajectories.LanderConfig(frame_rate_hz=0.0)
     with pytest.raises(ValueError, match=r"LanderConfig.hover_altitude_m must be in \(0, 500\]"):
-        missions.LanderConfig(hover_altitude_m=600.0)
+        trajectories.LanderConfig(hover_altitude_m=600.0)
     with pytest.raises(ValueError, match=r"final_altitude_m must be in \[0, 5\]"):
-        missions.LanderConfig(hover_altitude_m=5.0, final_altitude_m=8.0)
+        trajectories.LanderConfig(hover_altitude_m=5.0, final_altitude_m=8.0)
 
 
 def test_lander_altitudes_are_derived_from_the_start_altitude():
     """A lower start never invalidates the untouched hover / final altitudes."""
-    low = missions.LanderConfig(start_altitude_m=40.0)
+    low = trajectories.LanderConfig(start_altitude_m=40.0)
     assert low.hover_altitude_m is None
     assert (low.resolved().hover_altitude_m, low.resolved().final_altitude_m) == (40.0, 10.0)
-    lower = missions.LanderConfig(start_altitude_m=6.0).resolved()
+    lower = trajectories.LanderConfig(start_altitude_m=6.0).resolved()
     assert (lower.hover_altitude_m, lower.final_altitude_m) == (6.0, 6.0)
-    m = missions.lander_flyover(_flat_scene(), low)
-    assert len(m.times_s) == len(missions.lander_frame_times(low)[0]) > 0
+    m = trajectories.lander_flyover(_flat_scene(), low)
+    assert len(m.times_s) == len(trajectories.lander_frame_times(low)[0]) > 0
     pos = np.asarray(m.poses.position, np.float64)
     assert pos[:, 2].max() <= 40.0 + 1e-3 and pos[-1, 2] >= 10.0 - 1e-3
 
 
 def test_boresight_is_the_sensor_convention():
-    m = missions.lander_flyover(_flat_scene(), missions.LanderConfig())
+    m = trajectories.lander_flyover(_flat_scene(), trajectories.LanderConfig())
     f = np.asarray(sensors.pose_axes(m.poses)[0])
     np.testing.assert_array_equal(m.boresight, f.astype(np.float64))
 
@@ -158,9 +159,9 @@ def test_rover_footprint_refuses_unreachable_resolutions():
     spec = sensors.ROVER_LIDAR
     fov, delta = np.radians(45.0), np.radians(45.0) / 128
     lowest = 1.5 * delta / np.cos(fov) ** 2
-    missions.rover_footprint(spec, 1.5, lowest * 1.01)
+    trajectories.rover_footprint(spec, 1.5, lowest * 1.01)
     with pytest.raises(ValueError, match="desired_resolution_m must be > "):
-        missions.rover_footprint(spec, 1.5, lowest * 0.99)
+        trajectories.rover_footprint(spec, 1.5, lowest * 0.99)
 
 
 # ------------------------------------------------------------------------------ naive rover
@@ -169,14 +170,14 @@ def test_rover_footprint_refuses_unreachable_resolutions():
 @pytest.fixture(scope="module")
 def naive():
     scene = _flat_scene()
-    cfg = missions.NaiveRoverConfig()
-    m = missions.naive_rover_path(scene, sensors.ROVER_LIDAR, np.array([90.0, 0.0]), cfg)
+    cfg = trajectories.NaiveRoverConfig()
+    m = trajectories.naive_rover_path(scene, sensors.ROVER_LIDAR, np.array([90.0, 0.0]), cfg)
     return scene, cfg, m
 
 
 def test_footprint_rectangle_and_resolution_against_ray_directions():
     spec = sensors.ROVER_LIDAR
-    fp = missions.rover_footprint(spec, 1.5, 0.5)
+    fp = trajectories.rover_footprint(spec, 1.5, 0.5)
     pose = sensors.make_pose(np.array([0.0, 0.0, 1.5]), 90.0, math.degrees(fp.tilt))
     d = np.asarray(sensors.ray_directions(pose, spec), np.float64).reshape(128, 128, 3)
     ground = -1.5 / d[..., 2:3] * d  # rays meet z = 0 (all look down)
@@ -202,7 +203,7 @@ def test_naive_path_stays_out_of_the_keepout_zone(naive):
     pos = np.asarray(m.poses.position)
     assert np.hypot(pos[:, 0], pos[:, 1]).min() >= r_keep
     np.testing.assert_allclose(m.stops[0, :2], [90.0, 0.0])
-    from skylight_jax import paths
+    from skylight_jax.terrain import paths
 
     assert m.path_length_m == pytest.approx(
         paths.route_length(m.stops, np.zeros(2), r_keep), rel=1e-6)
@@ -212,7 +213,7 @@ def test_naive_path_stays_out_of_the_keepout_zone(naive):
 def test_naive_path_covers_the_target_area_at_the_set_overlap(naive):
     scene, cfg, m = naive
     fp = m.footprint
-    lane = m.kind == missions.FRAME_LANE
+    lane = m.kind == trajectories.FRAME_LANE
     pos = np.asarray(m.poses.position, np.float64)
     # Lane spacing and frame spacing respect the overlaps.
     xs = np.unique(np.round(pos[lane, 0], 6))
@@ -237,7 +238,7 @@ def test_naive_path_covers_the_target_area_at_the_set_overlap(naive):
     ring = xy[(r < r_keep) & (r >= scene.pit_radius)]
     ring3 = np.c_[ring, np.zeros(len(ring))]
     assert _seen_by(m.poses, sensors.ROVER_LIDAR, ring3).mean() >= 0.995
-    kinds = m.kind == missions.FRAME_RING
+    kinds = m.kind == trajectories.FRAME_RING
     ring_poses = sensors.Pose(*(np.asarray(x)[kinds] for x in m.poses))
     inner = np.hypot(*ring.T) < m.ring_radius_m - m.footprint.rect_near_m
     assert _seen_by(ring_poses, sensors.ROVER_LIDAR, ring3[inner]).mean() >= 0.995
@@ -245,7 +246,7 @@ def test_naive_path_covers_the_target_area_at_the_set_overlap(naive):
 
 def test_naive_far_wall_stops_cover_the_opposite_wall(naive):
     scene, cfg, m = naive
-    wall = m.kind == missions.FRAME_FAR_WALL
+    wall = m.kind == trajectories.FRAME_FAR_WALL
     assert wall.sum() >= 3
     # Points on a cylindrical wall just below the rim, all around: each seen by a stop.
     ang = np.linspace(0, 2 * np.pi, 180, endpoint=False)
@@ -257,20 +258,20 @@ def test_naive_far_wall_stops_cover_the_opposite_wall(naive):
 
 def test_naive_config_validation():
     with pytest.raises(ValueError, match="NaiveRoverConfig.overlap_along"):
-        missions.NaiveRoverConfig(overlap_along=1.5)
+        trajectories.NaiveRoverConfig(overlap_along=1.5)
     with pytest.raises(ValueError, match="desired_resolution_m"):
-        missions.naive_rover_path(_flat_scene(), sensors.ROVER_LIDAR, np.zeros(2),
-                                  missions.NaiveRoverConfig(desired_resolution_m=0.001))
+        trajectories.naive_rover_path(_flat_scene(), sensors.ROVER_LIDAR, np.zeros(2),
+                                  trajectories.NaiveRoverConfig(desired_resolution_m=0.001))
 
 
 def test_far_wall_resolution_adds_subpixel_frames():
     scene = _flat_scene()
     spec = sensors.ROVER_LIDAR
-    fine = missions.naive_rover_path(scene, spec, np.array([90.0, 0.0]),
-                                     missions.NaiveRoverConfig(desired_resolution_m=0.2))
-    coarse = missions.naive_rover_path(scene, spec, np.array([90.0, 0.0]))
-    wall_f = np.flatnonzero(fine.kind == missions.FRAME_FAR_WALL)
-    wall_c = np.flatnonzero(coarse.kind == missions.FRAME_FAR_WALL)
+    fine = trajectories.naive_rover_path(scene, spec, np.array([90.0, 0.0]),
+                                     trajectories.NaiveRoverConfig(desired_resolution_m=0.2))
+    coarse = trajectories.naive_rover_path(scene, spec, np.array([90.0, 0.0]))
+    wall_f = np.flatnonzero(fine.kind == trajectories.FRAME_FAR_WALL)
+    wall_c = np.flatnonzero(coarse.kind == trajectories.FRAME_FAR_WALL)
     pos = np.asarray(fine.poses.position)[wall_f]
     stops = np.unique(np.round(pos[:, :2], 4), axis=0)
     # Far wall ~67.5 m away: 67.5 m * (45 deg / 128) = 0.41 m > 0.2 m, so 3 x 3 frames a stop
@@ -285,8 +286,8 @@ def test_far_wall_resolution_adds_subpixel_frames():
 
 def test_naive_lanes_along_x_stay_out_and_cover():
     scene = _flat_scene()
-    cfg = missions.NaiveRoverConfig(lanes_along="x")
-    m = missions.naive_rover_path(scene, sensors.ROVER_LIDAR, np.array([0.0, 90.0]), cfg)
+    cfg = trajectories.NaiveRoverConfig(lanes_along="x")
+    m = trajectories.naive_rover_path(scene, sensors.ROVER_LIDAR, np.array([0.0, 90.0]), cfg)
     assert np.all(_segments_clear(m.path[:-1], m.path[1:], np.zeros(2), 37.5))
     g = np.arange(-49.5, 50, 1.0)
     xy = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
@@ -296,15 +297,15 @@ def test_naive_lanes_along_x_stay_out_and_cover():
 
 def test_small_pit_between_lanes_still_gets_its_rim_circle():
     scene = _flat_scene(pit_radius=0.3)
-    cfg = missions.NaiveRoverConfig(keepout_width_m=0.2)
-    first = missions.naive_rover_path(scene, sensors.ROVER_LIDAR, np.array([90.0, 0.0]), cfg)
-    lane_x = np.asarray(first.poses.position)[first.kind == missions.FRAME_LANE, 0]
+    cfg = trajectories.NaiveRoverConfig(keepout_width_m=0.2)
+    first = trajectories.naive_rover_path(scene, sensors.ROVER_LIDAR, np.array([90.0, 0.0]), cfg)
+    lane_x = np.asarray(first.poses.position)[first.kind == trajectories.FRAME_LANE, 0]
     lanes = np.unique(np.round(lane_x, 3))
     # Put the pit half-way between two lanes, so no lane meets its keep-out disk.
     mid = lanes[np.searchsorted(lanes, 0.0)] - np.diff(lanes).min() / 2
     scene.pit_center = np.array([mid, 0.0])
-    m = missions.naive_rover_path(scene, sensors.ROVER_LIDAR, np.array([90.0, 0.0]), cfg)
-    assert (m.kind == missions.FRAME_LANE_FILL).sum() == 0  # indeed no lane was split
-    assert (m.kind == missions.FRAME_RING).sum() >= 64
-    assert (m.kind == missions.FRAME_FAR_WALL).sum() >= 1
+    m = trajectories.naive_rover_path(scene, sensors.ROVER_LIDAR, np.array([90.0, 0.0]), cfg)
+    assert (m.kind == trajectories.FRAME_LANE_FILL).sum() == 0  # indeed no lane was split
+    assert (m.kind == trajectories.FRAME_RING).sum() >= 64
+    assert (m.kind == trajectories.FRAME_FAR_WALL).sum() >= 1
     assert np.all(_segments_clear(m.path[:-1], m.path[1:], scene.pit_center, 0.5))

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from skylight_jax import noise
+from skylight_jax.sensing import noise
 
 N = 200_000
 

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from skylight_jax import parallel
+from skylight_jax.core import parallel
 
 HERE = pathlib.Path(__file__).parent
 sys.path.insert(0, str(HERE / "helpers"))

@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from skylight_jax import paths
+from skylight_jax.terrain import paths
 
 CENTER = np.array([1.5, -2.0])
 RADIUS = 10.0

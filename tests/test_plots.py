@@ -8,9 +8,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from skylight_jax import plots
-from skylight_jax import voxels as V
-from skylight_jax.grid import VoxelGrid
+from skylight_jax.experiment import plots
+from skylight_jax.voxels import traversal as V
+from skylight_jax.voxels.grid import VoxelGrid
 
 GRID = VoxelGrid((-10.0, -8.0, -5.0), 1.0, (20, 16, 8))
 PNG = b"\x89PNG\r\n\x1a\n"

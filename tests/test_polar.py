@@ -3,12 +3,13 @@
 import numpy as np
 import pytest
 
-from skylight_jax import presets, voxels
-from skylight_jax import scene as sc
-from skylight_jax.errors import ConfigError
-from skylight_jax.illumination import ShadowConfig
-from skylight_jax.scene import SceneConfig, make_scene
-from skylight_jax.truth import ground_truth
+from skylight_jax.core.errors import ConfigError
+from skylight_jax.experiment import presets
+from skylight_jax.scene import generate as sc
+from skylight_jax.scene.generate import SceneConfig, make_scene
+from skylight_jax.terrain.illumination import ShadowConfig
+from skylight_jax.voxels import traversal
+from skylight_jax.voxels.truth import ground_truth
 
 # A small bowl crater with a raised rim, no roughness, craters or rocks: the profile is exact.
 SMOOTH = dict(pit_radius=15.0, pit_depth=5.0, pit_undercut=-11.0, undercut_lip=1.0,
@@ -90,7 +91,7 @@ def test_heightmap_is_the_bowl_surface(bowl):
 def test_region_masks_partition_and_the_wall_reaches_the_rim(bowl):
     grid, truth = ground_truth(bowl, voxel_size=1.0)
     cfg = bowl.config
-    masks = voxels.region_masks(grid, cfg.pit_radius, cfg.pit_depth, 7.5,
+    masks = traversal.region_masks(grid, cfg.pit_radius, cfg.pit_depth, 7.5,
                                 undercut=cfg.pit_undercut)
     total = sum(m.astype(int) for m in masks.values())
     assert (total == 1).all()
@@ -106,7 +107,7 @@ def test_region_masks_partition_and_the_wall_reaches_the_rim(bowl):
     inside = truth & (r < cfg.pit_radius - 1.0)
     assert not (masks["rim"] | masks["terrain"])[inside].any()
     with pytest.raises(ValueError, match="undercut must be"):
-        voxels.region_masks(grid, 15.0, 5.0, undercut=-15.0)
+        traversal.region_masks(grid, 15.0, 5.0, undercut=-15.0)
 
 
 @pytest.mark.parametrize("kw, match", [
@@ -159,13 +160,14 @@ def test_low_sun_lights_the_sun_facing_bowl_wall_only(bowl):
     wall dark (cells' points on the floor level instead would all be dark); the ground-truth
     voxels as a model agree; the record carries the latitude and the month's share of each
     elevation."""
-    from skylight_jax import illumination, raycast
+    from skylight_jax.raycast import caster
+    from skylight_jax.terrain import illumination
 
     grid, gt = ground_truth(bowl, voxel_size=1.0)
-    bvh = raycast.build_bvh(bowl.mesh.vertices, bowl.mesh.faces)
+    bvh = caster.build_bvh(bowl.mesh.vertices, bowl.mesh.faces)
     cfg = ShadowConfig(elevations_deg=(1.0, 5.0), azimuths_deg=(0.0,),
                        figure_elevation_deg=5.0, latitude_deg=-85.5)
-    model = np.where(gt, voxels.OCCUPIED, voxels.EMPTY).astype(np.uint8)
+    model = np.where(gt, traversal.OCCUPIED, traversal.EMPTY).astype(np.uint8)
     out = illumination.evaluate_shadows(bowl, bvh, grid, cfg, {"truth_voxels": model},
                                         backend="auto")
     rec = out["record"]

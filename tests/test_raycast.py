@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from skylight_jax import bvh as bvh_module
-from skylight_jax import raycast
-from skylight_jax.raycast import build_bvh, cast_rays
+from skylight_jax.raycast import bvh as bvh_module
+from skylight_jax.raycast import caster
+from skylight_jax.raycast.caster import build_bvh, cast_rays
 
 embreex = pytest.importorskip("embreex")
 from trimesh.ray.ray_pyembree import RayMeshIntersector  # noqa: E402
@@ -120,7 +120,7 @@ def cast(bvh, o, d, *args, **kw):
     o = np.pad(np.asarray(o, np.float32), pad)
     d = np.pad(np.asarray(d, np.float32), pad)
     hits = cast_rays(bvh, o, d, *args, **kw)
-    return raycast.RayHits(*(np.asarray(x)[:n] for x in hits))
+    return caster.RayHits(*(np.asarray(x)[:n] for x in hits))
 
 
 @pytest.fixture(scope="module")
@@ -228,7 +228,7 @@ def test_grazing_and_axis_parallel_rays(zoo):
 
 
 def test_undercut_scene_against_embree():
-    from skylight_jax.scene import SceneConfig, make_scene
+    from skylight_jax.scene.generate import SceneConfig, make_scene
 
     scene = make_scene(SceneConfig.small(pit_undercut=5.0))
     mesh = scene.mesh
@@ -304,7 +304,7 @@ def test_bad_input_errors(zoo):
         build_bvh(np.full((3, 3), np.nan), np.array([[0, 1, 2]]))
     with pytest.raises(ValueError, match="width"):
         build_bvh(np.zeros((3, 3)), np.array([[0, 1, 2]]), width=1)
-    with pytest.raises(TypeError, match="raycast.trace"):
+    with pytest.raises(TypeError, match="caster.trace"):
         jax.jit(lambda oo: cast_rays(bvh, oo, oo).t)(o)
     empty = cast_rays(bvh, np.zeros((0, 3)), np.zeros((0, 3)), backend="jax")
     assert empty.t.shape == (0,) and empty.point.shape == (0, 3)
@@ -317,7 +317,7 @@ def test_chunk_size_invariance_and_vmap_equals_loop(zoo, rays):
     other = cast(bvh, o, d, backend="jax", chunk_size=48)  # a pool smaller than the batch
     np.testing.assert_array_equal(other.triangle, ref.triangle)
     np.testing.assert_array_equal(other.t, ref.t)
-    one = jax.jit(raycast._cast_one)
+    one = jax.jit(caster._cast_one)
     for i in range(0, N_RAYS, 97):
         t, tri, _ = one(bvh, jnp.asarray(o[i]), jnp.asarray(d[i]), jnp.float32(np.inf))
         assert int(tri) == int(ref.triangle[i])
@@ -327,15 +327,15 @@ def test_chunk_size_invariance_and_vmap_equals_loop(zoo, rays):
 
 @pytest.mark.parametrize("devices", [1, None])
 def test_no_retrace_per_call(zoo, rays, devices):
-    from skylight_jax import execution
+    from skylight_jax.core import execution
 
     _, bvh = zoo
     o, d = rays
 
     def sizes():
-        return (execution.compile_count(raycast._cast_jit),
-                execution.compile_count(raycast._cast_sharded),
-                raycast._cast_embree_jit._cache_size())
+        return (execution.compile_count(caster._cast_jit),
+                execution.compile_count(caster._cast_sharded),
+                caster._cast_embree_jit._cache_size())
 
     for backend in ("jax", "embree"):
         cast(bvh, o, d, backend=backend, devices=devices)
@@ -374,7 +374,7 @@ def test_trace_is_jittable_and_vmappable(zoo, rays):
     # Two batches with different range limits in one vmapped, jitted call.
     f = jax.jit(
         jax.vmap(
-            lambda oo, dd, r: raycast.trace(bvh, oo, dd, r, chunk_size=256).t,
+            lambda oo, dd, r: caster.trace(bvh, oo, dd, r, chunk_size=256).t,
             in_axes=(None, None, 0),
         )
     )
@@ -389,19 +389,19 @@ def test_trace_is_jittable_and_vmappable(zoo, rays):
 def test_embree_scene_in_jitted_vmapped_trace(zoo, rays, monkeypatch, vmap_method):
     """`trace` on an Embree scene (a host callback) inside jit + vmap gives the JAX kernel's
     hits, and with a batching vmap_method all members reach Embree in one host call."""
-    from skylight_jax import embree_backend
+    from skylight_jax.raycast import embree
 
     _, bvh = zoo
     o, d = aimed(rays, "overhang")
     calls = []
-    host = embree_backend._first_hits_into
-    monkeypatch.setattr(embree_backend, "_first_hits_into",
+    host = embree._first_hits_into
+    monkeypatch.setattr(embree, "_first_hits_into",
                         lambda *a: calls.append(np.shape(a[1])) or host(*a))
-    scene = embree_backend.scene(bvh, vmap_method=vmap_method)
+    scene = embree.scene(bvh, vmap_method=vmap_method)
     shifts = jnp.array([[0.0, 0.0, 0.0], [0.3, -0.2, 0.0], [0.0, 0.0, 1.0]], jnp.float32)
 
     def member(shift, r):
-        return raycast.trace(scene, jnp.asarray(o) + shift, jnp.asarray(d), r)
+        return caster.trace(scene, jnp.asarray(o) + shift, jnp.asarray(d), r)
 
     got = jax.jit(jax.vmap(member))(shifts, jnp.array([np.inf, 30.0, 12.0]))
     assert len(calls) == (3 if vmap_method == "sequential" else 1)
@@ -416,23 +416,23 @@ def test_embree_scene_in_jitted_vmapped_trace(zoo, rays, monkeypatch, vmap_metho
 def test_embree_scene_lives_with_its_bvh():
     import gc
 
-    from skylight_jax import embree_backend
+    from skylight_jax.raycast import embree
 
     mesh = heightfield(n=6)
     bvh = build_bvh(mesh.vertices, mesh.faces)
-    scene = raycast.embree_scene(bvh)
-    assert raycast.embree_scene(bvh) == scene  # built once per BVH, a hashable handle
+    scene = caster.embree_scene(bvh)
+    assert caster.embree_scene(bvh) == scene  # built once per BVH, a hashable handle
     assert jax.tree_util.tree_leaves(scene) == []  # static: passes through jit as structure
     o = np.array([[0.0, 0.0, 5.0]], np.float32)
     d = np.array([[0.0, 0.0, -1.0]], np.float32)
-    face, verts, t = embree_backend.host_first_hits(scene.token, o, d, np.float32([10.0]))
+    face, verts, t = embree.host_first_hits(scene.token, o, d, np.float32([10.0]))
     assert face[0] >= 0 and np.isfinite(t[0]) and verts.shape == (1, 9)
     del bvh
     gc.collect()
     with pytest.raises(ValueError, match="released"):
-        embree_backend.host_first_hits(scene.token, o, d, np.float32([10.0]))
+        embree.host_first_hits(scene.token, o, d, np.float32([10.0]))
     with pytest.raises(ValueError, match="vmap_method"):
-        embree_backend.scene(build_bvh(mesh.vertices, mesh.faces), vmap_method="loop")
+        embree.scene(build_bvh(mesh.vertices, mesh.faces), vmap_method="loop")
 
 
 def check_bvh(bvh, mesh, min_kids=2):
@@ -442,7 +442,7 @@ def check_bvh(bvh, mesh, min_kids=2):
     w = bvh.width
     ids = np.asarray(bvh.tri_ids)
     np.testing.assert_array_equal(np.sort(ids[ids >= 0]), np.arange(len(mesh.faces)))
-    np.testing.assert_array_equal(raycast.bvh_triangles(bvh), mesh.triangles.astype(np.float32))
+    np.testing.assert_array_equal(caster.bvh_triangles(bvh), mesh.triangles.astype(np.float32))
     nodes, child = np.asarray(bvh.nodes), np.asarray(bvh.child)
     leaves = -1 - child[child < 0]
     np.testing.assert_array_equal(np.sort(leaves), np.arange(len(ids) // w))
@@ -528,12 +528,13 @@ def test_embree_threads_split_the_rays_without_changing_a_hit(zoo, rays, monkeyp
     thread, bit for bit; a bad SKYLIGHT_HOST_THREADS is a one-line ConfigError."""
     import dataclasses
 
-    from skylight_jax import embree_backend, execution
-    from skylight_jax.errors import ConfigError
+    from skylight_jax.core import execution
+    from skylight_jax.core.errors import ConfigError
+    from skylight_jax.raycast import embree
 
     _, bvh = zoo
     o, d = aimed(rays, "heightfield")
-    token = embree_backend.scene(bvh).token
+    token = embree.scene(bvh).token
     limit = np.full(len(o), 40.0, np.float32)
     out = {}
     for k in ("1", "3"):
@@ -542,7 +543,7 @@ def test_embree_threads_split_the_rays_without_changing_a_hit(zoo, rays, monkeyp
         assert pol.host_threads == int(k)
         small = dataclasses.replace(pol, host_thread_min_rays=8)
         monkeypatch.setattr(execution, "_policy", lambda *a, small=small: small)
-        out[k] = embree_backend.host_first_hits(token, o, d, limit)
+        out[k] = embree.host_first_hits(token, o, d, limit)
         monkeypatch.undo()
     assert np.mean(out["1"][0] >= 0) > 0.2
     for a, b in zip(out["1"], out["3"], strict=True):

@@ -1,7 +1,7 @@
 """Every ```python block of README.md runs as written.
 
 One substitution, so the test takes seconds rather than a minute per block: `preset(name)`
-(as `skylight_jax.preset`, `experiment.preset` and `presets.preset`) returns the tiny
+(as `skylight_jax.preset`, `runner.preset` and `presets.preset`) returns the tiny
 configuration of tests/conftest.py (`tiny_config`) whatever preset the README names. The name
 must still be a real preset (a typo in the README fails), and nothing else is replaced: the
 blocks import, call and index exactly what a reader would. A block that fails to run (a
@@ -56,7 +56,7 @@ def test_block_extraction_handles_indented_fences():
 @pytest.mark.parametrize("lineno,source", BLOCKS, ids=[f"line{n}" for n, _ in BLOCKS])
 def test_readme_block_runs(lineno, source, monkeypatch):
     import skylight_jax as sj
-    from skylight_jax import experiment, presets
+    from skylight_jax.experiment import presets, runner
 
     tiny = tiny_config()
     real_preset = presets.preset
@@ -67,7 +67,7 @@ def test_readme_block_runs(lineno, source, monkeypatch):
         asked.append(name)
         return tiny
 
-    for module in (sj, experiment, presets):
+    for module in (sj, runner, presets):
         monkeypatch.setattr(module, "preset", tiny_preset)
     namespace = {"__name__": "__readme__"}
     code = compile(source, f"README.md:{lineno}", "exec")

@@ -8,9 +8,11 @@ import time
 import numpy as np
 import pytest
 
-from skylight_jax import missions, presets, resources, truth
-from skylight_jax.errors import ConfigError
-from skylight_jax.scene import make_scene
+from skylight_jax.core.errors import ConfigError
+from skylight_jax.experiment import presets, resources
+from skylight_jax.missions import trajectories
+from skylight_jax.scene.generate import make_scene
+from skylight_jax.voxels import truth
 
 GIB = 2**30
 MACHINE = 24 * GIB  # the 2-core 24 GiB machine the estimate was calibrated on
@@ -96,14 +98,15 @@ def test_grid_triangles_and_frames_match_what_a_run_builds(name, sets):
     # z: the relief above the rim is estimated, at most a few voxels or 10 % more
     assert grid.shape[2] <= est.grid_shape[2] <= max(grid.shape[2] * 1.1, grid.shape[2] + 3)
     assert est.triangles == pytest.approx(len(scene.mesh.faces), rel=0.01)
-    lander = missions.lander_flyover(scene, cfg.lander)
-    rover = missions.naive_rover_path(scene, cfg.rover_lidar, lander.landing_site[:2],
+    lander = trajectories.lander_flyover(scene, cfg.lander)
+    rover = trajectories.naive_rover_path(scene, cfg.rover_lidar, lander.landing_site[:2],
                                       cfg.rover)
     assert est.frames[:2] == (len(lander.times_s), len(rover.kind))
 
 
 def test_run_refuses_before_any_work(monkeypatch):
-    from skylight_jax import experiment, scene
+    from skylight_jax.experiment import runner
+    from skylight_jax.scene import generate as scene
 
     def boom(*a, **k):
         raise AssertionError("work started")
@@ -111,7 +114,7 @@ def test_run_refuses_before_any_work(monkeypatch):
     monkeypatch.setattr(scene, "make_scene", boom)
     monkeypatch.setattr(resources, "available_memory", lambda: MACHINE)
     with pytest.raises(ConfigError, match="voxel_size=0.05 does not fit"):
-        experiment.run(_cfg("paper", "voxel_size=0.05"), progress=False)
+        runner.run(_cfg("paper", "voxel_size=0.05"), progress=False)
 
 
 def test_cli_refuses_voxel_005_in_seconds(tmp_path):
@@ -136,7 +139,7 @@ from conftest import tiny_config
 from skylight_jax import experiment, resources
 cfg = tiny_config()
 est = resources.estimate(cfg)
-experiment.write_run(experiment.run(cfg, progress=False), sys.argv[2])
+runner.write_run(runner.run(cfg, progress=False), sys.argv[2])
 # VmHWM, not getrusage: ru_maxrss keeps the high-water mark of the process that forked
 # this one (pytest's, gigabytes late in the suite) across exec; VmHWM is this image's own.
 hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:"))

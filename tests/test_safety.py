@@ -15,7 +15,8 @@ import time
 import pytest
 from conftest import TINY
 
-from skylight_jax import io, presets
+from skylight_jax.core import files
+from skylight_jax.experiment import presets
 
 REFUSAL_S = 45  # python + jax import, under load; a run of the quick preset takes minutes
 
@@ -180,8 +181,8 @@ def test_real_run_files_0644_marked_and_only_ours_replaced(tmp_path):
     p = _cli(*args, cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-3000:]
     run = tmp_path / "run"
-    assert io.written_kind(run) == "run"
-    assert io.read_json(run / io.MARKER)["schema"] == io.SCHEMA
+    assert files.written_kind(run) == "run"
+    assert files.read_json(run / files.MARKER)["schema"] == files.SCHEMA
     mask = os.umask(0)
     os.umask(mask)
     modes = {}
@@ -197,12 +198,13 @@ def test_real_run_files_0644_marked_and_only_ours_replaced(tmp_path):
 def test_a_bug_keeps_its_traceback(tmp_path, monkeypatch, capsys):
     """A plain ValueError from deep code is not a user error: it propagates (exit 1 with a
     traceback from the console script), and the staging directory is still removed."""
-    from skylight_jax import cli, experiment
+    from skylight_jax import cli
+    from skylight_jax.experiment import runner
 
     def broken(cfg, progress=True):
         raise ValueError("a bug deep in the code")
 
-    monkeypatch.setattr(experiment, "run", broken)
+    monkeypatch.setattr(runner, "run", broken)
     monkeypatch.chdir(tmp_path)
     with pytest.raises(ValueError, match="a bug deep"):
         cli.main(["run", "--preset", "small", "--out", "run"])
@@ -211,7 +213,8 @@ def test_a_bug_keeps_its_traceback(tmp_path, monkeypatch, capsys):
 
 
 def test_help_is_true(capsys):
-    from skylight_jax import cli, config
+    from skylight_jax import cli
+    from skylight_jax.core import config
 
     assert cli.main(["run", "--help"]) == 0
     text = " ".join(capsys.readouterr().out.split())

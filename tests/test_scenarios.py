@@ -3,17 +3,19 @@
 import numpy as np
 import pytest
 
-from skylight_jax import raycast, scenarios, voxels
-from skylight_jax import scene as scene_mod
-from skylight_jax import truth as truth_mod
-from skylight_jax.errors import ConfigError
+from skylight_jax.core.errors import ConfigError
+from skylight_jax.experiment import scenarios
+from skylight_jax.raycast import caster
+from skylight_jax.scene import generate as scene_mod
+from skylight_jax.voxels import traversal
+from skylight_jax.voxels import truth as truth_mod
 
 
 @pytest.fixture(scope="module")
 def world():
     scene = scene_mod.make_scene(scene_mod.SceneConfig.small())
     grid, truth = truth_mod.ground_truth(scene, voxel_size=0.5)
-    bvh = raycast.build_bvh(np.asarray(scene.mesh.vertices), np.asarray(scene.mesh.faces))
+    bvh = caster.build_bvh(np.asarray(scene.mesh.vertices), np.asarray(scene.mesh.faces))
     return scene, bvh, grid, truth
 
 
@@ -24,12 +26,12 @@ def results(world):
 
 def _coverage_ref(model, truth, region=None):
     t = truth if region is None else truth & region
-    return np.sum(t & (model == voxels.OCCUPIED)) / np.sum(t)
+    return np.sum(t & (model == traversal.OCCUPIED)) / np.sum(t)
 
 
 def test_coverage_numbers_match_an_independent_count(world, results):
     scene, _, grid, truth = world
-    masks = voxels.region_masks(grid, scene.pit_radius, scene.pit_depth, 3.0)
+    masks = traversal.region_masks(grid, scene.pit_radius, scene.pit_depth, 3.0)
     for r in results.values():
         assert r.coverage == pytest.approx(_coverage_ref(r.model, truth), abs=1e-6)
         for name, mask in masks.items():
@@ -42,7 +44,7 @@ def test_expected_shape_of_the_results(results):
     assert lander.coverage < rover.coverage
     assert lander.coverage < informed.coverage
     # Merging only adds OCCUPIED voxels, so case 3 contains case 1 everywhere.
-    assert np.all(informed.model[lander.model == voxels.OCCUPIED] == voxels.OCCUPIED)
+    assert np.all(informed.model[lander.model == traversal.OCCUPIED] == traversal.OCCUPIED)
     # Rovers cannot see the middle of the pit floor; the lander can.
     assert rover.coverage_by_region["pit_floor"] < lander.coverage_by_region["pit_floor"]
     # The informed path is clearly shorter than the naive one.
@@ -71,7 +73,7 @@ def test_models_rebuild_from_their_scans(world, results):
     _, _, grid, _ = world
     r = results["rover"]
     o, p, v = r.scans
-    np.testing.assert_array_equal(np.asarray(voxels.merge(grid, (o, p, v))), r.model)
+    np.testing.assert_array_equal(np.asarray(traversal.merge(grid, (o, p, v))), r.model)
     assert r.points.shape == (v.sum(), 3)
 
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from skylight_jax import scene as sc
-from skylight_jax.scene import SceneConfig, make_scene
+from skylight_jax.scene import generate as sc
+from skylight_jax.scene.generate import SceneConfig, make_scene
 
 # A paper-sized pit on a coarse, small terrain (fast to build, same pit geometry).
 PIT = dict(terrain_size=200.0, spacing=1.0, crater_d_max=25.0)
@@ -109,7 +109,7 @@ def test_bad_config_names_the_field(field, value):
 def test_derived_defaults_follow_the_other_fields(changes, field, value):
     """Changing one field never invalidates an untouched default: the derived value is the
     paper's where it fits, else the largest that fits; config dicts keep None."""
-    from skylight_jax import checks, config
+    from skylight_jax.core import checks, config
 
     paper = SceneConfig().resolved()
     cfg = SceneConfig(**changes)

@@ -4,34 +4,35 @@ noise lowers coverage, parameters are validated."""
 import numpy as np
 import pytest
 
-from skylight_jax import sweeps
-from skylight_jax.errors import ConfigError
+from skylight_jax.core.errors import ConfigError
+from skylight_jax.studies import sensitivity
 
 FRAMES = 12  # frames per source: a coarse study keeps the test quick
 
 
 @pytest.fixture(scope="module")
 def batch():
-    return sweeps.batch_params(4, range_std=[0.0, 0.0, 0.3, 0.0],
+    return sensitivity.batch_params(4, range_std=[0.0, 0.0, 0.3, 0.0],
                                tilt_offset_deg=[0.0, 0.0, 0.0, 3.0], seed=[0, 1, 0, 0])
 
 
 @pytest.fixture(scope="module")
 def sharded(tiny_results, batch):
-    return sweeps.sensitivity(tiny_results, batch, sharded=True, max_frames=FRAMES)
+    return sensitivity.sensitivity(tiny_results, batch, sharded=True, max_frames=FRAMES)
 
 
 def test_zero_noise_member_reproduces_the_scans(tiny_results, sharded):
-    from skylight_jax import scenarios, voxels
+    from skylight_jax.experiment import scenarios
+    from skylight_jax.voxels import traversal
 
     art = tiny_results.artifacts
     cfg = tiny_results.config
-    lander = sweeps._thin(art["lander"].mission["lander"].poses, FRAMES)
+    lander = sensitivity._thin(art["lander"].mission["lander"].poses, FRAMES)
     _, p, v = scenarios.scan_frames(art["bvh"], lander, cfg.lander_lidar, backend="jax")
-    occ = voxels.occupancy(art["grid"], p, v)
-    covered = int(((np.asarray(occ) == voxels.OCCUPIED) & art["truth"]).sum())
+    occ = traversal.occupancy(art["grid"], p, v)
+    covered = int(((np.asarray(occ) == traversal.OCCUPIED) & art["truth"]).sum())
     assert sharded["lander_coverage"][0] * art["truth"].sum() == pytest.approx(covered, abs=1e-6)
-    assert sharded["lander_occupied"][0] == int((np.asarray(occ) == voxels.OCCUPIED).sum())
+    assert sharded["lander_occupied"][0] == int((np.asarray(occ) == traversal.OCCUPIED).sum())
     # no noise: the seed does not matter
     assert sharded["combined_coverage"][0] == sharded["combined_coverage"][1]
 
@@ -40,7 +41,7 @@ def test_sharded_equals_unsharded(tiny_results, batch, sharded):
     import jax
 
     assert len(jax.devices()) == 2
-    single = sweeps.sensitivity(tiny_results, batch, sharded=False, max_frames=FRAMES)
+    single = sensitivity.sensitivity(tiny_results, batch, sharded=False, max_frames=FRAMES)
     for k in sharded:
         np.testing.assert_array_equal(sharded[k], single[k])
 
@@ -57,21 +58,21 @@ def test_errors_reduce_accuracy(sharded):
 
 
 def test_batch_params_validation():
-    p = sweeps.batch_params(3, dropout=0.1)
-    assert set(p) == set(sweeps.BATCH_PARAMS) and p["dropout"].shape == (3,)
+    p = sensitivity.batch_params(3, dropout=0.1)
+    assert set(p) == set(sensitivity.BATCH_PARAMS) and p["dropout"].shape == (3,)
     with pytest.raises(ValueError, match="dropout must be in"):
-        sweeps.batch_params(2, dropout=1.5)
+        sensitivity.batch_params(2, dropout=1.5)
     with pytest.raises(ValueError, match="unknown sensitivity parameter 'noise'"):
-        sweeps.batch_params(2, noise=0.1)
+        sensitivity.batch_params(2, noise=0.1)
     with pytest.raises(ConfigError):  # a user's value: one line and exit 2 from the CLI
-        sweeps.batch_params(2, range_std=-1)
+        sensitivity.batch_params(2, range_std=-1)
 
 
 def test_lidar_only_batch_shares_one_cast(tiny_results):
     """Members that do not move the sensors reuse the run's cast: a zero-noise member then
     reproduces the run's own coverage exactly; noise lowers nothing it should not."""
-    p = sweeps.batch_params(3, range_std=[0.0, 0.5, 0.0], dropout=[0.0, 0.0, 0.5])
-    out = sweeps.sensitivity(tiny_results, p)
+    p = sensitivity.batch_params(3, range_std=[0.0, 0.5, 0.0], dropout=[0.0, 0.0, 0.5])
+    out = sensitivity.sensitivity(tiny_results, p)
     for name in ("lander", "rover", "combined"):
         assert out[f"{name}_coverage"][0] * tiny_results.artifacts["truth"].sum() == \
             pytest.approx(tiny_results.scenarios[name]["coverage"]
@@ -85,10 +86,10 @@ def test_moving_sensor_members_cast_with_embree_as_with_jax(tiny_results):
     """Members that move the sensors cast their own rays: through the Embree host callback
     (the CPU default) or the JAX kernel, sharded over both host devices; the coverage
     statistics agree within the ray casting tolerance (>= 99.9 % of rays hit the same face)."""
-    p = sweeps.batch_params(3, pointing_std_deg=[0.5, 2.0, 0.0], lander_pos_std=[0.0, 0.0, 1.0],
-                            seed=[0, 1, 2])
-    emb = sweeps.sensitivity(tiny_results, p, max_frames=FRAMES, backend="embree")
-    jx = sweeps.sensitivity(tiny_results, p, max_frames=FRAMES, backend="jax")
+    p = sensitivity.batch_params(3, pointing_std_deg=[0.5, 2.0, 0.0],
+                                 lander_pos_std=[0.0, 0.0, 1.0], seed=[0, 1, 2])
+    emb = sensitivity.sensitivity(tiny_results, p, max_frames=FRAMES, backend="embree")
+    jx = sensitivity.sensitivity(tiny_results, p, max_frames=FRAMES, backend="jax")
     for k in emb:
         if k.endswith("_occupied") and not k.endswith("false_occupied"):
             np.testing.assert_allclose(emb[k], jx[k], rtol=2e-3, atol=2)

@@ -8,8 +8,9 @@ import jax
 import numpy as np
 import pytest
 
-from skylight_jax import paths, tours
-from skylight_jax.errors import ConfigError
+from skylight_jax.core.errors import ConfigError
+from skylight_jax.planning import tours
+from skylight_jax.terrain import paths
 
 
 def _euclid(pts):

@@ -12,8 +12,11 @@ import numpy as np
 import pytest
 from conftest import TINY, tiny_config
 
-from skylight_jax import cli, missions, scenarios, trade
-from skylight_jax.errors import ConfigError
+from skylight_jax import cli
+from skylight_jax.core.errors import ConfigError
+from skylight_jax.experiment import scenarios
+from skylight_jax.missions import trajectories
+from skylight_jax.studies import trade
 
 HERE = Path(__file__).parent
 sys.path.insert(0, str(HERE / "helpers"))
@@ -28,7 +31,7 @@ TRADE = trade.TradeConfig(speeds_mps=(15,), pass_altitudes_m=(40,), aim_patterns
 
 def test_delta_v_against_a_hand_computation():
     # Paper preset: 500 m at 3.5 m/s down -> T = 142.857 s; g T = 231.43 m/s; + 7.5 + 3.5.
-    got = missions.lander_delta_v(missions.LanderConfig())
+    got = trajectories.lander_delta_v(trajectories.LanderConfig())
     t = 500.0 / 3.5
     dv = 1.62 * t + 7.5 + 3.5
     assert got["flight_time_s"] == pytest.approx(t)
@@ -37,28 +40,28 @@ def test_delta_v_against_a_hand_computation():
     assert got["mass_ratio"] == pytest.approx(math.exp(dv / (320.0 * 9.80665)))
     assert got["propellant_fraction"] == pytest.approx(0.074344, abs=1e-6)
     # 30 m/s on the same approach path: w = 14 m/s, T = 35.714 s.
-    fast = missions.lander_design(missions.LanderConfig(), along_track_speed_mps=30.0)
-    got = missions.lander_delta_v(fast, isp_s=300.0)
+    fast = trajectories.lander_design(trajectories.LanderConfig(), along_track_speed_mps=30.0)
+    got = trajectories.lander_delta_v(fast, isp_s=300.0)
     assert got["delta_v_mps"] == pytest.approx(1.62 * 500 / 14 + 30 + 14)
     assert got["mass_ratio"] == pytest.approx(math.exp(got["delta_v_mps"] / (300 * 9.80665)))
     with pytest.raises(ConfigError, match="isp_s"):
-        missions.lander_delta_v(fast, isp_s=0.0)
+        trajectories.lander_delta_v(fast, isp_s=0.0)
 
 
 def test_design_knobs_set_the_pass_altitude_and_refuse_unflyable_ones():
-    base = missions.LanderConfig()
-    assert missions.lander_pass_altitude(base) == pytest.approx(102.0)
-    d = missions.lander_design(base, along_track_speed_mps=20.0, pass_altitude_m=150.0,
+    base = trajectories.LanderConfig()
+    assert trajectories.lander_pass_altitude(base) == pytest.approx(102.0)
+    d = trajectories.lander_design(base, along_track_speed_mps=20.0, pass_altitude_m=150.0,
                                aim_pattern="nadir")
-    assert missions.lander_pass_altitude(d) == pytest.approx(150.0)
+    assert trajectories.lander_pass_altitude(d) == pytest.approx(150.0)
     assert d.descent_speed_mps == pytest.approx(20.0 * 3.5 / 7.5)
     assert d.aim_pattern == "nadir" and base.aim_pattern == "raster"
-    fixed = missions.lander_design(base, along_track_speed_mps=20.0, keep_glide_slope=False)
+    fixed = trajectories.lander_design(base, along_track_speed_mps=20.0, keep_glide_slope=False)
     assert fixed.descent_speed_mps == 3.5
     with pytest.raises(ConfigError, match=r"pass_altitude_m must be in \(42, 500\]"):
-        missions.lander_design(base, pass_altitude_m=30.0)
+        trajectories.lander_design(base, pass_altitude_m=30.0)
     with pytest.raises(ConfigError, match="aim_pattern must be one of"):
-        missions.LanderConfig(aim_pattern="backward")
+        trajectories.LanderConfig(aim_pattern="backward")
 
 
 @pytest.fixture(scope="module")

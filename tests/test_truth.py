@@ -6,9 +6,9 @@ import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from skylight_jax.grid import VoxelGrid
-from skylight_jax.scene import SceneConfig, make_scene
-from skylight_jax.truth import (
+from skylight_jax.scene.generate import SceneConfig, make_scene
+from skylight_jax.voxels.grid import VoxelGrid
+from skylight_jax.voxels.truth import (
     SHIFT,
     check_grid_covers_pit,
     default_grid,

@@ -11,9 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from skylight_jax import execution
-from skylight_jax import voxels as V
-from skylight_jax.grid import VoxelGrid
+from skylight_jax.core import execution
+from skylight_jax.voxels import traversal as V
+from skylight_jax.voxels.grid import VoxelGrid
 
 GRID = VoxelGrid((-1.0, -2.0, 0.5), 0.5, (4, 5, 3))
 

@@ -15,7 +15,9 @@ sys.path[:0] = [str(Path(__file__).parent), str(Path(__file__).parent.parent)]
 import fake_sweep  # noqa: E402
 from conftest import TINY, tiny_config  # noqa: E402
 
-from skylight_jax import cli, parallel, trade  # noqa: E402
+from skylight_jax import cli  # noqa: E402
+from skylight_jax.core import parallel  # noqa: E402
+from skylight_jax.studies import trade  # noqa: E402
 
 
 def main():

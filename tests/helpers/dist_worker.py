@@ -11,7 +11,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from skylight_jax import parallel  # noqa: E402
+from skylight_jax.core import parallel
 
 
 def member(p):

@@ -1,7 +1,8 @@
 """A stand-in for `experiment.run` / `outputs.write_run` in outer-sweep tests of the
 splitting and aggregation logic (results derived from the point's config, no JAX work)."""
 
-from skylight_jax import cli, io
+from skylight_jax import cli
+from skylight_jax.core import files
 
 VALUES = ["1.0", "1.5", "2.0"]  # the swept voxel_size values
 GRID = {"voxel_size": VALUES}
@@ -15,8 +16,8 @@ def fake_run(cfg, progress=True):
 
 def fake_write_run(cfg, stage):
     v = cfg.voxel_size
-    io.write_json(stage / "config.json", cli._comparable(cfg))
-    io.write_json(stage / "results.json", {"scenarios": {
+    files.write_json(stage / "config.json", cli._comparable(cfg))
+    files.write_json(stage / "results.json", {"scenarios": {
         "lander": {"coverage": v / 10}, "rover": {"coverage": v / 5, "path_length_m": 100 * v},
         "combined": {"coverage": v / 4, "path_length_m": 50 * v}}, "timings_s": {"total": 0.0}})
 

@@ -1,0 +1,1 @@
+"""Shared foundations: errors, validators, config trees, the runtime policy, files."""

@@ -1,0 +1,1 @@
+"""The experiment: config and presets, scenarios, evaluation, results, figures."""

@@ -1,0 +1,340 @@
+"""Evaluation of a run: the scenarios' numbers, coverage-vs-path curves, the plan record and
+the results table beside the paper's; with the achievable bound (`scenarios.oracle_bound`)
+each scenario's share of it and the coverage-vs-budget curves (`budget_curve`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from skylight_jax.missions import trajectories
+from skylight_jax.voxels.traversal import OCCUPIED
+
+# Paper section 5 (Results) and section 6: coverage fractions and rover path lengths.
+PAPER = {
+    "lander": {"coverage": 0.46},
+    "rover": {"coverage": 0.85, "path_length_m": 2152.0},
+    "combined": {"coverage": 0.92, "path_length_m": 1281.0},
+}
+
+
+def _cumulative_length(start, positions, center, radius) -> np.ndarray:
+    """(m,) keep-out-aware distance driven from `start` to each of `positions` in order."""
+    from skylight_jax.terrain import paths
+
+    pts = np.concatenate([np.asarray(start, np.float64)[None, :2],
+                          np.asarray(positions, np.float64)[:, :2]])
+    legs = paths.path_length(pts[:-1], pts[1:], np.asarray(center, np.float64), float(radius))
+    return np.cumsum(legs)
+
+
+def coverage_curve(grid, truth, points, valid, frame_of_ray, lengths):
+    """Coverage after each frame of a traverse, from the frames' returns alone.
+
+    Carving only ever adds EMPTY voxels, so a prefix's coverage is the share of truth voxels
+    holding a return of one of its frames: each truth voxel's first frame is found once, and
+    the curve is a cumulative count (no re-carving per prefix).
+    points: (r, 3) metres; valid: (r,) bool; frame_of_ray: (r,) int, the traverse frame of
+    each ray, or -1 for rays already in the model at the start (the lander's, for case 3).
+    lengths: (m,) metres driven at each of the m traverse frames.
+    Returns (length_m (m + 1,), coverage (m + 1,)): the first entry is the start.
+    """
+    truth = np.asarray(truth, bool).reshape(-1)
+    ijk = grid.index(np.asarray(points, np.float32))
+    ok = np.asarray(valid, bool) & grid.inside(ijk)
+    ids = grid.flat(ijk[ok]).astype(np.int64)
+    step = np.asarray(frame_of_ray, np.int64)[ok] + 1  # 0: in the model at the start
+    never = np.iinfo(np.int64).max
+    first = np.full(grid.size, never)
+    np.minimum.at(first, ids, step)
+    m = len(lengths)
+    counts = np.cumsum(np.bincount(first[truth & (first < never)], minlength=m + 1)[: m + 1])
+    cov = counts / max(int(truth.sum()), 1)
+    return np.concatenate([[0.0], np.asarray(lengths, np.float64)]), cov
+
+
+def evaluate(scene, grid, truth, cfg, lander, rover, informed, *, oracle=None) -> dict:
+    """The results table's numbers, coverage curves and the plan record (JSON-ready)."""
+    from skylight_jax.terrain import paths
+
+    radius = paths.keepout_radius(scene.pit_radius, cfg.rover.keepout_width_m)
+    center = np.asarray(scene.pit_center, np.float64)
+    landing = lander.mission["lander"].landing_site
+    scen = {}
+    for key, res in (("lander", lander), ("rover", rover), ("combined", informed)):
+        occupied = np.asarray(res.model) == OCCUPIED
+        scen[key] = {"coverage": res.coverage, "coverage_by_region": res.coverage_by_region,
+                     "occupied_voxels": int(occupied.sum()),
+                     "frames": int(np.shape(res.poses.pan)[0])}
+        if key != "lander":
+            scen[key]["path_length_m"] = res.path_length_m
+    terrain, paths_out = _terrain_record(scene, grid, cfg, rover, informed)
+    for key in ("rover", "combined"):
+        scen[key].update(terrain[key])
+    fuel = trajectories.lander_delta_v(cfg.lander)
+    scen["lander"]["delta_v_mps"] = fuel["delta_v_mps"]
+    scen["lander"]["fuel"] = fuel
+    scen["combined"]["rover_frames"] = int(np.sum(informed.source == 1))
+    scen["combined"]["waypoints"] = int(len(informed.plan.waypoints))
+    if oracle is not None:
+        scen["oracle"] = {k: v for k, v in oracle.items()
+                          if k not in ("view_truth_ids", "lander_truth_ids")}
+        for key in ("lander", "rover", "combined"):
+            scen[key]["of_oracle"] = scen[key]["coverage"] / max(oracle["coverage"], 1e-12)
+    curves = {}
+    if rover.scans is not None and informed.scans is not None:
+        n_r = cfg.rover_lidar.n_rays
+        rpos = np.asarray(rover.poses.position)
+        o, p, v = rover.scans
+        lengths, cov = coverage_curve(grid, truth, p, v, np.arange(len(v)) // n_r,
+                                      _view_distances(rover, landing, rpos, center, radius))
+        curves["naive"] = {"length_m": lengths, "coverage": cov}
+        ipos = np.asarray(informed.plan.views.position).reshape(-1, 3)
+        o, p, v = informed.scans
+        n_lander_rays = int(np.sum(informed.source == 0)) * cfg.lander_lidar.n_rays
+        frame = np.concatenate([np.full(n_lander_rays, -1),
+                                np.arange(len(v) - n_lander_rays) // n_r])
+        lengths, cov = coverage_curve(grid, truth, p, v, frame,
+                                      _view_distances(informed, landing, ipos, center, radius))
+        curves["informed"] = {"length_m": lengths, "coverage": cov}
+    plan = informed.plan
+    if oracle is not None:
+        n_truth = int(np.asarray(truth, bool).sum())
+        budget = {}
+        if "naive" in curves:
+            budget["naive"] = {"budget_m": curves["naive"]["length_m"],
+                               "coverage": curves["naive"]["coverage"]}
+        seqs = {plan.mode: plan.records}
+        if plan.open_records is not None:
+            seqs["open"] = plan.open_records
+        for name in ("open", "closed"):
+            if name in seqs:
+                b, c = budget_curve(seqs[name], oracle, n_truth, cfg.planner.n_views,
+                                    cfg.planner.views)
+                budget[name] = {"budget_m": b, "coverage": c}
+        curves["budget"] = budget
+    plan_summary = {
+        "waypoints": np.asarray(plan.waypoints).tolist(),
+        "views": int(np.shape(plan.views.pan)[0]),
+        "candidates": int(len(plan.candidates)), "candidate_views": int(plan.n_candidate_views),
+        "predicted_seen_voxels": int(plan.predicted_seen), "overflow": bool(plan.overflow),
+        "path_length_m": float(plan.path_length_m),
+        "greedy_order_path_length_m": float(plan.greedy_path_length_m),
+        "records": {k: np.asarray(v).tolist() for k, v in plan.records.items()},
+        "mode": plan.mode,
+        "budget": _budget_record(plan, informed),
+        "closed": plan.closed,
+        "open_loop": None if plan.open_records is None else {
+            "waypoints": int(len(plan.open_records["position"])),
+            "path_length_m": (float(plan.open_records["prefix_path_m"][-1])
+                              if len(plan.open_records["position"]) else 0.0),
+            "predicted_seen_voxels": int(np.sum(plan.open_records["gain"]))},
+    }
+    if plan.terrain is not None:
+        plan_summary["terrain"] = {"candidates_dropped": plan.terrain["dropped"],
+                                   "candidates_snapped": plan.terrain["snapped"]}
+    return {"scenarios": scen, "curves": curves, "plan": plan_summary, "paths": paths_out}
+
+
+def budget_curve(records: dict, oracle: dict, n_truth: int, n_views: int,
+                 views: str = "seeing") -> tuple[np.ndarray, np.ndarray]:
+    """Coverage of the lander model plus a greedy sequence's first j picks, j = 0..n, against
+    the route budget that keeps exactly them.
+
+    records: the plan's greedy records ("position", "view_gain" (n, V), "prefix_path_m");
+    the views a pick takes follow `views` ("seeing": those with a predicted gain). Their
+    real returns are the oracle's (`scenarios.oracle_bound`: every candidate view cast at
+    full resolution, the truth voxels each returns from), so this needs no casting. The
+    sequence stops before the first pick whose prefix tour exceeds the budget
+    (`planning.PlannerConfig.max_path_m`), so the budget that keeps j picks is the running
+    maximum of the prefix tours. Returns (budget_m (n + 1,), coverage (n + 1,)) fractions;
+    the first point is the lander alone at 0 m. Exact for plans not executed on terrain.
+    """
+    ids, offsets = oracle["view_truth_ids"]
+    seen = np.zeros(int(max(ids.max(initial=0), oracle["lander_truth_ids"].max(initial=0)))
+                    + 1, bool)
+    seen[oracle["lander_truth_ids"]] = True
+    count = int(seen.sum())
+    budget, cov = [0.0], [count / max(n_truth, 1)]
+    running = 0.0
+    for j, pos in enumerate(np.asarray(records["position"], np.int64)):
+        gains = np.asarray(records["view_gain"][j])
+        for w in (np.flatnonzero(gains > 0) if views == "seeing" else range(n_views)):
+            f = pos * n_views + w
+            new = ids[offsets[f]:offsets[f + 1]]
+            count += int(np.count_nonzero(~seen[new]))
+            seen[new] = True
+        running = max(running, float(records["prefix_path_m"][j]))
+        budget.append(running)
+        cov.append(count / max(n_truth, 1))
+    return np.asarray(budget), np.asarray(cov)
+
+
+def _budget_record(plan, informed) -> dict | None:
+    """The results.json budget record: None without a budget."""
+    if plan.budget is None:
+        return None
+    out = dict(plan.budget)
+    ex = informed.execution
+    out["executed_stopped"] = None if ex is None else bool(ex.get("budget_stopped", False))
+    out["path_length_m"] = float(informed.path_length_m)
+    return out
+
+
+def _view_distances(res, start, positions, center, radius) -> np.ndarray:
+    """Metres driven at each rover view: along the executed drive when there is one, else
+    along the keep-out-aware legs between the view positions."""
+    ex = res.execution
+    if ex is None:
+        return _cumulative_length(start, positions, center, radius)
+    return np.asarray(ex["drive"].stop_distance_m, np.float64)[ex["pose_waypoint"]]
+
+
+def _terrain_record(scene, grid, cfg, rover, informed):
+    """Per rover scenario: the planned and executed path facts of the terrain-aware rover
+    (issue 13), and the executed (or planned) polylines. Plans that were not executed are
+    still checked against the true hazard map: `hazard_cells_crossed` then counts the true
+    hazard cells the paper's straight legs run through."""
+    from skylight_jax.terrain import driving, hazards, paths
+
+    center = np.asarray(scene.pit_center, np.float64)[:2]
+    radius = paths.keepout_radius(float(scene.pit_radius), cfg.rover.keepout_width_m)
+    frame = driving.rover_frame(grid, rover.path[:1])
+    true_map = None
+    out, polylines = {}, {}
+    for key, res in (("rover", rover), ("combined", informed)):
+        ex = res.execution
+        rec = {}
+        if ex is not None:
+            d = ex["drive"]
+            true_map = ex["true_map"]
+            rec.update(planned_path_length_m=d.planned_length_m,
+                       predicted_coverage=ex["predicted_coverage"],
+                       hazard_cells_crossed=d.hazard_cells_crossed, reroutes=d.reroutes,
+                       views_skipped=ex["views_skipped"],
+                       waypoints_snapped=int(d.snapped.sum()),
+                       waypoints_skipped=int((~d.reached).sum()),
+                       start_in_hazard=d.start_in_hazard, executed=True)
+        else:
+            if true_map is None:
+                true_map = hazards.truth_hazard_map(scene, frame, cfg.terrain.resolved(),
+                                                    keepout_center=center,
+                                                    keepout_radius=radius)
+            rec.update(planned_path_length_m=res.path_length_m,
+                       predicted_coverage=res.coverage,
+                       hazard_cells_crossed=driving.hazard_cells_crossed(
+                           res.path, frame, true_map.cost, skip_first=True),
+                       reroutes=0, views_skipped=0, waypoints_snapped=0,
+                       waypoints_skipped=0, executed=False)
+        tour = res.plan.tour if res.plan is not None else None
+        rec["tour"] = ({k: tour[k] for k in ("nn_m", "optimized_m", "reference_m")} if tour
+                       else None)
+        out[key] = rec
+        polylines[key] = np.asarray(res.path, np.float64).round(3).tolist()
+    return out, polylines
+
+
+def _pct(v) -> str:
+    return "-" if v is None else f"{100 * v:.1f}%"
+
+
+def _shadow_lines(sh) -> list[str]:
+    """The shadow table of `results_table` (empty without a shadow record)."""
+    if not sh or not sh.get("models"):
+        return []
+    el = sh["elevations_deg"]
+    k = el.index(sh["figure_sun"]["elevation_deg"])
+    labels = {"lander": "lander model", "rover": "naive rover model",
+              "combined": "combined model"}
+    lines = ["", f"Shadows at {el[k]:g} deg sun ({len(sh['azimuths_deg'])} azimuths, "
+             f"{sh['cells']} surface cells, points {sh['offset_m']:g} m above the surface; "
+             f"truth lit share {_pct(sh['truth_lit_share'][k])}):", "",
+             "| model | false-lit rate (UNSEEN unknown) | false-lit (UNSEEN empty) | "
+             "shadow IoU (unknown) | accuracy (unknown) | unknown share |",
+             "|---|---|---|---|---|---|"]
+    for name, pol in sh["models"].items():
+        u, e = pol["unknown"], pol["empty"]
+        lines.append(f"| {labels.get(name, name)} | {_pct(u['false_lit_rate'][k])} | "
+                     f"{_pct(e['false_lit_rate'][k])} | {_pct(u['iou'][k])} | "
+                     f"{_pct(u['accuracy'][k])} | {_pct(u['unknown_share'][k])} |")
+    return lines
+
+
+def results_table(summary: dict) -> str:
+    """The three-scenario table, ours beside the paper's (markdown)."""
+    sc = summary["scenarios"]
+    meta = summary.get("meta", {})
+    rows = [
+        ("1. lander only", "lander", False),
+        ("2. rover only (naive path)", "rover", True),
+        ("3. lander + informed rover", "combined", True),
+    ]
+    oracle = sc.get("oracle")
+    lines = [
+        f"Preset `{summary['config'].get('name', '?')}`, voxel "
+        f"{summary['config'].get('voxel_size')} m; {meta.get('date', '')} on "
+        f"{meta.get('machine', '')}",
+        "",
+        "| scenario | coverage (paper) | coverage (ours) | path m (paper) | path m (ours) |"
+        + (" of the bound |" if oracle else ""),
+        "|---|---|---|---|---|" + ("---|" if oracle else ""),
+    ]
+    plan = summary.get("plan") or {}
+    if plan.get("mode", "open") != "open":
+        rows[2] = (f"3. lander + informed rover ({plan['mode']}-loop)", "combined", True)
+    for label, key, has_path in rows:
+        ours = sc[key]
+        paper = PAPER[key]
+        lines.append(
+            f"| {label} | {100 * paper['coverage']:.0f}% | {100 * ours['coverage']:.1f}% | "
+            + (f"{paper['path_length_m']:.0f} | {ours['path_length_m']:.0f} |" if has_path
+               else "- | - |")
+            + (f" {_pct(ours.get('of_oracle'))} |" if oracle else ""))
+    if oracle:
+        reg = oracle["coverage_by_region"]
+        lines += ["", f"Achievable bound (lander + all {oracle['n_views']} candidate views at "
+                  f"{oracle['rays_per_view']} rays): {_pct(oracle['coverage'])} (pit floor "
+                  f"{_pct(reg.get('pit_floor'))}, walls {_pct(reg.get('pit_wall'))}, rim "
+                  f"{_pct(reg.get('rim'))}, terrain {_pct(reg.get('terrain'))})."]
+    fuel = sc["lander"].get("fuel")
+    if fuel:
+        lines += ["", f"Lander delta-v over the final descent: {fuel['delta_v_mps']:.1f} m/s "
+                  f"({fuel['flight_time_s']:.0f} s of flight at constant velocity; propellant "
+                  f"{100 * fuel['propellant_fraction']:.2f} % of the start mass at Isp "
+                  f"{fuel['isp_s']:.0f} s)."]
+    if plan.get("budget"):
+        b = plan["budget"]
+        lines += ["", f"Route budget {b['max_path_m']:.0f} m: {b['waypoints']} of "
+                  f"{b['waypoints_unbudgeted']} greedy waypoints kept, path "
+                  f"{b['path_length_m']:.0f} m."]
+    executed = bool(sc["rover"].get("executed") or sc["combined"].get("executed"))
+    if executed:
+        lines[2] = lines[2].replace("| scenario |", "| scenario (rovers executed on the true "
+                                                    "terrain) |")
+        lines += ["", "| rover | planned path m | executed path m | predicted coverage | "
+                  "executed coverage | hazard cells crossed | re-routes | views skipped |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for label, key in (("naive rover", "rover"),
+                           ("informed rover (planned on the lander model)", "combined")):
+            r = sc[key]
+            lines.append(f"| {label} | {r['planned_path_length_m']:.0f} | "
+                         f"{r['path_length_m']:.0f} | {100 * r['predicted_coverage']:.1f}% | "
+                         f"{100 * r['coverage']:.1f}% | {r['hazard_cells_crossed']} | "
+                         f"{r['reroutes']} | {r['views_skipped']} |")
+    elif "hazard_cells_crossed" in sc["rover"]:
+        lines += ["", "True hazard cells the planned paths cross (a point rover on a plane, "
+                  f"not executed): naive {sc['rover']['hazard_cells_crossed']}, informed "
+                  f"{sc['combined']['hazard_cells_crossed']}."]
+    tour = sc["combined"].get("tour") or {}
+    if tour.get("optimized_m") is not None:
+        ref = tour.get("reference_m")
+        lines += ["", f"Informed tour: nearest neighbour {tour['nn_m']:.0f} m, 2-opt + Or-opt "
+                  f"{tour['optimized_m']:.0f} m"
+                  + (f", fast-tsp reference {ref:.0f} m" if ref is not None else "")
+                  + " (planning distances)."]
+    lines += _shadow_lines(summary.get("shadows"))
+    if sc["rover"].get("path_length_m"):
+        ratio = sc["combined"]["path_length_m"] / sc["rover"]["path_length_m"]
+        lines.append("")
+        lines.append(f"Informed / naive path length: {ratio:.2f} (paper: "
+                     f"{PAPER['combined']['path_length_m'] / PAPER['rover']['path_length_m']:.2f})")
+    return "\n".join(lines)

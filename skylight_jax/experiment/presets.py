@@ -1,0 +1,216 @@
+"""The experiment's configuration: `ExperimentConfig`, the named presets and overrides.
+
+`resolve(preset, config_files, sets)` merges every override (config files, then ``--set``
+assignments; a later one wins for the same key) into one nested dict and builds the
+configuration from it in one pass, so each section is validated once with all of its new
+values and the order of overrides never matters. `apply_set` / `apply_file` apply one
+override at a time (each result must be valid on its own).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+from skylight_jax.core import config as _config
+from skylight_jax.core.checks import choice, number
+from skylight_jax.experiment.scenarios import BACKENDS as _BACKENDS
+from skylight_jax.missions.trajectories import LanderConfig, NaiveRoverConfig
+from skylight_jax.planning.views import PlannerConfig
+from skylight_jax.scene.generate import SceneConfig
+from skylight_jax.sensing.sensors import LANDER_LIDAR, ROVER_LIDAR, LidarSpec
+from skylight_jax.terrain.hazards import TerrainConfig
+from skylight_jax.terrain.illumination import ShadowConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    """Every parameter of one experiment; the defaults are the paper preset.
+
+    voxel_size: metres, the model and ground-truth voxel (section 4.1: 0.5 m).
+    backend: ray casting backend, "auto" (JAX on GPU, Embree on CPU when installed),
+        "jax" or "embree"; outputs are the same either way.
+    frames_per_call: LIDAR frames cast per call (bounds memory).
+    terrain: the rover on terrain (`hazards.TerrainConfig`): hazard thresholds, geodesic
+        graph, detection range, and `execute` (drive both plans on the true terrain). Used
+        by ``planner.distance = "terrain"`` and by ``terrain.execute``; the `paper` preset
+        uses neither (the paper's point rover on a plane), `mission` both.
+    shadows: the shadow evaluation (`illumination.ShadowConfig`): every model's shadow map of
+        the target's surface cells at low suns against the true mesh (results.json
+        ``shadows``).
+    seed: seed of the random keys of noisy sensors (LidarSpec.range_noise_std / dropout);
+        scene randomness is scene.seed.
+    figures, exports: write figures/ and models/ in the run directory.
+    """
+
+    name: str = "paper"
+    scene: SceneConfig = dataclasses.field(default_factory=SceneConfig)
+    voxel_size: float = 0.5  # section 4.1
+    lander: LanderConfig = dataclasses.field(default_factory=LanderConfig)
+    lander_lidar: LidarSpec = LANDER_LIDAR  # section 4.3
+    rover: NaiveRoverConfig = dataclasses.field(default_factory=NaiveRoverConfig)
+    rover_lidar: LidarSpec = ROVER_LIDAR  # section 4.4
+    planner: PlannerConfig = dataclasses.field(default_factory=PlannerConfig)
+    terrain: TerrainConfig = dataclasses.field(default_factory=TerrainConfig)
+    shadows: ShadowConfig = dataclasses.field(default_factory=ShadowConfig)
+    backend: str = "auto"
+    frames_per_call: int = 32
+    seed: int = 0
+    figures: bool = True
+    exports: bool = True
+
+    def __post_init__(self):
+        c = "ExperimentConfig"
+        number(c, "voxel_size", self.voxel_size, 0.05, 10.0, unit="metres")
+        choice(c, "backend", self.backend, _BACKENDS)
+        number(c, "frames_per_call", self.frames_per_call, 1, integer=True)
+        number(c, "seed", self.seed, 0, integer=True)
+        self.scenario  # noqa: B018 -- validates the combination (rover footprint, ...)
+
+    @property
+    def scenario(self):
+        """The `scenarios.ScenarioConfig` of this experiment."""
+        from skylight_jax.experiment.scenarios import ScenarioConfig
+
+        return ScenarioConfig(lander=self.lander, rover=self.rover, planner=self.planner,
+                              lander_lidar=self.lander_lidar, rover_lidar=self.rover_lidar,
+                              frames_per_call=self.frames_per_call, backend=self.backend,
+                              terrain=self.terrain)
+
+
+def _quick() -> ExperimentConfig:
+    """The same pipeline, coarser: minutes on a 2-core laptop CPU (compilation included)."""
+    return ExperimentConfig(
+        name="quick",
+        scene=SceneConfig(terrain_size=300.0, spacing=1.0),
+        voxel_size=1.0,
+        lander=LanderConfig(frame_rate_hz=0.5),
+        lander_lidar=dataclasses.replace(LANDER_LIDAR, resolution=64),
+        rover_lidar=dataclasses.replace(ROVER_LIDAR, resolution=64),
+        rover=NaiveRoverConfig(desired_resolution_m=1.0),
+        planner=PlannerConfig(grid_spacing_m=10.0, score_resolution=16),
+    )
+
+
+def _small() -> ExperimentConfig:
+    """A 120 m scene with a 10 m pit: seconds per stage; for tests and notebooks."""
+    from skylight_jax.experiment.scenarios import ScenarioConfig
+
+    sc = ScenarioConfig.small()
+    return ExperimentConfig(
+        name="small", scene=SceneConfig.small(), voxel_size=1.0, lander=sc.lander,
+        lander_lidar=sc.lander_lidar, rover=sc.rover, rover_lidar=sc.rover_lidar,
+        planner=sc.planner)
+
+
+def _mission() -> ExperimentConfig:
+    """The paper's scale and sensors with a rover that can really drive its plan: views
+    planned on geodesics of the lander model's hazard map, the tour improved by 2-opt and
+    Or-opt, and both rovers' plans executed on the true terrain (issue 13)."""
+    base = ExperimentConfig()
+    return dataclasses.replace(
+        base, name="mission",
+        planner=dataclasses.replace(base.planner, distance="terrain", tour="opt"),
+        terrain=TerrainConfig(execute=True))
+
+
+def _polar() -> ExperimentConfig:
+    """A crater-rim site at high southern latitude (issue 15, item 4): an 80 m fresh simple
+    crater with a raised rim and a small flat floor in a 120 m target, at polar sun
+    elevations 0.5-5 deg from eight azimuths; the paper's sensors and voxel, terrain-aware
+    rover planning and execution (the `mission` rover: the rim flank slopes).
+
+    The crater (`scene.SceneConfig`, negative undercut and funnel depth): rim radius 40 m,
+    floor radius 8 m, floor 12 m below the undisturbed terrain, rim crest 3 m above it
+    (0.0375 D, Pike 1977's ~0.036 D^1.014 rim height is 2.8 m at D = 80 m) decaying as r^-3
+    to 0 at 100 m (the stamped craters' `crater_profile` flank); rim-to-floor 15 m (d/D =
+    0.19), a paraboloid bowl 38 deg steep at the crest, 9 deg at the floor's edge (a flat
+    floor: Quaide & Oberbeck 1968, a crater reaching a harder layer under the regolith).
+    This is a ~80 m crater's rim, not a km-scale one: the generator centres every feature on
+    the target, and a rim site of a km-scale crater (e.g. Shackleton's) would need the target
+    offset from the crater's centre (left for later).
+    The target is 120 m, not the paper's 100 m: the rover's keep-out disc (rim + 7.5 m) would
+    leave it only the corners of a 100 m square. The lander aims 6 m below the rim plane
+    inside the crater (half the 12 m depth, as the paper's pit preset aims half its 40 m
+    depth; measured lander coverage 88.9 %, 88.7 % with the default 20 m, which would aim
+    below the floor) and keeps the paper's +-35 m raster (measured: 87.2, 88.2, 88.9, 88.9,
+    88.5 % for +-25, 30, 35, 38, 42 m).
+    The rover: planned as the paper's point rover on a plane (straight legs, no execution)
+    its paths cross 1029 (naive) and 187 (informed) true hazard cells on the rim flank and
+    its craters for the same coverage; planned on terrain and executed they cross none.
+    Sun: latitude -85.5 deg (the sun's highest elevation there is 6.0 deg), elevations 0.5,
+    1, 2, 3, 5 deg, azimuths every 45 deg; the shadow figure at 1 deg.
+    """
+    base = ExperimentConfig()
+    return dataclasses.replace(
+        base, name="polar",
+        scene=SceneConfig(target_size=120.0, pit_radius=40.0, pit_depth=12.0,
+                          pit_undercut=-32.0, undercut_lip=1.0, funnel_width_ratio=1.5,
+                          funnel_depth_ratio=-0.25, mound_height=0.0),
+        lander=dataclasses.replace(base.lander, pit_aim_depth_m=6.0),
+        planner=dataclasses.replace(base.planner, distance="terrain", tour="opt"),
+        terrain=TerrainConfig(execute=True),
+        shadows=ShadowConfig(elevations_deg=(0.5, 1.0, 2.0, 3.0, 5.0),
+                             azimuths_deg=tuple(45.0 * k for k in range(8)),
+                             figure_elevation_deg=1.0, latitude_deg=-85.5))
+
+
+PRESETS = {"paper": ExperimentConfig, "quick": _quick, "small": _small, "mission": _mission,
+           "polar": _polar}
+
+
+def preset(name: str) -> ExperimentConfig:
+    """A named preset: ``paper`` (the paper's parameters), ``quick`` (the same pipeline,
+    coarser: minutes on a laptop CPU), ``small`` (a 10 m pit, for tests and notebooks) or
+    ``mission`` (the paper's scale, the rover planned and driven on terrain) or ``polar``
+    (an 80 m crater's raised rim at latitude -85.5 deg, suns 0.5-5 deg, the mission rover)."""
+    if name not in PRESETS:
+        raise _config.ConfigError(
+            f"unknown preset {name!r}; allowed: {', '.join(sorted(PRESETS))}")
+    return PRESETS[name]()
+
+
+def overrides(config_files=(), sets=()) -> dict:
+    """The nested dict of every override: the files' tables, then the ``--set`` assignments,
+    merged key by key (a later one wins for the same key). Nothing is validated yet."""
+    if isinstance(config_files, str | os.PathLike):
+        config_files = (config_files,)
+    if isinstance(sets, str):
+        sets = (sets,)
+    merged: dict = {}
+    for path in config_files:
+        merged = _config.merge(merged, _config.load_file(path))
+    for item in sets:
+        key, value = _config.parse_assignment(item)
+        merged = _config.merge(merged, _config.nested(key, value))
+    return merged
+
+
+def resolve(preset_name: str = "quick", config_files=(), sets=()) -> ExperimentConfig:
+    """The preset with every override applied at once (see `overrides`), validated once.
+
+    config_files: paths of TOML / JSON files (nested tables = nested configs), in order.
+    sets: ``key.path=value`` strings as given to ``--set``, applied after the files.
+    Raises `errors.ConfigError` (one line) for an unknown preset, key or a bad value.
+    """
+    return _config.from_dict(ExperimentConfig, overrides(config_files, sets),
+                             base=preset(preset_name))
+
+
+def apply_set(cfg: ExperimentConfig, assignment: str) -> ExperimentConfig:
+    """Applies one ``key.path=value`` override (as given to ``--set``)."""
+    key, value = _config.parse_assignment(assignment)
+    return _config.override(cfg, key, value)
+
+
+def apply_file(cfg: ExperimentConfig, path) -> ExperimentConfig:
+    """Applies the overrides of a TOML or JSON file (nested tables = nested configs)."""
+    return _config.from_dict(ExperimentConfig, _config.load_file(path), base=cfg)
+
+
+def config_dict(cfg: ExperimentConfig) -> dict:
+    return _config.to_dict(cfg)
+
+
+def config_from_dict(d: dict) -> ExperimentConfig:
+    return _config.from_dict(ExperimentConfig, d)

@@ -1,0 +1,1 @@
+"""Pose estimation: scan-to-model registration and accuracy metrics."""

@@ -1,0 +1,1 @@
+"""Rover view planning: candidates, vectorized scoring, greedy NBV, tours -> plans."""

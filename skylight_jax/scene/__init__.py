@@ -1,0 +1,1 @@
+"""The scene: terrain, pit and crater meshes, DEMs -> Scene."""

@@ -1,0 +1,1 @@
+"""Sensors: lidar and camera specs, poses, noise, ray bundles, images -> scans."""

@@ -1,0 +1,1 @@
+"""Studies over many experiments: sensitivity batches, the trade study, sweeps."""

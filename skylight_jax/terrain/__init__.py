@@ -1,0 +1,1 @@
+"""Ground operations: hazard maps, geodesics, sun and shadows, keep-out paths, driving."""

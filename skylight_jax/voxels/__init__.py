@@ -1,0 +1,1 @@
+"""Voxel models: the grid, ground truth, THE traversal and its reductions, export."""
