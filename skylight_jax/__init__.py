@@ -8,8 +8,7 @@ Frame: x east, y north, z up, metres, the pit centre at x = y = 0. Angles are ra
 and degrees at the config edge (fields named ``*_deg``).
 """
 
-__version__ = "0.1.0"
-
+from skylight_jax.core.version import __version__  # noqa: F401 (the public version)
 from skylight_jax.experiment.runner import ExperimentConfig, Results, preset, run, write_run
 from skylight_jax.experiment.scenarios import (
     ScenarioConfig,

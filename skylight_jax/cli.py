@@ -28,13 +28,14 @@ import sys
 import threading
 import time
 
+import jax
 import numpy as np
 
-from skylight_jax.core import config, files
+from skylight_jax.core import config, files, parallel
 from skylight_jax.core.errors import ConfigError, OutputExistsError, one_line
-from skylight_jax.experiment import outputs, presets, runner
+from skylight_jax.experiment import outputs, plots, presets, resources, runner
 from skylight_jax.missions import trajectories
-from skylight_jax.studies import sensitivity
+from skylight_jax.studies import sensitivity, trade
 
 PROG = "skylight-jax"
 _PRESET_HELP = " | ".join(presets.PRESETS)
@@ -164,7 +165,6 @@ def _point_name(assign: dict[str, str]) -> str:
 def check_fits(cfg) -> None:
     """Refuses a configuration that cannot fit memory or int32 indices (`resources.check`)
     before anything is staged."""
-    from skylight_jax.experiment import resources
 
     resources.check(cfg)
 
@@ -191,7 +191,6 @@ def _run(args) -> int:
 
 
 def _sweep(args) -> int:
-    from skylight_jax.core import parallel
 
     parallel.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
     table = outer_sweep(_grid(args), args.out, preset=args.preset, config_files=args.config,
@@ -202,7 +201,6 @@ def _sweep(args) -> int:
 
 
 def _sensitivity(args) -> int:
-    from skylight_jax.core import parallel
 
     parallel.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
     cfg = presets.resolve(args.preset, args.config, args.sets)
@@ -224,8 +222,6 @@ def _numbers(option: str, text: str) -> list[float]:
 
 
 def _trade(args) -> int:
-    from skylight_jax.core import parallel
-    from skylight_jax.studies import trade
 
     parallel.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
     cfg = presets.resolve(args.preset, args.config, args.sets)
@@ -335,7 +331,6 @@ def outer_sweep(grid: dict[str, list], out, *, preset: str = "quick", config_fil
     path = files.check_output_dir(out, overwrite=True, kind="sweep")
     resume = _resume_plan(path, names, cfgs, overwrite) if path.is_dir() else [False] * len(
         names)
-    from skylight_jax.core import parallel
 
     # Under jax.distributed: every process checks the directory before process 0 opens it
     # (a half-written marker reads as a foreign directory), every process runs points
@@ -381,7 +376,6 @@ def _sweep_table(rows) -> str:
 
 
 def _sweep_figure(rows, key, path):
-    from skylight_jax.experiment import plots
 
     try:
         xs = [float(a[key]) for a, _, _ in rows]
@@ -401,9 +395,7 @@ def sensitivity_cli(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=T
                     overwrite=False) -> str:
     """``skylight-jax sensitivity``: the base run, then every grid point x seed as one batch;
     written atomically to the sensitivity directory `out` (checked before the base run)."""
-    import jax
 
-    from skylight_jax.experiment import plots
 
     for name in grid:
         if name not in sensitivity.BATCH_PARAMS:
@@ -515,8 +507,6 @@ def main(argv=None) -> int:
     argv = normalize_argv(list(sys.argv[1:] if argv is None else argv))
     with _sigterm_as_interrupt():
         try:
-            from skylight_jax.core import parallel
-
             parallel.use_host_cores()  # every CPU core a JAX device (carving, sweeps)
             return _main(argv)
         except ConfigError as e:

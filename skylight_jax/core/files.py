@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from skylight_jax.core.errors import ConfigError, OutputExistsError, one_line
+from skylight_jax.core.version import __version__
 
 MARKER = ".skylight-jax-run"
 SCHEMA = "skylight_jax.output/1"
@@ -116,8 +117,6 @@ def write_marker(directory: str | os.PathLike, kind: str) -> pathlib.Path:
     """Marks `directory` as a `kind` directory written by this program."""
     if kind not in KINDS:
         raise ValueError(f"output kind must be one of {sorted(KINDS)}, got {kind!r}")
-    from skylight_jax import __version__
-
     return write_json(pathlib.Path(directory) / MARKER, {
         "schema": SCHEMA, "kind": kind, "version": __version__,
         "written": datetime.datetime.now().isoformat(timespec="seconds")})

@@ -28,6 +28,7 @@ import os
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
@@ -127,8 +128,6 @@ def barrier(name: str) -> None:
     """Waits until every process of a `jax.distributed` job reaches the barrier `name` (a
     no-op in a single-process program)."""
     if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
         multihost_utils.sync_global_devices(name)
 
 
@@ -192,8 +191,6 @@ def sharded_map(batch_fn, params, *, mesh: Mesh | None = None, static=()):
     args = jax.tree_util.tree_unflatten(treedef, placed)
     out = _jitted(batch_fn)(args, *static)
     if n_proc > 1:
-        from jax.experimental import multihost_utils
-
         out = multihost_utils.process_allgather(out, tiled=True)
     return jax.tree_util.tree_map(lambda y: np.asarray(y)[:b], out)
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from skylight_jax.missions import trajectories
+from skylight_jax.terrain import driving, hazards, paths
 from skylight_jax.voxels.traversal import OCCUPIED
 
 # Paper section 5 (Results) and section 6: coverage fractions and rover path lengths.
@@ -19,7 +20,6 @@ PAPER = {
 
 def _cumulative_length(start, positions, center, radius) -> np.ndarray:
     """(m,) keep-out-aware distance driven from `start` to each of `positions` in order."""
-    from skylight_jax.terrain import paths
 
     pts = np.concatenate([np.asarray(start, np.float64)[None, :2],
                           np.asarray(positions, np.float64)[:, :2]])
@@ -54,7 +54,6 @@ def coverage_curve(grid, truth, points, valid, frame_of_ray, lengths):
 
 def evaluate(scene, grid, truth, cfg, lander, rover, informed, *, oracle=None) -> dict:
     """The results table's numbers, coverage curves and the plan record (JSON-ready)."""
-    from skylight_jax.terrain import paths
 
     radius = paths.keepout_radius(scene.pit_radius, cfg.rover.keepout_width_m)
     center = np.asarray(scene.pit_center, np.float64)
@@ -194,7 +193,6 @@ def _terrain_record(scene, grid, cfg, rover, informed):
     (issue 13), and the executed (or planned) polylines. Plans that were not executed are
     still checked against the true hazard map: `hazard_cells_crossed` then counts the true
     hazard cells the paper's straight legs run through."""
-    from skylight_jax.terrain import driving, hazards, paths
 
     center = np.asarray(scene.pit_center, np.float64)[:2]
     radius = paths.keepout_radius(float(scene.pit_radius), cfg.rover.keepout_width_m)

@@ -10,7 +10,11 @@ import numpy as np
 
 from skylight_jax.core import config as _config
 from skylight_jax.core import files
+from skylight_jax.experiment import plots
 from skylight_jax.experiment.evaluation import PAPER
+from skylight_jax.sensing.render import render, sun_direction
+from skylight_jax.sensing.sensors import LANDER_CAMERA, ROVER_CAMERA, make_pose
+from skylight_jax.voxels import export
 from skylight_jax.voxels.traversal import OCCUPIED
 
 
@@ -44,7 +48,6 @@ def write_run(results, out=None, *, overwrite: bool = False, stage=None) -> path
 
 
 def _write_models(mdir: pathlib.Path, art: dict[str, Any]) -> None:
-    from skylight_jax.voxels import export
 
     grid = art["grid"]
     mdir.mkdir(parents=True, exist_ok=True)
@@ -59,8 +62,6 @@ def _write_models(mdir: pathlib.Path, art: dict[str, Any]) -> None:
 
 def write_figures(results, fdir) -> list[pathlib.Path]:
     """Every figure of the run directory (paper Figs. 3, 5-8 and the coverage curves)."""
-    from skylight_jax.experiment import plots
-    from skylight_jax.sensing.render import render, sun_direction
 
     fdir = pathlib.Path(fdir)
     art, cfg, s = results.artifacts, results.config, results.summary
@@ -108,7 +109,6 @@ def write_figures(results, fdir) -> list[pathlib.Path]:
     # Fig. 5: a rover's-eye camera image of the skylight edge, and a lander view. The sun is
     # 25 deg up in the east-north-east, behind the rover (which looks west across the pit),
     # so the far wall is lit down to where the near rim's shadow falls.
-    from skylight_jax.sensing.sensors import LANDER_CAMERA, ROVER_CAMERA, make_pose
 
     bvh, sun = art["bvh"], sun_direction(20.0, 25.0)
     r_edge = scene.pit_radius + cfg.rover.keepout_width_m

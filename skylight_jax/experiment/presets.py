@@ -15,6 +15,7 @@ import os
 from skylight_jax.core import config as _config
 from skylight_jax.core.checks import choice, number
 from skylight_jax.experiment.scenarios import BACKENDS as _BACKENDS
+from skylight_jax.experiment.scenarios import ScenarioConfig
 from skylight_jax.missions.trajectories import LanderConfig, NaiveRoverConfig
 from skylight_jax.planning.views import PlannerConfig
 from skylight_jax.scene.generate import SceneConfig
@@ -70,7 +71,6 @@ class ExperimentConfig:
     @property
     def scenario(self):
         """The `scenarios.ScenarioConfig` of this experiment."""
-        from skylight_jax.experiment.scenarios import ScenarioConfig
 
         return ScenarioConfig(lander=self.lander, rover=self.rover, planner=self.planner,
                               lander_lidar=self.lander_lidar, rover_lidar=self.rover_lidar,
@@ -94,7 +94,6 @@ def _quick() -> ExperimentConfig:
 
 def _small() -> ExperimentConfig:
     """A 120 m scene with a 10 m pit: seconds per stage; for tests and notebooks."""
-    from skylight_jax.experiment.scenarios import ScenarioConfig
 
     sc = ScenarioConfig.small()
     return ExperimentConfig(

@@ -34,7 +34,12 @@ import types
 
 import numpy as np
 
+from skylight_jax.core import config
 from skylight_jax.core.errors import ConfigError
+from skylight_jax.missions import trajectories
+from skylight_jax.planning import views
+from skylight_jax.voxels.grid import VoxelGrid
+from skylight_jax.voxels.truth import DEFAULT_CHUNK, DEFAULT_MARGIN
 
 __all__ = ["INT32_MAX", "Estimate", "available_memory", "check", "estimate"]
 
@@ -123,8 +128,6 @@ def _gb(n: float) -> str:
 
 def _grid_shape(scene, voxel_size: float) -> tuple[int, int, int]:
     """`truth.default_grid`'s shape for a scene config, z from the relief (module doc)."""
-    from skylight_jax.voxels.grid import VoxelGrid
-    from skylight_jax.voxels.truth import DEFAULT_MARGIN
 
     half = scene.target_size / 2
     z_lo = -scene.pit_depth - 4 * scene.floor_roughness
@@ -159,8 +162,6 @@ def _frames(scene_key, lander, rover, rover_lidar, planner) -> tuple[int, int, i
     """(lander, naive rover, candidate views) counts; the scene enters by its target area and
     pit only (`scene_key`), which is all the path planners read of it besides the terrain
     height (flat here: heights move poses, not their number)."""
-    from skylight_jax.missions import trajectories
-    from skylight_jax.planning import views
 
     target_size, pit_radius = scene_key
     half = target_size / 2
@@ -199,7 +200,6 @@ def estimate(cfg) -> Estimate:
     scoring_ids = n_views * cfg.planner.score_resolution ** 2 * depth
     # Ground truth: the target's triangles (terrain cells, wall, floor) and ~4 tested pairs
     # per surface voxel, at most one chunk of pairs at a time.
-    from skylight_jax.voxels.truth import DEFAULT_CHUNK
 
     h = scene.lattice_spacing
     tri_grid = 2 * (scene.target_size / h) ** 2 + 2 * _wall_cells(scene, h)
@@ -287,7 +287,6 @@ def _problems(est: Estimate, memory_bytes: int) -> list[tuple[str, str]]:
 
 
 def _with(cfg, key: str, value):
-    from skylight_jax.core import config
 
     return config.override(cfg, key, value)
 
@@ -304,7 +303,6 @@ def _nice_up(x: float) -> float:
 
 def _nearest(cfg, key: str, memory_bytes: int):
     """The value of `key` nearest its current one with which `cfg` fits, or None."""
-    from skylight_jax.core import config
 
     current = config.get_path(cfg, key)
 
@@ -358,7 +356,6 @@ def check(cfg, *, memory_bytes: int | None = None) -> Estimate:
     problems = _problems(est, memory_bytes)
     if not problems:
         return est
-    from skylight_jax.core import config
 
     reason, key = problems[0]
     current = config.get_path(cfg, key)

@@ -17,13 +17,18 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
+import os
 import pathlib
 import platform
 import time
 
+import jax
 import numpy as np
+import trimesh
 
-from skylight_jax.core import files
+from skylight_jax.core import checks, execution, files
+from skylight_jax.core.version import __version__
+from skylight_jax.experiment import resources, scenarios
 from skylight_jax.experiment.evaluation import PAPER, coverage_curve, evaluate, results_table
 from skylight_jax.experiment.outputs import write_figures, write_run
 from skylight_jax.experiment.presets import (
@@ -35,6 +40,10 @@ from skylight_jax.experiment.presets import (
     config_from_dict,
     preset,
 )
+from skylight_jax.raycast import caster
+from skylight_jax.scene.generate import make_scene
+from skylight_jax.terrain import illumination
+from skylight_jax.voxels import export, truth
 
 __all__ = ["PAPER", "PRESETS", "STAGES", "ExperimentConfig", "Results", "apply_file",
            "apply_set", "config_dict", "config_from_dict", "coverage_curve", "evaluate",
@@ -69,8 +78,6 @@ class Results:
         res = cls.from_json((run_dir / "results.json").read_text())
         models = run_dir / "models"
         if models.is_dir():
-            from skylight_jax.voxels import export
-
             for f in sorted(models.glob("*.npz")):
                 model, grid, _ = export.load_model_npz(f)
                 res.artifacts[f"model_{f.stem}"] = model
@@ -82,13 +89,9 @@ class Results:
 
 
 def versions() -> dict:
-    import jax
     import matplotlib
-    import trimesh
 
-    import skylight_jax
-
-    out = {"skylight_jax": skylight_jax.__version__, "jax": jax.__version__,
+    out = {"skylight_jax": __version__, "jax": jax.__version__,
            "numpy": np.__version__, "trimesh": trimesh.__version__,
            "matplotlib": matplotlib.__version__, "python": platform.python_version()}
     try:
@@ -103,9 +106,7 @@ def versions() -> dict:
 
 
 def machine() -> str:
-    import os
 
-    import jax
 
     dev = jax.devices()[0]
     kind = getattr(dev, "device_kind", dev.platform)
@@ -145,7 +146,6 @@ STAGES = ("scene", "truth", "bvh", "lander", "rover", "informed", "oracle", "eva
 
 def _shadows(scene, bvh, grid, cfg, lander, rover, informed):
     """The shadow stage (`illumination.evaluate_shadows`), None when disabled."""
-    from skylight_jax.terrain import illumination
 
     if not cfg.shadows.enabled:
         return None
@@ -160,13 +160,7 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
     Raises `errors.ConfigError` before any work when `cfg` cannot fit int32 indices or the
     machine's memory (`resources.check`).
     """
-    import jax
 
-    from skylight_jax.core import checks, execution
-    from skylight_jax.experiment import resources, scenarios
-    from skylight_jax.raycast import caster
-    from skylight_jax.scene.generate import make_scene
-    from skylight_jax.voxels import truth
 
     estimate = resources.check(cfg)
     t_start = time.perf_counter()

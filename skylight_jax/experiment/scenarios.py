@@ -31,7 +31,7 @@ from skylight_jax.core.errors import ConfigError
 from skylight_jax.missions import trajectories
 from skylight_jax.planning import views as planning
 from skylight_jax.sensing import sensors
-from skylight_jax.terrain import hazards
+from skylight_jax.terrain import driving, hazards, paths
 from skylight_jax.voxels import traversal
 from skylight_jax.voxels.grid import VoxelGrid
 
@@ -310,7 +310,6 @@ def _stop_of_frames(fxy: np.ndarray, stops: np.ndarray) -> np.ndarray:
 def _map_geometry(scene, grid, cfg, start):
     """The rover's map frame (the target area and the start) and the keep-out disk
     (centre (2,), radius metres)."""
-    from skylight_jax.terrain import driving, paths
 
     center = np.asarray(scene.pit_center, np.float64)[:2]
     radius = paths.keepout_radius(float(scene.pit_radius), cfg.rover.keepout_width_m)
@@ -322,7 +321,6 @@ def _execute(scene, grid, cfg, start, waypoints_xy, poses, pose_waypoint, plan_m
              planned_path, bvh=None):
     """Drives the waypoints on the true terrain; the views of each reached waypoint move to
     where the rover stopped (true height plus the mast), the others are skipped."""
-    from skylight_jax.terrain import driving
 
     frame, center, radius = _map_geometry(scene, grid, cfg, start)
     tcfg = cfg.terrain.resolved()
@@ -493,8 +491,6 @@ def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None 
         if plan.terrain is not None:
             plan_map = plan.terrain["map"]
         else:
-            from skylight_jax.terrain import driving
-
             frame, center, radius = _map_geometry(scene, grid, cfg, plan.start)
             plan_map = driving.model_map(lander.model, grid, frame, cfg.terrain.resolved(),
                                          keepout_center=center, keepout_radius=radius)

@@ -37,8 +37,10 @@ import numpy as np
 from skylight_jax.core import execution
 from skylight_jax.core.checks import choice, number
 from skylight_jax.core.errors import ConfigError
+from skylight_jax.missions import trajectories
+from skylight_jax.planning import tours
 from skylight_jax.sensing import sensors
-from skylight_jax.terrain import paths
+from skylight_jax.terrain import driving, geodesic, hazards, paths
 from skylight_jax.voxels import traversal
 from skylight_jax.voxels.grid import VoxelGrid
 
@@ -240,7 +242,6 @@ def candidate_positions(scene, cfg: PlannerConfig, *, rover=None) -> np.ndarray:
 
 def _rover(rover):
     """The rover vehicle config (`trajectories.NaiveRoverConfig`; None: its defaults)."""
-    from skylight_jax.missions import trajectories
 
     return trajectories.NaiveRoverConfig() if rover is None else rover
 
@@ -716,7 +717,6 @@ def _prefix_lengths(dmat: np.ndarray) -> np.ndarray:
 
 def _nn_length(dmat: np.ndarray) -> float:
     """Metres: the nearest-neighbour tour from row 0 over a distance matrix."""
-    from skylight_jax.planning import tours
 
     return float(tours.tour_length(dmat, paths.nearest_neighbour_order(dmat, 0)))
 
@@ -755,8 +755,6 @@ def _route(seq: dict, poses, geo, cfg: PlannerConfig) -> dict:
                                            center, float(radius))
         terrain_info = None
     else:
-        from skylight_jax.terrain import driving
-
         hmap, frame, tcfg = on_terrain["map"], on_terrain["frame"], on_terrain["config"]
         planned = driving.drive(start[:2], waypoints[:, :2], hmap, hmap, frame, tcfg,
                                  planned_path=np.zeros((0, 2)))
@@ -951,7 +949,6 @@ def _pad_rays(origins, points, valid, n: int):
 def _tour(dmat: np.ndarray, mode: str) -> tuple[np.ndarray, dict]:
     """The visiting order (start first) and the tour record {"nn_m", "optimized_m",
     "reference_m"} over a (n, n) distance matrix, metres."""
-    from skylight_jax.planning import tours
 
     nn = paths.nearest_neighbour_order(dmat, 0)
     record = {"nn_m": tours.tour_length(dmat, nn), "optimized_m": None, "reference_m": None,
@@ -972,7 +969,6 @@ def _terrain_candidates(model, grid, scene, start, cand, rover, terrain, hazard_
                         radius):
     """Candidates where the rover can stand on the model's hazard map, and the geodesic
     distance matrix between the start and them (the "terrain" distance)."""
-    from skylight_jax.terrain import driving, geodesic, hazards
 
     tcfg = (hazards.TerrainConfig() if terrain is None else terrain).resolved()
     frame = driving.rover_frame(grid, start[None, :2])

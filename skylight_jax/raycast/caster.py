@@ -32,6 +32,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from skylight_jax.core import execution, parallel
 from skylight_jax.core.errors import ConfigError
@@ -457,7 +459,6 @@ _RAYS = execution.RAYS
 def _cast_sharded(bvh, mesh, origins, directions, max_range, chunk_size, steps_per_iter=8):
     """`_cast_jit` with the rays split over the devices of a 1-D mesh (the BVH replicated);
     every device casts its share with the same kernel, so the hits are identical."""
-    from jax.sharding import PartitionSpec as P
 
     def per_device(o, d, r, b):
         return _cast_chunked(b, o, d, _t_limit(d, r), chunk_size, steps_per_iter)
@@ -473,8 +474,6 @@ _REPLICA_CACHE: dict = {}
 def _replicated(bvh: Bvh, mesh):
     """The BVH placed on every device of `mesh` (copied once per BVH and mesh, cached by the
     BVH's identity): its arrays may be committed to one device."""
-    from jax.sharding import NamedSharding
-    from jax.sharding import PartitionSpec as P
 
     key = (id(bvh.nodes), mesh)
     hit = _REPLICA_CACHE.get(key)
@@ -647,8 +646,6 @@ def _cast_jax(bvh, origins, directions, value, chunk_size, devices) -> RayHits:
     if mesh is None:
         args = (bvh, o, d, jnp.float32(value))
         return execution.compiled(_cast_jit, *args, chunk_size=lanes)(*args, chunk_size=lanes)
-    from jax.sharding import NamedSharding
-    from jax.sharding import PartitionSpec as P
 
     # Place the rays on the mesh (they may be committed to one device).
     o, d = (jax.device_put(x, NamedSharding(mesh, P(_RAYS))) for x in (o, d))

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from skylight_jax.core import execution
 from skylight_jax.raycast.bvh import Bvh, bvh_triangles
 
 __all__ = ["EmbreeScene", "embree_available", "scene", "first_hits", "host_first_hits"]
@@ -169,7 +170,6 @@ def _run_threaded(es, o, d, dists):
     over `execution.Policy.host_threads` threads (the CPUs this process may use: 2.1x on the
     project's 2-core CPU, docs/BENCHMARKS.md); calls under `host_thread_min_rays` rays per
     thread stay on the calling thread. The hits do not depend on the split."""
-    from skylight_jax.core import execution
 
     pol = execution.policy("cpu", n_devices=1)  # host threads do not depend on devices
     n = len(o)

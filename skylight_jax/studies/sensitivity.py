@@ -14,11 +14,20 @@ sharded batch.
 from __future__ import annotations
 
 import dataclasses
+import dataclasses as dc
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from jax.sharding import PartitionSpec as P
 
+from skylight_jax.core import execution, parallel
 from skylight_jax.core.checks import NOISE_BOUNDS
 from skylight_jax.core.errors import ConfigError
+from skylight_jax.experiment import scenarios
+from skylight_jax.raycast import caster
+from skylight_jax.sensing import noise, sensors
+from skylight_jax.voxels import traversal
 
 # --------------------------------------------------------------------------- sensitivity
 
@@ -65,11 +74,7 @@ def _observe(params, key, bvh, poses, spec, scan_fn, *, lander: bool, frames_per
 
     bvh: a `caster.Bvh` (the JAX kernel casts `frames_per_step` frames at a time, static)
     or a `caster.EmbreeScene` (all frames in one host call)."""
-    import jax
-    import jax.numpy as jnp
 
-    from skylight_jax.raycast import caster
-    from skylight_jax.sensing import noise, sensors
 
     k_point, k_pose, k_lidar = jax.random.split(key, 3)
     actual = poses._replace(pan=poses.pan + jnp.deg2rad(params["pan_offset_deg"]),
@@ -103,9 +108,7 @@ POSE_PARAMS = ("pointing_std_deg", "pan_offset_deg", "tilt_offset_deg", "lander_
 
 def _stats(occ, truth, near_truth):
     """Integer counts (exact whatever the sharding; ratios are taken on the host)."""
-    import jax.numpy as jnp
 
-    from skylight_jax.voxels import traversal
 
     occupied, false = traversal.false_occupied_counts(occ, near_truth)
     return {"covered": jnp.sum((occ == traversal.OCCUPIED) & truth, dtype=jnp.int32),
@@ -123,11 +126,7 @@ def lidar_member_fn(grid):
     key = ("lidar", grid)
     if key in _MEMBER_FNS:
         return _MEMBER_FNS[key]
-    import jax
-    import jax.numpy as jnp
 
-    from skylight_jax.sensing import noise
-    from skylight_jax.voxels import traversal
 
     def observe(params, k, scan):
         o, p, v = scan
@@ -161,20 +160,14 @@ def member_fn(grid, lander_spec, rover_spec, *, ray_lanes: int | None = None):
     kernel's rays in flight per member, as whole frames (default: the execution policy's
     `ray_lanes`); results do not depend on it.
     """
-    from skylight_jax.raycast import caster
 
     lanes = caster.default_chunk_size() if ray_lanes is None else int(ray_lanes)
     key = (grid, lander_spec, rover_spec, lanes)
     if key in _MEMBER_FNS:
         return _MEMBER_FNS[key]
 
-    import dataclasses as dc
 
-    import jax
-    import jax.numpy as jnp
 
-    from skylight_jax.sensing import sensors
-    from skylight_jax.voxels import traversal
 
     # noise is applied by _observe with traced magnitudes; the scanners are noise-free
     clean = {"range_noise_std": 0.0, "dropout": 0.0}
@@ -214,19 +207,13 @@ def lander_design_member_fn(grid, spec, *, ray_lanes: int | None = None,
     through a host callback, CPU programs). The spec must be noise-free. Pure JAX: vmap it
     over designs (`batch_fn`); results equal `scenarios.run_lander_only` of each design.
     """
-    from skylight_jax.core import execution
-    from skylight_jax.raycast import caster
 
     lanes = caster.default_chunk_size() if ray_lanes is None else int(ray_lanes)
     chunk = execution.policy().carve_chunk if carve_chunk is None else int(carve_chunk)
     key = ("design", grid, spec, lanes, chunk)
     if key in _MEMBER_FNS:
         return _MEMBER_FNS[key]
-    import jax
-    import jax.numpy as jnp
 
-    from skylight_jax.sensing import sensors
-    from skylight_jax.voxels import traversal
 
     if spec.noisy:
         raise ConfigError("a lander design batch needs a noise-free lander lidar "
@@ -264,7 +251,6 @@ def batch_fn(f, n_static: int = 6, members_per_step: int = 8, mesh=None):
     static inputs replicated): every device then runs its own members start to end. Needed
     when members call the host (an Embree scene): under automatic partitioning a callback
     runs on one device only and the others wait for it in collectives."""
-    import jax
 
     key = (f, n_static, members_per_step, mesh)
     if key not in _BATCH_FNS:
@@ -272,8 +258,6 @@ def batch_fn(f, n_static: int = 6, members_per_step: int = 8, mesh=None):
             return jax.lax.map(lambda p: f(p, *static), params, batch_size=members_per_step)
 
         if mesh is not None:
-            from jax.sharding import PartitionSpec as P
-
             axis = mesh.axis_names[0]
             batch = jax.shard_map(batch, mesh=mesh, in_specs=(P(axis),) + (P(),) * n_static,
                                   out_specs=P(axis), check_vma=False)
@@ -298,9 +282,7 @@ def sensitivity_inputs(results, max_frames: int | None = None):
     max_frames: keep at most this many frames of each source, evenly spaced along it (a
     cheaper, coarser study; None keeps every frame).
     """
-    import jax.numpy as jnp
 
-    from skylight_jax.voxels import traversal
 
     art = results.artifacts
     if not art:
@@ -327,9 +309,7 @@ def sensitivity_inputs(results, max_frames: int | None = None):
 
 def _shared_scans(results, inp):
     """The run's frames cast once (the run's backend), as jax (origins, points, valid)."""
-    import jax.numpy as jnp
 
-    from skylight_jax.experiment import scenarios
 
     cfg = results.config
     bvh = results.artifacts["bvh"]
@@ -351,7 +331,6 @@ def member_and_inputs(results, params, *, max_frames=None, shared_cast=True, bac
     `backend` resolves (None: the run's ``config.backend``; 'auto': Embree on the CPU when
     embreex is installed, else the JAX kernel).
     """
-    from skylight_jax.raycast import caster
 
     inp = sensitivity_inputs(results, max_frames)
     if shared_cast and not any(np.any(np.asarray(params[k]) != 0) for k in POSE_PARAMS):
@@ -384,9 +363,6 @@ def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=Tr
     (float64 fractions) and ``<case>_occupied`` (voxel counts), case in lander, rover,
     combined.
     """
-    from skylight_jax.core import parallel
-    from skylight_jax.raycast import caster
-    from skylight_jax.voxels import traversal
 
     f, static = member_and_inputs(results, params, max_frames=max_frames,
                                   shared_cast=shared_cast, backend=backend)
@@ -398,7 +374,6 @@ def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=Tr
         counts = parallel.sharded_map(batch, params, mesh=mesh, static=static)
     else:
         batch = batch_fn(f, len(static))
-        import jax
 
         counts = parallel._jitted(batch)(jax.tree_util.tree_map(np.asarray, params), *static)
         counts = jax.tree_util.tree_map(np.asarray, counts)

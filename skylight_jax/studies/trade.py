@@ -36,12 +36,21 @@ import math
 import pathlib
 import time
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core import files
+from skylight_jax.core import config, files, parallel
 from skylight_jax.core.checks import number
 from skylight_jax.core.errors import ConfigError
+from skylight_jax.experiment import evaluation, plots, resources, runner, scenarios
 from skylight_jax.missions import trajectories
+from skylight_jax.planning import views
+from skylight_jax.raycast import caster
+from skylight_jax.scene.generate import make_scene
+from skylight_jax.studies import sensitivity
+from skylight_jax.terrain import paths
+from skylight_jax.voxels import traversal, truth
 
 __all__ = ["TradeConfig", "designs", "run_designs_batched", "run_trade", "budget_rows",
            "pareto_mask", "trade_table", "trade_csv", "pareto_figure", "PAPER_LANDER_COVERAGE"]
@@ -180,12 +189,7 @@ def run_designs_batched(scene, bvh, grid, truth, landers, spec, *, backend="auto
     Returns (missions, models (d, nx, ny, nz) uint8, covered (d,), occupied (d,), batches:
     [(frames, n_designs, seconds)]).
     """
-    import jax
-    import jax.numpy as jnp
 
-    from skylight_jax.core import parallel
-    from skylight_jax.raycast import caster
-    from skylight_jax.studies import sensitivity
 
     flights = [trajectories.lander_flyover(scene, c) for c in landers]
     f = sensitivity.lander_design_member_fn(grid, spec)
@@ -224,10 +228,6 @@ def run_designs_batched(scene, bvh, grid, truth, landers, spec, *, backend="auto
 def _rover_curve(scene, bvh, grid, truth, cfg, model, landing_xy):
     """The informed plan from one lander model and its combined coverage-vs-path curve:
     (plan, lengths (m + 1,), coverage (m + 1,)); the first entry is the lander alone."""
-    from skylight_jax.experiment import evaluation, scenarios
-    from skylight_jax.planning import views
-    from skylight_jax.terrain import paths
-    from skylight_jax.voxels import traversal
 
     plan = views.plan_rover_views(model, grid, scene, landing_xy, cfg.planner,
                                      spec=cfg.rover_lidar, rover=cfg.rover, terrain=cfg.terrain)
@@ -273,7 +273,6 @@ def budget_rows(length_m, coverage, budgets_m) -> list[dict]:
 
 def _design_key(cfg, lander, trade) -> dict:
     """What a stored design result depends on (JSON types)."""
-    from skylight_jax.core import config
 
     return json.loads(json.dumps(files._jsonable({
         "experiment": config.to_dict(cfg), "lander": dataclasses.asdict(lander),
@@ -281,9 +280,6 @@ def _design_key(cfg, lander, trade) -> dict:
 
 
 def _scene_stage(cfg):
-    from skylight_jax.raycast import caster
-    from skylight_jax.scene.generate import make_scene
-    from skylight_jax.voxels import truth
 
     scene = make_scene(cfg.scene)
     grid, gt = truth.ground_truth(scene, voxel_size=cfg.voxel_size)
@@ -294,7 +290,6 @@ def _scene_stage(cfg):
 def _compute(cfg, trade, todo, named, progress, write):
     """Runs the designs `todo` (indices into `named`), calling ``write(index, record)`` as
     each design finishes (so an interrupted study resumes from there); returns run facts."""
-    from skylight_jax.experiment import runner
 
     t0 = time.perf_counter()
     scene, grid, gt, bvh = _scene_stage(cfg)
@@ -345,8 +340,6 @@ def run_trade(cfg, trade: TradeConfig, out, *, progress: bool = True,
     {...} (the preset, the paper-equivalent lander, the goal, the Pareto rows), "wall_s": this
     process's compute seconds}.
     """
-    from skylight_jax.core import parallel
-    from skylight_jax.experiment import resources
 
     named = designs(cfg.lander, trade)
     resources.check(cfg)
@@ -509,7 +502,6 @@ def pareto_figure(rows, summary, path) -> pathlib.Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from skylight_jax.experiment import plots
 
     dv = np.array([r["fuel"]["delta_v_mps"] for r in rows])
     pm = np.array([r["path_m"] for r in rows])

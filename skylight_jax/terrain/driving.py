@@ -36,7 +36,7 @@ from typing import NamedTuple
 import numpy as np
 
 from skylight_jax.core.errors import ConfigError
-from skylight_jax.terrain import geodesic
+from skylight_jax.terrain import geodesic, hazards, illumination
 
 __all__ = ["Drive", "drive", "rover_frame", "model_map", "polyline_cells",
            "hazard_cells_crossed", "nearest_cell"]
@@ -52,7 +52,6 @@ def rover_frame(grid, points=(), margin_m: float = FRAME_MARGIN_M):
 
     grid: `grid.VoxelGrid`; points: (k, 2+) metres. Returns a `hazards.MapFrame`.
     """
-    from skylight_jax.terrain import hazards
 
     base = hazards.MapFrame.from_grid(grid)
     pts = np.asarray(points, np.float64).reshape(-1, np.shape(points)[-1] if len(
@@ -74,7 +73,6 @@ def model_map(model, grid, frame, cfg, *, keepout_center, keepout_radius):
     """The hazard map of a voxel model on a (possibly larger) rover frame: the model's
     surface (`hazards.surface_from_model`) placed in the frame, unknown outside the grid,
     heights quantized to the voxel (`hazards.hazard_map`)."""
-    from skylight_jax.terrain import hazards
 
     base = hazards.MapFrame.from_grid(grid)
     height, known = (np.asarray(a) for a in hazards.surface_from_model(model, grid))
@@ -88,7 +86,6 @@ def model_map(model, grid, frame, cfg, *, keepout_center, keepout_radius):
                             keepout_radius=keepout_radius, quantization_m=grid.voxel_size)
     if cfg.shadow_elevation_deg is None:
         return hm
-    from skylight_jax.terrain import illumination
 
     sun = illumination.sun_direction(cfg.shadow_azimuth_deg, cfg.shadow_elevation_deg)
     ok = k & np.isfinite(h)
@@ -106,7 +103,6 @@ def truth_shadow(scene, bvh, frame, cfg) -> np.ndarray:
     """(nx, ny) bool: the frame's cells in the mesh's shadow at the drive-time sun
     (`TerrainConfig.shadow_elevation_deg`; rays from the panel height above the true
     surface, against the whole scene)."""
-    from skylight_jax.terrain import hazards, illumination
 
     height, _ = hazards.surface_from_scene(scene, frame)
     pts = illumination.cell_points(height, frame, cfg.panel_height_m)

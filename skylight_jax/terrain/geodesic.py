@@ -57,6 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from skylight_jax.core import checks, execution
 from skylight_jax.core.errors import ConfigError
 
 __all__ = [
@@ -233,7 +234,6 @@ def distance_field_jit(cost, init, *, cell, connectivity: int):
 
 
 def _check_cell(cell) -> float:
-    from skylight_jax.core import checks
 
     return checks.number("geodesic", "cell", cell, 0.0, lo_open=True, unit="metres")
 
@@ -296,7 +296,6 @@ def _init_from(sources, cost: np.ndarray) -> np.ndarray:
 
 
 def _check_backend(backend) -> str:
-    from skylight_jax.core import execution
 
     if backend is None:
         return execution.policy().geodesic
@@ -329,8 +328,6 @@ def distance_field(cost, sources, *, cell: float, connectivity: int = 16,
     c = _check_cost(cost)
     init = _init_from(sources, c)
     if limit is not None:
-        from skylight_jax.core import checks
-
         limit = checks.number("geodesic", "limit", limit, 0.0, lo_open=True, unit="metres")
     if backend == "scipy":
         zero = (init == 0) & np.isfinite(c)
@@ -347,7 +344,6 @@ def distance_field(cost, sources, *, cell: float, connectivity: int = 16,
 def default_batch() -> int:
     """Fields computed together by `distance_matrix` on the current backend (the execution
     policy's `geodesic_batch`)."""
-    from skylight_jax.core import execution
 
     return execution.policy().geodesic_batch
 

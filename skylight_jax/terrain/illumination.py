@@ -94,6 +94,7 @@ from skylight_jax.core.checks import choice, number
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.raycast import caster
 from skylight_jax.sensing import render
+from skylight_jax.terrain import hazards
 from skylight_jax.terrain.hazards import MapFrame
 from skylight_jax.voxels import traversal
 from skylight_jax.voxels.grid import VoxelGrid
@@ -645,7 +646,6 @@ def evaluate_shadows(scene, bvh, grid: VoxelGrid, cfg: ShadowConfig, models: dic
     every model's (nx, ny) int8 map at the figure sun (figure elevation, first azimuth),
     "extent": (x0, x1, y0, y1) metres}.
     """
-    from skylight_jax.terrain import hazards
 
     frame = hazards.MapFrame.from_grid(grid)
     height, _ = hazards.surface_from_scene(scene, frame)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -128,6 +129,5 @@ class VoxelGrid:
 def _array_module(x):
     if isinstance(x, np.ndarray | np.generic):
         return np
-    import jax.numpy as jnp
 
     return jnp

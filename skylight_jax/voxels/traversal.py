@@ -92,6 +92,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from skylight_jax.core import execution
 from skylight_jax.voxels.grid import VoxelGrid
@@ -744,7 +746,6 @@ def _carve_per_device(grid: VoxelGrid, mesh, origins, points, model, valid, miss
     merges the copies by an elementwise max, which is exact because carving only ever writes
     EMPTY over UNSEEN and the states are ordered UNSEEN < EMPTY < OCCUPIED.
     """
-    from jax.sharding import PartitionSpec as P
 
     points = jnp.asarray(points, jnp.float32)
     valid = jnp.asarray(valid, bool)
@@ -794,8 +795,6 @@ def _carve_sharded(grid: VoxelGrid, mesh, *args, max_steps, chunk_size, deal_gro
     (model, overflow). The merge copies each device's model to the first one (a memcpy on a
     CPU) and takes one max, which is cheaper than a max over the sharded stack inside the
     jitted computation (a cross-device reduction)."""
-    from jax.sharding import NamedSharding
-    from jax.sharding import PartitionSpec as P
 
     # Every input replicated on the mesh (host arrays, and arrays committed to one device such
     # as a model from an earlier call): each device then slices its own rays locally, with no
