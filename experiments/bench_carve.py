@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from skylight_jax.core import parallel
+from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.voxels import traversal
 from skylight_jax.voxels.grid import VoxelGrid
 
@@ -133,13 +134,12 @@ def _real_passes(n_lander, n_rover):
     """Frames of the paper scene: the lander flyover and the naive rover path (sections 4.3,
     4.4), evenly subsampled, scanned with the project's lidar models."""
     from skylight_jax.missions import trajectories
-    from skylight_jax.raycast import caster as raycast
     from skylight_jax.scene import generate
     from skylight_jax.sensing import sensors
     from skylight_jax.voxels import truth
 
     sc = generate.make_scene(generate.SceneConfig())
-    bvh = raycast.build_bvh(np.asarray(sc.mesh.vertices), np.asarray(sc.mesh.faces))
+    bvh = build_bvh(np.asarray(sc.mesh.vertices), np.asarray(sc.mesh.faces))
     lander = trajectories.lander_flyover(sc)
     rover = trajectories.naive_rover_path(sc, sensors.ROVER_LIDAR, lander.landing_site[:2])
     out = []

@@ -45,7 +45,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from skylight_jax.core import execution  # noqa: E402
-from skylight_jax.experiment import runner  # noqa: E402
+from skylight_jax.experiment import (  # noqa: E402
+    presets,
+    runner,  # noqa: E402
+)
 from skylight_jax.planning import views  # noqa: E402
 from skylight_jax.raycast import caster  # noqa: E402
 from skylight_jax.sensing import sensors  # noqa: E402
@@ -165,8 +168,8 @@ def main(argv=None):
     preset = args.preset or ("quick" if args.small else "paper")
     repeats = args.repeats or (2 if args.small else 3)
     frames = args.ray_frames or (16 if args.small else 64)
-    cfg = runner.apply_set(runner.preset(preset), "figures=false")
-    cfg = runner.apply_set(cfg, "exports=false")
+    cfg = presets.apply_set(presets.preset(preset), "figures=false")
+    cfg = presets.apply_set(cfg, "exports=false")
     dev = jax.devices()[0]
     out = {"device": dict(platform=jax.default_backend(),
                           kind=getattr(dev, "device_kind", dev.platform),

@@ -28,6 +28,7 @@ import numpy as np
 
 from skylight_jax.core import parallel
 from skylight_jax.experiment import runner
+from skylight_jax.experiment.presets import apply_set, preset
 from skylight_jax.studies import sensitivity
 
 parallel.use_host_cores()  # as the CLI does: every CPU core a JAX host device
@@ -40,8 +41,8 @@ def rss_mb():
 def stage_table(presets):
     rows, per_run = [], {}
     for name in presets:
-        cfg = runner.apply_set(runner.preset(name), "figures=false")
-        cfg = runner.apply_set(cfg, "exports=false")
+        cfg = apply_set(preset(name), "figures=false")
+        cfg = apply_set(cfg, "exports=false")
         for attempt in ("first (compiles)", "second (cached)"):
             res = runner.run(cfg, progress=False)
             t = res.summary["timings_s"]
@@ -103,8 +104,8 @@ def batch_vs_sequential(res, members, max_frames, run_s):
 
 def json_lines(presets):
     for name in presets:
-        cfg = runner.apply_set(runner.preset(name), "figures=false")
-        cfg = runner.apply_set(cfg, "exports=false")
+        cfg = apply_set(preset(name), "figures=false")
+        cfg = apply_set(cfg, "exports=false")
         runs = []
         for _ in range(2):
             res = runner.run(cfg, progress=False)

@@ -35,7 +35,7 @@ import numpy as np
 
 from skylight_jax.experiment import scenarios
 from skylight_jax.planning import views
-from skylight_jax.raycast import caster
+from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.scene import generate as scene_mod
 from skylight_jax.sensing import sensors
 from skylight_jax.voxels import traversal
@@ -110,7 +110,7 @@ def main(argv=None):
     cfg = scenarios.ScenarioConfig.small() if args.small else scenarios.ScenarioConfig()
     scene = scene_mod.make_scene(scfg)
     grid, truth = truth_mod.ground_truth(scene, voxel_size=0.5)
-    bvh = caster.build_bvh(np.asarray(scene.mesh.vertices), np.asarray(scene.mesh.faces))
+    bvh = build_bvh(np.asarray(scene.mesh.vertices), np.asarray(scene.mesh.faces))
     print(f"device: {jax.devices()[0].device_kind} x{len(jax.devices())}; scene + truth + "
           f"bvh {time.perf_counter() - t0:.1f} s; grid {grid.shape}, {int(truth.sum())} "
           "truth voxels")

@@ -34,7 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from skylight_jax.core import parallel
+from skylight_jax.experiment import presets
 from skylight_jax.raycast import caster
+from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.scene.generate import SceneConfig, make_scene
 from skylight_jax.sensing import sensors
 
@@ -159,7 +161,7 @@ def bench_scene(cfg, n_frames, chunk, label, width=4, method="sah"):
     t_scene = time.perf_counter() - t0
     mesh = scene.mesh
     t0 = time.perf_counter()
-    bvh = caster.build_bvh(mesh.vertices, mesh.faces, width=width, method=method)
+    bvh = build_bvh(mesh.vertices, mesh.faces, width=width, method=method)
     jax.block_until_ready(bvh.nodes)
     t_build = time.perf_counter() - t0
     print(
@@ -282,7 +284,7 @@ def bench_members(n_members: int, backends, max_frames=None, vmap_methods=()):
     from skylight_jax.studies import sensitivity
 
     t0 = time.perf_counter()
-    base = runner.run(runner.preset("quick"), progress=False)
+    base = runner.run(presets.preset("quick"), progress=False)
     frames = {k: int(np.shape(p.pan)[0]) for k, p in (
         ("lander", base.artifacts["lander"].mission["lander"].poses),
         ("rover", base.artifacts["rover"].mission["rover"].poses),

@@ -21,7 +21,7 @@ import numpy as np
 import trimesh
 
 from skylight_jax.localization import registration
-from skylight_jax.raycast import caster
+from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.scene.generate import SceneConfig, make_scene
 from skylight_jax.sensing import sensors
 
@@ -33,7 +33,7 @@ def _rot(rv):
 def make_batch(n_scans: int, seed: int = 0):
     """Rim poses looking across the pit, their scans, known perturbations and a reference."""
     scene = make_scene(SceneConfig.small())
-    bvh = caster.build_bvh(scene.mesh.vertices, scene.mesh.faces)
+    bvh = build_bvh(scene.mesh.vertices, scene.mesh.faces)
     rng = np.random.default_rng(seed)
     ang = rng.uniform(0, 2 * np.pi, n_scans)
     rad = rng.uniform(14.0, 20.0, n_scans)

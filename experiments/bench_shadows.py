@@ -24,6 +24,9 @@ import time
 
 import numpy as np
 
+from skylight_jax.experiment import presets
+from skylight_jax.raycast.bvh import build_bvh
+
 
 def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -41,19 +44,18 @@ def main() -> None:
 
     import jax
 
-    from skylight_jax.experiment import runner
     from skylight_jax.raycast import caster
     from skylight_jax.scene.generate import make_scene
     from skylight_jax.terrain import hazards, illumination
     from skylight_jax.voxels import truth
 
     t0 = time.perf_counter()
-    cfg = runner.preset("paper")
+    cfg = presets.preset("paper")
     scene = make_scene(cfg.scene)
     grid, gt = truth.ground_truth(scene, voxel_size=0.5)
     frame = hazards.MapFrame.from_grid(grid)
     height, _ = hazards.surface_from_scene(scene, frame)
-    bvh = caster.build_bvh(scene.mesh.vertices, scene.mesh.faces)
+    bvh = build_bvh(scene.mesh.vertices, scene.mesh.faces)
     pts = illumination.cell_points(height, frame, args.offset)
     setup = time.perf_counter() - t0
     rng = np.random.default_rng(0)

@@ -33,7 +33,7 @@ import numpy as np
 
 from skylight_jax.experiment import scenarios
 from skylight_jax.localization import accuracy, registration
-from skylight_jax.raycast import caster
+from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.scene.generate import SceneConfig, make_scene
 from skylight_jax.sensing import noise
 from skylight_jax.voxels import traversal
@@ -87,7 +87,7 @@ def _metrics(scene, grid, truth, model, rover_points, rover_valid, true_origins,
 def run(drifts, seeds, out: pathlib.Path, n_surface: int = 20_000):
     t_start = time.perf_counter()
     scene = make_scene(SceneConfig.small())
-    bvh = caster.build_bvh(scene.mesh.vertices, scene.mesh.faces)
+    bvh = build_bvh(scene.mesh.vertices, scene.mesh.faces)
     grid = default_grid(scene, 1.0)
     truth = voxelize_surface(scene.mesh, grid)
     cfg = scenarios.ScenarioConfig.small()

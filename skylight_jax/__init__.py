@@ -9,7 +9,9 @@ and degrees at the config edge (fields named ``*_deg``).
 """
 
 from skylight_jax.core.version import __version__  # noqa: F401 (the public version)
-from skylight_jax.experiment.runner import ExperimentConfig, Results, preset, run, write_run
+from skylight_jax.experiment.outputs import write_run
+from skylight_jax.experiment.presets import ExperimentConfig, preset
+from skylight_jax.experiment.runner import Results, run
 from skylight_jax.experiment.scenarios import (
     ScenarioConfig,
     ScenarioResult,
@@ -39,7 +41,8 @@ from skylight_jax.missions.trajectories import (
 )
 from skylight_jax.planning import tours
 from skylight_jax.planning.views import PlannerConfig, RoverPlan, plan_rover_views
-from skylight_jax.raycast.caster import Bvh, RayHits, build_bvh, cast_rays, trace
+from skylight_jax.raycast.bvh import Bvh, build_bvh
+from skylight_jax.raycast.caster import RayHits, cast_rays, trace
 from skylight_jax.scene.generate import Scene, SceneConfig, make_scene
 from skylight_jax.sensing import noise, render
 from skylight_jax.sensing.noise import NoiseConfig

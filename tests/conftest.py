@@ -9,6 +9,8 @@ if "xla_force_host_platform_device_count" not in flags:
 
 import pytest  # noqa: E402
 
+from skylight_jax.experiment import presets  # noqa: E402
+
 # A tiny experiment (the `small` preset, coarser sensors): shared by the runner, CLI and
 # sensitivity tests so its kernels compile once per session.
 TINY = ["lander_lidar.resolution=24", "rover_lidar.resolution=16",
@@ -16,11 +18,10 @@ TINY = ["lander_lidar.resolution=24", "rover_lidar.resolution=16",
 
 
 def tiny_config(*extra):
-    from skylight_jax.experiment import runner
 
-    cfg = runner.preset("small")
+    cfg = presets.preset("small")
     for s in TINY + list(extra):
-        cfg = runner.apply_set(cfg, s)
+        cfg = presets.apply_set(cfg, s)
     return cfg
 
 

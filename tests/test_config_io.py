@@ -7,6 +7,7 @@ import os
 import pytest
 
 from skylight_jax.core import config, files
+from skylight_jax.core.errors import ConfigError, OutputExistsError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,20 +54,20 @@ def test_override_coerces_types(key, value, expected):
 
 
 def test_unknown_key_names_allowed_ones():
-    with pytest.raises(config.ConfigError, match="unknown config key 'inner.spasing'.*spacing"):
+    with pytest.raises(ConfigError, match="unknown config key 'inner.spasing'.*spacing"):
         config.override(Outer(), "inner.spasing", "3")
-    with pytest.raises(config.ConfigError, match="unknown config key"):
+    with pytest.raises(ConfigError, match="unknown config key"):
         config.get_path(Outer(), "nope.x")
 
 
 def test_bad_values_are_one_line_errors():
-    with pytest.raises(config.ConfigError, match="inner.steps must be an integer"):
+    with pytest.raises(ConfigError, match="inner.steps must be an integer"):
         config.override(Outer(), "inner.steps", "2.5")
-    with pytest.raises(config.ConfigError, match="Inner.spacing must be > 0"):
+    with pytest.raises(ConfigError, match="Inner.spacing must be > 0"):
         config.override(Outer(), "inner.spacing", "-1")
-    with pytest.raises(config.ConfigError, match="must be true or false"):
+    with pytest.raises(ConfigError, match="must be true or false"):
         config.override(Outer(), "inner.enabled", "maybe")
-    with pytest.raises(config.ConfigError, match="key.path=value"):
+    with pytest.raises(ConfigError, match="key.path=value"):
         config.parse_assignment("nothing")
 
 
@@ -76,9 +77,9 @@ def test_load_toml_and_json(tmp_path):
     assert config.from_dict(Outer, config.load_file(tmp_path / "a.toml")).inner.spacing == 2.0
     assert config.from_dict(Outer, config.load_file(tmp_path / "b.json")).inner.gain == "depth"
     (tmp_path / "c.toml").write_text("voxel_size = = 1")
-    with pytest.raises(config.ConfigError, match="not valid"):
+    with pytest.raises(ConfigError, match="not valid"):
         config.load_file(tmp_path / "c.toml")
-    with pytest.raises(config.ConfigError, match="does not exist"):
+    with pytest.raises(ConfigError, match="does not exist"):
         config.load_file(tmp_path / "missing.toml")
 
 
@@ -101,7 +102,7 @@ def test_staged_dir_refuses_then_overwrites(tmp_path):
     with files.staged_dir(out) as stage:
         _fake_run(stage, 1)
     assert files.written_kind(out) == "run"
-    with pytest.raises(files.OutputExistsError, match="--overwrite"), files.staged_dir(out):
+    with pytest.raises(OutputExistsError, match="--overwrite"), files.staged_dir(out):
         pass
     with files.staged_dir(out, overwrite=True) as stage:
         _fake_run(stage, 2)
@@ -114,21 +115,21 @@ def test_overwrite_replaces_only_what_this_program_wrote(tmp_path):
     user.mkdir()
     (user / "important.txt").write_text("keep")
     for overwrite in (False, True):
-        with pytest.raises(files.OutputExistsError, match="did not write"), \
+        with pytest.raises(OutputExistsError, match="did not write"), \
                 files.staged_dir(user, overwrite=overwrite):
             pytest.fail("the block must not run")
     assert (user / "important.txt").read_text() == "keep"
     # a marker alone does not make a run: its files must be there too
     files.write_marker(user, "run")
-    with pytest.raises(files.OutputExistsError, match="did not write"):
+    with pytest.raises(OutputExistsError, match="did not write"):
         files.check_output_dir(user, overwrite=True)
     # a sweep directory is not a run directory
     sweep, _ = files.open_dir(tmp_path / "sweep", "sweep")
     files.write_json(sweep / "sweep.json", {})
-    with pytest.raises(files.OutputExistsError, match="sweep directory, not a run directory"):
+    with pytest.raises(OutputExistsError, match="sweep directory, not a run directory"):
         files.check_output_dir(sweep, overwrite=True, kind="run")
     assert files.open_dir(sweep, "sweep") == (sweep, True)
-    with pytest.raises(files.OutputExistsError, match="did not write"):
+    with pytest.raises(OutputExistsError, match="did not write"):
         files.open_dir(user, "sweep")
     # an empty directory may be used
     (tmp_path / "empty").mkdir()
@@ -146,14 +147,14 @@ def test_never_an_output_directory(out, match, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
     out = str(tmp_path / "home") if out == "~" else out
-    with pytest.raises(files.OutputExistsError, match=match):
+    with pytest.raises(OutputExistsError, match=match):
         files.check_output_dir(out, overwrite=True)
     assert [p.name for p in tmp_path.iterdir()] == ["home"]
 
 
 def test_staged_dir_checks_first_and_removes_the_parents_it_made(tmp_path):
     (tmp_path / "afile").write_text("x")
-    with pytest.raises(config.ConfigError, match="cannot be written"), \
+    with pytest.raises(ConfigError, match="cannot be written"), \
             files.staged_dir(tmp_path / "afile" / "sub"):
         pytest.fail("the block must not run")
     with pytest.raises(RuntimeError), files.staged_dir(tmp_path / "a" / "b" / "run") as stage:
@@ -164,7 +165,7 @@ def test_staged_dir_checks_first_and_removes_the_parents_it_made(tmp_path):
 
 def test_something_appearing_during_the_run_is_kept(tmp_path):
     out = tmp_path / "run"
-    with pytest.raises(files.OutputExistsError, match="kept in"), files.staged_dir(out) as stage:
+    with pytest.raises(OutputExistsError, match="kept in"), files.staged_dir(out) as stage:
         _fake_run(stage, 1)
         out.mkdir()
         (out / "theirs.txt").write_text("keep")  # another program, mid-run
@@ -206,7 +207,7 @@ def test_resolve_merges_everything_then_validates_once(tmp_path):
     from skylight_jax.experiment import presets
 
     sets = ["scene.pit_radius=45", "scene.pit_undercut=15", "scene.target_size=150"]
-    with pytest.raises(config.ConfigError, match="pit_radius"):  # one at a time: refused
+    with pytest.raises(ConfigError, match="pit_radius"):  # one at a time: refused
         cfg = presets.preset("paper")
         for s in sets:
             cfg = presets.apply_set(cfg, s)
@@ -222,22 +223,22 @@ def test_resolve_merges_everything_then_validates_once(tmp_path):
                           ["seed=6", "seed=7"])
     assert (cfg.seed, cfg.voxel_size, cfg.planner.n_pans, cfg.planner.min_gain) == (
         7, 2.0, 4, 3)
-    with pytest.raises(config.ConfigError, match="unknown preset"):
+    with pytest.raises(ConfigError, match="unknown preset"):
         presets.resolve("fastest")
 
 
 def test_top_level_must_be_a_table(tmp_path):
     (tmp_path / "list.json").write_text("[1, 2, 3]")
-    with pytest.raises(config.ConfigError, match="table of keys at the top level, got a list"):
+    with pytest.raises(ConfigError, match="table of keys at the top level, got a list"):
         config.load_file(tmp_path / "list.json")
-    with pytest.raises(config.ConfigError, match="table of keys"):
+    with pytest.raises(ConfigError, match="table of keys"):
         config.from_dict(Outer, [1, 2, 3])
-    with pytest.raises(config.ConfigError, match="inner must be a table"):
+    with pytest.raises(ConfigError, match="inner must be a table"):
         config.from_dict(Outer, {"inner": 3})
     (tmp_path / "bin.toml").write_bytes(b"\xff\xfe\x00")
-    with pytest.raises(config.ConfigError, match="not valid"):
+    with pytest.raises(ConfigError, match="not valid"):
         config.load_file(tmp_path / "bin.toml")
-    with pytest.raises(config.ConfigError, match="is not a file"):
+    with pytest.raises(ConfigError, match="is not a file"):
         config.load_file(tmp_path)
 
 

@@ -6,14 +6,15 @@ import numpy as np
 import pytest
 from conftest import tiny_config
 
-from skylight_jax.core.config import ConfigError
-from skylight_jax.experiment import runner
+from skylight_jax.core.errors import ConfigError
+from skylight_jax.experiment import evaluation, outputs, presets, runner
+from skylight_jax.experiment.presets import ExperimentConfig
 
 
 @pytest.fixture(scope="session")
 def tiny_run_dir(tiny_results, tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "tiny"
-    runner.write_run(tiny_results, out)
+    outputs.write_run(tiny_results, out)
     return out
 
 
@@ -30,7 +31,7 @@ def test_results_schema(tiny_run_dir):
     cfg = json.loads((tiny_run_dir / "config.json").read_text())
     assert cfg["name"] == "small"
     # the lander's fuel: the run's own lander, g T + v + w (section 3.2's constant-velocity model)
-    lander = runner.config_from_dict(cfg).lander
+    lander = presets.config_from_dict(cfg).lander
     t = lander.start_altitude_m / lander.descent_speed_mps
     assert sc["lander"]["delta_v_mps"] == pytest.approx(
         1.62 * t + lander.along_track_speed_mps + lander.descent_speed_mps, rel=1e-9)
@@ -85,7 +86,7 @@ def test_coverage_curve_against_prefix_occupancy(tiny_results):
     n = tiny_results.config.rover_lidar.n_rays
     m = len(v) // n
     lengths = np.arange(1, m + 1, dtype=float)
-    _, cov = runner.coverage_curve(grid, truth, p, v, np.arange(len(v)) // n, lengths)
+    _, cov = evaluation.coverage_curve(grid, truth, p, v, np.arange(len(v)) // n, lengths)
     for k in (1, m // 2, m):
         occ = np.asarray(traversal.occupancy(grid, p[:k * n], v[:k * n]))
         assert cov[k] == pytest.approx(traversal.coverage(occ, truth), abs=1e-6)
@@ -98,17 +99,17 @@ def test_same_config_same_results(tiny_results):
 
 
 def test_presets_and_errors():
-    assert runner.preset("paper") == runner.ExperimentConfig()
-    assert runner.preset("quick").voxel_size == 1.0
+    assert presets.preset("paper") == ExperimentConfig()
+    assert presets.preset("quick").voxel_size == 1.0
     with pytest.raises(ConfigError,
                        match="unknown preset 'fast'; allowed: mission, paper, polar, quick, small"):
-        runner.preset("fast")
+        presets.preset("fast")
     with pytest.raises(ValueError, match="voxel_size must be in"):
-        runner.apply_set(runner.preset("paper"), "voxel_size=0")
+        presets.apply_set(presets.preset("paper"), "voxel_size=0")
     # The keep-out width is the rover's alone (planner.keepout_width_m is not a key).
     with pytest.raises(ConfigError, match="unknown config key 'planner.keepout_width_m'"):
-        runner.apply_set(runner.preset("paper"), "planner.keepout_width_m=3")
-    assert runner.apply_set(runner.preset("paper"),
+        presets.apply_set(presets.preset("paper"), "planner.keepout_width_m=3")
+    assert presets.apply_set(presets.preset("paper"),
                                 "rover.keepout_width_m=3").rover.keepout_width_m == 3.0
 
 
@@ -144,7 +145,7 @@ def test_shadow_config_errors():
         with pytest.raises(ConfigError, match=word):
             illumination.ShadowConfig(**kw)
     with pytest.raises(ConfigError, match="shadows.elevations_deg|elevations_deg"):
-        runner.apply_set(tiny_config(), "shadows.elevations_deg=[-1]")
+        presets.apply_set(tiny_config(), "shadows.elevations_deg=[-1]")
 
 
 def test_oracle_mode_and_budget_fields(tiny_results, tiny_run_dir):

@@ -16,6 +16,7 @@ import trimesh
 from skylight_jax.core import execution
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.raycast import caster
+from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.terrain import hazards, illumination
 from skylight_jax.terrain.illumination import LIT, SHADOW, UNKNOWN
 from skylight_jax.voxels import traversal, truth
@@ -43,7 +44,7 @@ def _box_scene():
     c = FRAME.centers()
     on_box = (c[..., 0] > lo) & (c[..., 0] < hi) & (c[..., 1] > lo) & (c[..., 1] < hi)
     height = np.where(on_box, top, PLANE_Z)
-    return mesh, caster.build_bvh(mesh.vertices, mesh.faces), height
+    return mesh, build_bvh(mesh.vertices, mesh.faces), height
 
 
 @pytest.mark.parametrize("elevation", [22.0, 35.0])
@@ -99,7 +100,7 @@ def _scene():
     grid, gt = truth.ground_truth(sc, voxel_size=0.5)
     frame = hazards.MapFrame.from_grid(grid)
     height, _ = hazards.surface_from_scene(sc, frame)
-    bvh = caster.build_bvh(sc.mesh.vertices, sc.mesh.faces)
+    bvh = build_bvh(sc.mesh.vertices, sc.mesh.faces)
     return sc, grid, gt, frame, height, bvh
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import tiny_config
 
-from skylight_jax.experiment import presets, runner
+from skylight_jax.experiment import outputs, presets, runner
 
 TERRAIN = ["planner.distance=terrain", "planner.tour=opt", "terrain.execute=true"]
 
@@ -17,7 +17,7 @@ TERRAIN = ["planner.distance=terrain", "planner.tour=opt", "terrain.execute=true
 def mission(tmp_path_factory):
     res = runner.run(tiny_config(*TERRAIN), progress=False)
     out = tmp_path_factory.mktemp("runs") / "mission"
-    runner.write_run(res, out)
+    outputs.write_run(res, out)
     return res, out
 
 

@@ -5,6 +5,7 @@ import pytest
 
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment import presets
+from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.scene import generate as sc
 from skylight_jax.scene.generate import SceneConfig, make_scene
 from skylight_jax.terrain.illumination import ShadowConfig
@@ -160,11 +161,10 @@ def test_low_sun_lights_the_sun_facing_bowl_wall_only(bowl):
     wall dark (cells' points on the floor level instead would all be dark); the ground-truth
     voxels as a model agree; the record carries the latitude and the month's share of each
     elevation."""
-    from skylight_jax.raycast import caster
     from skylight_jax.terrain import illumination
 
     grid, gt = ground_truth(bowl, voxel_size=1.0)
-    bvh = caster.build_bvh(bowl.mesh.vertices, bowl.mesh.faces)
+    bvh = build_bvh(bowl.mesh.vertices, bowl.mesh.faces)
     cfg = ShadowConfig(elevations_deg=(1.0, 5.0), azimuths_deg=(0.0,),
                        figure_elevation_deg=5.0, latitude_deg=-85.5)
     model = np.where(gt, traversal.OCCUPIED, traversal.EMPTY).astype(np.uint8)

@@ -10,7 +10,8 @@ import trimesh
 
 from skylight_jax.raycast import bvh as bvh_module
 from skylight_jax.raycast import caster
-from skylight_jax.raycast.caster import build_bvh, cast_rays
+from skylight_jax.raycast.bvh import build_bvh, bvh_triangles
+from skylight_jax.raycast.caster import cast_rays
 
 embreex = pytest.importorskip("embreex")
 from trimesh.ray.ray_pyembree import RayMeshIntersector  # noqa: E402
@@ -442,7 +443,7 @@ def check_bvh(bvh, mesh, min_kids=2):
     w = bvh.width
     ids = np.asarray(bvh.tri_ids)
     np.testing.assert_array_equal(np.sort(ids[ids >= 0]), np.arange(len(mesh.faces)))
-    np.testing.assert_array_equal(caster.bvh_triangles(bvh), mesh.triangles.astype(np.float32))
+    np.testing.assert_array_equal(bvh_triangles(bvh), mesh.triangles.astype(np.float32))
     nodes, child = np.asarray(bvh.nodes), np.asarray(bvh.child)
     leaves = -1 - child[child < 0]
     np.testing.assert_array_equal(np.sort(leaves), np.arange(len(ids) // w))

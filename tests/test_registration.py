@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 from skylight_jax.localization import registration
-from skylight_jax.raycast import caster
+from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.scene.generate import SceneConfig, make_scene
 from skylight_jax.sensing import sensors
 from skylight_jax.voxels.grid import VoxelGrid
@@ -37,7 +37,7 @@ def _angle_deg(r):
 def world():
     """A rover scan across the pit of the small scene, and a reference of true-mesh samples."""
     scene = make_scene(SceneConfig.small())
-    bvh = caster.build_bvh(scene.mesh.vertices, scene.mesh.faces)
+    bvh = build_bvh(scene.mesh.vertices, scene.mesh.faces)
     pos = np.array([-16.0, -3.0, 0.0])
     pos[2] = scene.terrain_height(pos[:2]) + 1.5
     pose = sensors.make_pose(pos, 10.0, -20.0)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from skylight_jax.raycast import caster
+from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.sensing import render, sensors
 
 CAM = sensors.CameraSpec(fov_deg=60.0, resolution=24)
@@ -20,7 +20,7 @@ def scene():
     pv = np.array([[2, -1, 20], [4, -1, 20], [4, 1, 20], [2, 1, 20]], float)
     plate = trimesh.Trimesh(pv, [[0, 2, 1], [0, 3, 2]], process=False)  # facing down
     mesh = trimesh.util.concatenate([ground, plate])
-    return caster.build_bvh(mesh.vertices, mesh.faces)
+    return build_bvh(mesh.vertices, mesh.faces)
 
 
 def ground_points(pose, spec):

@@ -5,7 +5,7 @@ import pytest
 
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment import scenarios
-from skylight_jax.raycast import caster
+from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.scene import generate as scene_mod
 from skylight_jax.voxels import traversal
 from skylight_jax.voxels import truth as truth_mod
@@ -15,7 +15,7 @@ from skylight_jax.voxels import truth as truth_mod
 def world():
     scene = scene_mod.make_scene(scene_mod.SceneConfig.small())
     grid, truth = truth_mod.ground_truth(scene, voxel_size=0.5)
-    bvh = caster.build_bvh(np.asarray(scene.mesh.vertices), np.asarray(scene.mesh.faces))
+    bvh = build_bvh(np.asarray(scene.mesh.vertices), np.asarray(scene.mesh.faces))
     return scene, bvh, grid, truth
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from skylight_jax.raycast import caster
+from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.sensing import sensors
 from skylight_jax.sensing.sensors import LidarSpec, make_pose
 
@@ -23,7 +23,7 @@ def plane_bvh():
     cube = trimesh.creation.box(extents=(2, 2, 2))
     cube.apply_translation((10, 0, 1))
     mesh = trimesh.util.concatenate([plane, cube])
-    return caster.build_bvh(mesh.vertices, mesh.faces)
+    return build_bvh(mesh.vertices, mesh.faces)
 
 
 def test_make_pose_broadcasts_and_converts_degrees():

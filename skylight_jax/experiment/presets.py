@@ -14,6 +14,7 @@ import os
 
 from skylight_jax.core import config as _config
 from skylight_jax.core.checks import choice, number
+from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment.scenarios import BACKENDS as _BACKENDS
 from skylight_jax.experiment.scenarios import ScenarioConfig
 from skylight_jax.missions.trajectories import LanderConfig, NaiveRoverConfig
@@ -164,7 +165,7 @@ def preset(name: str) -> ExperimentConfig:
     ``mission`` (the paper's scale, the rover planned and driven on terrain) or ``polar``
     (an 80 m crater's raised rim at latitude -85.5 deg, suns 0.5-5 deg, the mission rover)."""
     if name not in PRESETS:
-        raise _config.ConfigError(
+        raise ConfigError(
             f"unknown preset {name!r}; allowed: {', '.join(sorted(PRESETS))}")
     return PRESETS[name]()
 

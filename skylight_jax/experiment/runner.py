@@ -29,26 +29,19 @@ import trimesh
 from skylight_jax.core import checks, execution, files
 from skylight_jax.core.version import __version__
 from skylight_jax.experiment import resources, scenarios
-from skylight_jax.experiment.evaluation import PAPER, coverage_curve, evaluate, results_table
-from skylight_jax.experiment.outputs import write_figures, write_run
+from skylight_jax.experiment.evaluation import PAPER, evaluate, results_table
 from skylight_jax.experiment.presets import (
-    PRESETS,
     ExperimentConfig,
-    apply_file,
-    apply_set,
     config_dict,
     config_from_dict,
-    preset,
 )
-from skylight_jax.raycast import caster
+from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.scene.generate import make_scene
 from skylight_jax.terrain import illumination
 from skylight_jax.voxels import export, truth
 
-__all__ = ["PAPER", "PRESETS", "STAGES", "ExperimentConfig", "Results", "apply_file",
-           "apply_set", "config_dict", "config_from_dict", "coverage_curve", "evaluate",
-           "machine", "preset", "results_table", "run", "versions", "write_figures",
-           "write_run"]
+__all__ = [ "STAGES", "Results",
+           "machine", "run", "versions",]
 
 
 @dataclasses.dataclass
@@ -171,7 +164,7 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
     try:
         scene = st("scene", make_scene, cfg.scene)
         grid, gt = st("truth", truth.ground_truth, scene, voxel_size=cfg.voxel_size)
-        bvh = st("bvh", caster.build_bvh, scene.mesh.vertices, scene.mesh.faces)
+        bvh = st("bvh", build_bvh, scene.mesh.vertices, scene.mesh.faces)
         lander = st("lander", scenarios.run_lander_only, scene, bvh, grid, gt, scfg,
                     key=keys[0])
         landing = lander.mission["lander"].landing_site[:2]

@@ -38,19 +38,14 @@ from jax.sharding import PartitionSpec as P
 from skylight_jax.core import execution, parallel
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.raycast import embree
-from skylight_jax.raycast.bvh import Bvh, build_bvh, bvh_triangles
+from skylight_jax.raycast.bvh import Bvh
 from skylight_jax.raycast.embree import EmbreeScene, embree_available
 
 __all__ = [
-    "Bvh",
     "RayHits",
-    "EmbreeScene",
-    "build_bvh",
     "cast_rays",
     "trace",
     "default_chunk_size",
-    "bvh_triangles",
-    "embree_available",
     "embree_scene",
     "resolve_backend",
 ]

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from skylight_jax.raycast import caster
+from skylight_jax.raycast.bvh import Bvh
 from skylight_jax.sensing import sensors
 
 __all__ = ["render", "sun_direction"]
@@ -51,7 +52,7 @@ def _shade(normals, directions, hits_t, triangle, points, sun):
 
 
 def render(
-    bvh: caster.Bvh,
+    bvh: Bvh,
     pose: sensors.Pose,
     spec: sensors.CameraSpec,
     sun_dir,
@@ -63,7 +64,7 @@ def render(
 ) -> np.ndarray:
     """A Lambertian image with hard shadows, (rows, cols) float32 in [0, 1].
 
-    bvh: `caster.Bvh` of the scene. pose: one `sensors.Pose`. spec: a `CameraSpec` (or
+    bvh: `Bvh` of the scene. pose: one `sensors.Pose`. spec: a `CameraSpec` (or
     `LidarSpec`). sun_dir: (3,) vector toward the sun (normalized here; see `sun_direction`).
     normals: optional (n_faces, 3) per-face normals (default: the BVH's face normals).
     resolution: overrides spec.resolution for quick figures (same field of view).

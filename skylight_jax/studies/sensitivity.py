@@ -26,6 +26,7 @@ from skylight_jax.core.checks import NOISE_BOUNDS
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment import scenarios
 from skylight_jax.raycast import caster
+from skylight_jax.raycast.embree import EmbreeScene
 from skylight_jax.sensing import noise, sensors
 from skylight_jax.voxels import traversal
 
@@ -73,7 +74,7 @@ def _observe(params, key, bvh, poses, spec, scan_fn, *, lander: bool, frames_per
     places every return along the *commanded* ray (the error the robot does not know).
 
     bvh: a `caster.Bvh` (the JAX kernel casts `frames_per_step` frames at a time, static)
-    or a `caster.EmbreeScene` (all frames in one host call)."""
+    or a `EmbreeScene` (all frames in one host call)."""
 
 
     k_point, k_pose, k_lidar = jax.random.split(key, 3)
@@ -83,7 +84,7 @@ def _observe(params, key, bvh, poses, spec, scan_fn, *, lander: bool, frames_per
     if lander:
         actual = noise.lander_pose_error(k_pose, actual, params["lander_pos_std"],
                                          jnp.deg2rad(params["lander_att_std_deg"]))
-    if isinstance(bvh, caster.EmbreeScene):
+    if isinstance(bvh, EmbreeScene):
         # Every frame (and, under vmap, every member) reaches Embree in one host call.
         scans = jax.vmap(lambda p: scan_fn(bvh, p))(actual)
     else:
@@ -155,7 +156,7 @@ def member_fn(grid, lander_spec, rover_spec, *, ray_lanes: int | None = None):
     voxels not within one voxel of the truth. Pure JAX: vmap it over a batch of `params`
     (see `batch_params`); `sensitivity` turns the counts into rates.
 
-    bvh: a `caster.Bvh` (the JAX kernel, any backend) or a `caster.EmbreeScene` (Embree
+    bvh: a `caster.Bvh` (the JAX kernel, any backend) or a `EmbreeScene` (Embree
     through a host callback; for programs run on the CPU). ray_lanes (static): the JAX
     kernel's rays in flight per member, as whole frames (default: the execution policy's
     `ray_lanes`); results do not depend on it.
@@ -203,7 +204,7 @@ def lander_design_member_fn(grid, spec, *, ray_lanes: int | None = None,
     voxels OCCUPIED in it and its OCCUPIED voxels. member: {"position": (m, 3), "pan": (m,),
     "tilt": (m,) radians, "frame_valid": (m,) bool}; frames with frame_valid False are padding
     (copies of a real frame) whose rays add nothing, so designs with different frame counts
-    share one shape. bvh: a `caster.Bvh` (the JAX kernel) or a `caster.EmbreeScene` (Embree
+    share one shape. bvh: a `caster.Bvh` (the JAX kernel) or a `EmbreeScene` (Embree
     through a host callback, CPU programs). The spec must be noise-free. Pure JAX: vmap it
     over designs (`batch_fn`); results equal `scenarios.run_lander_only` of each design.
     """
@@ -224,7 +225,7 @@ def lander_design_member_fn(grid, spec, *, ray_lanes: int | None = None,
     def f(member, bvh, truth):
         poses = sensors.Pose(member["position"], member["pan"], member["tilt"],
                              jnp.zeros_like(member["pan"]))
-        if isinstance(bvh, caster.EmbreeScene):
+        if isinstance(bvh, EmbreeScene):
             scans = jax.vmap(lambda p: scan_fn(bvh, p))(poses)
         else:
             scans = jax.lax.map(lambda p: scan_fn(bvh, p), poses, batch_size=per_step)
@@ -369,7 +370,7 @@ def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=Tr
     if sharded:
         mesh = parallel.batch_mesh() if mesh is None else mesh
         # Members that call Embree on the host are split over the devices explicitly.
-        host_calls = isinstance(static[0], caster.EmbreeScene)
+        host_calls = isinstance(static[0], EmbreeScene)
         batch = batch_fn(f, len(static), mesh=mesh if host_calls else None)
         counts = parallel.sharded_map(batch, params, mesh=mesh, static=static)
     else:

@@ -47,6 +47,8 @@ from skylight_jax.experiment import evaluation, plots, resources, runner, scenar
 from skylight_jax.missions import trajectories
 from skylight_jax.planning import views
 from skylight_jax.raycast import caster
+from skylight_jax.raycast.bvh import build_bvh
+from skylight_jax.raycast.embree import EmbreeScene
 from skylight_jax.scene.generate import make_scene
 from skylight_jax.studies import sensitivity
 from skylight_jax.terrain import paths
@@ -202,7 +204,7 @@ def run_designs_batched(scene, bvh, grid, truth, landers, spec, *, backend="auto
     occupied = np.zeros(len(landers), np.int64)
     batches = []
     mesh = parallel.local_mesh() if mesh is None else mesh
-    host_calls = isinstance(target, caster.EmbreeScene)
+    host_calls = isinstance(target, EmbreeScene)
     for frames, (idx, members) in _padded_members(flights, bucket).items():
         t0 = time.perf_counter()
         if sharded:
@@ -283,7 +285,7 @@ def _scene_stage(cfg):
 
     scene = make_scene(cfg.scene)
     grid, gt = truth.ground_truth(scene, voxel_size=cfg.voxel_size)
-    bvh = caster.build_bvh(scene.mesh.vertices, scene.mesh.faces)
+    bvh = build_bvh(scene.mesh.vertices, scene.mesh.faces)
     return scene, grid, gt, bvh
 
 

@@ -97,15 +97,11 @@ from jax.sharding import PartitionSpec as P
 
 from skylight_jax.core import execution
 from skylight_jax.voxels.grid import VoxelGrid
-from skylight_jax.voxels.truth import default_grid, voxelize_surface
 
 __all__ = [
     "UNSEEN",
     "EMPTY",
     "OCCUPIED",
-    "VoxelGrid",
-    "default_grid",
-    "voxelize_surface",
     "Visit",
     "RayWalk",
     "ray_start",
