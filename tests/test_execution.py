@@ -80,7 +80,7 @@ def _loop_fn():
         traces.append(1)
         return jax.lax.fori_loop(0, k, lambda i, y: y * 1.5 + 1.0, x)
 
-    return jax.jit(body, static_argnames="k"), traces
+    return execution.jit(body, static_argnames="k"), traces
 
 
 def test_compiled_compiles_once_per_signature_and_runs_the_cached_executable():
@@ -107,21 +107,23 @@ def test_compiled_compiles_once_per_signature_and_runs_the_cached_executable():
 
 
 def test_compiled_static_positional_arguments_and_scalars():
-    f = jax.jit(lambda grid, x, s: x * grid.voxel_size + s, static_argnums=0)
+    f = execution.jit(lambda grid, x, s: x * grid.voxel_size + s, static_argnums=0)
     exe = execution.compiled(f, GRID, np.ones(3, np.float32), 2.0)
     assert execution.compiled(f, GRID, np.zeros(3, np.float32), 7.5) is exe  # scalar: by type
     np.testing.assert_allclose(exe(GRID, np.zeros(3, np.float32), 7.5), [7.5] * 3)
 
 
 def test_compiled_errors_propagate():
-    f = jax.jit(lambda x, y: x + y)
+    f = execution.jit(lambda x, y: x + y)
     with pytest.raises(TypeError):
         execution.compiled(f, np.ones(3, np.float32), np.ones(4, np.float32))
-    g = jax.jit(lambda x, table: x + len(table), static_argnames="table")
+    g = execution.jit(lambda x, table: x + len(table), static_argnames="table")
     with pytest.raises(ValueError, match="hashable"):  # JAX's own message
         execution.compiled(g, np.ones(3, np.float32), table=np.zeros(2))
-    with pytest.raises(TypeError, match="jax.jit"):
+    with pytest.raises(TypeError, match="execution.jit"):
         execution.compiled(lambda x: x, np.ones(3))
+    with pytest.raises(TypeError, match="execution.jit"):
+        execution.compiled(jax.jit(lambda x: x), np.ones(3))
     with pytest.raises(TypeError, match="concrete"):
         jax.jit(lambda x: execution.compiled(f, x, x))(np.ones(3, np.float32))
 

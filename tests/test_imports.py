@@ -1,5 +1,6 @@
-"""The package's import graph: no cycle among module-level imports, the CLI imported by
-nothing, and every name imported from a package module (lazily inside functions too) exists.
+"""The package's import graph and layout: stage packages in data-flow order, no cycle, no
+stage importing a later one, imports at module top (lazy only for optional dependencies), one
+import path per name (no re-exports inside the package), and every imported name exists.
 
 The graph is read from the source with `ast`, so a cycle is found without importing anything;
 imports inside functions are collected separately (they run late and cannot deadlock module
@@ -158,7 +159,7 @@ def test_cycle_finder_reports_cycles():
 def test_sources_parse_and_graph_is_nonempty():
     imps = _all_imports()
     assert len(_modules()) > 10
-    assert any(i.module_level for i in imps) and any(not i.module_level for i in imps)
+    assert any(i.module_level for i in imps)
 
 
 def test_no_cycle_among_module_level_imports():
@@ -209,3 +210,119 @@ def test_import_resolution(tmp_path, source, expected):
     got = _imports("p.a", pkg / "a.py", _modules(pkg), pkg="p")
     assert [(i.target, i.name) for i in got] == expected
     assert got[0].module_level == (not source.startswith("def"))
+
+
+# The pipeline's stages in data-flow order: a module imports only from its own stage and
+# earlier ones. The top-level namespace (the public facade) and the CLI sit above them all.
+STAGES = ["core", "scene", "raycast", "sensing", "voxels", "localization", "terrain",
+          "missions", "planning", "experiment", "studies"]
+# Third-party modules that may be imported inside a function: optional extras, or heavy ones
+# that only some commands need.
+LAZY_OK = {"embreex", "matplotlib", "matplotlib.pyplot", "rasterio", "fast_tsp", "octomap",
+           "tqdm.auto", "importlib.metadata", "jax.experimental.buffer_callback", "pyembree",
+           "trimesh.ray.ray_pyembree", "scipy.sparse.csgraph", "scipy", "skfmm"}
+
+
+def _stage(module: str) -> int | None:
+    parts = module.split(".")
+    if len(parts) < 2:
+        return None  # the facade
+    if parts[1] == "cli":
+        return len(STAGES)
+    return STAGES.index(parts[1])
+
+
+def test_every_module_lives_in_a_stage_package():
+    flat = [m for m in _modules() if m.count(".") == 1 and m != f"{PKG}.cli"
+            and m.split(".")[1] not in STAGES]
+    assert not flat, f"modules outside the stage packages: {flat}"
+    assert sorted({m.split(".")[1] for m in _modules() if m.count(".") >= 1}) == sorted(
+        [*STAGES, "cli"])
+
+
+def test_no_stage_imports_a_later_stage():
+    bad = []
+    for imp in _all_imports():
+        src, dst = _stage(imp.source), _stage(imp.target)
+        if src is not None and dst is not None and dst > src:
+            bad.append(f"{imp.source}:{imp.lineno} imports {imp.target}")
+    assert not bad, "a stage imports a later one:\n" + "\n".join(bad)
+
+
+def test_imports_at_module_top():
+    """Package imports all run at import time; inside functions only optional dependencies."""
+    bad = []
+    for name, path in _modules().items():
+        tree = ast.parse(path.read_text())
+        top = set(map(id, tree.body))
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.Import | ast.ImportFrom) or id(node) in top:
+                continue
+            targets = ([node.module or ""] if isinstance(node, ast.ImportFrom)
+                       else [a.name for a in node.names])
+            for t in targets:
+                if t == "__future__":
+                    continue
+                if t not in LAZY_OK:
+                    bad.append(f"{name}:{node.lineno} imports {t} inside a function")
+    assert not bad, "\n".join(bad)
+
+
+def _defined_and_imported(path: pathlib.Path) -> tuple[set[str], set[str]]:
+    tree = ast.parse(path.read_text())
+    defined, imported = set(), set()
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef | ast.ClassDef):
+            defined.add(node.name)
+        elif isinstance(node, ast.Assign | ast.AnnAssign):
+            for target in (node.targets if isinstance(node, ast.Assign) else [node.target]):
+                defined.update(n.id for n in ast.walk(target) if isinstance(n, ast.Name))
+        elif isinstance(node, ast.Import | ast.ImportFrom):
+            imported.update((a.asname or a.name).split(".")[0] for a in node.names)
+    return defined, imported
+
+
+def test_stage_package_inits_hold_only_a_docstring():
+    for name, path in _modules().items():
+        if path.name == "__init__.py" and name != PKG:
+            body = ast.parse(path.read_text()).body
+            assert len(body) == 1 and isinstance(body[0], ast.Expr), name
+
+
+def _python_sources():
+    top = ROOT.parent
+    for folder in (PKG, "tests", "experiments"):
+        yield from sorted((top / folder).rglob("*.py"))
+
+
+def test_one_import_path_per_name():
+    """Every ``from skylight_jax.x import name`` names the module that defines `name` (or a
+    submodule); no module's ``__all__`` lists a name it only imports. The top-level namespace
+    is the one deliberate facade and is not a source of imports inside the package."""
+    modules = _modules()
+    table = {m: _defined_and_imported(p) for m, p in modules.items()}
+    bad = []
+    for m, (_defined, imported) in table.items():
+        tree = ast.parse(modules[m].read_text())
+        for node in tree.body:
+            if isinstance(node, ast.Assign) and any(
+                    isinstance(t, ast.Name) and t.id == "__all__" for t in node.targets):
+                names = {e.value for e in node.value.elts}
+                if m != PKG and names & imported:
+                    bad.append(f"{m}.__all__ re-exports {sorted(names & imported)}")
+    for path in _python_sources():
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            if not (isinstance(node, ast.ImportFrom) and node.module
+                    and node.module.startswith(PKG + ".")):
+                continue
+            defined, _ = table.get(node.module, (None, None))
+            if defined is None:
+                continue
+            for a in node.names:
+                if f"{node.module}.{a.name}" not in modules and a.name not in defined:
+                    bad.append(f"{path.relative_to(ROOT.parent)}:{node.lineno} imports "
+                               f"{a.name} from {node.module}, which does not define it")
+    in_pkg = [i for i in _all_imports() if i.target == PKG and i.source != PKG]
+    bad += [f"{i.source}:{i.lineno} imports from the facade" for i in in_pkg]
+    assert not bad, "\n".join(bad)

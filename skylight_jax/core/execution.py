@@ -34,6 +34,7 @@ import collections
 import contextlib
 import dataclasses
 import functools
+import inspect
 import os
 import threading
 
@@ -247,12 +248,41 @@ def _process_on_one_cpu():
                 os.sched_setaffinity(tid, saved.get(tid, original))
 
 
+# Static parameters of the functions made by `jit`, which JAX does not expose publicly.
+_STATIC: dict = {}
+
+
+def jit(fun=None, *, static_argnums=(), static_argnames=(), **jit_kwargs):
+    """`jax.jit` that records its static parameters, so that `compiled` can key its cache.
+
+    Use as ``jit(f, static_argnames=...)`` or ``functools.partial(jit, ...)`` as a decorator;
+    the result is the `jax.jit` function itself.
+    """
+    if fun is None:
+        return functools.partial(jit, static_argnums=static_argnums,
+                                 static_argnames=static_argnames, **jit_kwargs)
+    nums = (static_argnums,) if isinstance(static_argnums, int) else tuple(static_argnums)
+    names = (static_argnames,) if isinstance(static_argnames, str) else tuple(static_argnames)
+    jitted = jax.jit(fun, static_argnums=nums or None, static_argnames=names or None,
+                     **jit_kwargs)
+    # As jax.jit does when given one of the two: the other from the signature.
+    params = [p for p in inspect.signature(fun).parameters.values()
+              if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    if names and not nums:
+        nums = tuple(i for i, p in enumerate(params) if p.name in names)
+    elif nums and not names:
+        names = tuple(params[i].name for i in nums if i < len(params))
+    _STATIC[jitted] = (frozenset(nums), frozenset(names))
+    return jitted
+
+
 def _static_params(fn) -> tuple[frozenset, frozenset]:
-    """(static positional indices, static keyword names) of a `jax.jit` function."""
-    info = getattr(fn, "_jit_info", None)
-    if info is None:
-        raise TypeError(f"execution.compiled needs a jax.jit function, got {fn!r}")
-    return frozenset(info.static_argnums), frozenset(info.static_argnames)
+    """(static positional indices, static keyword names) of a function made by `jit`."""
+    try:
+        return _STATIC[fn]
+    except (KeyError, TypeError):
+        raise TypeError(f"execution.compiled needs a function made by execution.jit (a jax.jit "
+                        f"that records its static parameters), got {fn!r}") from None
 
 
 def _leaf_key(x):

@@ -78,26 +78,19 @@ def init_distributed(coordinator: str | None = None, num_processes: int | None =
 _HOST_FLAG = "--xla_force_host_platform_device_count"
 
 
-def _backends_started() -> bool:
-    try:
-        from jax._src import xla_bridge
-
-        return bool(xla_bridge.backends_are_initialized())
-    except (ImportError, AttributeError):  # unknown JAX internals: assume started
-        return True
-
 
 def use_host_cores(n: int | None = None) -> int | None:
     """Expose the CPU's cores as `n` JAX host devices, if JAX has not started its backends.
 
     n: devices to ask for (default: ``SKYLIGHT_HOST_DEVICES``, else the cores this process may
-    run on). Does nothing when XLA_FLAGS already sets a host device count, when n is 1, or
-    once JAX's backends are running (the flag is read only at start-up).
+    run on). Does nothing when XLA_FLAGS already sets a host device count or when n is 1.
+    Call it before JAX's first computation: XLA reads the flag once, when its backends start,
+    so a later call changes the environment but not the device count.
     Returns the host device count that will be in effect, or None when left unchanged.
     GPU runs are unaffected: the default backend stays the GPU; only CPU devices multiply.
     """
     flags = os.environ.get("XLA_FLAGS", "")
-    if _HOST_FLAG in flags or _backends_started():
+    if _HOST_FLAG in flags:
         return None
     if n is None:
         env = os.environ.get("SKYLIGHT_HOST_DEVICES")

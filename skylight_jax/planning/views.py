@@ -326,7 +326,7 @@ def score_views(model, poses, *, grid: VoxelGrid, spec, gain: str = "first", dep
     return execution.compiled(score_views_jit, model, poses, **kw)(model, poses, **kw)
 
 
-@functools.partial(jax.jit, static_argnames=("grid", "spec", "gain", "depth", "chunk_size",
+@functools.partial(execution.jit, static_argnames=("grid", "spec", "gain", "depth", "chunk_size",
                                              "ray_chunk"))
 def score_views_jit(model, poses, *, grid: VoxelGrid, spec, gain: str, depth: int,
                     chunk_size: int, ray_chunk: int):
@@ -360,7 +360,7 @@ def score_views_jit(model, poses, *, grid: VoxelGrid, spec, gain: str, depth: in
     return out.reshape((n_chunks * c,) + out.shape[2:])[:n][inverse]
 
 
-@functools.partial(jax.jit, static_argnames=("grid", "spec", "gain", "depth", "ray_chunk"))
+@functools.partial(execution.jit, static_argnames=("grid", "spec", "gain", "depth", "ray_chunk"))
 def _one_view_jit(model, pose, *, grid, spec, gain, depth, ray_chunk):
     return _view_ids(model, pose, grid=grid, spec=spec, gain=gain, depth=depth,
                      ray_chunk=ray_chunk)

@@ -397,7 +397,7 @@ def _t_limit(directions, max_range):
     return jnp.where(norm > 0, max_range / jnp.where(norm > 0, norm, 1.0), 0.0)
 
 
-@functools.partial(jax.jit, static_argnames=("chunk_size", "steps_per_iter"))
+@functools.partial(execution.jit, static_argnames=("chunk_size", "steps_per_iter"))
 def _cast_jit(bvh, origins, directions, max_range, chunk_size, steps_per_iter=8):
     t_limit = _t_limit(directions, max_range)
     return _cast_chunked(bvh, origins, directions, t_limit, chunk_size, steps_per_iter)
@@ -450,7 +450,7 @@ def embree_scene(bvh: Bvh) -> EmbreeScene:
 _RAYS = execution.RAYS
 
 
-@functools.partial(jax.jit, static_argnames=("mesh", "chunk_size", "steps_per_iter"))
+@functools.partial(execution.jit, static_argnames=("mesh", "chunk_size", "steps_per_iter"))
 def _cast_sharded(bvh, mesh, origins, directions, max_range, chunk_size, steps_per_iter=8):
     """`_cast_jit` with the rays split over the devices of a 1-D mesh (the BVH replicated);
     every device casts its share with the same kernel, so the hits are identical."""

@@ -85,7 +85,6 @@ import functools
 import math
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -394,7 +393,7 @@ def _model_origins(states, grid: VoxelGrid, points, offset):
     return points.at[:, 2].set(z)
 
 
-@functools.partial(jax.jit, static_argnames=("grid", "unseen", "chunk_size", "max_steps"))
+@functools.partial(execution.jit, static_argnames=("grid", "unseen", "chunk_size", "max_steps"))
 def shadow_map_jit(model, grid: VoxelGrid, points, suns, offset, *, unseen: str = "unknown",
                    chunk_size: int, max_steps: int | None = None):
     """Jittable model shadow map (no input checks): returns (shadow, overflow).

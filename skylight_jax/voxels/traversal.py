@@ -730,7 +730,7 @@ def _carve_impl(grid, origins, points, model, valid, miss_directions, miss_range
 _RAYS = "rays"
 
 
-@functools.partial(jax.jit, static_argnames=("grid", "mesh", "max_steps", "chunk_size",
+@functools.partial(execution.jit, static_argnames=("grid", "mesh", "max_steps", "chunk_size",
                                              "deal_group"))
 def _carve_per_device(grid: VoxelGrid, mesh, origins, points, model, valid, miss_directions,
                       miss_range, *, max_steps, chunk_size, deal_group):
@@ -808,7 +808,7 @@ def _carve_sharded(grid: VoxelGrid, mesh, *args, max_steps, chunk_size, deal_gro
     return _max_merge(grid, *flats), jnp.any(jax.device_put(overflow, first))
 
 
-@functools.partial(jax.jit, static_argnames=("grid", "max_steps", "chunk_size"))
+@functools.partial(execution.jit, static_argnames=("grid", "max_steps", "chunk_size"))
 def carve_jit(grid: VoxelGrid, origins, points, model=None, valid=None, miss_directions=None,
               miss_range=None, *, max_steps: int | None = None, chunk_size: int):
     """Jittable carving kernel (no input checks): returns (model, overflow).
@@ -942,7 +942,8 @@ def merge(grid: VoxelGrid, *sources, model=None, max_steps: int | None = None,
 # --------------------------------------------------------------------------------------------
 
 
-@functools.partial(jax.jit, static_argnames=("grid", "gain", "depth", "max_steps", "chunk_size"))
+@functools.partial(execution.jit,
+                   static_argnames=("grid", "gain", "depth", "max_steps", "chunk_size"))
 def visible_unseen_jit(model, grid: VoxelGrid, origins, directions, max_range, *,
                        gain: str = "first", depth: int = 1, max_steps: int | None = None,
                        chunk_size: int):
