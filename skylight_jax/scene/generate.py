@@ -775,20 +775,41 @@ def _far_faces(n_post: int, n: int, k: int, f: int) -> np.ndarray:
 
 
 def make_scene(cfg: SceneConfig | None = None) -> Scene:
-    """Build the scene mesh and metadata (host side, numpy; deterministic in ``cfg.seed``)."""
+    """Build the scene mesh and metadata (host side, numpy; deterministic in ``cfg.seed``).
+
+    Four parts, each from its own random stream: the terrain heightfield (DEM or plane,
+    fractal roughness, craters, rocks, the funnel or raised rim), its mesh minus the pit, the
+    pit's wall (rings of posts) and its floor (a local lattice with a rubble mound); zipper
+    strips join them into one crack-free mesh.
+    """
     cfg = (SceneConfig() if cfg is None else cfg).resolved()
     if not isinstance(cfg, SceneConfig):
         raise ValueError(f"cfg must be a SceneConfig, got {type(cfg).__name__}")
     dem = load_dem(cfg) if cfg.dem_path is not None else None
     rng_fractal, rng_craters, rng_rocks, rng_pit, rng_wall, rng_floor = (
         np.random.default_rng(s) for s in np.random.SeedSequence(cfg.seed).spawn(6))
-
-    n_half, h, k_far, f_fine = cfg.lattice
-    half = cfg.terrain_size / 2
+    n_half, h, _, _ = cfg.lattice
     coords = (np.arange(2 * n_half + 1) - n_half) * h
-    n_post = coords.size
+    terrain, craters, rocks = _terrain_heightfield(cfg, dem, coords, rng_fractal, rng_craters,
+                                                   rng_rocks)
+    t_verts, t_faces, rim_loop = _terrain_mesh(cfg, terrain, coords)
+    w_verts, w_faces, w_id = _wall_mesh(cfg, terrain, rng_wall)
+    floor, f_verts, f_faces, floor_loop = _floor_mesh(cfg, terrain, rng_pit, rng_floor)
+    mesh = _assemble(t_verts, t_faces, rim_loop, w_verts, w_faces, w_id, f_verts, f_faces,
+                     floor_loop)
+    t = cfg.target_size / 2
+    return Scene(mesh=mesh, config=cfg, pit_center=np.zeros(2), pit_radius=cfg.pit_radius,
+                 pit_depth=cfg.pit_depth, floor_radius=cfg.floor_radius,
+                 target_bounds=((-t, -t), (t, t)), craters=craters[:, :3].copy(),
+                 rocks=rocks, terrain=terrain, floor=floor)
 
-    # --- terrain heightfield: base + fractal + craters + rocks
+
+def _terrain_heightfield(cfg, dem, coords, rng_fractal, rng_craters, rng_rocks):
+    """The terrain's posts: base (DEM or plane) + fractal + craters + rocks, levelled so the
+    pit's rim averages z = 0, then the funnel (or raised rim) around the pit.
+    Returns (Heightfield, craters (c, 4), rocks (k, 3))."""
+    n_post, h = coords.size, cfg.lattice[1]
+    half = cfg.terrain_size / 2
     z = np.zeros((n_post, n_post)) if dem is None else _resample_dem(*dem, coords)
     z += fractal_field(rng_fractal, z.shape, cfg.roughness_hurst, cfg.roughness_rms)
     craters = draw_craters(cfg, rng_craters)
@@ -806,7 +827,7 @@ def make_scene(cfg: SceneConfig | None = None) -> Scene:
         z += _stamp(z.shape, -half, h, rocks[:, 0], rocks[:, 1], rr,
                     lambda dist, i: height[i, None, None] * np.sqrt(
                         np.clip(1.0 - (dist / rr[i, None, None]) ** 2, 0.0, None)))
-    terrain = Heightfield(lo=-half, h=h, z=z)
+    terrain = Heightfield(lo=-half, h=h, z=z)  # z changes in place below: the same posts
     rim_theta = np.linspace(-np.pi, np.pi, 1440, endpoint=False)
     z -= terrain.sample(cfg.pit_radius * np.cos(rim_theta),
                         cfg.pit_radius * np.sin(rim_theta)).mean()
@@ -821,37 +842,53 @@ def make_scene(cfg: SceneConfig | None = None) -> Scene:
         e3 = (1.0 + cfg.funnel_width / cfg.pit_radius) ** -3
         rho3 = np.maximum(r_xy / cfg.pit_radius, 1.0) ** -3
         z -= cfg.funnel_depth * np.maximum(rho3 - e3, 0.0) / (1.0 - e3)
-    z_floor = -cfg.pit_depth
+    return terrain, craters, rocks
 
-    # --- terrain cells: drop every cell with a corner closer than r_cut to the pit axis
+
+def _terrain_mesh(cfg, terrain, coords):
+    """The terrain's triangles: fine cells around the target, coarse far field, and no cell
+    with a corner closer than r_cut to the pit axis. Returns (verts (n, 3), faces (m, 3),
+    rim_loop: the post ids around the hole)."""
+    n_half, h, k_far, f_fine = cfg.lattice
+    n_post = coords.size
+    r_xy = np.hypot(coords[None, :], coords[:, None])
     r_cut = cfg.pit_radius + 0.75 * h
     near = r_xy < r_cut
     removed = near[:-1, :-1] | near[:-1, 1:] | near[1:, :-1] | near[1:, 1:]
     fine = np.zeros_like(removed)
     fine[n_half - f_fine:n_half + f_fine, n_half - f_fine:n_half + f_fine] = True
-    t_faces = np.concatenate([_grid_faces(fine & ~removed),
-                              _far_faces(n_post, n_half, k_far, f_fine)])
+    faces = np.concatenate([_grid_faces(fine & ~removed),
+                            _far_faces(n_post, n_half, k_far, f_fine)])
     gx, gy = np.meshgrid(coords, coords)
-    t_verts = np.column_stack([gx.ravel(), gy.ravel(), z.ravel()])
-    rim_loop = _boundary_posts(removed)
+    verts = np.column_stack([gx.ravel(), gy.ravel(), terrain.z.ravel()])
+    return verts, faces, _boundary_posts(removed)
 
-    # --- wall: rings (levels x angles), top ring on the terrain surface at the rim
-    r_floor = cfg.floor_radius
+
+def _wall_mesh(cfg, terrain, rng_wall):
+    """The pit's wall: rings (levels x angles), the top ring on the terrain at the rim.
+    Returns (verts (levels * angles, 3), faces (m, 3), ids (levels, angles))."""
+    h = cfg.lattice[1]
     n_theta = max(24, int(math.ceil(2 * np.pi * cfg.outer_radius / h)))
     theta = -np.pi + 2 * np.pi * np.arange(n_theta) / n_theta
     s = _wall_levels(cfg, h)
     z_top = terrain.sample(cfg.pit_radius * np.cos(theta), cfg.pit_radius * np.sin(theta))
     noise = fractal_field(rng_wall, (s.size, n_theta), 0.7, cfg.wall_roughness)
     radius = _wall_radius(cfg, s)[:, None] + noise * np.sin(np.pi * s)[:, None]
-    wz = z_top[None, :] + s[:, None] * (z_floor - z_top[None, :])
-    w_verts = np.stack([radius * np.cos(theta), radius * np.sin(theta), wz], -1).reshape(-1, 3)
-    w_id = np.arange(s.size * n_theta).reshape(s.size, n_theta)
-    k0, k1 = w_id[:-1], np.roll(w_id[:-1], -1, axis=1)
-    l0, l1 = w_id[1:], np.roll(w_id[1:], -1, axis=1)
-    w_faces = np.concatenate([np.stack([k0, k1, l0], -1).reshape(-1, 3),
-                              np.stack([k1, l1, l0], -1).reshape(-1, 3)])
+    wz = z_top[None, :] + s[:, None] * (-cfg.pit_depth - z_top[None, :])
+    verts = np.stack([radius * np.cos(theta), radius * np.sin(theta), wz], -1).reshape(-1, 3)
+    ids = np.arange(s.size * n_theta).reshape(s.size, n_theta)
+    k0, k1 = ids[:-1], np.roll(ids[:-1], -1, axis=1)
+    l0, l1 = ids[1:], np.roll(ids[1:], -1, axis=1)
+    faces = np.concatenate([np.stack([k0, k1, l0], -1).reshape(-1, 3),
+                            np.stack([k1, l1, l0], -1).reshape(-1, 3)])
+    return verts, faces, ids
 
-    # --- floor: local lattice with a rubble mound, cells fully inside r_floor - 0.75 h
+
+def _floor_mesh(cfg, terrain, rng_pit, rng_floor):
+    """The floor: a local lattice with a rubble mound, meshed where cells lie fully inside
+    r_floor - 0.75 h. Returns (Heightfield, verts (n, 3), faces (m, 3), loop post ids)."""
+    h = cfg.lattice[1]
+    r_floor, z_floor = cfg.floor_radius, -cfg.pit_depth
     m_half = int(math.ceil(cfg.outer_radius / h)) + 1
     f_coords = np.arange(-m_half, m_half + 1) * h
     fx, fy = np.meshgrid(f_coords, f_coords)
@@ -879,11 +916,14 @@ def make_scene(cfg: SceneConfig | None = None) -> Scene:
     floor = Heightfield(lo=-m_half * h, h=h, z=fz)
     f_near = f_r <= r_floor - 0.75 * h
     kept = f_near[:-1, :-1] & f_near[:-1, 1:] & f_near[1:, :-1] & f_near[1:, 1:]
-    f_faces = _grid_faces(kept)
-    f_verts = np.column_stack([fx.ravel(), fy.ravel(), fz.ravel()])
-    floor_loop = _boundary_posts(kept)
+    verts = np.column_stack([fx.ravel(), fy.ravel(), fz.ravel()])
+    return floor, verts, _grid_faces(kept), _boundary_posts(kept)
 
-    # --- assemble: offsets, zipper strips, then drop unreferenced posts
+
+def _assemble(t_verts, t_faces, rim_loop, w_verts, w_faces, w_id, f_verts, f_faces,
+              floor_loop) -> trimesh.Trimesh:
+    """One mesh from the three parts: offsets, zipper strips at the rim and the floor's edge,
+    then unreferenced posts dropped. The part sizes go to ``metadata["skylight_jax"]``."""
     off_w = t_verts.shape[0]
     off_f = off_w + w_verts.shape[0]
     top_ring = w_id[0] + off_w
@@ -909,9 +949,4 @@ def make_scene(cfg: SceneConfig | None = None) -> Scene:
         "terrain": int(t_faces.shape[0]), "wall": int(w_faces.shape[0]),
         "rim_join": int(join_top.shape[0]), "floor": int(f_faces.shape[0]),
         "floor_join": int(join_bottom.shape[0])}}
-
-    t = cfg.target_size / 2
-    return Scene(mesh=mesh, config=cfg, pit_center=np.zeros(2), pit_radius=cfg.pit_radius,
-                 pit_depth=cfg.pit_depth, floor_radius=r_floor,
-                 target_bounds=((-t, -t), (t, t)), craters=craters[:, :3].copy(),
-                 rocks=rocks, terrain=terrain, floor=floor)
+    return mesh
