@@ -15,7 +15,7 @@ Prints one JSON object (and nothing else on stdout) with:
 - ``carve``: voxel steps/s of `traversal.carve` on every ray of the naive rover pass (steps
   counted by the traversal itself: voxels visited inside the grid up to the first OCCUPIED
   one), one device and all devices;
-- ``scoring``: candidate views/s of `views.score_views` on the lander model;
+- ``scoring``: candidate views/s of `score_views` on the lander model;
 - ``sensitivity``: seconds of a 64-member `sensitivity.sensitivity` batch (range noise x seeds; the
   members share one cast of the run's frames), first call (compiles) and second;
 - ``targets``: the GPU targets of issue 12 and whether this run met them (meaningful on an
@@ -49,7 +49,8 @@ from skylight_jax.experiment import (  # noqa: E402
     presets,
     runner,  # noqa: E402
 )
-from skylight_jax.planning import views  # noqa: E402
+from skylight_jax.planning.candidates import candidate_poses  # noqa: E402
+from skylight_jax.planning.scoring import score_views, scoring_spec  # noqa: E402
 from skylight_jax.raycast import caster  # noqa: E402
 from skylight_jax.sensing import sensors  # noqa: E402
 from skylight_jax.studies import sensitivity  # noqa: E402
@@ -129,11 +130,11 @@ def bench_scoring(res, repeats: int):
     pcfg = cfg.planner
     model = res.artifacts["lander"].model
     cand = res.artifacts["plan"].candidates  # the run's own candidate positions
-    poses = views.candidate_poses(cand, pcfg)
+    poses = candidate_poses(cand, pcfg)
     n = cand.shape[0] * pcfg.n_views
     flat = jax.tree_util.tree_map(lambda x: x.reshape((n,) + x.shape[2:]), poses)
-    sspec = views.scoring_spec(cfg.rover_lidar, pcfg)
-    t = _best(lambda: views.score_views(model, flat, grid=grid, spec=sspec, gain=pcfg.gain,
+    sspec = scoring_spec(cfg.rover_lidar, pcfg)
+    t = _best(lambda: score_views(model, flat, grid=grid, spec=sspec, gain=pcfg.gain,
                                            depth=pcfg.depth, chunk_size=pcfg.chunk_size,
                                            ray_chunk=pcfg.ray_chunk or None), repeats)
     return dict(views=n, rays_per_view=sspec.n_rays, s=round(t, 4), views_per_s=round(n / t))

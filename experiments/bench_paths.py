@@ -14,7 +14,7 @@ Prints, measured in the same run on the same map:
 2. scikit-fmm's `travel_time` (speed = 1 / cost, impassable cells masked): the continuous
    (eikonal) version of the same field, its time and its difference to ours;
 3. the distance matrix between the candidates of the paper's 5 m grid over the target
-   (`views.candidate_positions`, 228; those on impassable cells moved to the nearest
+   (`candidate_positions`, 228; those on impassable cells moved to the nearest
    passable cell), ours (`distance_matrix`) against
    scipy's dijkstra with ``indices`` = those cells;
 4. the issue's targets with PASS / FAIL, and the peak RSS.
@@ -34,6 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from skylight_jax.planning.candidates import candidate_positions
+from skylight_jax.planning.config import PlannerConfig
 from skylight_jax.terrain import geodesic
 
 CELL = 0.5  # metres, the paper's voxel size
@@ -101,9 +103,8 @@ def _candidates(cost, frame, scene):
     """(n, 2) cells of the paper's 5 m candidate grid, those on impassable cells moved to the
     nearest passable cell (as the terrain planner snaps them); and how many were moved."""
     if scene is not None:
-        from skylight_jax.planning import views
 
-        xy = views.candidate_positions(scene, views.PlannerConfig())[:, :2]
+        xy = candidate_positions(scene, PlannerConfig())[:, :2]
     else:
         s = np.arange(2.5, 100, 5.0) - 50
         xy = np.stack(np.meshgrid(s, s, indexing="ij"), -1).reshape(-1, 2)

@@ -3,8 +3,8 @@
 Prints three tables:
 
 1. scoring throughput: all candidate views (positions x 8 pans x 2 tilts) scored by the
-   vectorized kernel (`views.score_views`, chunked) against a Python loop over views
-   (`views.score_views_loop`, one jitted call per view) in the same run, at several ray
+   vectorized kernel (`score_views`, chunked) against a Python loop over views
+   (`score_views_loop`, one jitted call per view) in the same run, at several ray
    subsamplings of the 128 x 128 rover lidar;
 2. the whole planning step (scoring + dedupe + greedy + reorder + route) per scoring
    resolution, and what the subsampling does to the chosen plan and to the coverage after
@@ -35,6 +35,8 @@ import numpy as np
 
 from skylight_jax.experiment import scenarios
 from skylight_jax.planning import views
+from skylight_jax.planning.candidates import candidate_poses, candidate_positions
+from skylight_jax.planning.scoring import score_views, score_views_loop, scoring_spec
 from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.scene import generate as scene_mod
 from skylight_jax.sensing import sensors
@@ -67,14 +69,14 @@ def _best(fn, repeats):
 def json_line(scene, bvh, grid, truth, cfg, lander, repeats):
     """Scoring and planning at the config's score_resolution: prints one JSON line."""
     model, spec, pcfg = lander.model, cfg.rover_lidar, cfg.planner
-    cand = views.candidate_positions(scene, pcfg)
-    poses = views.candidate_poses(cand, pcfg)
+    cand = candidate_positions(scene, pcfg)
+    poses = candidate_poses(cand, pcfg)
     p, v = cand.shape[0], pcfg.n_views
     flat = jax.tree_util.tree_map(lambda x: x.reshape((p * v,) + x.shape[2:]), poses)
-    sspec = views.scoring_spec(spec, pcfg)
+    sspec = scoring_spec(spec, pcfg)
     kw = dict(grid=grid, spec=sspec, gain=pcfg.gain, depth=pcfg.depth,
               chunk_size=pcfg.chunk_size, ray_chunk=_ray_chunk(pcfg))
-    t_score = _best(lambda: _block(views.score_views(model, flat, **kw)), repeats)
+    t_score = _best(lambda: _block(score_views(model, flat, **kw)), repeats)
     site = lander.mission["lander"].landing_site
     t_plan = _best(lambda: views.plan_rover_views(model, grid, scene, site, pcfg, spec=spec),
                    repeats)
@@ -125,8 +127,8 @@ def main(argv=None):
     spec = cfg.rover_lidar
 
     # ------------------------------------------------------------------ 1. scoring
-    cand = views.candidate_positions(scene, cfg.planner)
-    poses = views.candidate_poses(cand, cfg.planner)
+    cand = candidate_positions(scene, cfg.planner)
+    poses = candidate_poses(cand, cfg.planner)
     p, v = cand.shape[0], cfg.planner.n_views
     flat = jax.tree_util.tree_map(lambda x: x.reshape((p * v,) + x.shape[2:]), poses)
     n_views = p * v
@@ -143,15 +145,15 @@ def main(argv=None):
         sspec = dataclasses.replace(spec, resolution=res)
         rc = _ray_chunk(dataclasses.replace(cfg.planner, score_resolution=res))
         kw = dict(grid=grid, spec=sspec, gain=cfg.planner.gain, depth=cfg.planner.depth)
-        _block(views.score_views(model, flat, chunk_size=cfg.planner.chunk_size,
+        _block(score_views(model, flat, chunk_size=cfg.planner.chunk_size,
                                     ray_chunk=rc, **kw))
         t = time.perf_counter()  # timed after a compile on the same shapes
-        ids = _block(views.score_views(model, flat, chunk_size=cfg.planner.chunk_size,
+        ids = _block(score_views(model, flat, chunk_size=cfg.planner.chunk_size,
                                           ray_chunk=rc, **kw))
         t_vec = time.perf_counter() - t
-        views.score_views_loop(model, jax.tree_util.tree_map(lambda x: x[:1], sub), **kw)
+        score_views_loop(model, jax.tree_util.tree_map(lambda x: x[:1], sub), **kw)
         t = time.perf_counter()
-        loop = views.score_views_loop(model, sub, **kw)
+        loop = score_views_loop(model, sub, **kw)
         t_loop = time.perf_counter() - t
         same = bool(np.array_equal(np.asarray(ids)[idx], loop))
         vps, lps = n_views / t_vec, len(idx) / t_loop

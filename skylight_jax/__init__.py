@@ -40,7 +40,8 @@ from skylight_jax.missions.trajectories import (
     naive_rover_path,
 )
 from skylight_jax.planning import tours
-from skylight_jax.planning.views import PlannerConfig, RoverPlan, plan_rover_views
+from skylight_jax.planning.config import PlannerConfig
+from skylight_jax.planning.views import RoverPlan, plan_rover_views
 from skylight_jax.raycast.bvh import Bvh, build_bvh
 from skylight_jax.raycast.caster import RayHits, cast_rays, trace
 from skylight_jax.scene.generate import Scene, SceneConfig, make_scene

@@ -10,6 +10,9 @@ from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment import scenarios
 from skylight_jax.experiment.evaluation import budget_curve
 from skylight_jax.planning import views
+from skylight_jax.planning.candidates import candidate_poses
+from skylight_jax.planning.config import PlannerConfig
+from skylight_jax.planning.scoring import score_views, scoring_model, scoring_spec
 from skylight_jax.voxels import traversal
 
 
@@ -61,14 +64,14 @@ def test_closed_loop_with_a_perfect_prediction_is_the_open_loop(world):
     choices, in order, with the same views."""
     _, _, grid, _, lander, _ = world
     cfg = _cfg(world, mode="closed")
-    spec = views.scoring_spec(cfg.rover_lidar, cfg.planner)
+    spec = scoring_spec(cfg.rover_lidar, cfg.planner)
     copy = np.array(lander.model)
     far = np.asarray(grid.origin, np.float32) - 100.0  # outside the grid: carves nothing
 
     def perfect(poses):
         k = len(poses.pan)  # padded to one shape, so score_views compiles once
         pad = type(poses)(*(np.asarray(x)[np.minimum(np.arange(16), k - 1)] for x in poses))
-        ids = np.asarray(views.score_views(copy, pad, grid=grid, spec=spec))[:k]
+        ids = np.asarray(score_views(copy, pad, grid=grid, spec=spec))[:k]
         ids = ids.reshape(-1)
         pts = np.tile(far, (len(ids), 1))
         ok = ids >= 0
@@ -102,7 +105,7 @@ def test_the_bound_is_exact_and_bounds_every_plan(tiny_results, world, open_plan
     bound = tiny_results.artifacts["oracle"]
     # Against carving every candidate view with the lander's scans (exact counts).
     p, v = len(open_plan.plan.candidates), cfg.planner.n_views
-    poses = views.candidate_poses(open_plan.plan.candidates, cfg.planner)
+    poses = candidate_poses(open_plan.plan.candidates, cfg.planner)
     flat = type(poses)(*(np.asarray(x).reshape((p * v,) + np.shape(x)[2:]) for x in poses))
     every = scenarios.scan_frames(bvh, flat, cfg.rover_lidar)
     model = np.asarray(traversal.merge(grid, lander.scans, every))
@@ -154,7 +157,7 @@ def test_closed_loop_on_terrain_executed_within_a_budget(world, open_plan):
                                          ("max_path_m", -1.0), ("oracle", "yes")])
 def test_bad_planner_values_are_one_line_config_errors(field, value):
     with pytest.raises(ConfigError) as e:
-        views.PlannerConfig(**{field: value})
+        PlannerConfig(**{field: value})
     msg = str(e.value)
     assert "\n" not in msg and f"PlannerConfig.{field}" in msg
 
@@ -164,11 +167,11 @@ def test_scoring_model_marks_surface_neighbours_unknown():
     model = np.full((4, 3, 2), e, np.uint8)
     model[1, 1, 0] = o
     model[3, 0, 1] = u
-    cfg = views.PlannerConfig(surface_unknown=True)
-    out = views.scoring_model(model, cfg)
+    cfg = PlannerConfig(surface_unknown=True)
+    out = scoring_model(model, cfg)
     want = model.copy()
     for ijk in ((0, 1, 0), (2, 1, 0), (1, 0, 0), (1, 2, 0)):  # x / y neighbours, same layer
         want[ijk] = u
     np.testing.assert_array_equal(out, want)
-    np.testing.assert_array_equal(views.scoring_model(model, views.PlannerConfig()),
+    np.testing.assert_array_equal(scoring_model(model, PlannerConfig()),
                                   model)

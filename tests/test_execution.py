@@ -14,7 +14,7 @@ import pytest
 
 from skylight_jax.core import execution
 from skylight_jax.core.errors import ConfigError
-from skylight_jax.planning import views as planning
+from skylight_jax.planning.scoring import score_views, score_views_loop
 from skylight_jax.sensing import sensors
 from skylight_jax.voxels import traversal as V
 from skylight_jax.voxels.grid import VoxelGrid
@@ -236,11 +236,11 @@ def test_score_views_ray_chunk_invariant():
     poses = sensors.make_pose(pos, np.array([0.0, 90.0, 200.0], np.float32),
                               np.array([-10.0, -30.0, -10.0], np.float32))
     kw = dict(grid=GRID, spec=spec)
-    want = np.asarray(planning.score_views(model, poses, ray_chunk=16, chunk_size=2, **kw))
+    want = np.asarray(score_views(model, poses, ray_chunk=16, chunk_size=2, **kw))
     for ray_chunk, views in ((1, 1), (5, 3), (1 << 17, 64), (None, 64)):
-        got = planning.score_views(model, poses, ray_chunk=ray_chunk, chunk_size=views, **kw)
+        got = score_views(model, poses, ray_chunk=ray_chunk, chunk_size=views, **kw)
         np.testing.assert_array_equal(got, want)
-    np.testing.assert_array_equal(planning.score_views_loop(model, poses, **kw), want)
+    np.testing.assert_array_equal(score_views_loop(model, poses, **kw), want)
 
 
 # --------------------------------------------------------------------------------------------
@@ -287,5 +287,5 @@ def test_score_views_refuses_traced_arguments():
     poses = sensors.make_pose(np.zeros((1, 3), np.float32), np.zeros(1, np.float32),
                               np.zeros(1, np.float32))
     with pytest.raises(TypeError, match="score_views_jit"):
-        jax.jit(lambda m: planning.score_views(m, poses, grid=GRID, spec=spec))(
+        jax.jit(lambda m: score_views(m, poses, grid=GRID, spec=spec))(
             np.zeros(GRID.shape, np.uint8))

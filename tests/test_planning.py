@@ -37,8 +37,8 @@ def _reference_greedy(ids_pv, pos, start, min_gain, dmin, dist_fn, max_steps=10_
 
 def _run(ids_pv, pos, start, min_gain=1, dmin=1.0, max_steps=64, keepout=False,
          center=(0.0, 0.0), radius=0.0):
-    ids, view_of = views.position_voxel_ids(ids_pv)
-    return views.greedy_select(
+    ids, view_of = position_voxel_ids(ids_pv)
+    return greedy_select(
         ids, view_of, pos, np.asarray(start, np.float32), np.asarray(center, np.float32),
         np.float32(radius), min_gain, dmin, n_voxels=N_VOX, n_views=ids_pv.shape[1],
         max_steps=max_steps, keepout=keepout)
@@ -46,7 +46,7 @@ def _run(ids_pv, pos, start, min_gain=1, dmin=1.0, max_steps=64, keepout=False,
 
 def test_position_voxel_ids_match_numpy_unique():
     ids_pv, _ = _synthetic(0, p=9)
-    ids, view_of = map(np.asarray, views.position_voxel_ids(ids_pv))
+    ids, view_of = map(np.asarray, position_voxel_ids(ids_pv))
     for p in range(ids_pv.shape[0]):
         ref = np.unique(ids_pv[p][ids_pv[p] >= 0])
         got = ids[p][ids[p] >= 0]
@@ -110,14 +110,14 @@ def test_greedy_keepout_distance_matches_reference():
 
 def test_config_validation():
     with pytest.raises(ValueError, match="PlannerConfig.grid_spacing_m"):
-        views.PlannerConfig(grid_spacing_m=0.0)
+        PlannerConfig(grid_spacing_m=0.0)
     with pytest.raises(ValueError, match="PlannerConfig.gain"):
-        views.PlannerConfig(gain="entropy")
+        PlannerConfig(gain="entropy")
     with pytest.raises(ValueError, match="PlannerConfig.depth"):
-        views.PlannerConfig(gain="first", depth=3)
+        PlannerConfig(gain="first", depth=3)
     with pytest.raises(ValueError, match="PlannerConfig.tilts_deg"):
-        views.PlannerConfig(tilts_deg=(-100.0,))
-    assert views.PlannerConfig().n_views == 16
+        PlannerConfig(tilts_deg=(-100.0,))
+    assert PlannerConfig().n_views == 16
 
 
 # ------------------------------------------------------------------ scoring on a voxel model
@@ -127,13 +127,22 @@ from types import SimpleNamespace  # noqa: E402
 import jax  # noqa: E402
 
 from skylight_jax.missions import trajectories  # noqa: E402
+from skylight_jax.planning.candidates import candidate_poses, candidate_positions  # noqa: E402
+from skylight_jax.planning.config import PlannerConfig  # noqa: E402
+from skylight_jax.planning.greedy import greedy_select  # noqa: E402
+from skylight_jax.planning.scoring import (  # noqa: E402
+    position_voxel_ids,
+    score_views,
+    score_views_loop,
+    scoring_spec,
+)
 from skylight_jax.sensing import sensors  # noqa: E402
 from skylight_jax.voxels import traversal  # noqa: E402
 from skylight_jax.voxels.grid import VoxelGrid  # noqa: E402
 
 GRID = VoxelGrid((-20.0, -20.0, -2.0), 0.5, (80, 80, 10))
 SPEC = sensors.LidarSpec(fov_deg=45.0, resolution=128, max_range=40.0)
-CFG = views.PlannerConfig(score_resolution=24, chunk_size=16)
+CFG = PlannerConfig(score_resolution=24, chunk_size=16)
 ROVER = trajectories.NaiveRoverConfig(keepout_width_m=1.0)  # the vehicle: keep-out and mast
 
 
@@ -167,11 +176,11 @@ def test_first_position_is_the_nearest_that_sees_the_patch(patch_model):
     plan = views.plan_rover_views(model, GRID, scene, start, CFG, spec=SPEC, rover=ROVER)
     # Which candidates see the patch (score_views equals a Python loop over views: tested
     # below).
-    cand = views.candidate_poses(plan.candidates, CFG)
-    sspec = views.scoring_spec(SPEC, CFG)
+    cand = candidate_poses(plan.candidates, CFG)
+    sspec = scoring_spec(SPEC, CFG)
     p, v = cand.pan.shape
     flat = jax.tree_util.tree_map(lambda x: x.reshape((p * v,) + x.shape[2:]), cand)
-    ids = np.asarray(views.score_views(model, flat, grid=GRID, spec=sspec)).reshape(p, -1)
+    ids = np.asarray(score_views(model, flat, grid=GRID, spec=sspec)).reshape(p, -1)
     sees = (ids == pid).any(axis=1)
     assert 1 <= sees.sum() < p  # some, not all, candidates see the patch
     d = np.linalg.norm(plan.candidates[:, :2] - start[:2], axis=1)
@@ -211,32 +220,32 @@ def holes_model():
 @pytest.fixture(scope="module")
 def some_views():
     pos = np.array([[-15.0, 5.0, 1.5], [12.0, -14.0, 1.5], [3.0, 16.0, 1.5]], np.float32)
-    poses = views.candidate_poses(pos, CFG)
+    poses = candidate_poses(pos, CFG)
     return jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:])[::2], poses)
 
 
 def test_vectorized_scores_equal_a_python_loop_over_views(holes_model, some_views):
-    sspec = views.scoring_spec(SPEC, CFG)
-    vec = np.asarray(views.score_views(holes_model, some_views, grid=GRID, spec=sspec,
+    sspec = scoring_spec(SPEC, CFG)
+    vec = np.asarray(score_views(holes_model, some_views, grid=GRID, spec=sspec,
                                           chunk_size=5))
-    loop = views.score_views_loop(holes_model, some_views, grid=GRID, spec=sspec)
+    loop = score_views_loop(holes_model, some_views, grid=GRID, spec=sspec)
     np.testing.assert_array_equal(vec, loop)
     assert (vec >= 0).sum() > 100  # the views do see unseen voxels
-    other = np.asarray(views.score_views(holes_model, some_views, grid=GRID, spec=sspec,
+    other = np.asarray(score_views(holes_model, some_views, grid=GRID, spec=sspec,
                                             chunk_size=64))
     np.testing.assert_array_equal(other, vec)  # chunk-size invariance
 
 
 def test_depth_gain_extends_the_first_gain(holes_model, some_views):
-    sspec = views.scoring_spec(SPEC, CFG)
-    first = np.asarray(views.score_views(holes_model, some_views, grid=GRID, spec=sspec))
-    deep = np.asarray(views.score_views(holes_model, some_views, grid=GRID, spec=sspec,
+    sspec = scoring_spec(SPEC, CFG)
+    first = np.asarray(score_views(holes_model, some_views, grid=GRID, spec=sspec))
+    deep = np.asarray(score_views(holes_model, some_views, grid=GRID, spec=sspec,
                                            gain="depth", depth=3)).reshape(first.shape[0],
                                                                            -1, 3)
     hit = first >= 0
     np.testing.assert_array_equal(deep[..., 0][hit], first[hit])
     assert (deep >= 0).sum() > (first >= 0).sum()  # it sees through unseen voxels
-    loop = views.score_views_loop(holes_model, some_views, grid=GRID, spec=sspec,
+    loop = score_views_loop(holes_model, some_views, grid=GRID, spec=sspec,
                                      gain="depth", depth=3)
     np.testing.assert_array_equal(deep.reshape(loop.shape), loop)
 
@@ -260,19 +269,19 @@ def test_candidate_grid_excludes_the_keepout_disk():
     scene = SimpleNamespace(pit_center=np.zeros(2), pit_radius=30.0,
                             target_bounds=((-50.0, -50.0), (50.0, 50.0)),
                             terrain_height=lambda xy: np.full(np.shape(xy)[:-1], 2.0))
-    cfg = views.PlannerConfig()
-    cand = views.candidate_positions(scene, cfg)
+    cfg = PlannerConfig()
+    cand = candidate_positions(scene, cfg)
     # Brute force: the 5 m cell centres of the 100 m square outside r = 37.5 m.
     g = np.arange(-47.5, 50, 5.0)
     ref = np.array([(x, y) for x in g for y in g if np.hypot(x, y) >= 37.5])
     np.testing.assert_allclose(np.sort(cand[:, :2], axis=0), np.sort(ref, axis=0))
     np.testing.assert_allclose(cand[:, 2], 3.5)  # terrain + mast
-    ring = views.candidate_positions(scene, views.PlannerConfig(ring_spacing_m=5.0))
+    ring = candidate_positions(scene, PlannerConfig(ring_spacing_m=5.0))
     extra = ring[len(cand):, :2]
     assert len(extra) == int(np.ceil(2 * np.pi * 37.5 / 5.0))
     np.testing.assert_allclose(np.hypot(*extra.T), 37.5, rtol=1e-3)
     assert np.hypot(*extra.T).min() >= 37.5
-    poses = views.candidate_poses(cand[:2], cfg)
+    poses = candidate_poses(cand[:2], cfg)
     assert poses.pan.shape == (2, 16)
     np.testing.assert_allclose(np.degrees(np.asarray(poses.pan[0, ::2])), np.arange(8) * 45.0,
                                atol=1e-4)
@@ -288,17 +297,17 @@ def test_greedy_on_a_distance_matrix_equals_straight_and_skips_unreachable():
     start = np.array([0.5, -0.5], np.float32)
     pts = np.concatenate([start[None], pos[:, :2]]).astype(np.float64)
     rows = np.linalg.norm(pts[:, None] - pts[None, 1:], axis=2).astype(np.float32)
-    ids, view_of = views.position_voxel_ids(ids_pv)
+    ids, view_of = position_voxel_ids(ids_pv)
     kw = dict(n_voxels=N_VOX, n_views=ids_pv.shape[1], max_steps=64)
     args = (ids, view_of, pos, start, np.zeros(2, np.float32), np.float32(0.0), 1, 1.0)
-    plain = views.greedy_select(*args, **kw)
-    mat = views.greedy_select(*args, rows, **kw)
+    plain = greedy_select(*args, **kw)
+    mat = greedy_select(*args, rows, **kw)
     n = int(plain.n_steps)
     assert n > 2 and int(mat.n_steps) == n
     np.testing.assert_array_equal(np.asarray(mat.chosen), np.asarray(plain.chosen))
     first = int(plain.chosen[0])
     blocked = rows.copy()
     blocked[:, first] = np.inf
-    res = views.greedy_select(*args, blocked, **kw)
+    res = greedy_select(*args, blocked, **kw)
     chosen = np.asarray(res.chosen)[: int(res.n_steps)]
     assert first not in chosen.tolist() and len(chosen) >= 1

@@ -18,7 +18,7 @@ from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment.scenarios import BACKENDS as _BACKENDS
 from skylight_jax.experiment.scenarios import ScenarioConfig
 from skylight_jax.missions.trajectories import LanderConfig, NaiveRoverConfig
-from skylight_jax.planning.views import PlannerConfig
+from skylight_jax.planning.config import PlannerConfig
 from skylight_jax.scene.generate import SceneConfig
 from skylight_jax.sensing.sensors import LANDER_LIDAR, ROVER_LIDAR, LidarSpec
 from skylight_jax.terrain.hazards import TerrainConfig

@@ -37,7 +37,7 @@ import numpy as np
 from skylight_jax.core import config
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.missions import trajectories
-from skylight_jax.planning import views
+from skylight_jax.planning.candidates import candidate_positions
 from skylight_jax.voxels.grid import VoxelGrid
 from skylight_jax.voxels.truth import DEFAULT_CHUNK, DEFAULT_MARGIN
 
@@ -173,7 +173,7 @@ def _frames(scene_key, lander, rover, rover_lidar, planner) -> tuple[int, int, i
     heading = math.radians(lander.heading_deg)
     start = lander.landing_offset_m * np.array([math.cos(heading), math.sin(heading)])
     n_rover = int(np.shape(trajectories.naive_rover_path(flat, rover_lidar, start, rover).kind)[0])
-    n_cand = len(views.candidate_positions(flat, planner, rover=rover)) * planner.n_views
+    n_cand = len(candidate_positions(flat, planner, rover=rover)) * planner.n_views
     return n_lander, n_rover, n_cand
 
 

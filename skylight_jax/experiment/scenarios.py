@@ -30,6 +30,8 @@ from skylight_jax.core.checks import choice, number
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.missions import trajectories
 from skylight_jax.planning import views as planning
+from skylight_jax.planning.candidates import candidate_poses
+from skylight_jax.planning.config import PlannerConfig
 from skylight_jax.sensing import sensors
 from skylight_jax.terrain import driving, hazards, paths
 from skylight_jax.voxels import traversal
@@ -71,7 +73,7 @@ class ScenarioConfig:
 
     lander: trajectories.LanderConfig = trajectories.LanderConfig()
     rover: trajectories.NaiveRoverConfig = trajectories.NaiveRoverConfig()
-    planner: planning.PlannerConfig = planning.PlannerConfig()
+    planner: PlannerConfig = PlannerConfig()
     lander_lidar: sensors.LidarSpec = sensors.LANDER_LIDAR
     rover_lidar: sensors.LidarSpec = sensors.ROVER_LIDAR
     frames_per_call: int = 32
@@ -81,7 +83,7 @@ class ScenarioConfig:
 
     def __post_init__(self):
         types = (("lander", trajectories.LanderConfig), ("rover", trajectories.NaiveRoverConfig),
-                 ("planner", planning.PlannerConfig), ("lander_lidar", sensors.LidarSpec),
+                 ("planner", PlannerConfig), ("lander_lidar", sensors.LidarSpec),
                  ("rover_lidar", sensors.LidarSpec), ("terrain", hazards.TerrainConfig))
         for name, cls in types:
             if not isinstance(getattr(self, name), cls):
@@ -105,7 +107,7 @@ class ScenarioConfig:
                                          final_altitude_m=8.0, raster_half_width_m=15.0,
                                          landing_half_width_m=8.0, pit_aim_depth_m=6.0),
             rover=trajectories.NaiveRoverConfig(keepout_width_m=3.0, desired_resolution_m=1.0),
-            planner=planning.PlannerConfig(score_resolution=16, grid_spacing_m=6.0),
+            planner=PlannerConfig(score_resolution=16, grid_spacing_m=6.0),
             lander_lidar=sensors.LidarSpec(fov_deg=15.0, resolution=48, max_range=1000.0),
             rover_lidar=sensors.LidarSpec(fov_deg=45.0, resolution=32, max_range=60.0),
         )
@@ -533,7 +535,7 @@ def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander
     t0 = time.perf_counter()
     cand = np.asarray(plan.candidates)
     p, v = len(cand), cfg.planner.n_views
-    poses = planning.candidate_poses(cand, cfg.planner)
+    poses = candidate_poses(cand, cfg.planner)
     flat = jax.tree_util.tree_map(lambda x: np.asarray(x).reshape((p * v,) + x.shape[2:]),
                                   poses)
     flat = _on_ground(scene, cfg, flat, flat.position[:, :2])

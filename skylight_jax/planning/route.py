@@ -1,0 +1,108 @@
+"""The route of a plan: distances between picks, the tour (nearest neighbour or
+optimised), the budget cut, and the waypoints, views and polyline in visiting order.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from skylight_jax.planning import tours
+from skylight_jax.planning.config import PlannerConfig
+from skylight_jax.terrain import driving, paths
+
+__all__ = ["budget_keep", "nn_length", "pick_distances", "prefix_lengths", "route_views",
+           "tour_order"]
+
+
+def pick_distances(geo, chosen) -> np.ndarray:
+    """(k + 1, k + 1) float64 planning distances, metres, between the start (row 0) and the
+    candidates `chosen` (k,) in that order: keep-out-aware legs, or the terrain geodesics."""
+    cand, start, center, radius, on_terrain = geo
+    chosen = np.asarray(chosen, np.int64)
+    if on_terrain is None:
+        pts = np.concatenate([start[None, :2], cand[chosen, :2]]).astype(np.float64)
+        return np.asarray(paths.pairwise_path_lengths(pts, center.astype(np.float64),
+                                                      np.float64(radius)))
+    sel = np.concatenate([[0], chosen + 1])
+    return np.asarray(on_terrain["dmat"], np.float64)[np.ix_(sel, sel)]
+
+
+def prefix_lengths(dmat: np.ndarray) -> np.ndarray:
+    """(k,) metres: the nearest-neighbour tour length from the start of the first j picks,
+    j = 1..k, over a `pick_distances` matrix (picks in greedy order)."""
+    k = dmat.shape[0] - 1
+    return np.asarray([nn_length(dmat[: j + 1, : j + 1]) for j in range(1, k + 1)],
+                      np.float64)
+
+
+def nn_length(dmat: np.ndarray) -> float:
+    """Metres: the nearest-neighbour tour from row 0 over a distance matrix."""
+
+    return float(tours.tour_length(dmat, paths.nearest_neighbour_order(dmat, 0)))
+
+
+def budget_keep(prefix_m: np.ndarray, budget: float | None) -> int:
+    """Greedy picks kept under a route budget: the sequence stops before the first pick whose
+    prefix tour (`prefix_lengths`) would exceed `budget` metres (None: all)."""
+    over = np.flatnonzero(np.asarray(prefix_m) > budget) if budget is not None else []
+    return int(over[0]) if len(over) else len(prefix_m)
+
+
+def route_views(seq: dict, poses, geo, cfg: PlannerConfig) -> dict:
+    """The visiting order, views and route of the greedy picks `seq` (records in greedy
+    order): {"waypoints", "views", "view_waypoint", "view_index" (flat candidate view
+    index of each view), "path", "path_length_m", "greedy_length_m", "tour", "terrain"}."""
+    cand, start, center, radius, on_terrain = geo
+    chosen = np.asarray(seq["position"], np.int64)
+    n, v = len(chosen), cfg.n_views
+    dmat = pick_distances(geo, chosen)
+    pts = np.concatenate([start[None], cand[chosen]])
+    # Reorder from the start: nearest neighbour (the paper), optionally improved.
+    order, tour = tour_order(dmat, cfg.tour)
+    tour["points"] = pts[:, :2].astype(np.float64)
+    order = order[1:] - 1
+    waypoints = cand[chosen[order]]
+    view_gain = np.asarray(seq["view_gain"]).reshape(n, v)[order]
+    keep = view_gain > 0 if cfg.views == "seeing" else np.ones_like(view_gain, bool)
+    wp_idx, view_idx = np.nonzero(keep)
+    pos_idx = chosen[order][wp_idx]
+    views = jax.tree_util.tree_map(lambda x: x[pos_idx, view_idx], poses)
+    route = np.concatenate([start[None], waypoints])
+    if on_terrain is None:
+        path = paths.route_polyline(route, center, float(radius))
+        path_length = paths.route_length(route, center, float(radius))
+        greedy_length = paths.route_length(np.concatenate([start[None], cand[chosen]]),
+                                           center, float(radius))
+        terrain_info = None
+    else:
+        hmap, frame, tcfg = on_terrain["map"], on_terrain["frame"], on_terrain["config"]
+        planned = driving.drive(start[:2], waypoints[:, :2], hmap, hmap, frame, tcfg,
+                                 planned_path=np.zeros((0, 2)))
+        path, path_length = planned.path, planned.path_length_m
+        greedy_length = float(np.sum(dmat[np.arange(n), np.arange(1, n + 1)])) if n else 0.0
+        terrain_info = {k: on_terrain[k] for k in ("map", "frame", "config", "dropped",
+                                                    "snapped")}
+    return {"waypoints": waypoints, "views": views, "view_waypoint": wp_idx.astype(np.int32),
+            "view_index": (pos_idx * v + view_idx).astype(np.int64), "path": path,
+            "path_length_m": float(path_length), "greedy_length_m": float(greedy_length),
+            "tour": tour, "terrain": terrain_info}
+
+
+def tour_order(dmat: np.ndarray, mode: str) -> tuple[np.ndarray, dict]:
+    """The visiting order (start first) and the tour record {"nn_m", "optimized_m",
+    "reference_m"} over a (n, n) distance matrix, metres."""
+
+    nn = paths.nearest_neighbour_order(dmat, 0)
+    record = {"nn_m": tours.tour_length(dmat, nn), "optimized_m": None, "reference_m": None,
+              "orders": {"nn": nn}}
+    if mode == "nn" or len(dmat) < 4:
+        return nn, record
+    best = tours.optimize(dmat, 0)
+    record["optimized_m"] = float(best["optimized"].length)
+    record["orders"]["optimized"] = np.asarray(best["optimized"].order)
+    try:
+        record["reference_m"] = float(tours.reference(dmat, 0).length)
+    except ImportError:  # fast-tsp missing: the reference is optional at run time
+        pass
+    return np.asarray(best["optimized"].order), record
