@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from skylight_jax.core.errors import ConfigError
 from skylight_jax.scene import generate as sc
 from skylight_jax.scene.generate import SceneConfig, make_scene
 
@@ -89,7 +90,7 @@ def test_defaults_are_the_papers():
     ("crater_d_max", 1.0), ("crater_depth_ratio", (0.2, 0.1)), ("crater_depth_ratio", (0.1,)),
     ("rock_density", -1.0), ("rock_d_max", 0.1), ("roughness_hurst", 0.0),
     ("undercut_lip", 0.0), ("mound_height", 0.9), ("spacing", 0.001),
-    ("dem_path", "missing.npy"), ("dem_path", "terrain.png"),
+    ("dem_path", "terrain.png"),  # a missing file: when the scene is built (below)
 ])
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(ValueError, match=field.split("[")[0]):
@@ -586,8 +587,19 @@ def test_dem_npy_base_terrain(tmp_path):
 ])
 def test_dem_bad_inputs(tmp_path, bad, match):
     np.save(tmp_path / "dem.npy", bad)
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(ConfigError, match=match):  # a user's file: exit 2 from the CLI
         make_scene(dem_cfg(tmp_path / "dem.npy"))
+
+
+def test_dem_file_is_read_when_the_scene_is_built_not_when_the_config_is_made(tmp_path):
+    """A config naming a DEM (e.g. from another machine's results.json) loads without the
+    file; building the scene refuses a missing or unreadable file with one line."""
+    cfg = dem_cfg(tmp_path / "elsewhere.npy")  # no such file: the config is still valid
+    with pytest.raises(ConfigError, match="dem_path must be an existing file"):
+        make_scene(cfg)
+    (tmp_path / "junk.npy").write_bytes(b"not a numpy file at all")
+    with pytest.raises(ConfigError, match="dem_path must be a readable .npy array"):
+        make_scene(dem_cfg(tmp_path / "junk.npy"))
 
 
 def test_dem_npy_needs_spacing(tmp_path):

@@ -48,7 +48,7 @@ import numpy as np
 import trimesh
 
 from skylight_jax.core.checks import number
-from skylight_jax.core.errors import ConfigError
+from skylight_jax.core.errors import ConfigError, one_line
 
 __all__ = [
     "SceneConfig",
@@ -221,9 +221,6 @@ class SceneConfig:
             p = pathlib.Path(self.dem_path)
             if p.suffix.lower() not in (".npy", ".tif", ".tiff"):
                 raise ConfigError(f"SceneConfig.dem_path must end in .npy, .tif or .tiff, "
-                                  f"got {self.dem_path!r}")
-            if not p.is_file():
-                raise ConfigError(f"SceneConfig.dem_path must be an existing file, "
                                   f"got {self.dem_path!r}")
             if p.suffix.lower() == ".npy":
                 number(c, "dem_spacing", self.dem_spacing, 0, lo_open=True, unit="metres")
@@ -552,33 +549,48 @@ def load_dem(cfg: SceneConfig) -> tuple[np.ndarray, float]:
     Row 0 is the north edge and column 0 the west edge (GeoTIFF order); the DEM's centre is
     placed on the pit centre. GeoTIFFs need the `dem` extra (rasterio, imported lazily).
     """
+    # The file is read here, not when the config is made, so that a config (or a run's
+    # results.json) naming a DEM loads on a machine without that file.
     path = pathlib.Path(cfg.dem_path)
+    if not path.is_file():
+        raise ConfigError(f"SceneConfig.dem_path must be an existing file, got {cfg.dem_path!r}")
     if path.suffix.lower() == ".npy":
-        z = np.load(path, allow_pickle=False)
+        try:
+            z = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as e:
+            raise ConfigError(f"SceneConfig.dem_path must be a readable .npy array, got "
+                              f"{cfg.dem_path!r} ({one_line(e)})") from None
         post = float(cfg.dem_spacing)
     else:
         try:
             import rasterio
-        except ImportError as e:  # pragma: no cover - depends on the optional extra
-            raise ImportError("reading a GeoTIFF DEM needs rasterio: pip install "
-                              "'skylight_jax[dem]'") from e
-        with rasterio.open(path) as src:
-            z = src.read(1, masked=True).astype(np.float64).filled(np.nan)
-            post_x, post_y = abs(src.transform.a), abs(src.transform.e)
+        except ImportError:  # pragma: no cover - depends on the optional extra
+            raise ConfigError("SceneConfig.dem_path: reading a GeoTIFF DEM needs rasterio: "
+                              "pip install 'skylight_jax[dem]'") from None
+        try:
+            with rasterio.open(path) as src:
+                z = src.read(1, masked=True).astype(np.float64).filled(np.nan)
+                post_x, post_y = abs(src.transform.a), abs(src.transform.e)
+        except rasterio.errors.RasterioError as e:
+            raise ConfigError(f"SceneConfig.dem_path must be a readable GeoTIFF, got "
+                              f"{cfg.dem_path!r} ({one_line(e)})") from None
         if not math.isclose(post_x, post_y, rel_tol=1e-3):
-            raise ValueError(f"SceneConfig.dem_path must have square posts, got "
-                             f"{post_x} x {post_y} m")
+            raise ConfigError(f"SceneConfig.dem_path must have square posts, got "
+                              f"{post_x} x {post_y} m")
         post = float(cfg.dem_spacing) if cfg.dem_spacing is not None else post_x
-    z = np.asarray(z, dtype=np.float64)
+    try:
+        z = np.asarray(z, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigError(f"SceneConfig.dem_path must hold numbers, got dtype {z.dtype}") from None
     if z.ndim != 2 or min(z.shape) < 2:
-        raise ValueError(f"SceneConfig.dem_path must hold a 2-D array of at least 2 x 2 posts, "
+        raise ConfigError(f"SceneConfig.dem_path must hold a 2-D array of at least 2 x 2 posts, "
                          f"got shape {z.shape}")
     if not np.all(np.isfinite(z)):
-        raise ValueError(f"SceneConfig.dem_path must hold finite heights, got "
+        raise ConfigError(f"SceneConfig.dem_path must hold finite heights, got "
                          f"{int(np.sum(~np.isfinite(z)))} NaN/inf/nodata posts")
     extent = (min(z.shape) - 1) * post
     if extent < cfg.terrain_size * (1 - 1e-9):
-        raise ValueError(f"SceneConfig.dem_path must cover terrain_size = {cfg.terrain_size} m, "
+        raise ConfigError(f"SceneConfig.dem_path must cover terrain_size = {cfg.terrain_size} m, "
                          f"got a DEM of {z.shape} posts x {post} m = {extent} m")
     return z, post
 
