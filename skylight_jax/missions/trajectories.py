@@ -520,19 +520,49 @@ def naive_rover_path(scene, spec, start, cfg: NaiveRoverConfig | None = None
     """
     cfg = NaiveRoverConfig() if cfg is None else cfg
     fp = rover_footprint(spec, cfg.mast_height_m, cfg.desired_resolution_m)
-    fov, res = _fov_res(spec)
     c = np.asarray(scene.pit_center, np.float64)[:2]
     r_pit = float(scene.pit_radius)
     r_keep = paths.keepout_radius(r_pit, cfg.keepout_width_m)
-    (xmin, ymin), (xmax, ymax) = scene.target_bounds
     start = np.asarray(start, np.float64).reshape(-1)[:2]
-    # Work in lane coordinates (a = across lanes, b = along lanes).
+    lanes = _lanes(scene.target_bounds, start, c, fp, cfg)
+    # The ring: chords between consecutive ring positions must stay outside the disk.
+    ring_r = r_keep / math.cos(math.pi / _N_RING_MIN) + 1e-3
+    ring = _RingPlan(c, ring_r, r_pit, fp, *_fov_res(spec), cfg)
+    frames = _coverage_frames(lanes, ring, fp, start)
+    return _mission(frames, start, scene, c, r_keep, fp, ring_r, cfg)
+
+
+_N_RING_MIN = 64  # fewest stops on the ring around the keep-out disk
+
+
+class _Lanes(NamedTuple):
+    """The zig-zag lanes in lane coordinates (a across lanes, b along them), metres."""
+
+    swap: bool  # lanes along x: (a, b) = (y, x)
+    lane_a: np.ndarray  # (k,) lane centres, in visiting order
+    fwd_b: np.ndarray  # (m,) rover positions along a lane heading +b
+    step_b: float
+    first_up: bool  # the first lane heads +b
+    ca: float  # the pit centre
+    cb: float
+    b_lo: float
+    b_hi: float
+
+    def to_xy(self, a, b):
+        return np.array([b, a]) if self.swap else np.array([a, b])
+
+    def heading_pan(self, sign):
+        ang = math.pi / 2 if sign > 0 else -math.pi / 2
+        if self.swap:  # lanes along x: +b is +x
+            ang = 0.0 if sign > 0 else math.pi
+        return ang
+
+
+def _lanes(bounds, start, c, fp, cfg) -> _Lanes:
+    """Lanes tiling the target area with the footprint rectangle at the set overlaps."""
+    (xmin, ymin), (xmax, ymax) = bounds
     swap = cfg.lanes_along == "x"
     a_lo, a_hi, b_lo, b_hi = (ymin, ymax, xmin, xmax) if swap else (xmin, xmax, ymin, ymax)
-
-    def to_xy(a, b):
-        return np.array([b, a]) if swap else np.array([a, b])
-
     lane_a = _even(a_lo, a_hi, fp.rect_width_m, fp.rect_width_m * (1 - cfg.overlap_between))
     lane_a = lane_a + fp.rect_width_m / 2
     starts_b = _even(b_lo, b_hi, fp.rect_length_m, fp.rect_length_m * (1 - cfg.overlap_along))
@@ -544,26 +574,20 @@ def naive_rover_path(scene, spec, start, cfg: NaiveRoverConfig | None = None
         lane_a = lane_a[::-1]
     first_up = abs(start_ab[1] - fwd_b[0]) <= abs(start_ab[1] - fwd_b[-1])
     ca, cb = (c[1], c[0]) if swap else (c[0], c[1])
-    # The ring: chords between consecutive ring positions must stay outside the disk.
-    n_ring_min = 64
-    ring_r = r_keep / math.cos(math.pi / n_ring_min) + 1e-3
+    return _Lanes(swap, lane_a, fwd_b, step_b, first_up, ca, cb, b_lo, b_hi)
 
-    frames = []  # (xy, pan, tilt, kind)
-    ring_done = False
 
-    def heading_pan(sign):
-        ang = math.pi / 2 if sign > 0 else -math.pi / 2
-        if swap:  # lanes along x: +b is +x
-            ang = 0.0 if sign > 0 else math.pi
-        return ang
+class _RingPlan:
+    """The circle around the pit: inward frames, and far-wall stops spaced by the far-wall
+    arc one frame sees (cylindrical pit), with sub-pixel-offset frames where the far wall's
+    pixel spacing exceeds the desired resolution."""
 
-    def ring_frames(entry_xy):
-        out = []
-        theta0 = math.atan2(entry_xy[1] - c[1], entry_xy[0] - c[0])
+    def __init__(self, c, ring_r, r_pit, fp, fov, res, cfg):
+        self.c, self.ring_r, self.fp = c, ring_r, fp
         # Inward frames: the footprint rectangle's angular width at its near edge.
         ang_in = 2 * math.atan2(fp.rect_width_m / 2, max(ring_r - fp.rect_near_m, 1e-6))
-        n_in = max(n_ring_min, math.ceil(2 * math.pi / (ang_in * (1 - cfg.overlap_along))))
-        # Far-wall stops: spacing from the far-wall arc one frame sees.
+        self.n_in = max(_N_RING_MIN,
+                        math.ceil(2 * math.pi / (ang_in * (1 - cfg.overlap_along))))
         phi = _far_wall_half_angle(ring_r, r_pit, fov / 2)
         n_wall = max(1, math.ceil(2 * math.pi / (2 * phi * (1 - cfg.wall_overlap))))
         # Elevations: from the far rim down to the deepest wall point seen over the near rim.
@@ -571,44 +595,55 @@ def naive_rover_path(scene, spec, start, cfg: NaiveRoverConfig | None = None
         bottom = -math.atan2(cfg.mast_height_m, max(ring_r - r_pit, 1e-6))
         span = top - bottom
         n_tilt = max(1, math.ceil(span / (fov * (1 - cfg.wall_overlap))))
-        tilts = top - (np.arange(n_tilt) + 0.5) * span / n_tilt
+        self.tilts = top - (np.arange(n_tilt) + 0.5) * span / n_tilt
         far_range = ring_r + r_pit
         n_sub = max(1, math.ceil(far_range * fov / res / cfg.desired_resolution_m))
-        sub = (np.arange(n_sub) - (n_sub - 1) / 2) * (fov / res) / n_sub
-        wall_every = max(1, n_in // n_wall)
+        self.sub = (np.arange(n_sub) - (n_sub - 1) / 2) * (fov / res) / n_sub
+        self.wall_every = max(1, self.n_in // n_wall)
+
+    def frames(self, entry_xy) -> list:
+        """(xy, pan, tilt, kind) of one circle entered at `entry_xy`, ending there."""
+        c, ring_r, n_in, tilt = self.c, self.ring_r, self.n_in, self.fp.tilt
+        out = []
+        theta0 = math.atan2(entry_xy[1] - c[1], entry_xy[0] - c[0])
         for i in range(n_in + 1):
             th = theta0 + 2 * math.pi * i / n_in
             xy = c + ring_r * np.array([math.cos(th), math.sin(th)])
             inward = th + math.pi
             if i < n_in:
-                out.append((xy, inward, fp.tilt, FRAME_RING))
-            if i < n_in and i % wall_every == 0:
-                for t in tilts:
-                    for dp in sub:
-                        for dt in sub:
+                out.append((xy, inward, tilt, FRAME_RING))
+            if i < n_in and i % self.wall_every == 0:
+                for t in self.tilts:
+                    for dp in self.sub:
+                        for dt in self.sub:
                             out.append((xy, inward + dp, t + dt, FRAME_FAR_WALL))
             if i == n_in:
-                out.append((xy, inward, fp.tilt, -1))  # back at the entry: a stop only
+                out.append((xy, inward, tilt, -1))  # back at the entry: a stop only
         return out
 
-    up = first_up
-    for a in lane_a:
+
+def _coverage_frames(lanes: _Lanes, ring: _RingPlan, fp, start) -> list:
+    """(xy, pan, tilt, kind) of every frame: the lanes in zig-zag order, the ring where a
+    lane first meets the keep-out disk, and look-back frames where a lane resumes."""
+    frames, ring_done, up = [], False, lanes.first_up
+    ca, cb, ring_r = lanes.ca, lanes.cb, ring.ring_r
+    for a in lanes.lane_a:
         sign = 1 if up else -1
-        bs = fwd_b if up else (b_lo + b_hi) - fwd_b  # mirror for lanes heading -b
-        pan = heading_pan(sign)
+        bs = lanes.fwd_b if up else (lanes.b_lo + lanes.b_hi) - lanes.fwd_b  # heading -b
+        pan = lanes.heading_pan(sign)
         outside = np.hypot(a - ca, bs - cb) >= ring_r
         if outside.all():
-            frames.extend((to_xy(a, b), pan, fp.tilt, FRAME_LANE) for b in bs)
+            frames.extend((lanes.to_xy(a, b), pan, fp.tilt, FRAME_LANE) for b in bs)
             up = not up
             continue
         db = math.sqrt(max(ring_r**2 - (a - ca) ** 2, 0.0))
         entry_b, exit_b = cb - sign * db, cb + sign * db
         before = [b for b in bs[outside] if sign * (b - cb) < 0]
         after = [b for b in bs[outside] if sign * (b - cb) > 0]
-        frames.extend((to_xy(a, b), pan, fp.tilt, FRAME_LANE) for b in before)
+        frames.extend((lanes.to_xy(a, b), pan, fp.tilt, FRAME_LANE) for b in before)
         if not ring_done:
             # The pattern meets the keep-out edge for the first time: circle the pit.
-            frames.extend(ring_frames(to_xy(a, entry_b)))
+            frames.extend(ring.frames(lanes.to_xy(a, entry_b)))
             ring_done = True
         # Behind the disk the forward frames only cover from rect_near ahead of the first
         # of them: look back over that strip from positions stepping out from the exit.
@@ -619,18 +654,23 @@ def naive_rover_path(scene, spec, start, cfg: NaiveRoverConfig | None = None
             seg.append((q, pan + math.pi, FRAME_LANE_FILL))
             if sign * (q - sign * fp.rect_near_m - cover_to) >= 0:
                 break
-            q += sign * step_b
+            q += sign * lanes.step_b
         seg.sort(key=lambda e: sign * e[0])
-        frames.extend((to_xy(a, b), p, fp.tilt, kind) for b, p, kind in seg)
+        frames.extend((lanes.to_xy(a, b), p, fp.tilt, kind) for b, p, kind in seg)
         up = not up
     if not ring_done:
         # No lane crossed the keep-out disk (a pit small against the lane spacing): circle
         # it at the end, entering the ring at the point nearest the last frame.
         last = frames[-1][0] if frames else start
-        d = last - c
+        d = last - ring.c
         d = d / max(float(np.hypot(*d)), 1e-9)
-        frames.extend(ring_frames(c + ring_r * d))
+        frames.extend(ring.frames(ring.c + ring_r * d))
+    return frames
 
+
+def _mission(frames, start, scene, c, r_keep, fp, ring_r, cfg) -> NaiveRoverMission:
+    """The frames kept (outside the keep-out ring), as poses on the terrain, and the route
+    through their distinct stops."""
     stops_xy = np.array([f[0] for f in frames])
     keep = np.array([f[3] >= 0 for f in frames])
     # Fill frames are placed by stepping; drop any that fell inside the keep-out ring.
