@@ -67,6 +67,10 @@ def _coerce(path: str, value: Any, current: Any, hint: Any = None) -> Any:
         if isinstance(value, bool):
             return value
         raise ConfigError(f"{path} must be true or false, got {value!r}")
+    if isinstance(value, bool) and _wants_number(current, hint):
+        # not 1 / 0: passed on as it is, so the field's validator (`checks.number`, which
+        # takes no bool for a number) refuses it with the field's range
+        return value
     if isinstance(current, int) and not _hint_allows_float(hint):
         try:
             f = float(value)
@@ -102,6 +106,13 @@ def _coerce(path: str, value: Any, current: Any, hint: Any = None) -> Any:
             raise ConfigError(f"{path} must be a string, got {value!r}")
         return value
     return value
+
+
+def _wants_number(current: Any, hint: Any) -> bool:
+    """Whether a field holding `current` (type hint `hint`) takes a number."""
+    if isinstance(current, bool):
+        return False
+    return isinstance(current, int | float) or _hint_allows_float(hint)
 
 
 def _hint_allows_none(hint) -> bool:

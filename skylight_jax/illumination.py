@@ -609,6 +609,8 @@ class ShadowConfig:
                         f"{c}.elevations_deg[{k}] must be <= {top:.4g} degrees (the highest "
                         f"sun at latitude_deg {lat:g}: 90 - |latitude| + "
                         f"{LUNAR_OBLIQUITY_DEG}), got {v!r}")
+        number(c, "figure_elevation_deg", self.figure_elevation_deg, 0.0, 90.0, lo_open=True,
+               hi_open=True, unit="degrees")  # a bool would pass `in` below as 1 or 0
         if self.figure_elevation_deg not in self.elevations_deg:
             raise ConfigError(f"{c}.figure_elevation_deg must be one of elevations_deg "
                               f"{list(self.elevations_deg)}, got {self.figure_elevation_deg!r}")

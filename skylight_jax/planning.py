@@ -161,7 +161,9 @@ class PlannerConfig:
 
     def __post_init__(self):
         c = "PlannerConfig"
-        object.__setattr__(self, "tilts_deg", tuple(float(t) for t in self.tilts_deg))
+        object.__setattr__(self, "tilts_deg", tuple(
+            number(c, f"tilts_deg[{i}]", t, -90.0, 90.0, unit="degrees")
+            for i, t in enumerate(self.tilts_deg)))
         number(c, "grid_spacing_m", self.grid_spacing_m, 0, lo_open=True, unit="metres")
         number(c, "min_distance_m", self.min_distance_m, 0, lo_open=True, unit="metres")
         number(c, "ring_spacing_m", self.ring_spacing_m, 0, unit="metres")
@@ -172,8 +174,6 @@ class PlannerConfig:
         if not self.tilts_deg:
             raise ConfigError("PlannerConfig.tilts_deg must be 1+ angles in [-90, 90] degrees, "
                               "got ()")
-        for i, t in enumerate(self.tilts_deg):
-            number(c, f"tilts_deg[{i}]", t, -90.0, 90.0, unit="degrees")
         choice(c, "gain", self.gain, _GAINS)
         if self.gain == "first" and self.depth != 1:
             raise ConfigError(f"PlannerConfig.depth must be 1 when gain='first', got "

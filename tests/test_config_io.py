@@ -270,3 +270,43 @@ def test_a_parent_made_meanwhile_by_another_process_is_used(tmp_path, monkeypatc
     with io.staged_dir(tmp_path / "other" / "points" / "p", kind="run") as stage:
         (stage / "x").write_text("1")
     assert (tmp_path / "other" / "points" / "p" / "x").read_text() == "1"
+
+
+def test_a_json_true_is_not_a_number(tmp_path, capsys, monkeypatch):
+    """``{"voxel_size": true}`` in a config file, as typed: refused in one line naming the
+    key before any work (it used to be taken as 1.0), nothing written."""
+    from skylight_jax import cli, experiment
+
+    def started(*a, **k):
+        raise AssertionError("the run started")
+
+    monkeypatch.setattr(experiment, "run", started)
+    f = tmp_path / "c.json"
+    f.write_text('{"voxel_size": true}')
+    out = tmp_path / "run"
+    assert cli.main(["run", "--preset", "small", "--config", str(f), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert "voxel_size must be in [0.05, 10] metres, got True" in err
+    assert not out.exists()
+
+
+def test_no_number_key_takes_a_bool():
+    """Every number-valued key of the paper preset (and each entry of a list of numbers)
+    refuses JSON/TOML true and false: the conversion passes bools on unchanged and the one
+    number validator (`checks.number`) refuses them."""
+    from skylight_jax import presets
+
+    base = presets.preset("paper")
+    keys = [k for k in config.leaf_paths(base)
+            if not isinstance(config.get_path(base, k), bool | str)]
+    assert "voxel_size" in keys and "planner.tilts_deg" in keys and "seed" in keys
+    accepted = []
+    for key in keys:
+        for value in (True, False, [True]):
+            try:
+                cfg = config.from_dict(type(base), config.nested(key, value), base=base)
+            except config.ConfigError:
+                continue
+            accepted.append((key, value, config.get_path(cfg, key)))
+    assert accepted == []
