@@ -41,10 +41,11 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, SingleDeviceSharding
 
-from skylight_jax.errors import ConfigError
+from skylight_jax.errors import ConfigError, one_line
 
 __all__ = [
     "Policy",
+    "default_platform",
     "policy",
     "mesh",
     "compiled",
@@ -126,8 +127,17 @@ GEODESIC_BACKENDS = ("jax", "scipy")
 _PLATFORMS = ("cpu", "gpu", "tpu")
 
 
-def _one_core_wanted(platform: str) -> bool:
-    if platform != "cpu" or os.environ.get(_ENV_ONE_CORE, "1").strip() == "0":
+def _one_core_setting() -> str:
+    """``SKYLIGHT_ONE_CORE_COMPILE``: "1" (the default, also when unset or empty) or "0"."""
+    value = os.environ.get(_ENV_ONE_CORE, "").strip() or "1"
+    if value not in ("0", "1"):
+        raise ConfigError(f"{_ENV_ONE_CORE} must be 0 (off) or 1 (on, the default) or unset, "
+                          f"got {os.environ[_ENV_ONE_CORE]!r}")
+    return value
+
+
+def _one_core_wanted(platform: str, setting: str) -> bool:
+    if platform != "cpu" or setting == "0":
         return False
     if not (hasattr(os, "sched_getaffinity") and hasattr(os, "sched_setaffinity")):
         return False
@@ -141,15 +151,32 @@ def _local_device_count(platform: str) -> int:
         return 1
 
 
+def default_platform() -> str:
+    """JAX's default backend (starting JAX's backends if they are not yet running); a
+    ConfigError naming ``JAX_PLATFORMS`` when none of the platforms it lists can start here
+    (JAX raises a RuntimeError, or, for ``cuda`` on a machine without an NVIDIA GPU, a bare
+    AssertionError)."""
+    try:
+        return jax.default_backend()
+    except (RuntimeError, AssertionError) as e:
+        asked = os.environ.get("JAX_PLATFORMS", "")
+        why = one_line(e) or "no platform it names is present on this machine"
+        raise ConfigError(f"JAX_PLATFORMS={asked!r}: JAX cannot start a backend ({why}); set "
+                          "JAX_PLATFORMS to a platform this machine has (cpu always is), or "
+                          "leave it unset") from None
+
+
 def policy(platform: str | None = None, n_devices: int | None = None) -> Policy:
     """The execution policy for `platform` (default: JAX's default backend) and `n_devices`
     (default: that backend's local device count; 1 when the backend is not present).
 
     Cached per (platform, device count, SKYLIGHT_ONE_CORE_COMPILE, SKYLIGHT_GEODESIC,
     SKYLIGHT_HOST_THREADS). Raises ConfigError for an unknown platform, a device count < 1,
-    an unknown SKYLIGHT_GEODESIC or a bad SKYLIGHT_HOST_THREADS.
+    a SKYLIGHT_ONE_CORE_COMPILE other than 0 or 1, an unknown SKYLIGHT_GEODESIC, a bad
+    SKYLIGHT_HOST_THREADS, or a JAX_PLATFORMS that cannot start (`default_platform`).
     """
-    platform = jax.default_backend() if platform is None else str(platform).lower()
+    one_core = _one_core_setting()
+    platform = default_platform() if platform is None else str(platform).lower()
     if platform == "cuda" or platform == "rocm":
         platform = "gpu"
     if platform not in _PLATFORMS:
@@ -166,7 +193,7 @@ def policy(platform: str | None = None, n_devices: int | None = None) -> Policy:
     if threads and not (threads.isdigit() and int(threads) >= 1):
         raise ConfigError(f"{_ENV_HOST_THREADS} must be an integer >= 1 or unset, "
                           f"got {threads!r}")
-    return _policy(platform, int(n_devices), os.environ.get(_ENV_ONE_CORE, "1").strip(), geo,
+    return _policy(platform, int(n_devices), one_core, geo,
                    int(threads) if threads else _host_cpus())
 
 
@@ -178,13 +205,14 @@ def _host_cpus() -> int:
 
 
 @functools.cache
-def _policy(platform: str, n_devices: int, _env: str, geodesic: str,
+def _policy(platform: str, n_devices: int, one_core: str, geodesic: str,
             host_threads: int) -> Policy:
     sizes = dict(_CPU_SIZES if platform == "cpu" else _ACCELERATOR_SIZES)
     if geodesic:
         sizes["geodesic"] = geodesic
     return Policy(platform=platform, n_devices=n_devices,
-                  compile_on_one_core=_one_core_wanted(platform), host_threads=host_threads,
+                  compile_on_one_core=_one_core_wanted(platform, one_core),
+                  host_threads=host_threads,
                   **sizes)
 
 

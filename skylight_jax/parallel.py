@@ -49,23 +49,39 @@ def _int_setting(name: str, value) -> int:
         raise ConfigError(f"{name} must be an integer, got {value!r}") from None
 
 
+def _coordinator_address(value: str, name: str) -> str:
+    """`value` if it is ``host:port`` with a port in [1, 65535] (``[::1]:port`` for IPv6),
+    else ConfigError naming the setting `name` (jax.distributed would fail with an
+    IndexError or only at the connection)."""
+    host, sep, port = value.strip().rpartition(":")
+    if not (sep and host and port.isdigit() and 1 <= int(port) <= 65535):
+        raise ConfigError(f"{name} must be host:port with a port in [1, 65535], got {value!r}")
+    return value.strip()
+
+
 def init_distributed(coordinator: str | None = None, num_processes: int | None = None,
                      process_id: int | None = None) -> bool:
     """Joins a multi-process JAX job when asked to (arguments or SKYLIGHT_* variables).
 
-    Returns True when running multi-process. Safe to call more than once.
+    Returns True when running multi-process. Safe to call more than once. Raises ConfigError
+    (naming the variable) for a coordinator that is not ``host:port``, a process count < 1
+    or a process id outside [0, count).
     """
     global _initialized
+    name = "coordinator" if coordinator else "SKYLIGHT_COORDINATOR"
     coordinator = coordinator or os.environ.get("SKYLIGHT_COORDINATOR")
     if not coordinator:
         return jax.process_count() > 1
     if _initialized:
         return True
+    coordinator = _coordinator_address(coordinator, name)
     num_processes = _int_setting("SKYLIGHT_NUM_PROCESSES", num_processes)
     process_id = _int_setting("SKYLIGHT_PROCESS_ID", process_id)
-    if num_processes < 1 or not 0 <= process_id < num_processes:
-        raise ConfigError(
-            f"process_id must be in [0, {num_processes}), got {process_id}")
+    if num_processes < 1:
+        raise ConfigError(f"SKYLIGHT_NUM_PROCESSES must be an integer >= 1, got {num_processes}")
+    if not 0 <= process_id < num_processes:
+        raise ConfigError(f"SKYLIGHT_PROCESS_ID must be in [0, {num_processes}) "
+                          f"(SKYLIGHT_NUM_PROCESSES = {num_processes}), got {process_id}")
     # CPU cross-process collectives (the all-gather of results) go through gloo; the flag
     # only concerns CPU devices. Asking for the backend here would initialise it too early.
     jax.config.update("jax_cpu_collectives_implementation", "gloo")

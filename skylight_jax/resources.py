@@ -351,7 +351,12 @@ def check(cfg, *, memory_bytes: int | None = None) -> Estimate:
     memory_bytes: the memory a run may use (default: `available_memory()` now).
     Returns the `Estimate` when it fits. The message names what does not fit, the estimate,
     and the nearest value of the responsible field that fits (checked with this function).
+    The machine's runtime settings are checked first (`execution.policy`: JAX_PLATFORMS and
+    the SKYLIGHT_* variables), so a bad one is refused here too, before any work.
     """
+    from skylight_jax import execution
+
+    execution.policy()
     memory_bytes = available_memory() if memory_bytes is None else int(memory_bytes)
     est = estimate(cfg)
     problems = _problems(est, memory_bytes)

@@ -239,9 +239,43 @@ def test_values_with_leading_minus_reach_the_parser():
      "SKYLIGHT_NUM_PROCESSES must be an integer"),
     ({"SKYLIGHT_COORDINATOR": "127.0.0.1:1", "SKYLIGHT_NUM_PROCESSES": "2"},
      "SKYLIGHT_PROCESS_ID must be set"),
+    # a coordinator without its port (jax.distributed raised an IndexError)
+    ({"SKYLIGHT_COORDINATOR": "localhost", "SKYLIGHT_NUM_PROCESSES": "1",
+      "SKYLIGHT_PROCESS_ID": "0"},
+     "SKYLIGHT_COORDINATOR must be host:port with a port in [1, 65535], got 'localhost'"),
+    ({"SKYLIGHT_COORDINATOR": "127.0.0.1:1", "SKYLIGHT_NUM_PROCESSES": "0",
+      "SKYLIGHT_PROCESS_ID": "0"}, "SKYLIGHT_NUM_PROCESSES must be an integer >= 1, got 0"),
+    ({"SKYLIGHT_ONE_CORE_COMPILE": "yes"}, "SKYLIGHT_ONE_CORE_COMPILE must be 0 (off) or 1"),
 ])
 def test_bad_environment_is_one_line(tmp_path, env, needle):
     p = _cli("sensitivity", "--param", "range_std", "--values", "0", "--out",
              str(tmp_path / "out"), cwd=tmp_path, env=env)
     _assert_one_line_error(p, needle)
     assert not (tmp_path / "out").exists() and not _leftovers(tmp_path)
+
+
+@pytest.mark.parametrize("env, needle", [
+    # no NVIDIA GPU here: JAX raised a bare AssertionError from the resource check
+    ({"JAX_PLATFORMS": "cuda"}, "JAX_PLATFORMS='cuda': JAX cannot start a backend"),
+    ({"SKYLIGHT_ONE_CORE_COMPILE": "2"}, "SKYLIGHT_ONE_CORE_COMPILE must be 0 (off) or 1"),
+])
+def test_bad_runtime_environment_refuses_a_run(tmp_path, env, needle):
+    if env.get("JAX_PLATFORMS") == "cuda" and os.path.exists("/dev/nvidiactl"):
+        pytest.skip("this machine may have an NVIDIA GPU")
+    p = _cli("run", "--preset", "small", "--out", str(tmp_path / "out"), cwd=tmp_path,
+             env=env)
+    _assert_one_line_error(p, needle)
+    assert not (tmp_path / "out").exists() and not _leftovers(tmp_path)
+
+
+def test_bad_runtime_environment_is_refused_before_the_scene(monkeypatch):
+    from skylight_jax import experiment, scene
+    from skylight_jax.errors import ConfigError
+
+    def boom(*a, **k):
+        raise AssertionError("work started")
+
+    monkeypatch.setattr(scene, "make_scene", boom)
+    monkeypatch.setenv("SKYLIGHT_ONE_CORE_COMPILE", "on")
+    with pytest.raises(ConfigError, match="SKYLIGHT_ONE_CORE_COMPILE must be 0"):
+        experiment.run(presets.preset("small"), progress=False)
