@@ -21,7 +21,7 @@ from typing import Any
 
 from skylight_jax.errors import ConfigError
 
-__all__ = ["NOISE_BOUNDS", "choice", "derived", "number", "range_text"]
+__all__ = ["NOISE_BOUNDS", "SEED_MAX", "budget", "choice", "derived", "number", "range_text"]
 
 # Error magnitudes accepted by `noise.NoiseConfig` and the sensitivity batch
 # (`sweeps.BATCH_PARAMS`): name -> (low, high, unit).
@@ -37,7 +37,15 @@ NOISE_BOUNDS = {
 }
 
 
+# The largest random seed: the sensitivity batch holds seeds as int32, and
+# `jax.random.PRNGKey` takes 32-bit seeds (2**32 and up fold onto smaller ones without x64,
+# or overflow).
+SEED_MAX = 2**31 - 1
+
+
 def _fmt(x: float) -> str:
+    if float(x).is_integer() and abs(x) < 2**53:  # 2147483647, not 2.14748e+09
+        return str(int(x))
     return f"{x:.6g}"
 
 
@@ -77,6 +85,18 @@ def number(cls_name: str, field: str, value, lo=None, hi=None, *, lo_open: bool 
         words = " ".join(w for w in (kind, rng, unit) if w)
         raise ConfigError(f"{cls_name}.{field} must be {words}, got {value!r}")
     return int(value) if integer else float(value)
+
+
+def budget(cls_name: str, field: str, value, *, unit: str = "metres") -> float:
+    """Checks a budget: a number >= 0, or ``inf`` for unlimited (None is taken the same way).
+
+    Returns the budget as a float, ``math.inf`` when unlimited; raises ConfigError like
+    `number`, e.g. ``"PlannerConfig.max_path_m must be >= 0 metres (inf: unlimited), got -1"``.
+    """
+    if value is None or (isinstance(value, Real) and not isinstance(value, bool)
+                         and value == math.inf):
+        return math.inf
+    return number(cls_name, field, value, 0, unit=f"{unit} (inf: unlimited)")
 
 
 def choice(cls_name: str, field: str, value, allowed) -> Any:

@@ -101,7 +101,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--aims", default=",".join(missions.AIM_PATTERNS), metavar="A1,A2,...",
                    help=f"aim patterns: {', '.join(missions.AIM_PATTERNS)} (default: all)")
     t.add_argument("--budgets", default="250,500,1000,inf", metavar="B1,B2,...",
-                   help="rover path budgets, m; inf: the whole plan (default: %(default)s)")
+                   help="rover path budgets, m; inf: unlimited, the whole plan (as "
+                        "planner.max_path_m=inf) (default: %(default)s)")
     t.add_argument("--fixed-descent-rate", action="store_true",
                    help="keep the preset's descent rate (default: scale it with the speed, "
                         "the same approach path flown faster or slower)")

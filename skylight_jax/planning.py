@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from skylight_jax import execution, paths, sensors, voxels
-from skylight_jax.checks import choice, number
+from skylight_jax.checks import budget, choice, number
 from skylight_jax.errors import ConfigError
 from skylight_jax.grid import VoxelGrid
 
@@ -121,7 +121,8 @@ class PlannerConfig:
         they pass before their return, and the gain (the first non-EMPTY voxel) never
         counts those again: on the `paper` preset "carve" stops after 9 waypoints at
         88.4 % combined coverage, "returns" after 64 at 90.9 %.
-    max_path_m: route budget, metres (None = unlimited): the greedy sequence stops before
+    max_path_m: route budget, metres; ``inf`` (stored as None, the default) is unlimited, as
+        for ``trade --budgets``: the greedy sequence stops before
         the first waypoint whose route (nearest-neighbour tour of the waypoints so far,
         along the planning distances) would exceed it; the executed drive is cut the same way
         where the plan is executed on the true terrain.
@@ -184,8 +185,9 @@ class PlannerConfig:
         choice(c, "mode", self.mode, _MODES)
         choice(c, "rescore", self.rescore, _RESCORES)
         choice(c, "closed_update", self.closed_update, _UPDATES)
-        if self.max_path_m is not None:
-            number(c, "max_path_m", self.max_path_m, 0, unit="metres (or None)")
+        limit = budget(c, "max_path_m", self.max_path_m)
+        # unlimited (inf as typed, or None) is stored as None, the default
+        object.__setattr__(self, "max_path_m", None if math.isinf(limit) else limit)
         for name in ("oracle", "surface_unknown"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"PlannerConfig.{name} must be true or false, got "

@@ -13,7 +13,7 @@ import dataclasses
 import os
 
 from skylight_jax import config as _config
-from skylight_jax.checks import choice, number
+from skylight_jax.checks import SEED_MAX, choice, number
 from skylight_jax.hazards import TerrainConfig
 from skylight_jax.illumination import ShadowConfig
 from skylight_jax.missions import LanderConfig, NaiveRoverConfig
@@ -38,8 +38,8 @@ class ExperimentConfig:
     shadows: the shadow evaluation (`illumination.ShadowConfig`): every model's shadow map of
         the target's surface cells at low suns against the true mesh (results.json
         ``shadows``).
-    seed: seed of the random keys of noisy sensors (LidarSpec.range_noise_std / dropout);
-        scene randomness is scene.seed.
+    seed: seed of the random keys of noisy sensors (LidarSpec.range_noise_std / dropout),
+        an integer in [0, 2**31 - 1] (`checks.SEED_MAX`); scene randomness is scene.seed.
     figures, exports: write figures/ and models/ in the run directory.
     """
 
@@ -64,7 +64,7 @@ class ExperimentConfig:
         number(c, "voxel_size", self.voxel_size, 0.05, 10.0, unit="metres")
         choice(c, "backend", self.backend, _BACKENDS)
         number(c, "frames_per_call", self.frames_per_call, 1, integer=True)
-        number(c, "seed", self.seed, 0, integer=True)
+        number(c, "seed", self.seed, 0, SEED_MAX, integer=True)
         self.scenario  # noqa: B018 -- validates the combination (rover footprint, ...)
 
     @property

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from skylight_jax import noise, raycast
-from skylight_jax.checks import number
+from skylight_jax.checks import NOISE_BOUNDS, number
 
 __all__ = [
     "Pose",
@@ -140,7 +140,8 @@ class LidarSpec(CameraSpec):
 
     fov_deg, resolution: as `CameraSpec`.
     max_range: metres, > 0; returns beyond it are invalid.
-    range_noise_std: metres, >= 0, std of Gaussian noise added to valid ranges (needs a key).
+    range_noise_std: metres, in [0, 100] (`checks.NOISE_BOUNDS`, as the sensitivity batch), std
+        of Gaussian noise added to valid ranges (needs a key).
     dropout: probability in [0, 1) that a valid return is dropped (needs a key).
     """
 
@@ -152,7 +153,8 @@ class LidarSpec(CameraSpec):
         super().__post_init__()
         c = type(self).__name__
         number(c, "max_range", self.max_range, 0, lo_open=True, unit="metres")
-        number(c, "range_noise_std", self.range_noise_std, 0, unit="metres")
+        lo, hi, _ = NOISE_BOUNDS["range_std"]
+        number(c, "range_noise_std", self.range_noise_std, lo, hi, unit="metres")
         number(c, "dropout", self.dropout, 0, 1, hi_open=True)
         for name in ("max_range", "range_noise_std", "dropout"):
             object.__setattr__(self, name, float(getattr(self, name)))

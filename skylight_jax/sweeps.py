@@ -17,7 +17,7 @@ import dataclasses
 
 import numpy as np
 
-from skylight_jax.checks import NOISE_BOUNDS
+from skylight_jax.checks import NOISE_BOUNDS, SEED_MAX
 from skylight_jax.errors import ConfigError
 
 # --------------------------------------------------------------------------- sensitivity
@@ -34,7 +34,7 @@ BATCH_PARAMS = {
     "tilt_offset_deg": (-30.0, 30.0, "deg", "systematic tilt bias of every frame"),
     "lander_pos_std": (*_NB["lander_pos_std"], "lander position error per frame (std)"),
     "lander_att_std_deg": (*_NB["lander_att_std_deg"], "lander attitude error per frame (std)"),
-    "seed": (0, 2**31 - 1, "", "random seed of the member"),
+    "seed": (0, SEED_MAX, "", "random seed of the member"),
 }
 
 

@@ -39,7 +39,7 @@ import time
 import numpy as np
 
 from skylight_jax import io, missions
-from skylight_jax.checks import number
+from skylight_jax.checks import budget, number
 from skylight_jax.errors import ConfigError
 
 __all__ = ["TradeConfig", "designs", "run_designs_batched", "run_trade", "budget_rows",
@@ -66,7 +66,8 @@ class TradeConfig:
     speeds_mps: along-track speeds of the glide, m/s (the paper flies 7.5).
     pass_altitudes_m: altitudes over the pit centre, metres (the paper preset: 102).
     aim_patterns: `missions.AIM_PATTERNS` entries.
-    budgets_m: rover path budgets, metres (inf: the whole plan).
+    budgets_m: rover path budgets, metres (inf: unlimited, the whole plan; `checks.budget`,
+        as ``planner.max_path_m``).
     keep_glide_slope: scale the descent rate with the speed (`missions.lander_design`).
     isp_s: engine specific impulse for the mass ratio, seconds.
     frame_bucket: designs are padded to a multiple of this many frames so that more of them
@@ -87,9 +88,9 @@ class TradeConfig:
                                         lo_open=True))
         fix(self, "pass_altitudes_m", _floats("pass_altitudes_m", self.pass_altitudes_m, 0.0,
                                               10000.0, lo_open=True))
-        budgets = tuple(float(b) for b in self.budgets_m)
-        if not budgets or any(not b >= 0 for b in budgets) or len(set(budgets)) != len(
-                budgets):
+        budgets = tuple(budget("TradeConfig", f"budgets_m[{i}]", b)
+                        for i, b in enumerate(self.budgets_m))
+        if not budgets or len(set(budgets)) != len(budgets):
             raise ConfigError(f"TradeConfig.budgets_m must list distinct budgets >= 0 metres "
                               f"(inf: the whole plan), got {list(self.budgets_m)}")
         fix(self, "budgets_m", tuple(sorted(budgets)))

@@ -174,3 +174,45 @@ def test_keys_lists_every_key(capsys):
     assert cli.main(["keys", "--preset", "paper"]) == 0
     text = capsys.readouterr().out
     assert "planner.grid_spacing_m = 5.0" in text and "scene.pit_radius = 30.0" in text
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Any scene built fails the test: a refusal must come before the work."""
+    from skylight_jax import scene
+
+    def started(*a, **k):
+        raise AssertionError("work started: the scene was built")
+
+    monkeypatch.setattr(scene, "make_scene", started)
+
+
+@pytest.mark.parametrize("sets,needle", [
+    # an OverflowError (jax.random.PRNGKey) once the noisy lander scanned; 2**32 aliased 0
+    (["seed=100000000000000000000", "rover_lidar.dropout=0.1"],
+     "ExperimentConfig.seed must be an integer in [0, 2147483647], got 100000000000000000000"),
+    (["seed=4294967296"], "ExperimentConfig.seed must be an integer in [0, 2147483647]"),
+    # non-finite returns deep in the carving (the sensitivity batch's bound, `NOISE_BOUNDS`)
+    (["rover_lidar.range_noise_std=1e30"], "LidarSpec.range_noise_std must be in [0, 100] "
+     "metres, got 1e+30"),
+    (["planner.max_path_m=-1"], "PlannerConfig.max_path_m must be >= 0 metres (inf: "
+     "unlimited), got -1.0"),
+])
+def test_bad_values_refused_before_any_work(sets, needle, tmp_path, capsys, no_work):
+    out = tmp_path / "run"
+    code = cli.main(["run", *_sets(*sets), "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and needle in err, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("value", ["inf", "none", "Infinity"])
+def test_max_path_inf_is_unlimited(value, capsys):
+    """``planner.max_path_m=inf`` (the README's "unlimited", and the spelling of
+    ``trade --budgets``) is the unlimited default; it was refused as not finite."""
+    assert cli.main(["keys", "--preset", "small", "--set", f"planner.max_path_m={value}"]) == 0
+    assert "planner.max_path_m = None" in capsys.readouterr().out.splitlines()
+    from skylight_jax import planning
+
+    assert planning.PlannerConfig(max_path_m=float("inf")) == planning.PlannerConfig()
+    assert planning.PlannerConfig(max_path_m=700).max_path_m == 700.0
