@@ -38,8 +38,8 @@ from skylight_jax.presets import (
 
 __all__ = ["PAPER", "PRESETS", "STAGES", "ExperimentConfig", "Results", "apply_file",
            "apply_set", "config_dict", "config_from_dict", "coverage_curve", "evaluate",
-           "machine", "preset", "results_table", "run", "versions", "write_figures",
-           "write_run"]
+           "machine", "preset", "results_table", "run", "run_key", "versions",
+           "write_figures", "write_run"]
 
 
 @dataclasses.dataclass
@@ -154,36 +154,42 @@ def _shadows(scene, bvh, grid, cfg, lander, rover, informed):
                                          backend=cfg.backend)
 
 
+def run_key(cfg: ExperimentConfig):
+    """The root PRNG key of a run of `cfg`, ``PRNGKey(cfg.seed)``, or None when neither lidar
+    is noisy; every stage that scans takes its key from it (`scenarios.stage_keys`)."""
+    import jax
+
+    noisy = cfg.lander_lidar.noisy or cfg.rover_lidar.noisy
+    return jax.random.PRNGKey(cfg.seed) if noisy else None
+
+
 def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
     """Runs the three scenarios of the paper for `cfg`; returns `Results`.
 
     Raises `errors.ConfigError` before any work when `cfg` cannot fit int32 indices or the
     machine's memory (`resources.check`).
     """
-    import jax
-
     from skylight_jax import checks, execution, raycast, resources, scenarios, truth
     from skylight_jax.scene import make_scene
 
     estimate = resources.check(cfg)
     t_start = time.perf_counter()
     scfg = cfg.scenario
-    noisy = cfg.lander_lidar.noisy or cfg.rover_lidar.noisy
-    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), 3) if noisy else (None,) * 3
+    keys = scenarios.stage_keys(run_key(cfg))
     st = _Stages(STAGES, progress)
     try:
         scene = st("scene", make_scene, cfg.scene)
         grid, gt = st("truth", truth.ground_truth, scene, voxel_size=cfg.voxel_size)
         bvh = st("bvh", raycast.build_bvh, scene.mesh.vertices, scene.mesh.faces)
         lander = st("lander", scenarios.run_lander_only, scene, bvh, grid, gt, scfg,
-                    key=keys[0])
+                    key=keys.lander)
         landing = lander.mission["lander"].landing_site[:2]
         rover = st("rover", scenarios.run_rover_only, scene, bvh, grid, gt, scfg,
-                   key=keys[1], start=landing)
+                   key=keys.rover, start=landing)
         informed = st("informed", scenarios.run_informed, scene, bvh, grid, gt, scfg,
-                      key=keys[2], lander=lander)
+                      key=keys.informed, lander=lander)
         oracle = st("oracle", scenarios.oracle_bound, scene, bvh, grid, gt, scfg, lander,
-                    informed.plan)
+                    informed.plan, key=keys.oracle)
         evaluation = st("evaluate", evaluate, scene, grid, gt, cfg, lander, rover, informed,
                         oracle=oracle)
         shadows = st("shadows", _shadows, scene, bvh, grid, cfg, lander, rover, informed)

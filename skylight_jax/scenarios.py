@@ -40,6 +40,8 @@ __all__ = [
     "run_informed",
     "run_all",
     "oracle_bound",
+    "stage_keys",
+    "informed_keys",
     "BACKENDS",
 ]
 
@@ -155,20 +157,74 @@ class ScenarioResult(NamedTuple):
         return self.scans[1][self.scans[2]]
 
 
+class StageKeys(NamedTuple):
+    """The PRNG keys of a run's scanning stages (`stage_keys`); None where scans are
+    noise-free."""
+
+    lander: object
+    rover: object
+    informed: object
+    oracle: object
+
+
+def stage_keys(key) -> StageKeys:
+    """The keys of the stages that scan, from a run's root key (None: all None).
+
+    ``jax.random.split(key, 4)`` in the order lander (case 1), naive rover (case 2),
+    informed rover (case 3, split again by `informed_keys`) and the achievable bound
+    (`oracle_bound`). The runner's root key is ``PRNGKey(seed)`` (`experiment.run_key`);
+    the trade study derives its designs' keys the same way, so its preset design scans as
+    the run does.
+    """
+    if key is None:
+        return StageKeys(None, None, None, None)
+    return StageKeys(*jax.random.split(key, 4))
+
+
+_INFORMED_KEYS = ("lander", "rover", "observe", "predicted")
+_ROVER_KEYS = ("scan", "predicted")
+
+
+def _purpose_keys(key, names) -> dict:
+    """{name: key} splitting one stage's key by what it scans (all None without a key)."""
+    if key is None:
+        return dict.fromkeys(names)
+    return dict(zip(names, jax.random.split(key, len(names)), strict=True))
+
+
+def informed_keys(key) -> dict:
+    """The informed rover stage's keys: {"lander" (rescanning case 1 when it kept no scans),
+    "rover" (the plan's views), "observe" (the closed loop's real scans, call j uses
+    ``fold_in(observe, j)``), "predicted" (the planned views an executed plan moved or
+    skipped)}: ``jax.random.split(key, 4)`` in that order, or all None."""
+    return _purpose_keys(key, _INFORMED_KEYS)
+
+
 def scan_frames(bvh, poses, spec: sensors.LidarSpec, *, frames_per_call: int = 32,
-                backend: str = "auto", key=None):
+                backend: str = "auto", key=None, frame_keys=None):
     """Scan every pose, `frames_per_call` frames at a time.
 
     poses: `sensors.Pose` (m,). Returns (origins (m*n, 3), points (m*n, 3), valid (m*n,))
     numpy arrays, n = spec.n_rays. The last batch is padded with copies of its last pose so
     every call has the same shape (no retrace).
+    key: for a noisy spec, frame i uses ``jax.random.split(key, m)[i]``; frame_keys: (m, 2)
+    keys, one a frame, given instead (a slice of a larger split, so that a frame's noise does
+    not depend on the call that scans it).
     """
     m = int(np.shape(poses.pan)[0])
     n = spec.n_rays
     origins = np.empty((m * n, 3), np.float32)
     points = np.empty((m * n, 3), np.float32)
     valid = np.empty((m * n,), bool)
-    keys = None if key is None else jax.random.split(key, max(m, 1))
+    if key is not None and frame_keys is not None:
+        raise TypeError("scan_frames: give key or frame_keys, not both")
+    if frame_keys is not None:
+        keys = jnp.asarray(frame_keys)
+        if keys.shape[0] != m:
+            raise ValueError(f"scan_frames: frame_keys must hold one key a frame ({m}), got "
+                             f"{keys.shape[0]}")
+    else:
+        keys = None if key is None else jax.random.split(key, max(m, 1))
     c = max(1, min(frames_per_call, m))
     for s in range(0, m, c):
         e = min(s + c, m)
@@ -256,6 +312,7 @@ def run_rover_only(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | Non
     """
     cfg = ScenarioConfig() if cfg is None else cfg
     _check_inputs(grid, truth)
+    keys = _purpose_keys(key, _ROVER_KEYS)
     timings = {}
     t0 = time.perf_counter()
     if start is None:
@@ -277,7 +334,7 @@ def run_rover_only(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | Non
                              mission.path, bvh=bvh)
         poses, path, path_length, waypoints = _driven(scene, cfg, start, execution)
         timings["drive_s"] = time.perf_counter() - t0
-    scans = _scan_rover(bvh, grid, truth, cfg, poses, key, execution, mission.poses, [],
+    scans = _scan_rover(bvh, grid, truth, cfg, poses, keys, execution, mission.poses, [],
                         timings)
     m = int(np.shape(poses.pan)[0])
     return _finish("rover", scene, grid, truth, cfg, [scans], poses,
@@ -360,15 +417,19 @@ def _execute_within(scene, grid, cfg, plan, plan_map, bvh):
         n = min(n - 1, int(over[0])) if len(over) else n - 1
 
 
-def _observer(scene, bvh, cfg):
+def _observer(scene, bvh, cfg, key=None):
     """The closed loop's `observe`: the rover's real scans of some candidate views, cast
     against the true mesh from the true ground height plus the mast (as the executed plan's
-    views are, `_execute`), noise-free."""
+    views are, `_execute`), with the rover lidar's noise: call j scans with
+    ``fold_in(key, j)`` (key: `informed_keys`'s "observe"; None for a noise-free lidar)."""
+    calls = [0]
 
     def observe(poses):
         poses = _on_ground(scene, cfg, poses, np.asarray(poses.position)[:, :2])
+        k = None if key is None else jax.random.fold_in(key, calls[0])
+        calls[0] += 1
         return scan_frames(bvh, poses, cfg.rover_lidar, frames_per_call=cfg.frames_per_call,
-                           backend=cfg.backend)
+                           backend=cfg.backend, key=k)
 
     return observe
 
@@ -387,16 +448,21 @@ def _driven(scene, cfg, start, execution):
     return execution["poses"], d.path, d.path_length_m, _stops3(scene, cfg, start, d)
 
 
-def _scan_rover(bvh, grid, truth, cfg, poses, key, execution, planned, prior, timings):
+def _scan_rover(bvh, grid, truth, cfg, poses, keys, execution, planned, prior, timings):
     """Scans the rover's (executed) poses; for an executed plan also records the coverage
-    its planned views would have given (`_predicted`) in `execution`."""
+    its planned views would have given (`_predicted`) in `execution`.
+
+    keys: {"scan" or "rover": the poses' key, "predicted": the moved and skipped planned
+    views' key} (None each for a noise-free lidar)."""
     t0 = time.perf_counter()
+    key = keys["rover"] if "rover" in keys else keys["scan"]
     scans = scan_frames(bvh, poses, cfg.rover_lidar,
                         frames_per_call=cfg.frames_per_call, backend=cfg.backend, key=key)
     timings["rover_scan_s"] = time.perf_counter() - t0
     if execution is not None:
         execution["predicted_coverage"] = _predicted(bvh, grid, truth, cfg, planned, prior,
-                                                     timings, executed=(poses, scans))
+                                                     timings, executed=(poses, scans),
+                                                     key=keys["predicted"])
     return scans
 
 
@@ -423,12 +489,14 @@ def _same_views(planned, executed, tol_m: float = 1e-3) -> np.ndarray:
     return out
 
 
-def _predicted(bvh, grid, truth, cfg, planned_poses, prior_scans, timings, executed=None):
+def _predicted(bvh, grid, truth, cfg, planned_poses, prior_scans, timings, executed=None,
+               key=None):
     """Coverage the plan's own views would give (scanned as planned, with `prior_scans`).
 
     executed: (poses, scans) of the executed views: a planned view the rover took unchanged
     (`_same_views`) reuses that frame instead of being scanned again (same pose, same rays);
-    only the moved and skipped views are scanned.
+    only the moved and skipped views are scanned (with `key` for a noisy lidar: planned view
+    i uses ``jax.random.split(key, m)[i]``).
     """
     t0 = time.perf_counter()
     m = int(np.shape(planned_poses.pan)[0])
@@ -444,9 +512,10 @@ def _predicted(bvh, grid, truth, cfg, planned_poses, prior_scans, timings, execu
         if len(rest):  # the moved and skipped views
             moved = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[rest]),
                                            planned_poses)
+            keys = None if key is None else jax.random.split(key, m)[rest]
             sources.append(scan_frames(bvh, moved, cfg.rover_lidar,
                                        frames_per_call=cfg.frames_per_call,
-                                       backend=cfg.backend))
+                                       backend=cfg.backend, frame_keys=keys))
     model = np.asarray(voxels.merge(grid, *sources))
     timings["predicted_s"] = time.perf_counter() - t0
     return float(voxels.coverage(model, truth))
@@ -461,7 +530,8 @@ def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None 
     """
     cfg = ScenarioConfig() if cfg is None else cfg
     _check_inputs(grid, truth)
-    k_lander, k_rover = (None, None) if key is None else tuple(jax.random.split(key))
+    keys = informed_keys(key)
+    k_lander = keys["lander"]
     timings = {}
     if lander is None:
         lander = run_lander_only(scene, bvh, grid, truth, cfg, key=k_lander)
@@ -475,7 +545,8 @@ def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None 
                              key=k_lander)
     timings["lander_scan_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    observe = _observer(scene, bvh, cfg) if cfg.planner.mode == "closed" else None
+    observe = (_observer(scene, bvh, cfg, keys["observe"]) if cfg.planner.mode == "closed"
+               else None)
     plan = planning.plan_rover_views(lander.model, grid, scene, lmission.landing_site[:2],
                                      cfg.planner, spec=cfg.rover_lidar, rover=cfg.rover,
                                      terrain=cfg.terrain, observe=observe)
@@ -497,7 +568,7 @@ def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None 
         execution = _execute_within(scene, grid, cfg, plan, plan_map, bvh)
         views, path, path_length, waypoints = _driven(scene, cfg, plan.start, execution)
         timings["drive_s"] = time.perf_counter() - t0
-    rscans = _scan_rover(bvh, grid, truth, cfg, views, k_rover, execution, plan.views,
+    rscans = _scan_rover(bvh, grid, truth, cfg, views, keys, execution, plan.views,
                          [lscans], timings)
     ml = int(np.shape(lmission.poses.pan)[0])
     mr = int(np.shape(views.pan)[0])
@@ -510,7 +581,7 @@ def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None 
 
 
 def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander, plan, *,
-                 views_per_call: int | None = None) -> dict | None:
+                 views_per_call: int | None = None, key=None) -> dict | None:
     """The achievable bound: the lander model plus EVERY candidate view of the plan's grid.
 
     Every candidate view of `plan` (`planning.RoverPlan`: its candidate positions, the
@@ -521,7 +592,9 @@ def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander
     is the share of truth voxels holding a return (of the lander or of any view): carving
     only ever writes EMPTY to voxels without one, so it is the coverage of
     ``voxels.merge(lander scans, all candidate scans)`` without carving 10^7-10^8 rays.
-    lander: the case-1 result. Returns None when ``cfg.planner.oracle`` is off, else
+    lander: the case-1 result. key: for a noisy rover lidar (`stage_keys`'s "oracle"): flat
+    view i uses ``jax.random.split(key, n_views)[i]``, whatever `views_per_call`.
+    Returns None when ``cfg.planner.oracle`` is off, else
     {"coverage", "coverage_by_region", "n_positions", "n_views", "rays_per_view",
     "truth_voxels_seen", "time_s", "scan_s" (of it, casting), "view_truth_ids": (CSR ids
     (q,) int64 of the truth voxels each view returns from, offsets (n_views + 1,) int64;
@@ -540,13 +613,15 @@ def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander
     truth_flat = np.asarray(truth, bool).reshape(-1)
     n = cfg.rover_lidar.n_rays
     block = cfg.frames_per_call if views_per_call is None else int(views_per_call)
+    view_keys = None if key is None else jax.random.split(key, max(p * v, 1))
     ids, offsets, base, scan_s = [], [np.zeros(1, np.int64)], 0, 0.0
     for s in range(0, p * v, block):
         e = min(s + block, p * v)
         part = jax.tree_util.tree_map(lambda x, s=s, e=e: x[s:e], flat)
         t1 = time.perf_counter()
         _, pts, ok = scan_frames(bvh, part, cfg.rover_lidar,
-                                 frames_per_call=cfg.frames_per_call, backend=cfg.backend)
+                                 frames_per_call=cfg.frames_per_call, backend=cfg.backend,
+                                 frame_keys=None if view_keys is None else view_keys[s:e])
         scan_s += time.perf_counter() - t1
         vox, view = _truth_ids(grid, truth_flat, pts, ok, np.repeat(np.arange(s, e), n))
         key = np.unique(view * grid.size + vox)  # sorted by view, then voxel
@@ -585,8 +660,8 @@ def run_all(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None = Non
             key=None) -> dict[str, ScenarioResult]:
     """All three cases; case 3 reuses case 1. Returns {"lander", "rover", "informed"}."""
     cfg = ScenarioConfig() if cfg is None else cfg
-    k1, k2, k3 = (None, None, None) if key is None else tuple(jax.random.split(key, 3))
-    lander = run_lander_only(scene, bvh, grid, truth, cfg, key=k1)
-    rover = run_rover_only(scene, bvh, grid, truth, cfg, key=k2)
-    informed = run_informed(scene, bvh, grid, truth, cfg, key=k3, lander=lander)
+    keys = stage_keys(key)
+    lander = run_lander_only(scene, bvh, grid, truth, cfg, key=keys.lander)
+    rover = run_rover_only(scene, bvh, grid, truth, cfg, key=keys.rover)
+    informed = run_informed(scene, bvh, grid, truth, cfg, key=keys.informed, lander=lander)
     return {"lander": lander, "rover": rover, "informed": informed}

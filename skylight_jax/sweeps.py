@@ -207,8 +207,9 @@ def lander_design_member_fn(grid, spec, *, ray_lanes: int | None = None,
     "tilt": (m,) radians, "frame_valid": (m,) bool}; frames with frame_valid False are padding
     (copies of a real frame) whose rays add nothing, so designs with different frame counts
     share one shape. bvh: a `raycast.Bvh` (the JAX kernel) or a `raycast.EmbreeScene` (Embree
-    through a host callback, CPU programs). The spec must be noise-free. Pure JAX: vmap it
-    over designs (`batch_fn`); results equal `scenarios.run_lander_only` of each design.
+    through a host callback, CPU programs). A noisy spec needs member["key"]: (m, 2) one PRNG
+    key a frame. Pure JAX: vmap it over designs (`batch_fn`); results equal
+    `scenarios.run_lander_only` of each design (with the keys `trade._padded_members` gives).
     """
     from skylight_jax import execution, raycast
 
@@ -222,19 +223,20 @@ def lander_design_member_fn(grid, spec, *, ray_lanes: int | None = None,
 
     from skylight_jax import sensors, voxels
 
-    if spec.noisy:
-        raise ConfigError("a lander design batch needs a noise-free lander lidar "
-                          "(range_noise_std = 0 and dropout = 0)")
     scan_fn = sensors.make_scanner(spec, chunk_size=lanes)
     per_step = max(1, lanes // spec.n_rays)
 
     def f(member, bvh, truth):
         poses = sensors.Pose(member["position"], member["pan"], member["tilt"],
                              jnp.zeros_like(member["pan"]))
-        if isinstance(bvh, raycast.EmbreeScene):
-            scans = jax.vmap(lambda p: scan_fn(bvh, p))(poses)
+        if spec.noisy:  # frame i scans with member["key"][i]
+            xs, one = (poses, member["key"]), lambda pk: scan_fn(bvh, *pk)
         else:
-            scans = jax.lax.map(lambda p: scan_fn(bvh, p), poses, batch_size=per_step)
+            xs, one = poses, lambda p: scan_fn(bvh, p)
+        if isinstance(bvh, raycast.EmbreeScene):
+            scans = jax.vmap(one)(xs)
+        else:
+            scans = jax.lax.map(one, xs, batch_size=per_step)
         valid = scans.valid & member["frame_valid"][:, None]
         model, overflow = voxels.carve_jit(grid, scans.origins.reshape(-1, 3),
                                            scans.points.reshape(-1, 3), None,

@@ -148,9 +148,13 @@ def _knobs(cfg: missions.LanderConfig) -> dict:
 # ------------------------------------------------------------------ the lander batch
 
 
-def _padded_members(missions_list, bucket: int):
+def _padded_members(missions_list, bucket: int, key=None):
     """{frames: (indices, member arrays)}: designs grouped by frame count rounded up to
-    `bucket`; each group's poses padded with copies of its last frame (frame_valid False)."""
+    `bucket`; each group's poses padded with copies of its last frame (frame_valid False).
+    key: for a noisy lidar, every design's frame i gets ``jax.random.split(key, n)[i]``
+    (n: its frames), as `scenarios.run_lander_only` scans it with `key` ("key" column)."""
+    import jax
+
     groups: dict[int, list[int]] = {}
     for i, m in enumerate(missions_list):
         n = int(np.shape(m.poses.pan)[0])
@@ -158,6 +162,8 @@ def _padded_members(missions_list, bucket: int):
     out = {}
     for frames, idx in sorted(groups.items()):
         cols = {"position": [], "pan": [], "tilt": [], "frame_valid": []}
+        if key is not None:
+            cols["key"] = []
         for i in idx:
             p = missions_list[i].poses
             n = int(np.shape(p.pan)[0])
@@ -166,17 +172,21 @@ def _padded_members(missions_list, bucket: int):
             cols["pan"].append(np.asarray(p.pan, np.float32)[take])
             cols["tilt"].append(np.asarray(p.tilt, np.float32)[take])
             cols["frame_valid"].append(np.arange(frames) < n)
+            if key is not None:
+                cols["key"].append(np.asarray(jax.random.split(key, max(n, 1)))[take])
         out[frames] = (idx, {k: np.stack(v) for k, v in cols.items()})
     return out
 
 
 def run_designs_batched(scene, bvh, grid, truth, landers, spec, *, backend="auto",
-                        bucket: int = 8, mesh=None, sharded: bool = True):
+                        bucket: int = 8, mesh=None, sharded: bool = True, key=None):
     """Lander models of many designs: one vmapped (sharded) batch per padded frame count.
 
-    landers: list of `LanderConfig`. spec: the (noise-free) lander lidar. backend: 'jax',
+    landers: list of `LanderConfig`. spec: the lander lidar. backend: 'jax',
     'embree' or 'auto' (`raycast.resolve_backend`). mesh: the batch's device mesh (default
     this process's devices, `parallel.local_mesh`). sharded False: one device.
+    key: required for a noisy spec: every design scans as `scenarios.run_lander_only` does
+    with this key (the run's lander key, `scenarios.stage_keys`).
     Returns (missions, models (d, nx, ny, nz) uint8, covered (d,), occupied (d,), batches:
     [(frames, n_designs, seconds)]).
     """
@@ -185,6 +195,8 @@ def run_designs_batched(scene, bvh, grid, truth, landers, spec, *, backend="auto
 
     from skylight_jax import parallel, raycast, sweeps
 
+    if spec.noisy and key is None:
+        raise ValueError("run_designs_batched: a noisy lander lidar needs a key")
     flights = [missions.lander_flyover(scene, c) for c in landers]
     f = sweeps.lander_design_member_fn(grid, spec)
     target = bvh
@@ -197,7 +209,8 @@ def run_designs_batched(scene, bvh, grid, truth, landers, spec, *, backend="auto
     batches = []
     mesh = parallel.local_mesh() if mesh is None else mesh
     host_calls = isinstance(target, raycast.EmbreeScene)
-    for frames, (idx, members) in _padded_members(flights, bucket).items():
+    for frames, (idx, members) in _padded_members(flights, bucket,
+                                                  key if spec.noisy else None).items():
         t0 = time.perf_counter()
         if sharded:
             # One design at a time per device: its carving walk already fills a CPU core.
@@ -219,9 +232,11 @@ def run_designs_batched(scene, bvh, grid, truth, landers, spec, *, backend="auto
 # ------------------------------------------------------------------ the rover per design
 
 
-def _rover_curve(scene, bvh, grid, truth, cfg, model, landing_xy):
+def _rover_curve(scene, bvh, grid, truth, cfg, model, landing_xy, key=None):
     """The informed plan from one lander model and its combined coverage-vs-path curve:
-    (plan, lengths (m + 1,), coverage (m + 1,)); the first entry is the lander alone."""
+    (plan, lengths (m + 1,), coverage (m + 1,)); the first entry is the lander alone.
+    key: the plan's views' key for a noisy rover lidar (`scenarios.informed_keys`'s "rover",
+    as case 3 of a run scans them)."""
     from skylight_jax import evaluation, paths, planning, scenarios, voxels
 
     plan = planning.plan_rover_views(model, grid, scene, landing_xy, cfg.planner,
@@ -235,7 +250,7 @@ def _rover_curve(scene, bvh, grid, truth, cfg, model, landing_xy):
     if m:
         _, pts, val = scenarios.scan_frames(bvh, plan.views, cfg.rover_lidar,
                                             frames_per_call=cfg.frames_per_call,
-                                            backend=cfg.backend)
+                                            backend=cfg.backend, key=key)
         wp = np.concatenate([np.asarray(plan.start, np.float64)[None, :2],
                              np.asarray(plan.waypoints, np.float64)[:, :2]])
         at_wp = np.concatenate([[0.0], np.cumsum(paths.path_length(wp[:-1], wp[1:], center,
@@ -288,14 +303,18 @@ def _scene_stage(cfg):
 def _compute(cfg, trade, todo, named, progress, write):
     """Runs the designs `todo` (indices into `named`), calling ``write(index, record)`` as
     each design finishes (so an interrupted study resumes from there); returns run facts."""
-    from skylight_jax import experiment
+    from skylight_jax import experiment, scenarios
 
     t0 = time.perf_counter()
     scene, grid, gt, bvh = _scene_stage(cfg)
     landers = [named[i][1] for i in todo]
+    # the keys of a run of `cfg`: every design's lander scans with the run's lander key and
+    # its rover with the run's informed-rover key, so the preset design is case 1 and 3
+    keys = scenarios.stage_keys(experiment.run_key(cfg))
+    k_rover = scenarios.informed_keys(keys.informed)["rover"]
     flights, models, covered, occupied, batches = run_designs_batched(
         scene, bvh, grid, gt, landers, cfg.lander_lidar, backend=cfg.backend,
-        bucket=trade.frame_bucket)
+        bucket=trade.frame_bucket, key=keys.lander)
     t_lander = time.perf_counter() - t0
     n_truth = max(int(np.asarray(gt).sum()), 1)
     landing = flights[0].landing_site[:2] if flights else None
@@ -306,7 +325,8 @@ def _compute(cfg, trade, todo, named, progress, write):
         bar = tqdm(total=len(todo), desc="rover plans", unit="design")
     for j, i in enumerate(todo):
         t1 = time.perf_counter()
-        plan, length, cov = _rover_curve(scene, bvh, grid, gt, cfg, models[j], landing)
+        plan, length, cov = _rover_curve(scene, bvh, grid, gt, cfg, models[j], landing,
+                                         key=k_rover)
         write(i, {
             "name": named[i][0], "knobs": _knobs(named[i][1]),
             "fuel": missions.lander_delta_v(named[i][1], isp_s=trade.isp_s),

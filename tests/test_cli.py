@@ -216,3 +216,21 @@ def test_max_path_inf_is_unlimited(value, capsys):
 
     assert planning.PlannerConfig(max_path_m=float("inf")) == planning.PlannerConfig()
     assert planning.PlannerConfig(max_path_m=700).max_path_m == 700.0
+
+
+def test_noisy_closed_loop_and_executed_plans_run(tmp_path, capsys):
+    """A noisy rover lidar in the stages that scan besides the three cases: the closed
+    loop's real scans, the executed drives' predicted coverage and the bound (each used to
+    fail: ``scan_many.key is required``)."""
+    out = tmp_path / "run"
+    sets = _sets("rover_lidar.range_noise_std=0.05", "rover_lidar.dropout=0.1",
+                 "planner.mode=closed", "terrain.execute=true", "figures=false",
+                 "exports=false", "shadows.enabled=false")
+    assert cli.main(["run", *sets, "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    res = json.loads((out / "results.json").read_text())
+    sc = res["scenarios"]
+    assert res["plan"]["mode"] == "closed"
+    assert sc["rover"]["executed"] and sc["combined"]["executed"]
+    assert 0 < sc["combined"]["predicted_coverage"] <= 1
+    assert sc["oracle"]["coverage"] > sc["lander"]["coverage"]

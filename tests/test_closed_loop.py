@@ -3,6 +3,7 @@ at coarse settings."""
 
 import dataclasses
 
+import jax
 import numpy as np
 import pytest
 
@@ -170,3 +171,23 @@ def test_scoring_model_marks_surface_neighbours_unknown():
     np.testing.assert_array_equal(out, want)
     np.testing.assert_array_equal(planning.scoring_model(model, planning.PlannerConfig()),
                                   model)
+
+
+def test_a_noisy_bound_is_batching_invariant(world, open_plan):
+    """With a noisy rover lidar the bound gives each candidate view its own key (a split of
+    the stage's key by flat view index), so the number of views per cast call does not change
+    a single return; the noise is really applied (dropout loses returns)."""
+    scene, bvh, grid, truth, lander, base = world
+    noisy = dataclasses.replace(base, rover_lidar=dataclasses.replace(
+        base.rover_lidar, range_noise_std=0.05, dropout=0.3))
+    key = scenarios.stage_keys(jax.random.PRNGKey(7)).oracle
+    plan = open_plan.plan
+    a = scenarios.oracle_bound(scene, bvh, grid, truth, noisy, lander, plan, key=key)
+    b = scenarios.oracle_bound(scene, bvh, grid, truth, noisy, lander, plan, key=key,
+                               views_per_call=7)
+    for x, y in zip(a["view_truth_ids"], b["view_truth_ids"], strict=True):
+        np.testing.assert_array_equal(x, y)
+    clean = scenarios.oracle_bound(scene, bvh, grid, truth, base, lander, plan)
+    assert a["truth_voxels_seen"] < clean["truth_voxels_seen"]
+    with pytest.raises(ValueError, match="key is required"):
+        scenarios.oracle_bound(scene, bvh, grid, truth, noisy, lander, plan)

@@ -174,3 +174,43 @@ def test_two_processes_give_the_same_tables_as_one(study, tmp_path, monkeypatch)
     one = tmp_path / "sweep1" / "table.md"
     assert (tmp_path / "sweep" / "table.md").read_text() == one.read_text()
     assert ran[0]["points"] == [0, 2] and ran[1]["points"] == [1]
+
+
+# Every noise key of both lidars, as typed (the bound stage used to fail without a key, and
+# the design batch refused a noisy lander lidar).
+NOISY = ["lander_lidar.range_noise_std=0.05", "lander_lidar.dropout=0.1",
+         "rover_lidar.range_noise_std=0.05", "rover_lidar.dropout=0.1", "seed=3"]
+
+
+def test_noisy_run_and_trade_take_their_keys_from_the_seed(tmp_path, capsys, tiny_results):
+    """A run with lidar noise runs every stage (the bound included), and a trade study of the
+    same settings scans its preset design as that run's cases 1 and 3: the same lander model
+    voxel for voxel and the same combined coverage, so both derive every stage's key from
+    the seed in one way (`scenarios.stage_keys`)."""
+    sets = []
+    for s in TINY + NOISY + ["figures=false"]:
+        sets += ["--set", s]
+    run = tmp_path / "run"
+    assert cli.main(["run", "--preset", "small", *sets, "--out", str(run), "--quiet"]) == 0
+    summary = json.loads((run / "results.json").read_text())
+    assert summary["scenarios"]["oracle"]["coverage"] >= summary["scenarios"]["combined"][
+        "coverage"]
+    assert summary["shadows"] is not None
+    out = tmp_path / "t"
+    assert cli.main(["trade", "--preset", "small", *sets, *TRADE_ARGS, "--out", str(out),
+                     "--quiet"]) == 0
+    capsys.readouterr()
+    from skylight_jax import export
+
+    lander, _, _ = export.load_model_npz(run / "models" / "lander.npz")
+    truth, _, _ = export.load_model_npz(run / "models" / "truth.npz")
+    truth = truth > 0
+    rec = json.loads((out / "designs" / "preset.json").read_text())
+    assert rec["lander"]["occupied_voxels"] == int((lander == 2).sum())
+    assert rec["lander"]["covered_voxels"] == int(((lander == 2) & truth).sum())
+    n = int(truth.sum())
+    assert n == summary["scene"]["truth_voxels"]
+    whole = rec["curve"]["coverage"][-1]
+    assert round(whole * n) == round(summary["scenarios"]["combined"]["coverage"] * n)
+    # the noise is on: the noise-free tiny run's lander model differs
+    assert not np.array_equal(lander, tiny_results.artifacts["lander"].model)
