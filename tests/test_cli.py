@@ -11,6 +11,7 @@ from conftest import TINY
 
 from skylight_jax import cli
 from skylight_jax.core import files
+from skylight_jax.experiment import runner
 
 
 def _sets(*extra):
@@ -175,3 +176,62 @@ def test_keys_lists_every_key(capsys):
     assert cli.main(["keys", "--preset", "paper"]) == 0
     text = capsys.readouterr().out
     assert "planner.grid_spacing_m = 5.0" in text and "scene.pit_radius = 30.0" in text
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Any scene built fails the test: a refusal must come before the work."""
+
+    def started(*a, **k):
+        raise AssertionError("work started: the scene was built")
+
+    monkeypatch.setattr(runner, "make_scene", started)
+
+
+@pytest.mark.parametrize("sets,needle", [
+    # an OverflowError (jax.random.PRNGKey) once the noisy lander scanned; 2**32 aliased 0
+    (["seed=100000000000000000000", "rover_lidar.dropout=0.1"],
+     "ExperimentConfig.seed must be an integer in [0, 2147483647], got 100000000000000000000"),
+    (["seed=4294967296"], "ExperimentConfig.seed must be an integer in [0, 2147483647]"),
+    # non-finite returns deep in the carving (the sensitivity batch's bound, `NOISE_BOUNDS`)
+    (["rover_lidar.range_noise_std=1e30"], "LidarSpec.range_noise_std must be in [0, 100] "
+     "metres, got 1e+30"),
+    (["planner.max_path_m=-1"], "PlannerConfig.max_path_m must be >= 0 metres (inf: "
+     "unlimited), got -1.0"),
+])
+def test_bad_values_refused_before_any_work(sets, needle, tmp_path, capsys, no_work):
+    out = tmp_path / "run"
+    code = cli.main(["run", *_sets(*sets), "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and needle in err, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("value", ["inf", "none", "Infinity"])
+def test_max_path_inf_is_unlimited(value, capsys):
+    """``planner.max_path_m=inf`` (the README's "unlimited", and the spelling of
+    ``trade --budgets``) is the unlimited default; it was refused as not finite."""
+    assert cli.main(["keys", "--preset", "small", "--set", f"planner.max_path_m={value}"]) == 0
+    assert "planner.max_path_m = None" in capsys.readouterr().out.splitlines()
+    from skylight_jax.planning.config import PlannerConfig
+
+    assert PlannerConfig(max_path_m=float("inf")) == PlannerConfig()
+    assert PlannerConfig(max_path_m=700).max_path_m == 700.0
+
+
+def test_noisy_closed_loop_and_executed_plans_run(tmp_path, capsys):
+    """A noisy rover lidar in the stages that scan besides the three cases: the closed
+    loop's real scans, the executed drives' predicted coverage and the bound (each used to
+    fail: ``scan_many.key is required``)."""
+    out = tmp_path / "run"
+    sets = _sets("rover_lidar.range_noise_std=0.05", "rover_lidar.dropout=0.1",
+                 "planner.mode=closed", "terrain.execute=true", "figures=false",
+                 "exports=false", "shadows.enabled=false")
+    assert cli.main(["run", *sets, "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    res = json.loads((out / "results.json").read_text())
+    sc = res["scenarios"]
+    assert res["plan"]["mode"] == "closed"
+    assert sc["rover"]["executed"] and sc["combined"]["executed"]
+    assert 0 < sc["combined"]["predicted_coverage"] <= 1
+    assert sc["oracle"]["coverage"] > sc["lander"]["coverage"]

@@ -56,7 +56,7 @@ def test_block_extraction_handles_indented_fences():
 @pytest.mark.parametrize("lineno,source", BLOCKS, ids=[f"line{n}" for n, _ in BLOCKS])
 def test_readme_block_runs(lineno, source, monkeypatch):
     import skylight_jax as sj
-    from skylight_jax.experiment import presets, runner
+    from skylight_jax.experiment import presets
 
     tiny = tiny_config()
     real_preset = presets.preset
@@ -67,7 +67,7 @@ def test_readme_block_runs(lineno, source, monkeypatch):
         asked.append(name)
         return tiny
 
-    for module in (sj, runner, presets):
+    for module in (sj, presets):
         monkeypatch.setattr(module, "preset", tiny_preset)
     namespace = {"__name__": "__readme__"}
     code = compile(source, f"README.md:{lineno}", "exec")

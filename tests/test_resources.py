@@ -106,12 +106,11 @@ def test_grid_triangles_and_frames_match_what_a_run_builds(name, sets):
 
 def test_run_refuses_before_any_work(monkeypatch):
     from skylight_jax.experiment import runner
-    from skylight_jax.scene import generate as scene
 
     def boom(*a, **k):
         raise AssertionError("work started")
 
-    monkeypatch.setattr(scene, "make_scene", boom)
+    monkeypatch.setattr(runner, "make_scene", boom)
     monkeypatch.setattr(resources, "available_memory", lambda: MACHINE)
     with pytest.raises(ConfigError, match="voxel_size=0.05 does not fit"):
         runner.run(_cfg("paper", "voxel_size=0.05"), progress=False)

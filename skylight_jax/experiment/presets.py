@@ -13,7 +13,7 @@ import dataclasses
 import os
 
 from skylight_jax.core import config as _config
-from skylight_jax.core.checks import choice, number
+from skylight_jax.core.checks import SEED_MAX, choice, number
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment.scenarios import BACKENDS as _BACKENDS
 from skylight_jax.experiment.scenarios import ScenarioConfig
@@ -40,8 +40,8 @@ class ExperimentConfig:
     shadows: the shadow evaluation (`illumination.ShadowConfig`): every model's shadow map of
         the target's surface cells at low suns against the true mesh (results.json
         ``shadows``).
-    seed: seed of the random keys of noisy sensors (LidarSpec.range_noise_std / dropout);
-        scene randomness is scene.seed.
+    seed: seed of the random keys of noisy sensors (LidarSpec.range_noise_std / dropout),
+        an integer in [0, 2**31 - 1] (`checks.SEED_MAX`); scene randomness is scene.seed.
     figures, exports: write figures/ and models/ in the run directory.
     """
 
@@ -66,7 +66,7 @@ class ExperimentConfig:
         number(c, "voxel_size", self.voxel_size, 0.05, 10.0, unit="metres")
         choice(c, "backend", self.backend, _BACKENDS)
         number(c, "frames_per_call", self.frames_per_call, 1, integer=True)
-        number(c, "seed", self.seed, 0, integer=True)
+        number(c, "seed", self.seed, 0, SEED_MAX, integer=True)
         self.scenario  # noqa: B018 -- validates the combination (rover footprint, ...)
 
     @property

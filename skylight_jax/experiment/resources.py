@@ -34,7 +34,7 @@ import types
 
 import numpy as np
 
-from skylight_jax.core import config
+from skylight_jax.core import config, execution
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.missions import trajectories
 from skylight_jax.planning.candidates import candidate_positions
@@ -350,7 +350,11 @@ def check(cfg, *, memory_bytes: int | None = None) -> Estimate:
     memory_bytes: the memory a run may use (default: `available_memory()` now).
     Returns the `Estimate` when it fits. The message names what does not fit, the estimate,
     and the nearest value of the responsible field that fits (checked with this function).
+    The machine's runtime settings are checked first (`execution.policy`: JAX_PLATFORMS and
+    the SKYLIGHT_* variables), so a bad one is refused here too, before any work.
     """
+
+    execution.policy()
     memory_bytes = available_memory() if memory_bytes is None else int(memory_bytes)
     est = estimate(cfg)
     problems = _problems(est, memory_bytes)

@@ -40,8 +40,7 @@ from skylight_jax.scene.generate import make_scene
 from skylight_jax.terrain import illumination
 from skylight_jax.voxels import export, truth
 
-__all__ = [ "STAGES", "Results",
-           "machine", "run", "versions",]
+__all__ = ["STAGES", "Results", "machine", "run", "run_key", "versions"]
 
 
 @dataclasses.dataclass
@@ -147,6 +146,15 @@ def _shadows(scene, bvh, grid, cfg, lander, rover, informed):
                                          backend=cfg.backend)
 
 
+def run_key(cfg: ExperimentConfig):
+    """The root PRNG key of a run of `cfg`, ``PRNGKey(cfg.seed)``, or None when neither lidar
+    is noisy; every stage that scans takes its key from it (`scenarios.stage_keys`)."""
+    import jax
+
+    noisy = cfg.lander_lidar.noisy or cfg.rover_lidar.noisy
+    return jax.random.PRNGKey(cfg.seed) if noisy else None
+
+
 def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
     """Runs the three scenarios of the paper for `cfg`; returns `Results`.
 
@@ -158,22 +166,21 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
     estimate = resources.check(cfg)
     t_start = time.perf_counter()
     scfg = cfg.scenario
-    noisy = cfg.lander_lidar.noisy or cfg.rover_lidar.noisy
-    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), 3) if noisy else (None,) * 3
+    keys = scenarios.stage_keys(run_key(cfg))
     st = _Stages(STAGES, progress)
     try:
         scene = st("scene", make_scene, cfg.scene)
         grid, gt = st("truth", truth.ground_truth, scene, voxel_size=cfg.voxel_size)
         bvh = st("bvh", build_bvh, scene.mesh.vertices, scene.mesh.faces)
         lander = st("lander", scenarios.run_lander_only, scene, bvh, grid, gt, scfg,
-                    key=keys[0])
+                    key=keys.lander)
         landing = lander.mission["lander"].landing_site[:2]
         rover = st("rover", scenarios.run_rover_only, scene, bvh, grid, gt, scfg,
-                   key=keys[1], start=landing)
+                   key=keys.rover, start=landing)
         informed = st("informed", scenarios.run_informed, scene, bvh, grid, gt, scfg,
-                      key=keys[2], lander=lander)
+                      key=keys.informed, lander=lander)
         oracle = st("oracle", scenarios.oracle_bound, scene, bvh, grid, gt, scfg, lander,
-                    informed.plan)
+                    informed.plan, key=keys.oracle)
         evaluation = st("evaluate", evaluate, scene, grid, gt, cfg, lander, rover, informed,
                         oracle=oracle)
         shadows = st("shadows", _shadows, scene, bvh, grid, cfg, lander, rover, informed)

@@ -4,8 +4,9 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
-from skylight_jax.core.checks import choice, number
+from skylight_jax.core.checks import budget, choice, number
 from skylight_jax.core.errors import ConfigError
 
 __all__ = ["PlannerConfig"]
@@ -89,7 +90,8 @@ class PlannerConfig:
         they pass before their return, and the gain (the first non-EMPTY voxel) never
         counts those again: on the `paper` preset "carve" stops after 9 waypoints at
         88.4 % combined coverage, "returns" after 64 at 90.9 %.
-    max_path_m: route budget, metres (None = unlimited): the greedy sequence stops before
+    max_path_m: route budget, metres; ``inf`` (stored as None, the default) is unlimited, as
+        for ``trade --budgets``: the greedy sequence stops before
         the first waypoint whose route (nearest-neighbour tour of the waypoints so far,
         along the planning distances) would exceed it; the executed drive is cut the same way
         where the plan is executed on the true terrain.
@@ -129,7 +131,9 @@ class PlannerConfig:
 
     def __post_init__(self):
         c = "PlannerConfig"
-        object.__setattr__(self, "tilts_deg", tuple(float(t) for t in self.tilts_deg))
+        object.__setattr__(self, "tilts_deg", tuple(
+            number(c, f"tilts_deg[{i}]", t, -90.0, 90.0, unit="degrees")
+            for i, t in enumerate(self.tilts_deg)))
         number(c, "grid_spacing_m", self.grid_spacing_m, 0, lo_open=True, unit="metres")
         number(c, "min_distance_m", self.min_distance_m, 0, lo_open=True, unit="metres")
         number(c, "ring_spacing_m", self.ring_spacing_m, 0, unit="metres")
@@ -140,8 +144,6 @@ class PlannerConfig:
         if not self.tilts_deg:
             raise ConfigError("PlannerConfig.tilts_deg must be 1+ angles in [-90, 90] degrees, "
                               "got ()")
-        for i, t in enumerate(self.tilts_deg):
-            number(c, f"tilts_deg[{i}]", t, -90.0, 90.0, unit="degrees")
         choice(c, "gain", self.gain, _GAINS)
         if self.gain == "first" and self.depth != 1:
             raise ConfigError(f"PlannerConfig.depth must be 1 when gain='first', got "
@@ -152,8 +154,9 @@ class PlannerConfig:
         choice(c, "mode", self.mode, _MODES)
         choice(c, "rescore", self.rescore, _RESCORES)
         choice(c, "closed_update", self.closed_update, _UPDATES)
-        if self.max_path_m is not None:
-            number(c, "max_path_m", self.max_path_m, 0, unit="metres (or None)")
+        limit = budget(c, "max_path_m", self.max_path_m)
+        # unlimited (inf as typed, or None) is stored as None, the default
+        object.__setattr__(self, "max_path_m", None if math.isinf(limit) else limit)
         for name in ("oracle", "surface_unknown"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"PlannerConfig.{name} must be true or false, got "

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core.checks import number
+from skylight_jax.core.checks import NOISE_BOUNDS, number
 from skylight_jax.raycast import caster
 from skylight_jax.sensing import noise
 
@@ -141,7 +141,8 @@ class LidarSpec(CameraSpec):
 
     fov_deg, resolution: as `CameraSpec`.
     max_range: metres, > 0; returns beyond it are invalid.
-    range_noise_std: metres, >= 0, std of Gaussian noise added to valid ranges (needs a key).
+    range_noise_std: metres, in [0, 100] (`checks.NOISE_BOUNDS`, as the sensitivity batch), std
+        of Gaussian noise added to valid ranges (needs a key).
     dropout: probability in [0, 1) that a valid return is dropped (needs a key).
     """
 
@@ -153,7 +154,8 @@ class LidarSpec(CameraSpec):
         super().__post_init__()
         c = type(self).__name__
         number(c, "max_range", self.max_range, 0, lo_open=True, unit="metres")
-        number(c, "range_noise_std", self.range_noise_std, 0, unit="metres")
+        lo, hi, _ = NOISE_BOUNDS["range_std"]
+        number(c, "range_noise_std", self.range_noise_std, lo, hi, unit="metres")
         number(c, "dropout", self.dropout, 0, 1, hi_open=True)
         for name in ("max_range", "range_noise_std", "dropout"):
             object.__setattr__(self, name, float(getattr(self, name)))

@@ -22,7 +22,7 @@ import numpy as np
 from jax.sharding import PartitionSpec as P
 
 from skylight_jax.core import execution, parallel
-from skylight_jax.core.checks import NOISE_BOUNDS
+from skylight_jax.core.checks import NOISE_BOUNDS, SEED_MAX
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment import scenarios
 from skylight_jax.raycast import caster
@@ -44,7 +44,7 @@ BATCH_PARAMS = {
     "tilt_offset_deg": (-30.0, 30.0, "deg", "systematic tilt bias of every frame"),
     "lander_pos_std": (*_NB["lander_pos_std"], "lander position error per frame (std)"),
     "lander_att_std_deg": (*_NB["lander_att_std_deg"], "lander attitude error per frame (std)"),
-    "seed": (0, 2**31 - 1, "", "random seed of the member"),
+    "seed": (0, SEED_MAX, "", "random seed of the member"),
 }
 
 
@@ -204,9 +204,10 @@ def lander_design_member_fn(grid, spec, *, ray_lanes: int | None = None,
     voxels OCCUPIED in it and its OCCUPIED voxels. member: {"position": (m, 3), "pan": (m,),
     "tilt": (m,) radians, "frame_valid": (m,) bool}; frames with frame_valid False are padding
     (copies of a real frame) whose rays add nothing, so designs with different frame counts
-    share one shape. bvh: a `caster.Bvh` (the JAX kernel) or a `EmbreeScene` (Embree
-    through a host callback, CPU programs). The spec must be noise-free. Pure JAX: vmap it
-    over designs (`batch_fn`); results equal `scenarios.run_lander_only` of each design.
+    share one shape. bvh: a `bvh.Bvh` (the JAX kernel) or an `embree.EmbreeScene` (Embree
+    through a host callback, CPU programs). A noisy spec needs member["key"]: (m, 2) one PRNG
+    key a frame. Pure JAX: vmap it over designs (`batch_fn`); results equal
+    `scenarios.run_lander_only` of each design (with the keys `trade._padded_members` gives).
     """
 
     lanes = caster.default_chunk_size() if ray_lanes is None else int(ray_lanes)
@@ -216,19 +217,20 @@ def lander_design_member_fn(grid, spec, *, ray_lanes: int | None = None,
         return _MEMBER_FNS[key]
 
 
-    if spec.noisy:
-        raise ConfigError("a lander design batch needs a noise-free lander lidar "
-                          "(range_noise_std = 0 and dropout = 0)")
     scan_fn = sensors.make_scanner(spec, chunk_size=lanes)
     per_step = max(1, lanes // spec.n_rays)
 
     def f(member, bvh, truth):
         poses = sensors.Pose(member["position"], member["pan"], member["tilt"],
                              jnp.zeros_like(member["pan"]))
-        if isinstance(bvh, EmbreeScene):
-            scans = jax.vmap(lambda p: scan_fn(bvh, p))(poses)
+        if spec.noisy:  # frame i scans with member["key"][i]
+            xs, one = (poses, member["key"]), lambda pk: scan_fn(bvh, *pk)
         else:
-            scans = jax.lax.map(lambda p: scan_fn(bvh, p), poses, batch_size=per_step)
+            xs, one = poses, lambda p: scan_fn(bvh, p)
+        if isinstance(bvh, EmbreeScene):
+            scans = jax.vmap(one)(xs)
+        else:
+            scans = jax.lax.map(one, xs, batch_size=per_step)
         valid = scans.valid & member["frame_valid"][:, None]
         model, overflow = traversal.carve_jit(grid, scans.origins.reshape(-1, 3),
                                            scans.points.reshape(-1, 3), None,
@@ -287,7 +289,7 @@ def sensitivity_inputs(results, max_frames: int | None = None):
 
     art = results.artifacts
     if not art:
-        raise ValueError("sensitivity needs a Results from experiment.run (with artifacts)")
+        raise ValueError("sensitivity needs a Results from runner.run (with artifacts)")
 
     if max_frames is not None and not (isinstance(max_frames, int) and max_frames >= 1):
         raise ValueError(f"max_frames must be an integer >= 1 or None, got {max_frames!r}")

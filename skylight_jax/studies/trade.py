@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from skylight_jax.core import config, files, parallel
-from skylight_jax.core.checks import number
+from skylight_jax.core.checks import budget, number
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment import evaluation, plots, resources, runner, scenarios
 from skylight_jax.missions import trajectories
@@ -77,9 +77,10 @@ class TradeConfig:
 
     speeds_mps: along-track speeds of the glide, m/s (the paper flies 7.5).
     pass_altitudes_m: altitudes over the pit centre, metres (the paper preset: 102).
-    aim_patterns: `trajectories.AIM_PATTERNS` entries.
-    budgets_m: rover path budgets, metres (inf: the whole plan).
-    keep_glide_slope: scale the descent rate with the speed (`trajectories.lander_design`).
+    aim_patterns: `missions.AIM_PATTERNS` entries.
+    budgets_m: rover path budgets, metres (inf: unlimited, the whole plan; `checks.budget`,
+        as ``planner.max_path_m``).
+    keep_glide_slope: scale the descent rate with the speed (`missions.lander_design`).
     isp_s: engine specific impulse for the mass ratio, seconds.
     frame_bucket: designs are padded to a multiple of this many frames so that more of them
         share a batch shape (a padding frame costs its ray cast and adds nothing).
@@ -99,9 +100,9 @@ class TradeConfig:
                                         lo_open=True))
         fix(self, "pass_altitudes_m", _floats("pass_altitudes_m", self.pass_altitudes_m, 0.0,
                                               10000.0, lo_open=True))
-        budgets = tuple(float(b) for b in self.budgets_m)
-        if not budgets or any(not b >= 0 for b in budgets) or len(set(budgets)) != len(
-                budgets):
+        budgets = tuple(budget("TradeConfig", f"budgets_m[{i}]", b)
+                        for i, b in enumerate(self.budgets_m))
+        if not budgets or len(set(budgets)) != len(budgets):
             raise ConfigError(f"TradeConfig.budgets_m must list distinct budgets >= 0 metres "
                               f"(inf: the whole plan), got {list(self.budgets_m)}")
         fix(self, "budgets_m", tuple(sorted(budgets)))
@@ -159,9 +160,13 @@ def _knobs(cfg: trajectories.LanderConfig) -> dict:
 # ------------------------------------------------------------------ the lander batch
 
 
-def _padded_members(missions_list, bucket: int):
+def _padded_members(missions_list, bucket: int, key=None):
     """{frames: (indices, member arrays)}: designs grouped by frame count rounded up to
-    `bucket`; each group's poses padded with copies of its last frame (frame_valid False)."""
+    `bucket`; each group's poses padded with copies of its last frame (frame_valid False).
+    key: for a noisy lidar, every design's frame i gets ``jax.random.split(key, n)[i]``
+    (n: its frames), as `scenarios.run_lander_only` scans it with `key` ("key" column)."""
+    import jax
+
     groups: dict[int, list[int]] = {}
     for i, m in enumerate(missions_list):
         n = int(np.shape(m.poses.pan)[0])
@@ -169,6 +174,8 @@ def _padded_members(missions_list, bucket: int):
     out = {}
     for frames, idx in sorted(groups.items()):
         cols = {"position": [], "pan": [], "tilt": [], "frame_valid": []}
+        if key is not None:
+            cols["key"] = []
         for i in idx:
             p = missions_list[i].poses
             n = int(np.shape(p.pan)[0])
@@ -177,22 +184,28 @@ def _padded_members(missions_list, bucket: int):
             cols["pan"].append(np.asarray(p.pan, np.float32)[take])
             cols["tilt"].append(np.asarray(p.tilt, np.float32)[take])
             cols["frame_valid"].append(np.arange(frames) < n)
+            if key is not None:
+                cols["key"].append(np.asarray(jax.random.split(key, max(n, 1)))[take])
         out[frames] = (idx, {k: np.stack(v) for k, v in cols.items()})
     return out
 
 
 def run_designs_batched(scene, bvh, grid, truth, landers, spec, *, backend="auto",
-                        bucket: int = 8, mesh=None, sharded: bool = True):
+                        bucket: int = 8, mesh=None, sharded: bool = True, key=None):
     """Lander models of many designs: one vmapped (sharded) batch per padded frame count.
 
-    landers: list of `LanderConfig`. spec: the (noise-free) lander lidar. backend: 'jax',
-    'embree' or 'auto' (`caster.resolve_backend`). mesh: the batch's device mesh (default
+    landers: list of `LanderConfig`. spec: the lander lidar. backend: 'jax',
+    'embree' or 'auto' (`raycast.resolve_backend`). mesh: the batch's device mesh (default
     this process's devices, `parallel.local_mesh`). sharded False: one device.
+    key: required for a noisy spec: every design scans as `scenarios.run_lander_only` does
+    with this key (the run's lander key, `scenarios.stage_keys`).
     Returns (missions, models (d, nx, ny, nz) uint8, covered (d,), occupied (d,), batches:
     [(frames, n_designs, seconds)]).
     """
 
 
+    if spec.noisy and key is None:
+        raise ValueError("run_designs_batched: a noisy lander lidar needs a key")
     flights = [trajectories.lander_flyover(scene, c) for c in landers]
     f = sensitivity.lander_design_member_fn(grid, spec)
     target = bvh
@@ -205,7 +218,8 @@ def run_designs_batched(scene, bvh, grid, truth, landers, spec, *, backend="auto
     batches = []
     mesh = parallel.local_mesh() if mesh is None else mesh
     host_calls = isinstance(target, EmbreeScene)
-    for frames, (idx, members) in _padded_members(flights, bucket).items():
+    for frames, (idx, members) in _padded_members(flights, bucket,
+                                                  key if spec.noisy else None).items():
         t0 = time.perf_counter()
         if sharded:
             # One design at a time per device: its carving walk already fills a CPU core.
@@ -227,9 +241,11 @@ def run_designs_batched(scene, bvh, grid, truth, landers, spec, *, backend="auto
 # ------------------------------------------------------------------ the rover per design
 
 
-def _rover_curve(scene, bvh, grid, truth, cfg, model, landing_xy):
+def _rover_curve(scene, bvh, grid, truth, cfg, model, landing_xy, key=None):
     """The informed plan from one lander model and its combined coverage-vs-path curve:
-    (plan, lengths (m + 1,), coverage (m + 1,)); the first entry is the lander alone."""
+    (plan, lengths (m + 1,), coverage (m + 1,)); the first entry is the lander alone.
+    key: the plan's views' key for a noisy rover lidar (`scenarios.informed_keys`'s "rover",
+    as case 3 of a run scans them)."""
 
     plan = views.plan_rover_views(model, grid, scene, landing_xy, cfg.planner,
                                      spec=cfg.rover_lidar, rover=cfg.rover, terrain=cfg.terrain)
@@ -242,7 +258,7 @@ def _rover_curve(scene, bvh, grid, truth, cfg, model, landing_xy):
     if m:
         _, pts, val = scenarios.scan_frames(bvh, plan.views, cfg.rover_lidar,
                                             frames_per_call=cfg.frames_per_call,
-                                            backend=cfg.backend)
+                                            backend=cfg.backend, key=key)
         wp = np.concatenate([np.asarray(plan.start, np.float64)[None, :2],
                              np.asarray(plan.waypoints, np.float64)[:, :2]])
         at_wp = np.concatenate([[0.0], np.cumsum(paths.path_length(wp[:-1], wp[1:], center,
@@ -296,9 +312,13 @@ def _compute(cfg, trade, todo, named, progress, write):
     t0 = time.perf_counter()
     scene, grid, gt, bvh = _scene_stage(cfg)
     landers = [named[i][1] for i in todo]
+    # the keys of a run of `cfg`: every design's lander scans with the run's lander key and
+    # its rover with the run's informed-rover key, so the preset design is case 1 and 3
+    keys = scenarios.stage_keys(runner.run_key(cfg))
+    k_rover = scenarios.informed_keys(keys.informed)["rover"]
     flights, models, covered, occupied, batches = run_designs_batched(
         scene, bvh, grid, gt, landers, cfg.lander_lidar, backend=cfg.backend,
-        bucket=trade.frame_bucket)
+        bucket=trade.frame_bucket, key=keys.lander)
     t_lander = time.perf_counter() - t0
     n_truth = max(int(np.asarray(gt).sum()), 1)
     landing = flights[0].landing_site[:2] if flights else None
@@ -309,7 +329,8 @@ def _compute(cfg, trade, todo, named, progress, write):
         bar = tqdm(total=len(todo), desc="rover plans", unit="design")
     for j, i in enumerate(todo):
         t1 = time.perf_counter()
-        plan, length, cov = _rover_curve(scene, bvh, grid, gt, cfg, models[j], landing)
+        plan, length, cov = _rover_curve(scene, bvh, grid, gt, cfg, models[j], landing,
+                                         key=k_rover)
         write(i, {
             "name": named[i][0], "knobs": _knobs(named[i][1]),
             "fuel": trajectories.lander_delta_v(named[i][1], isp_s=trade.isp_s),
