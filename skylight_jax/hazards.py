@@ -376,19 +376,34 @@ def _shift(x, t: int, axis: int):
 
 def _pass(xs, lo: int, hi: int, powers, axis: int):
     """One separable pass: ``{p: sum_{t=lo..hi} t^p xs[..., i + t, ...]}`` along `axis` (of
-    the last two), zero outside. The array is padded once and the shifts are static slices,
-    which XLA fuses into one loop (cheap to compile, O(cells x window))."""
+    the last two), zero outside. The array is padded once and the shifts are dynamic slices
+    in one `lax.fori_loop` over t, so the trace does not grow with the window (a Python loop
+    over t unrolled 2 k + 1 slices a pass, and k follows the footprint). The terms are added
+    in the order t = lo..hi, the t = 0 term skipped for p > 0, as the unrolled loop did: the
+    sums are its sums to the bit where every product t^p x is exact (|t| <= 2: the windows
+    of every preset); wider, XLA may fuse a product and its sum into one FMA in one form and
+    not the other (a last-bit difference). Offsets beyond the array add zeros and are left
+    out, so a window wider than the map costs no more than the map. O(cells x window)."""
     n = xs.shape[axis]
+    lo, hi = max(lo, 1 - n), min(hi, n - 1)
     pad = [(0, 0)] * xs.ndim
     pad[axis] = (max(0, -lo), max(0, hi))
     xp = jnp.pad(xs, pad)
-    out = {p: jnp.zeros_like(xs) for p in powers}
-    for t in range(lo, hi + 1):
-        sl = jax.lax.slice_in_dim(xp, t + max(0, -lo), t + max(0, -lo) + n, axis=axis)
-        for p in powers:
-            if p == 0 or t != 0:
-                out[p] = out[p] + (float(t) ** p) * sl
-    return out
+    powers = list(powers)
+
+    def add(t, out):
+        sl = jax.lax.dynamic_slice_in_dim(xp, t + max(0, -lo), n, axis=axis)
+        tf = t.astype(xs.dtype)
+        new = []
+        for p, acc in zip(powers, out, strict=True):
+            if p == 0:
+                new.append(acc + sl)
+            else:
+                new.append(jnp.where(t != 0, acc + jax.lax.integer_pow(tf, p) * sl, acc))
+        return tuple(new)
+
+    out = jax.lax.fori_loop(lo, hi + 1, add, tuple(jnp.zeros_like(xs) for _ in powers))
+    return dict(zip(powers, out, strict=True))
 
 
 def _window_sums(xs, xr: tuple[int, int], yr: tuple[int, int], moments) -> dict:
@@ -404,6 +419,40 @@ def _window_sums(xs, xr: tuple[int, int], yr: tuple[int, int], moments) -> dict:
         cols = _pass(rows[p], *yr, sorted({q for pp, q in moments if pp == p}), xs.ndim - 1)
         out.update({(p, q): cols[q] for q in cols})
     return out
+
+
+def _footprint_extremes(z, known, gx, gy, f: int):
+    """Extremes over the footprint window ``(2 f + 1)^2`` of each cell, known cells only:
+    (hi, lo) of the heights less the cell's plane ``gx u + gy v`` (u, v the cell offsets in
+    the window), (raw_hi, raw_lo) of the heights; -inf / +inf where the window holds no known
+    cell.
+
+    z: (nx, ny) float32 metres; known: (nx, ny) bool; gx, gy: (nx, ny) float32 metres per
+    cell. One `lax.fori_loop` over the offsets with dynamic slices of the padded arrays: the
+    detrending plane is the centre cell's, so this is no fixed-weight window reduction
+    (`lax.reduce_window`), and an unrolled Python loop traced (2 f + 1)^2 slices (40,401 for
+    a 100 m footprint on 0.5 m cells). Max and min are exact, so the result does not depend
+    on the order. O(cells x window^2).
+    """
+    f32 = jnp.float32
+    nx, ny = z.shape
+    w = 2 * f + 1
+    zp = jnp.pad(z, f)
+    kp = jnp.pad(known, f)
+
+    def visit(t, carry):
+        hi, lo, raw_hi, raw_lo = carry
+        a, b = t // w, t % w  # the offset (u, v) = (a - f, b - f)
+        zv = jax.lax.dynamic_slice(zp, (a, b), (nx, ny))
+        kv = jax.lax.dynamic_slice(kp, (a, b), (nx, ny))
+        r = zv - (gx * (a - f).astype(f32) + gy * (b - f).astype(f32))
+        return (jnp.where(kv, jnp.maximum(hi, r), hi), jnp.where(kv, jnp.minimum(lo, r), lo),
+                jnp.where(kv, jnp.maximum(raw_hi, zv), raw_hi),
+                jnp.where(kv, jnp.minimum(raw_lo, zv), raw_lo))
+
+    up = jnp.full(z.shape, -jnp.inf, f32)
+    down = jnp.full(z.shape, jnp.inf, f32)
+    return jax.lax.fori_loop(0, w * w, visit, (up, down, up, down))
 
 
 @functools.partial(jax.jit, static_argnames=("frame", "fit_k", "foot_k", "unknown_impassable"))
@@ -472,22 +521,7 @@ def hazard_map_jit(height, known, max_slope_deg, max_step_m, unknown_cost, quant
     gy = jnp.where(ny_ok > 0, sy / jnp.maximum(ny_ok, 1.0), b)
 
     # --- step: residual range over the footprint, never more than the raw range (module doc)
-    f = foot_k
-    nx, ny = z.shape
-    zp = jnp.pad(z, f)
-    kp = jnp.pad(known, f)
-    hi = jnp.full(z.shape, -jnp.inf, f32)
-    lo = jnp.full(z.shape, jnp.inf, f32)
-    raw_hi, raw_lo = hi, lo
-    for u in range(-f, f + 1):
-        for v in range(-f, f + 1):
-            zv = jax.lax.slice(zp, (f + u, f + v), (f + u + nx, f + v + ny))
-            kv = jax.lax.slice(kp, (f + u, f + v), (f + u + nx, f + v + ny))
-            r = zv - (gx * u + gy * v)
-            hi = jnp.where(kv, jnp.maximum(hi, r), hi)
-            lo = jnp.where(kv, jnp.minimum(lo, r), lo)
-            raw_hi = jnp.where(kv, jnp.maximum(raw_hi, zv), raw_hi)
-            raw_lo = jnp.where(kv, jnp.minimum(raw_lo, zv), raw_lo)
+    hi, lo, raw_hi, raw_lo = _footprint_extremes(z, known, gx, gy, foot_k)
     spread = jnp.minimum(hi - lo, raw_hi - raw_lo)
     step = jnp.where(hi >= lo, jnp.maximum(spread - quantization_m, 0.0), 0.0)
 

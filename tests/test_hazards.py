@@ -271,6 +271,102 @@ def test_host_wrapper_does_not_retrace_per_threshold():
     assert hazards.hazard_map_jit._cache_size() == before
 
 
+def _eqn_count(jaxpr) -> int:
+    """Equations of a jaxpr, those of its sub-jaxprs (jit, loop bodies) included."""
+    n = 0
+    for eqn in jaxpr.eqns:
+        n += 1
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, tuple | list) else (v,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    n += _eqn_count(inner)
+    return n
+
+
+def test_kernel_trace_does_not_grow_with_the_footprint():
+    """The footprint and slope-window loops are traced once, not unrolled: the same number of
+    equations for a 1 m footprint (3 x 3 cells) as for a 10 m one (21 x 21 cells)."""
+    frame = MapFrame(0.25, 0.25, CELL, 48, 48)
+    z, known = np.zeros(frame.shape, np.float32), np.ones(frame.shape, bool)
+    counts = []
+    for footprint in (1.0, 3.0, 10.0):
+        fit_k, foot_k = hazards.window_cells(TerrainConfig(footprint_m=footprint), CELL)
+        jaxpr = jax.make_jaxpr(functools.partial(
+            hazards.hazard_map_jit, frame=frame, fit_k=fit_k, foot_k=foot_k,
+            unknown_impassable=False))(z, known, 20.0, 0.25, 2.0, 0.0, jnp.zeros(2), 1.0)
+        counts.append(_eqn_count(jaxpr.jaxpr))
+    assert hazards.window_cells(TerrainConfig(footprint_m=10.0), CELL) == (10, 10)
+    assert len(set(counts)) == 1, counts
+
+
+# The kernel's loops as they were written before (Python loops unrolled into static slices):
+# the reference the fori_loop versions must reproduce.
+def _unrolled_pass(xs, lo, hi, powers, axis):
+    n = xs.shape[axis]
+    pad = [(0, 0)] * xs.ndim
+    pad[axis] = (max(0, -lo), max(0, hi))
+    xp = jnp.pad(xs, pad)
+    out = {p: jnp.zeros_like(xs) for p in powers}
+    for t in range(lo, hi + 1):
+        sl = jax.lax.slice_in_dim(xp, t + max(0, -lo), t + max(0, -lo) + n, axis=axis)
+        for p in powers:
+            if p == 0 or t != 0:
+                out[p] = out[p] + (float(t) ** p) * sl
+    return out
+
+
+def _unrolled_extremes(z, known, gx, gy, f):
+    nx, ny = z.shape
+    zp, kp = jnp.pad(z, f), jnp.pad(known, f)
+    hi = raw_hi = jnp.full(z.shape, -jnp.inf, jnp.float32)
+    lo = raw_lo = jnp.full(z.shape, jnp.inf, jnp.float32)
+    for u in range(-f, f + 1):
+        for v in range(-f, f + 1):
+            zv = jax.lax.slice(zp, (f + u, f + v), (f + u + nx, f + v + ny))
+            kv = jax.lax.slice(kp, (f + u, f + v), (f + u + nx, f + v + ny))
+            r = zv - (gx * u + gy * v)
+            hi, lo = jnp.where(kv, jnp.maximum(hi, r), hi), jnp.where(kv, jnp.minimum(lo, r), lo)
+            raw_hi = jnp.where(kv, jnp.maximum(raw_hi, zv), raw_hi)
+            raw_lo = jnp.where(kv, jnp.minimum(raw_lo, zv), raw_lo)
+    return hi, lo, raw_hi, raw_lo
+
+
+@pytest.mark.parametrize(("cell", "footprint", "exact"), [
+    (0.5, 1.0, True),  # paper, mission, polar: windows of 5 and 3 cells
+    (1.0, 1.0, True),  # quick, small: 3 and 3 cells
+    (0.5, 2.0, True),  # 5 and 5 cells
+    (0.5, 4.0, False),  # 9 and 9 cells: XLA may fuse the products t x into FMAs either way
+])
+def test_kernel_equals_the_unrolled_algorithm(cell, footprint, exact, monkeypatch):
+    """Every field of the map, on random DEMs with rocks and unknown cells, equals the map of
+    the same kernel with its loops unrolled as before, to the bit for the presets' windows."""
+    frame = MapFrame(-3.0, 1.5, cell, 34, 29)
+    rng = np.random.default_rng(int(10 * (cell + footprint)))
+    z = np.cumsum(rng.normal(0.0, 0.1, frame.shape), axis=0) + rng.normal(0.0, 0.05, frame.shape)
+    z += (rng.random(frame.shape) < 0.04) * rng.uniform(0.1, 0.5, frame.shape)
+    known = rng.random(frame.shape) > 0.15
+    fit_k, foot_k = hazards.window_cells(TerrainConfig(footprint_m=footprint), cell)
+    static = dict(frame=frame, fit_k=fit_k, foot_k=foot_k, unknown_impassable=False)
+    args = (np.float32(z), known, 20.0, 0.25, 2.0)
+    rest = (jnp.asarray([1.0, 4.0], jnp.float32), 2.0)
+    new = [hazards.hazard_map_jit(*args, q, *rest, **static) for q in (0.0, cell)]
+    monkeypatch.setattr(hazards, "_pass", _unrolled_pass)
+    monkeypatch.setattr(hazards, "_footprint_extremes", _unrolled_extremes)
+    # a new function object: a fresh trace with the unrolled loops, not the cached one
+    ref_kernel = jax.jit(lambda *a, **kw: hazards.hazard_map_jit.__wrapped__(*a, **kw),
+                         static_argnames=tuple(static))
+    ref = [ref_kernel(*args, q, *rest, **static) for q in (0.0, cell)]
+    for got, want in zip(new, ref, strict=True):
+        assert np.asarray(want.flags & FLAG_STEP).any() and np.isfinite(want.cost).any()
+        for name, x, y in zip(HazardMap._fields, got, want, strict=True):
+            x, y = np.asarray(x), np.asarray(y)
+            if exact:
+                assert x.tobytes() == y.tobytes(), name
+            elif name in ("height", "slope_deg", "step_m"):
+                np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-5, err_msg=name)
+
+
 def test_surface_from_model_hand_built():
     model = np.full((3, 2, 5), voxels.UNSEEN, np.uint8)
     model[0, 0, 1] = voxels.OCCUPIED
