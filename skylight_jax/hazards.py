@@ -90,7 +90,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from skylight_jax import voxels
-from skylight_jax.checks import choice, number
+from skylight_jax.checks import choice, number, range_text
 from skylight_jax.errors import ConfigError
 from skylight_jax.execution import host_only
 
@@ -103,6 +103,7 @@ __all__ = [
     "HazardMap",
     "MapFrame",
     "TerrainConfig",
+    "check_footprint",
     "hazard_map",
     "hazard_map_jit",
     "model_hazard_map",
@@ -127,8 +128,9 @@ SLOPE_WINDOW_MIN_M = 2.5
 class TerrainConfig:
     """How the rover judges terrain (issue 13; the paper's rover is a point on a plane).
 
-    footprint_m: side of the rover's square footprint, metres (assumption: 1.0 m, a small
-        rover; the step window covers it).
+    footprint_m: side of the rover's square footprint, metres > 0 (assumption: 1.0 m, a
+        small rover; the step window covers it); its window must fit the map
+        (`check_footprint`).
     max_slope_deg: steepest drivable slope, degrees, in (0, 90] (assumption: 20 deg, typical
         of planetary rovers).
     max_step_m: highest drivable step or rock, metres, > 0 (assumption: 0.25 m; the paper
@@ -184,7 +186,8 @@ class TerrainConfig:
         number(c, "panel_height_m", self.panel_height_m, 0.0, 10.0, lo_open=True,
                unit="metres")
         m = "metres"
-        fp = number(c, "footprint_m", self.footprint_m, 0.0, 100.0, lo_open=True, unit=m)
+        # No fixed upper bound: what bounds it is the map it runs on (`check_footprint`).
+        fp = number(c, "footprint_m", self.footprint_m, 0.0, lo_open=True, unit=m)
         number(c, "max_slope_deg", self.max_slope_deg, 0.0, 90.0, lo_open=True,
                unit="degrees")
         number(c, "max_step_m", self.max_step_m, 0.0, lo_open=True, unit=m)
@@ -192,7 +195,7 @@ class TerrainConfig:
         if self.slope_window_m is None:
             derived["slope_window_m"] = max(fp, SLOPE_WINDOW_MIN_M)
         else:
-            number(c, "slope_window_m", self.slope_window_m, 0.0, 100.0, lo_open=True, unit=m)
+            number(c, "slope_window_m", self.slope_window_m, 0.0, lo_open=True, unit=m)
         object.__setattr__(self, "_derived", derived)
         choice(c, "unknown", self.unknown, UNKNOWN_POLICIES)
         number(c, "unknown_cost", self.unknown_cost, 1.0, unit="(metres per metre)")
@@ -223,6 +226,27 @@ def window_cells(cfg: TerrainConfig, cell: float) -> tuple[int, int]:
     fit_k = max(1, math.floor((cfg.slope_window_m / cell - 1) / 2 + 0.5))
     foot_k = max(1, math.floor((cfg.footprint_m / cell - 1) / 2 + 0.5))
     return fit_k, foot_k
+
+
+def check_footprint(cfg: TerrainConfig, nx: int, ny: int, cell: float) -> None:
+    """Refuses a footprint whose window (`window_cells`, at least 3 cells) does not fit a map
+    of nx x ny cells of `cell` metres: one-line ConfigError naming terrain.footprint_m and
+    the footprints that fit. The host wrappers call it with the map's frame, the experiment
+    config with its target area, so a run is refused before it starts."""
+    _, foot_k = window_cells(cfg, cell)
+    n = min(int(nx), int(ny))
+    if 2 * foot_k + 1 <= n:
+        return
+    where = (f"the footprint window, rounded to an odd number of {cell:g} m cells, must fit "
+             f"the map's {nx} x {ny} cells")
+    k_max = (n - 1) // 2
+    if k_max < 1:
+        raise ConfigError(f"terrain.footprint_m: no footprint fits ({where}; the window is at "
+                          f"least 3 cells), got {cfg.footprint_m!r}")
+    # window_cells gives k <= k_max exactly for footprints below (2 k_max + 2) cells
+    allowed = range_text(0.0, (2 * k_max + 2) * cell, lo_open=True, hi_open=True)
+    raise ConfigError(f"terrain.footprint_m must be {allowed} metres ({where}), "
+                      f"got {cfg.footprint_m!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -605,6 +629,7 @@ def hazard_map(height, known, frame: MapFrame, cfg: TerrainConfig, *, keepout_ce
                           f"non-finite of {int(known.sum())}")
     center, radius = _check_keepout(name, keepout_center, keepout_radius)
     q = number(name, "quantization_m", quantization_m, 0.0, unit="metres")
+    check_footprint(cfg, frame.nx, frame.ny, frame.cell)
     fit_k, foot_k = window_cells(cfg, frame.cell)
     hm = hazard_map_jit(height.astype(np.float32), known, np.float32(cfg.max_slope_deg),
                         np.float32(cfg.max_step_m), np.float32(cfg.unknown_cost),

@@ -14,7 +14,8 @@ import os
 
 from skylight_jax import config as _config
 from skylight_jax.checks import choice, number
-from skylight_jax.hazards import TerrainConfig
+from skylight_jax.grid import VoxelGrid
+from skylight_jax.hazards import TerrainConfig, check_footprint
 from skylight_jax.illumination import ShadowConfig
 from skylight_jax.missions import LanderConfig, NaiveRoverConfig
 from skylight_jax.planning import PlannerConfig
@@ -66,6 +67,11 @@ class ExperimentConfig:
         number(c, "frames_per_call", self.frames_per_call, 1, integer=True)
         number(c, "seed", self.seed, 0, integer=True)
         self.scenario  # noqa: B018 -- validates the combination (rover footprint, ...)
+        # The rover's hazard maps hold at least the target area's voxel columns
+        # (`truth.default_grid`, `driving.rover_frame`): its footprint window must fit them.
+        half, v = self.scene.target_size / 2, self.voxel_size
+        nx, ny = VoxelGrid.covering((-half, -half, 0.0), (half, half, v), v).shape[:2]
+        check_footprint(self.terrain, nx, ny, v)
 
     @property
     def scenario(self):

@@ -50,6 +50,22 @@ def test_bad_values_one_line_exit_2(args, needle, tmp_path, capsys):
     assert not out.exists()
 
 
+def test_footprint_wider_than_the_target_refused_before_any_work(tmp_path, capsys,
+                                                                monkeypatch):
+    """The small preset's target is 60 one-metre voxels: a 60 m footprint's 61-cell window
+    does not fit its hazard maps, refused with the range that fits before anything runs."""
+    from skylight_jax import experiment
+
+    monkeypatch.setattr(experiment, "run", lambda *a, **k: pytest.fail("the run started"))
+    out = tmp_path / "run"
+    code = cli.main(["run", *_sets("terrain.footprint_m=60"), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1, err
+    assert "terrain.footprint_m must be in (0, 60) metres" in err and "60 x 60 cells" in err
+    assert not out.exists()
+
+
 def test_config_file_errors(tmp_path, capsys):
     bad = tmp_path / "c.toml"
     bad.write_text("[planner]\nspacing = 3\n")

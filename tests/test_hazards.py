@@ -367,6 +367,20 @@ def test_kernel_equals_the_unrolled_algorithm(cell, footprint, exact, monkeypatc
                 np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-5, err_msg=name)
 
 
+def test_a_footprint_wider_than_the_map_is_refused():
+    """The footprint window (rounded to odd cells) must fit the map: 40 cells of 0.5 m hold
+    windows of up to 39 cells, footprints below 20 m."""
+    z = _rough_scene_map(2) * 0.1
+    _map(z, cfg=TerrainConfig(footprint_m=19.9))
+    with pytest.raises(ConfigError, match=r"^terrain\.footprint_m must be in \(0, 20\) metres "
+                       r"\(.*40 x 40 cells\), got 20\.0$"):
+        _map(z, cfg=TerrainConfig(footprint_m=20.0))
+    tiny = MapFrame(0.0, 0.0, 1.0, 2, 9)
+    with pytest.raises(ConfigError, match="terrain.footprint_m: no footprint fits"):
+        hazards.hazard_map(np.zeros(tiny.shape), np.ones(tiny.shape, bool), tiny, CFG,
+                           keepout_center=FAR, keepout_radius=1.0)
+
+
 def test_surface_from_model_hand_built():
     model = np.full((3, 2, 5), voxels.UNSEEN, np.uint8)
     model[0, 0, 1] = voxels.OCCUPIED
