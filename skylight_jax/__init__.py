@@ -10,7 +10,7 @@ and degrees at the config edge (fields named ``*_deg``).
 
 __version__ = "0.1.0"
 
-from skylight_jax import (  # modules; render.render and render.sun_direction draw images
+from skylight_jax import (  # modules; render.render draws images (illumination's suns)
     accuracy,
     driving,
     export,

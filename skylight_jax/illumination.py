@@ -11,8 +11,8 @@ Sun geometry
 ------------
 `sun_direction(azimuth_deg, elevation_deg)`: the unit vector toward the sun, azimuth measured
 from north (y) clockwise (toward east, x), elevation above the horizon; the sun must be above
-the horizon. The vector itself comes from `render.sun_direction` (one formula in the package),
-whose azimuth is counter-clockwise from east: ``render_azimuth = 90 - azimuth``.
+the horizon. It is the package's one sun convention: the rendered figures (`render.render`
+takes this vector) and the shadow maps use it alike.
 
 `sun_track(latitude_deg, n)`: the sun over one synodic month at a site (module doc of the
 function gives the model: uniform hour angle, sinusoidal declination within the 1.54 deg
@@ -89,7 +89,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax import execution, raycast, render, voxels
+from skylight_jax import execution, raycast, voxels
 from skylight_jax.checks import choice, number
 from skylight_jax.errors import ConfigError
 from skylight_jax.grid import VoxelGrid
@@ -149,10 +149,11 @@ def sun_direction(azimuth_deg, elevation_deg) -> np.ndarray:
 
     azimuth_deg: () or (m,) float, degrees clockwise from north (0 north, 90 east); finite.
     elevation_deg: () or (m,) float, degrees above the horizon, in (0, 90].
-    Returns (3,) float32 for scalars, (m, 3) float32 for arrays (broadcast together). The
-    vector is `render.sun_direction`'s (azimuth there counter-clockwise from east, so
-    ``90 - azimuth_deg``). Raises ConfigError (one line naming the field) for a sun on or
-    below the horizon, NaN or inf.
+    Returns (3,) float32 for scalars, (m, 3) float32 for arrays (broadcast together):
+    ``(cos el sin az, cos el cos az, sin el)``, evaluated as ``(cos el cos a, cos el sin a,
+    sin el)`` with ``a = 90 - az`` (the angle from east, counter-clockwise) in float64.
+    Raises ConfigError (one line naming the field) for a sun on or below the horizon, NaN or
+    inf.
     """
     az = _angles("sun_direction.azimuth_deg", azimuth_deg)
     el = _angles("sun_direction.elevation_deg", elevation_deg)
@@ -166,8 +167,10 @@ def sun_direction(azimuth_deg, elevation_deg) -> np.ndarray:
                           f"above the horizon), got {int(bad.sum())} value(s) outside, e.g. "
                           f"{float(first)!r}")
     az, el = np.broadcast_arrays(az, el)
-    flat = [render.sun_direction(float(90.0 - a), float(e))
-            for a, e in zip(az.reshape(-1), el.reshape(-1), strict=True)]
+    flat = []
+    for az_deg, el_deg in zip(az.reshape(-1), el.reshape(-1), strict=True):
+        a, e = math.radians(float(90.0 - az_deg)), math.radians(float(el_deg))
+        flat.append([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
     out = np.asarray(flat, np.float32).reshape(az.shape + (3,))
     return out
 

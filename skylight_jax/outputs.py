@@ -60,7 +60,8 @@ def _write_models(mdir: pathlib.Path, art: dict[str, Any]) -> None:
 def write_figures(results, fdir) -> list[pathlib.Path]:
     """Every figure of the run directory (paper Figs. 3, 5-8 and the coverage curves)."""
     from skylight_jax import plots
-    from skylight_jax.render import render, sun_direction
+    from skylight_jax.illumination import sun_direction
+    from skylight_jax.render import render
 
     fdir = pathlib.Path(fdir)
     art, cfg, s = results.artifacts, results.config, results.summary
@@ -110,7 +111,7 @@ def write_figures(results, fdir) -> list[pathlib.Path]:
     # so the far wall is lit down to where the near rim's shadow falls.
     from skylight_jax.sensors import LANDER_CAMERA, ROVER_CAMERA, make_pose
 
-    bvh, sun = art["bvh"], sun_direction(20.0, 25.0)
+    bvh, sun = art["bvh"], sun_direction(70.0, 25.0)  # azimuth clockwise from north
     r_edge = scene.pit_radius + cfg.rover.keepout_width_m
     z_edge = float(scene.terrain_height(np.array([[r_edge, 0.0]]))[0]) + cfg.rover.mast_height_m
     pose = make_pose([r_edge, 0.0, z_edge], 180.0, -12.0)

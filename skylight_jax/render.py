@@ -3,12 +3,11 @@
 One primary ray per pixel (the `sensors.ray_directions` bundle of the camera), then one shadow
 ray from each lit hit toward the sun. The sky and fully shadowed surfaces are black, as on the
 airless Moon, unless an ambient term is asked for. Either ray-casting backend gives the same
-image.
+image. The sun is a vector; `illumination.sun_direction` makes it from an azimuth (clockwise
+from north) and an elevation, the package's one convention.
 """
 
 from __future__ import annotations
-
-import math
 
 import jax
 import jax.numpy as jnp
@@ -16,21 +15,7 @@ import numpy as np
 
 from skylight_jax import raycast, sensors
 
-__all__ = ["render", "sun_direction"]
-
-
-def sun_direction(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
-    """Unit vector (3,) float32 pointing from the surface toward the sun.
-
-    azimuth_deg: counter-clockwise from east (x), degrees; elevation_deg: above the horizon,
-    degrees, in [-90, 90].
-    """
-    if not (isinstance(elevation_deg, int | float) and -90 <= elevation_deg <= 90):
-        raise ValueError(f"sun_direction.elevation_deg must be in [-90, 90], got {elevation_deg!r}")
-    if not (isinstance(azimuth_deg, int | float) and math.isfinite(azimuth_deg)):
-        raise ValueError(f"sun_direction.azimuth_deg must be a finite number, got {azimuth_deg!r}")
-    a, e = math.radians(azimuth_deg), math.radians(elevation_deg)
-    return np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)], np.float32)
+__all__ = ["render"]
 
 
 @jax.jit
@@ -63,7 +48,8 @@ def render(
     """A Lambertian image with hard shadows, (rows, cols) float32 in [0, 1].
 
     bvh: `raycast.Bvh` of the scene. pose: one `sensors.Pose`. spec: a `CameraSpec` (or
-    `LidarSpec`). sun_dir: (3,) vector toward the sun (normalized here; see `sun_direction`).
+    `LidarSpec`). sun_dir: (3,) vector toward the sun (normalized here;
+    `illumination.sun_direction`).
     normals: optional (n_faces, 3) per-face normals (default: the BVH's face normals).
     resolution: overrides spec.resolution for quick figures (same field of view).
     ambient: brightness in [0, 1) of shadowed surfaces (0: black shadows, as on the Moon).

@@ -1,12 +1,13 @@
 """Lambertian renders with hard shadows against an analytic scene."""
 
 import math
+import sys
 
 import numpy as np
 import pytest
 import trimesh
 
-from skylight_jax import raycast, render, sensors
+from skylight_jax import illumination, raycast, render, sensors
 
 CAM = sensors.CameraSpec(fov_deg=60.0, resolution=24)
 
@@ -48,7 +49,7 @@ def test_shadow_of_a_plate_under_a_zenith_sun(scene):
 
 def test_lambert_term_and_ambient(scene):
     elev = 30.0
-    sun = render.sun_direction(180.0, elev)  # from the west, low: plate shadow falls east
+    sun = illumination.sun_direction(270.0, elev)  # from the west, low: plate shadow falls east
     np.testing.assert_allclose(np.linalg.norm(sun), 1.0, atol=1e-6)
     pose = sensors.make_pose([-20.0, 10.0, 10.0], 0.0, -90.0)  # far from the plate's shadow
     img = render.render(scene, pose, CAM, sun, backend="jax")
@@ -64,7 +65,7 @@ def test_lambert_term_and_ambient(scene):
 
 def test_backends_agree_and_resolution_override(scene):
     pose = sensors.make_pose([-10.0, 0.0, 5.0], 0.0, -20.0)
-    sun = render.sun_direction(150.0, 40.0)
+    sun = illumination.sun_direction(300.0, 40.0)
     a = render.render(scene, pose, CAM, sun, backend="jax")
     b = render.render(scene, pose, CAM, sun, backend="embree")
     assert np.mean(np.abs(a - b) < 1e-5) > 0.99
@@ -85,5 +86,32 @@ def test_bad_render_arguments(scene):
         render.render(scene, pose, CAM, [0.0, 0.0, 1.0], normals=np.zeros((3, 3)))
     with pytest.raises(ValueError, match="spec"):
         render.render(scene, pose, "camera", [0.0, 0.0, 1.0])
-    with pytest.raises(ValueError, match="elevation_deg"):
-        render.sun_direction(0.0, 95.0)
+
+
+def test_one_sun_direction_in_the_package():
+    """The package has one sun convention (illumination's: azimuth clockwise from north), so
+    no module offers a sun_direction of its own."""
+    import skylight_jax  # noqa: F401 -- loads the package's modules
+
+    owners = {name: mod.sun_direction for name, mod in list(sys.modules.items())
+              if name.startswith("skylight_jax") and hasattr(mod, "sun_direction")}
+    assert "skylight_jax.illumination" in owners
+    assert all(f is illumination.sun_direction for f in owners.values()), sorted(owners)
+
+
+@pytest.mark.parametrize(("azimuth", "facing"), [(90.0, 1.0), (270.0, -1.0), (0.0, 0.0)])
+def test_render_lights_by_the_astronomical_azimuth(azimuth, facing):
+    """A plane tilted 30 deg toward the east (x), seen from above: lit by a 40 deg sun from
+    the east (azimuth 90, clockwise from north), the west (270) or the north (0), its
+    Lambert term is n . s of the illumination convention: sin 70, sin 10, cos 30 sin 40."""
+    tilt, elev = math.radians(30.0), 40.0
+    x = np.array([-30.0, 30.0])
+    v = np.array([[x[0], -30, -x[0] * math.tan(tilt)], [x[1], -30, -x[1] * math.tan(tilt)],
+                  [x[1], 30, -x[1] * math.tan(tilt)], [x[0], 30, -x[0] * math.tan(tilt)]])
+    bvh = raycast.build_bvh(v, np.array([[0, 1, 2], [0, 2, 3]]))
+    sun = illumination.sun_direction(azimuth, elev)
+    img = render.render(bvh, sensors.make_pose([0.0, 0.0, 10.0], 0.0, -90.0), CAM, sun,
+                        backend="jax")
+    e = math.radians(elev)
+    want = (facing * math.sin(tilt) * math.cos(e) + math.cos(tilt) * math.sin(e))
+    np.testing.assert_allclose(img, want, atol=1e-5)
