@@ -12,8 +12,9 @@ from skylight_jax.core import config as _config
 from skylight_jax.core import files
 from skylight_jax.experiment import plots
 from skylight_jax.experiment.evaluation import PAPER
-from skylight_jax.sensing.render import render, sun_direction
+from skylight_jax.sensing.render import render
 from skylight_jax.sensing.sensors import LANDER_CAMERA, ROVER_CAMERA, make_pose
+from skylight_jax.terrain.illumination import sun_direction
 from skylight_jax.voxels import export
 from skylight_jax.voxels.traversal import OCCUPIED
 
@@ -110,7 +111,7 @@ def write_figures(results, fdir) -> list[pathlib.Path]:
     # 25 deg up in the east-north-east, behind the rover (which looks west across the pit),
     # so the far wall is lit down to where the near rim's shadow falls.
 
-    bvh, sun = art["bvh"], sun_direction(20.0, 25.0)
+    bvh, sun = art["bvh"], sun_direction(70.0, 25.0)  # azimuth clockwise from north
     r_edge = scene.pit_radius + cfg.rover.keepout_width_m
     z_edge = float(scene.terrain_height(np.array([[r_edge, 0.0]]))[0]) + cfg.rover.mast_height_m
     pose = make_pose([r_edge, 0.0, z_edge], 180.0, -12.0)

@@ -21,8 +21,9 @@ from skylight_jax.missions.trajectories import LanderConfig, NaiveRoverConfig
 from skylight_jax.planning.config import PlannerConfig
 from skylight_jax.scene.generate import SceneConfig
 from skylight_jax.sensing.sensors import LANDER_LIDAR, ROVER_LIDAR, LidarSpec
-from skylight_jax.terrain.hazards import TerrainConfig
+from skylight_jax.terrain.hazards import TerrainConfig, check_footprint
 from skylight_jax.terrain.illumination import ShadowConfig
+from skylight_jax.voxels.grid import VoxelGrid
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,6 +69,11 @@ class ExperimentConfig:
         number(c, "frames_per_call", self.frames_per_call, 1, integer=True)
         number(c, "seed", self.seed, 0, SEED_MAX, integer=True)
         self.scenario  # noqa: B018 -- validates the combination (rover footprint, ...)
+        # The rover's hazard maps hold at least the target area's voxel columns
+        # (`truth.default_grid`, `driving.rover_frame`): its footprint window must fit them.
+        half, v = self.scene.target_size / 2, self.voxel_size
+        nx, ny = VoxelGrid.covering((-half, -half, 0.0), (half, half, v), v).shape[:2]
+        check_footprint(self.terrain, nx, ny, v)
 
     @property
     def scenario(self):
