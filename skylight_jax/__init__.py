@@ -10,6 +10,13 @@ and degrees at the config edge (fields named ``*_deg``).
 
 __version__ = "0.1.0"
 
+# First, before anything imports JAX: in the skylight-jax command this takes over SIGINT and
+# SIGTERM, so that a Ctrl-C during the imports ends the run too (interrupts.py; a no-op in
+# every other program).
+from skylight_jax import interrupts  # noqa: F401
+
+# isort: split
+
 from skylight_jax import (  # modules; render.render and render.sun_direction draw images
     accuracy,
     driving,

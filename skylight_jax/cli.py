@@ -8,7 +8,8 @@ Exit status:
   0    done.
   2    a user error (`errors.ConfigError`: an unknown key, a bad value, a refused or
        unwritable output location, a bad option): one line on stderr, nothing written.
-  130  interrupted by SIGINT (Ctrl-C); 143 by SIGTERM. No partial output is left.
+  130  interrupted by SIGINT (Ctrl-C); 143 by SIGTERM, at any moment (imports and XLA's
+       work included; `interrupts`). No partial output is left.
   141  stdout was closed early (``skylight-jax keys | head -3``): quietly, the status of a
        program stopped by SIGPIPE, so a pipeline under ``set -o pipefail`` sees the cut.
   1    anything else: a bug, shown with its traceback.
@@ -23,17 +24,15 @@ import json
 import os
 import pathlib
 import re
-import signal
 import sys
-import threading
 import time
 
 import numpy as np
 
-from skylight_jax import config, experiment, io, missions, outputs, presets, sweeps
+from skylight_jax import config, experiment, interrupts, io, missions, outputs, presets, sweeps
 from skylight_jax.errors import ConfigError, OutputExistsError, one_line
+from skylight_jax.interrupts import PROG
 
-PROG = "skylight-jax"
 _PRESET_HELP = " | ".join(presets.PRESETS)
 
 
@@ -464,27 +463,6 @@ def sensitivity_cli(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=T
 # ------------------------------------------------------------------ entry points
 
 
-class _Terminated(KeyboardInterrupt):
-    """SIGTERM, raised like Ctrl-C so that every cleanup (staging directories) runs."""
-
-
-@contextlib.contextmanager
-def _sigterm_as_interrupt():
-    if threading.current_thread() is not threading.main_thread() or not hasattr(
-            signal, "SIGTERM"):
-        yield
-        return
-
-    def on_term(signum, frame):
-        raise _Terminated
-
-    old = signal.signal(signal.SIGTERM, on_term)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, signal.SIG_DFL if old is None else old)
-
-
 def _say(text: str) -> None:
     with contextlib.suppress(OSError, ValueError):
         print(f"{PROG}: {text}", file=sys.stderr)
@@ -500,6 +478,7 @@ def _discard_stdout() -> None:
 
 def _main(argv) -> int:
     args = _parser().parse_args(argv)
+    interrupts.progress_line = not getattr(args, "quiet", True)
     code = {"keys": _keys, "run": _run, "sweep": _sweep, "sensitivity": _sensitivity,
             "trade": _trade}[args.command](args)
     sys.stdout.flush()  # a closed pipe shows here, where it is handled, not at exit
@@ -509,24 +488,28 @@ def _main(argv) -> int:
 def main(argv=None) -> int:
     """Console entry point; returns the exit status (see the module docstring)."""
     argv = normalize_argv(list(sys.argv[1:] if argv is None else argv))
-    with _sigterm_as_interrupt():
-        try:
-            from skylight_jax import parallel
+    # SIGINT / SIGTERM end the process from a watcher thread (cleaned up, exit 130 / 143);
+    # the skylight-jax command installed it before importing JAX, an in-process call here.
+    installed = interrupts.install()
+    try:
+        from skylight_jax import parallel
 
-            parallel.use_host_cores()  # every CPU core a JAX device (carving, sweeps)
-            return _main(argv)
-        except ConfigError as e:
-            _say(f"error: {one_line(e)}")
-            return 2
-        except KeyboardInterrupt as e:
-            sig = "SIGTERM" if isinstance(e, _Terminated) else "SIGINT"
-            _say(f"interrupted ({sig}); no partial output was left")
-            return 143 if isinstance(e, _Terminated) else 130
-        except BrokenPipeError:
-            _discard_stdout()
-            return 141
-        except SystemExit as e:  # --help
-            return e.code if isinstance(e.code, int) else 0
+        parallel.use_host_cores()  # every CPU core a JAX device (carving, sweeps)
+        return _main(argv)
+    except ConfigError as e:
+        _say(f"error: {one_line(e)}")
+        return 2
+    except KeyboardInterrupt:  # not from a signal (those never raise); e.g. interrupt_main
+        _say("interrupted; no partial output was left")
+        return 130
+    except BrokenPipeError:
+        _discard_stdout()
+        return 141
+    except SystemExit as e:  # --help
+        return e.code if isinstance(e.code, int) else 0
+    finally:
+        if installed:
+            interrupts.uninstall()
 
 
 def script_main(param: str, default_values: str, default_out: str, argv=None) -> int:

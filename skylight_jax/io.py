@@ -10,6 +10,11 @@ version). ``overwrite`` replaces only such a directory, of the same kind, with i
 complete; anything else (a user's directory, a file, the current directory or one of its
 parents, the home directory, ``/``) is refused with `OutputExistsError` and left untouched.
 Files are written with mode 0644 and directories 0755, less the umask.
+
+Every change this module makes to the file system holds `interrupts.write_lock`, and the
+staging directories (with the parents they created) are registered with
+`interrupts.remove_on_interrupt`: the CLI's interrupt handler takes the lock, so no file is
+half-written and nothing new appears, removes them and exits.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from skylight_jax import interrupts
 from skylight_jax.errors import ConfigError, OutputExistsError, one_line
 
 MARKER = ".skylight-jax-run"
@@ -75,24 +81,26 @@ def atomic_path(path: str | os.PathLike, suffix: str = ".tmp"):
     there gets `file_mode` and is renamed onto `path` (on failure it is removed).
 
     For writers that need a file name (np.savez, a C library); `write_atomic` uses it too.
+    Creates the missing parent directories. The whole block holds `interrupts.write_lock`.
     """
     path = pathlib.Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
-    os.close(fd)
-    try:
-        yield tmp
-        os.chmod(tmp, file_mode())  # mkstemp makes 0600; outputs are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    with interrupts.write_lock:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+        os.close(fd)
+        try:
+            yield tmp
+            os.chmod(tmp, file_mode())  # mkstemp makes 0600; outputs are meant to be shared
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            raise
 
 
 def write_atomic(path: str | os.PathLike, data: bytes | str) -> pathlib.Path:
     """Writes a file through a temporary sibling and `os.replace`, so readers never see half;
     creates the missing parent directories."""
-    pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp, open(tmp, "wb" if isinstance(data, bytes) else "w") as f:
         f.write(data)
         f.flush()
@@ -312,23 +320,31 @@ def staged_dir(out: str | os.PathLike, overwrite: bool = False, kind: str = "run
     out = check_output_dir(out, overwrite, kind)
     created: list[pathlib.Path] = []
     stage = None
+    tokens: list[int] = []
     try:
-        with _interrupts_deferred():
+        with _interrupts_deferred(), interrupts.write_lock:
             try:
                 created = _make_parents(out.parent)
+                tokens.append(interrupts.remove_on_interrupt(*created, tree=False))
                 stage = pathlib.Path(tempfile.mkdtemp(dir=out.parent,
                                                       prefix=f".{out.name}.staging-"))
+                tokens.append(interrupts.remove_on_interrupt(stage, tree=True))
                 os.chmod(stage, dir_mode())
             except OSError as e:
                 raise _cannot_write(text, e, _nearest_existing(out.parent)) from None
         yield stage
         write_marker(stage, kind)
-        with _interrupts_deferred():
+        with _interrupts_deferred(), interrupts.write_lock:
             _commit(stage, out, overwrite, kind)
+            for token in tokens:  # `out` is complete: an interrupt from now on keeps it
+                interrupts.forget(token)
     except BaseException:
-        if stage is not None:
-            shutil.rmtree(stage, ignore_errors=True)
-        _remove_dirs(created)
+        with interrupts.write_lock:
+            if stage is not None:
+                shutil.rmtree(stage, ignore_errors=True)
+            _remove_dirs(created)
+            for token in tokens:
+                interrupts.forget(token)
         raise
 
 
@@ -343,10 +359,11 @@ def open_dir(out: str | os.PathLike, kind: str) -> tuple[pathlib.Path, bool]:
     path = check_output_dir(out, overwrite=True, kind=kind)
     resumed = path.is_dir() and not _is_empty_dir(path)
     created: list[pathlib.Path] = []
-    try:
-        created = _make_parents(path)
-        write_marker(path, kind)  # (re)written: also proves the directory is writable
-    except OSError as e:
-        _remove_dirs(created)
-        raise _cannot_write(text, e, _nearest_existing(path.parent)) from None
+    with interrupts.write_lock:
+        try:
+            created = _make_parents(path)
+            write_marker(path, kind)  # (re)written: also proves the directory is writable
+        except OSError as e:
+            _remove_dirs(created)
+            raise _cannot_write(text, e, _nearest_existing(path.parent)) from None
     return path, resumed

@@ -47,7 +47,6 @@ def _write_models(mdir: pathlib.Path, art: dict[str, Any]) -> None:
     from skylight_jax import export
 
     grid = art["grid"]
-    mdir.mkdir(parents=True, exist_ok=True)
     for name in ("lander", "rover", "combined"):
         model = np.asarray(art[name].model)
         export.save_model_npz(mdir / f"{name}.npz", model, grid, scenario=name)

@@ -5,11 +5,14 @@ Each refusal runs ``python -m skylight_jax.cli`` on the default (quick) preset: 
 refused only after the work, it would take minutes instead of the seconds asserted here.
 """
 
+import contextlib
 import os
+import re
 import signal
 import stat
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -169,6 +172,88 @@ def test_sigterm_leaves_nothing_behind(tmp_path):
     assert err.strip().splitlines() == [
         "skylight-jax: interrupted (SIGTERM); no partial output was left"]
     assert os.listdir(tmp_path) == []
+
+
+def _wait_for_library(proc, name, deadline):
+    """Until the process has loaded a shared library whose path holds `name` (Linux: its
+    memory map names it): the imports have got that far."""
+    maps = f"/proc/{proc.pid}/maps"
+    while True:
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, f"{name} was never loaded"
+        with contextlib.suppress(OSError), open(maps) as f:
+            if name in f.read():
+                return
+        time.sleep(0.01)
+
+
+INTERRUPTS = [  # (moment, signal, a library loaded by then, or what the progress bar shows)
+    ("import", signal.SIGINT, "lib:jaxlib"),  # JAX's extension is being initialised
+    # JAX is imported (its gc callback installed), scipy and trimesh are being imported
+    ("startup", signal.SIGINT, "lib:/scipy/"),
+    ("compile", signal.SIGINT, "lander]"),  # the first kernels compile in the lander stage
+    ("mid-run", signal.SIGINT, "rover]"),  # Embree's casting threads and XLA at work
+    ("mid-run", signal.SIGTERM, "rover]"),
+]
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads /proc/<pid>/maps")
+@pytest.mark.parametrize("moment,sig,marker", INTERRUPTS,
+                         ids=[f"{m}-{s.name}" for m, s, _ in INTERRUPTS])
+def test_interrupt_at_any_moment_exits_at_once_and_leaves_nothing(tmp_path, moment, sig,
+                                                                  marker):
+    """Issue 20, item 9.1: Ctrl-C while JAX is imported was swallowed by JAX's gc callback
+    (the run went on and exited 0), and mid-run it sometimes crashed (SIGSEGV) in teardown.
+    Every moment: exit 130 (SIGTERM 143), one line on stderr besides the progress bar, and
+    neither the run directory nor the parent directory the run created is left."""
+    args = ["run", "--preset", "small", "--out", "runs/r"]
+    for s in [*TINY, "figures=false", "exports=false"]:
+        args += ["--set", s]
+    if marker.startswith("lib:"):
+        args.append("--quiet")
+    proc = subprocess.Popen([sys.executable, "-m", "skylight_jax.cli", *args], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    err = bytearray()
+    reader = threading.Thread(target=lambda: [err.extend(b) for b in iter(
+        lambda: os.read(proc.stderr.fileno(), 4096), b"")], daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 240
+    try:
+        if marker.startswith("lib:"):
+            _wait_for_library(proc, marker[4:], deadline)
+        else:
+            while marker.encode() not in err:
+                assert proc.poll() is None, (proc.returncode, err.decode()[-3000:])
+                assert time.monotonic() < deadline, f"{marker!r} never shown"
+                time.sleep(0.05)
+        proc.send_signal(sig)
+        proc.wait(timeout=120)  # a swallowed interrupt would run on to the end (exit 0)
+    finally:
+        proc.kill()
+        proc.wait()
+    reader.join(timeout=10)
+    text = err.decode()
+    assert proc.returncode == {signal.SIGINT: 130, signal.SIGTERM: 143}[sig], text[-3000:]
+    lines = [ln for ln in re.split(r"[\r\n]+", text) if ln.strip()
+             and not re.match(r"experiment: +\d+%\|", ln)]  # the progress bar's frames
+    assert lines == [f"skylight-jax: interrupted ({sig.name}); no partial output was left"], \
+        text[-3000:]
+    assert os.listdir(tmp_path) == []
+
+
+def test_in_process_main_gives_the_signals_back(capsys):
+    """`cli.main` called in a process that is not the command (a test, an experiment script)
+    installs the interrupt watcher for the call only: the handlers and the wakeup fd are the
+    caller's again afterwards."""
+    from skylight_jax import cli, interrupts
+
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    assert not interrupts.installed()
+    assert cli.main(["keys", "--preset", "small"]) == 0
+    assert not interrupts.installed()
+    assert {s: signal.getsignal(s) for s in before} == before
+    assert signal.set_wakeup_fd(-1) == -1  # none was left set
+    assert "planner.grid_spacing_m" in capsys.readouterr().out
 
 
 def test_real_run_files_0644_marked_and_only_ours_replaced(tmp_path):
