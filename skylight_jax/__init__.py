@@ -8,6 +8,13 @@ Frame: x east, y north, z up, metres, the pit centre at x = y = 0. Angles are ra
 and degrees at the config edge (fields named ``*_deg``).
 """
 
+# First, before anything imports JAX: in the skylight-jax command this takes over SIGINT and
+# SIGTERM, so that a Ctrl-C during the imports ends the run too (core/interrupts.py; a no-op
+# in every other program).
+from skylight_jax.core import interrupts  # noqa: F401
+
+# isort: split
+
 from skylight_jax.core.version import __version__  # noqa: F401 (the public version)
 from skylight_jax.experiment.outputs import write_run
 from skylight_jax.experiment.presets import ExperimentConfig, preset

@@ -8,7 +8,8 @@ Exit status:
   0    done.
   2    a user error (`errors.ConfigError`: an unknown key, a bad value, a refused or
        unwritable output location, a bad option): one line on stderr, nothing written.
-  130  interrupted by SIGINT (Ctrl-C); 143 by SIGTERM. No partial output is left.
+  130  interrupted by SIGINT (Ctrl-C); 143 by SIGTERM, at any moment (imports and XLA's
+       work included; `interrupts`). No partial output is left.
   141  stdout was closed early (``skylight-jax keys | head -3``): quietly, the status of a
        program stopped by SIGPIPE, so a pipeline under ``set -o pipefail`` sees the cut.
   1    anything else: a bug, shown with its traceback.
@@ -23,21 +24,19 @@ import json
 import os
 import pathlib
 import re
-import signal
 import sys
-import threading
 import time
 
 import jax
 import numpy as np
 
-from skylight_jax.core import config, files, parallel
+from skylight_jax.core import config, files, interrupts, parallel
 from skylight_jax.core.errors import ConfigError, OutputExistsError, one_line
+from skylight_jax.core.interrupts import PROG
 from skylight_jax.experiment import outputs, plots, presets, resources, runner
 from skylight_jax.missions import trajectories
 from skylight_jax.studies import sensitivity, trade
 
-PROG = "skylight-jax"
 _PRESET_HELP = " | ".join(presets.PRESETS)
 
 
@@ -461,27 +460,6 @@ def sensitivity_cli(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=T
 # ------------------------------------------------------------------ entry points
 
 
-class _Terminated(KeyboardInterrupt):
-    """SIGTERM, raised like Ctrl-C so that every cleanup (staging directories) runs."""
-
-
-@contextlib.contextmanager
-def _sigterm_as_interrupt():
-    if threading.current_thread() is not threading.main_thread() or not hasattr(
-            signal, "SIGTERM"):
-        yield
-        return
-
-    def on_term(signum, frame):
-        raise _Terminated
-
-    old = signal.signal(signal.SIGTERM, on_term)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, signal.SIG_DFL if old is None else old)
-
-
 def _say(text: str) -> None:
     with contextlib.suppress(OSError, ValueError):
         print(f"{PROG}: {text}", file=sys.stderr)
@@ -497,6 +475,7 @@ def _discard_stdout() -> None:
 
 def _main(argv) -> int:
     args = _parser().parse_args(argv)
+    interrupts.progress_line = not getattr(args, "quiet", True)
     code = {"keys": _keys, "run": _run, "sweep": _sweep, "sensitivity": _sensitivity,
             "trade": _trade}[args.command](args)
     sys.stdout.flush()  # a closed pipe shows here, where it is handled, not at exit
@@ -506,22 +485,26 @@ def _main(argv) -> int:
 def main(argv=None) -> int:
     """Console entry point; returns the exit status (see the module docstring)."""
     argv = normalize_argv(list(sys.argv[1:] if argv is None else argv))
-    with _sigterm_as_interrupt():
-        try:
-            parallel.use_host_cores()  # every CPU core a JAX device (carving, sweeps)
-            return _main(argv)
-        except ConfigError as e:
-            _say(f"error: {one_line(e)}")
-            return 2
-        except KeyboardInterrupt as e:
-            sig = "SIGTERM" if isinstance(e, _Terminated) else "SIGINT"
-            _say(f"interrupted ({sig}); no partial output was left")
-            return 143 if isinstance(e, _Terminated) else 130
-        except BrokenPipeError:
-            _discard_stdout()
-            return 141
-        except SystemExit as e:  # --help
-            return e.code if isinstance(e.code, int) else 0
+    # SIGINT / SIGTERM end the process from a watcher thread (cleaned up, exit 130 / 143);
+    # the skylight-jax command installed it before importing JAX, an in-process call here.
+    installed = interrupts.install()
+    try:
+        parallel.use_host_cores()  # every CPU core a JAX device (carving, sweeps)
+        return _main(argv)
+    except ConfigError as e:
+        _say(f"error: {one_line(e)}")
+        return 2
+    except KeyboardInterrupt:  # not from a signal (those never raise); e.g. interrupt_main
+        _say("interrupted; no partial output was left")
+        return 130
+    except BrokenPipeError:
+        _discard_stdout()
+        return 141
+    except SystemExit as e:  # --help
+        return e.code if isinstance(e.code, int) else 0
+    finally:
+        if installed:
+            interrupts.uninstall()
 
 
 def script_main(param: str, default_values: str, default_out: str, argv=None) -> int:

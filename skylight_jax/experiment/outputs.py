@@ -51,7 +51,6 @@ def write_run(results, out=None, *, overwrite: bool = False, stage=None) -> path
 def _write_models(mdir: pathlib.Path, art: dict[str, Any]) -> None:
 
     grid = art["grid"]
-    mdir.mkdir(parents=True, exist_ok=True)
     for name in ("lander", "rover", "combined"):
         model = np.asarray(art[name].model)
         export.save_model_npz(mdir / f"{name}.npz", model, grid, scenario=name)
