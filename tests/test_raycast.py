@@ -402,7 +402,7 @@ def test_embree_scene_in_jitted_vmapped_trace(zoo, rays, monkeypatch, vmap_metho
     shifts = jnp.array([[0.0, 0.0, 0.0], [0.3, -0.2, 0.0], [0.0, 0.0, 1.0]], jnp.float32)
 
     def member(shift, r):
-        return caster.trace(scene, jnp.asarray(o) + shift, jnp.asarray(d), r)
+        return caster.trace(scene, jnp.asarray(o) + shift, jnp.asarray(d), r, chunk_size=64)
 
     got = jax.jit(jax.vmap(member))(shifts, jnp.array([np.inf, 30.0, 12.0]))
     assert len(calls) == (3 if vmap_method == "sequential" else 1)

@@ -487,7 +487,7 @@ def trace(
     directions,
     max_range=jnp.inf,
     *,
-    chunk_size: int = 4096,
+    chunk_size: int,
     steps_per_refill: int = 8,
 ) -> RayHits:
     """The jittable form of `cast_rays`: no host checks, jit- and vmap-friendly.
@@ -496,10 +496,12 @@ def trace(
         (Embree through a host callback: for programs that run on the CPU; the rays of every
         vmapped member go to Embree in one call).
     origins, directions: (n, 3) float32 (t in units of ``|direction|``); max_range: metres,
-    a scalar or (n,) array, may be traced. chunk_size (static): lanes of the kernel's
-    refilled pool. steps_per_refill (static): traversal steps between refills (a finished
-    lane idles for at most this many steps). Results do not depend on either, nor on the
-    scene's backend beyond the tolerance `cast_rays` documents.
+    a scalar or (n,) array, may be traced. chunk_size (static, required: the kernel knows
+    nothing of the machine; `default_chunk_size()` gives the execution policy's): lanes of
+    the kernel's refilled pool (unused by an `EmbreeScene`). steps_per_refill (static):
+    traversal steps between refills (a finished lane idles for at most this many steps).
+    Results do not depend on either, nor on the scene's backend beyond the tolerance
+    `cast_rays` documents.
     """
     origins = jnp.asarray(origins, jnp.float32)
     directions = jnp.asarray(directions, jnp.float32)
