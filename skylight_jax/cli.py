@@ -361,14 +361,20 @@ def outer_sweep(grid: dict[str, list], out, *, preset: str = "quick", config_fil
 
 def _sweep_table(rows) -> str:
     keys = list(rows[0][0])
-    head = keys + ["lander cov %", "rover cov %", "combined cov %", "naive path m",
-                   "informed path m", "wall s", "status"]
+    # points with LIDAR noise carry precision (tolerance 0) and F-score beside coverage
+    noisy = any("precision" in res["scenarios"]["combined"] for _, res, _ in rows)
+    head = keys + ["lander cov %", "rover cov %", "combined cov %"] + (
+        ["combined precision %", "combined F %"] if noisy else []) + [
+        "naive path m", "informed path m", "wall s", "status"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for assign, res, status in rows:
         sc = res["scenarios"]
+        extra = [f"{100 * sc['combined'][m]:.1f}" if m in sc["combined"] else "-"
+                 for m in ("precision", "f_score")] if noisy else []
         vals = [assign[k] for k in keys] + [
             f"{100 * sc['lander']['coverage']:.1f}", f"{100 * sc['rover']['coverage']:.1f}",
-            f"{100 * sc['combined']['coverage']:.1f}", f"{sc['rover']['path_length_m']:.0f}",
+            f"{100 * sc['combined']['coverage']:.1f}", *extra,
+            f"{sc['rover']['path_length_m']:.0f}",
             f"{sc['combined']['path_length_m']:.0f}",
             f"{res['timings_s'].get('total', float('nan')):.1f}", status]
         lines.append("| " + " | ".join(vals) + " |")
@@ -428,7 +434,7 @@ def sensitivity_cli(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=T
         wall = time.perf_counter() - t0
         keys = list(grid)
         head = keys + ["seeds", "lander cov %", "rover cov %", "combined cov %",
-                       "combined false-occ %"]
+                       "combined false-occ %", "combined precision %", "combined F %"]
         lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         summary = []
         for i, assign in enumerate(points):
@@ -440,8 +446,14 @@ def sensitivity_cli(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=T
             lines.append("| " + " | ".join([assign[k] for k in keys] + [str(seeds)] + [
                 f"{100 * row[m]:.1f}" for m in ("lander_coverage", "rover_coverage",
                                                 "combined_coverage",
-                                                "combined_false_occupied")]) + " |")
+                                                "combined_false_occupied",
+                                                "combined_precision", "combined_f_score")])
+                + " |")
         table = "\n".join(lines)
+        table += ("\n\nfalse-occ: OCCUPIED voxels farther than one voxel from the truth; "
+                  "precision: OCCUPIED voxels that are truth voxels (tolerance 0); F: the "
+                  "harmonic mean of coverage and precision. Range noise smears returns into "
+                  "the truth's neighbours: coverage can rise with it, precision and F fall.")
         table += (f"\n\n{len(seed_col)} members in one vmapped call over "
                   f"{len(jax.devices())} device(s): {wall:.1f} s")
         io.write_json(stage / "sensitivity.json", {
@@ -454,9 +466,11 @@ def sensitivity_cli(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=T
         order = np.argsort(xs)
         plots.sweep_plot([xs[i] for i in order], {
             m.replace("_", " "): [summary[i][m] for i in order]
-            for m in ("lander_coverage", "rover_coverage", "combined_coverage")},
-            stage / "figures" / "sensitivity.png", xlabel=xk,
-            title=f"Coverage against {xk} (vmapped batch of {len(seed_col)})")
+            for m in ("lander_coverage", "rover_coverage", "combined_coverage",
+                      "combined_precision", "combined_f_score")},
+            stage / "figures" / "sensitivity.png", xlabel=xk, ylabel="%",
+            title=f"Coverage, precision (tolerance 0) and F-score against {xk} (vmapped "
+                  f"batch of {len(seed_col)})")
     return table
 
 

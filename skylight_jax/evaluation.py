@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from skylight_jax import missions
-from skylight_jax.voxels import OCCUPIED
+from skylight_jax.voxels import OCCUPIED, f_score, precision
 
 # Paper section 5 (Results) and section 6: coverage fractions and rover path lengths.
 PAPER = {
@@ -65,6 +65,10 @@ def evaluate(scene, grid, truth, cfg, lander, rover, informed, *, oracle=None) -
         scen[key] = {"coverage": res.coverage, "coverage_by_region": res.coverage_by_region,
                      "occupied_voxels": int(occupied.sum()),
                      "frames": int(np.shape(res.poses.pan)[0])}
+        if cfg.noisy:  # coverage alone rises as noise smears returns into the truth's
+            # neighbours; precision at tolerance 0 counts those voxels as wrong
+            p = precision(res.model, truth, tolerance=0)
+            scen[key].update(precision=p, f_score=float(f_score(res.coverage, p)))
         if key != "lander":
             scen[key]["path_length_m"] = res.path_length_m
     terrain, paths_out = _terrain_record(scene, grid, cfg, rover, informed)
@@ -289,6 +293,16 @@ def results_table(summary: dict) -> str:
             + (f"{paper['path_length_m']:.0f} | {ours['path_length_m']:.0f} |" if has_path
                else "- | - |")
             + (f" {_pct(ours.get('of_oracle'))} |" if oracle else ""))
+    if "precision" in sc["lander"]:
+        lines += ["", "LIDAR noise is on: coverage counts every truth voxel holding a return, "
+                  "so returns smeared into a true voxel's neighbours raise it. Precision: the "
+                  "share of OCCUPIED voxels that are truth voxels (tolerance 0); F-score: the "
+                  "harmonic mean of the two.", "",
+                  "| scenario | coverage | precision (tolerance 0) | F-score |",
+                  "|---|---|---|---|"]
+        for label, key, _ in rows:
+            lines.append(f"| {label} | {_pct(sc[key]['coverage'])} | "
+                         f"{_pct(sc[key]['precision'])} | {_pct(sc[key]['f_score'])} |")
     if oracle:
         reg = oracle["coverage_by_region"]
         lines += ["", f"Achievable bound (lander + all {oracle['n_views']} candidate views at "

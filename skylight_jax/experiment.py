@@ -168,8 +168,7 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
     estimate = resources.check(cfg)
     t_start = time.perf_counter()
     scfg = cfg.scenario
-    noisy = cfg.lander_lidar.noisy or cfg.rover_lidar.noisy
-    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), 3) if noisy else (None,) * 3
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), 3) if cfg.noisy else (None,) * 3
     st = _Stages(STAGES, progress)
     try:
         scene = st("scene", make_scene, cfg.scene)

@@ -68,6 +68,12 @@ class ExperimentConfig:
         self.scenario  # noqa: B018 -- validates the combination (rover footprint, ...)
 
     @property
+    def noisy(self) -> bool:
+        """Whether a LIDAR has range noise or dropout (then `seed` draws it, and the results
+        report precision and F-score beside coverage)."""
+        return self.lander_lidar.noisy or self.rover_lidar.noisy
+
+    @property
     def scenario(self):
         """The `scenarios.ScenarioConfig` of this experiment."""
         from skylight_jax.scenarios import ScenarioConfig

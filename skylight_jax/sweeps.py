@@ -374,9 +374,13 @@ def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=Tr
       sharded batch calls back for its members) or 'auto' (Embree on the CPU when embreex is
       installed); None takes the run's ``config.backend``. Same results within the ray
       casting tolerance (`raycast.cast_rays`).
-    Returns dict of (b,) numpy arrays: ``<case>_coverage`` and ``<case>_false_occupied``
-    (float64 fractions) and ``<case>_occupied`` (voxel counts), case in lander, rover,
-    combined.
+    Returns dict of (b,) numpy arrays, case in lander, rover, combined: ``<case>_coverage``,
+    ``<case>_false_occupied`` (OCCUPIED voxels farther than one voxel from the truth),
+    ``<case>_precision`` (OCCUPIED voxels that are truth voxels: tolerance 0, 1.0 for none),
+    ``<case>_f_score`` (`voxels.f_score` of coverage and that precision), all float64
+    fractions, and ``<case>_occupied`` (voxel counts). Range noise smears returns into the
+    truth's neighbours: coverage can rise with it while the false-occupied share stays 0;
+    the precision and the F-score show the cost.
     """
     from skylight_jax import parallel, raycast, voxels
 
@@ -400,5 +404,10 @@ def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=Tr
         out[f"{name}_coverage"] = c["covered"] / max(n_truth, 1)
         out[f"{name}_false_occupied"] = voxels.false_occupied_share(c["false_occupied"],
                                                                     c["occupied"])
+        # tolerance 0: an OCCUPIED voxel that is not a truth voxel is wrong
+        out[f"{name}_precision"] = 1.0 - voxels.false_occupied_share(
+            c["occupied"] - c["covered"], c["occupied"])
+        out[f"{name}_f_score"] = voxels.f_score(out[f"{name}_coverage"],
+                                                out[f"{name}_precision"])
         out[f"{name}_occupied"] = c["occupied"]
     return out

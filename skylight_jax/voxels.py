@@ -129,6 +129,7 @@ __all__ = [
     "false_occupied_counts",
     "false_occupied_share",
     "false_occupied_rate",
+    "f_score",
 ]
 
 UNSEEN = 0
@@ -1198,6 +1199,18 @@ def precision(model, truth, tolerance: int = 1) -> float:
     voxel. Returns a Python float in [0, 1]. Host wrapper."""
     _host_only("precision", "false_occupied_counts", model, truth)
     return 1.0 - false_occupied_rate(model, truth, tolerance)
+
+
+def f_score(coverage, precision):
+    """The F-score of a model: the harmonic mean ``2 c p / (c + p)`` of its coverage (recall
+    of the truth voxels) and its precision, 0.0 where both are 0. Use the precision at
+    tolerance 0: under range noise, returns smeared into the truth's neighbours raise the
+    coverage and pass a 1-voxel tolerance, but not tolerance 0. Numpy, elementwise over
+    batches; returns float64 (a numpy scalar for scalars)."""
+    c = np.asarray(coverage, np.float64)
+    p = np.asarray(precision, np.float64)
+    s = c + p
+    return np.where(s > 0, 2.0 * c * p / np.where(s > 0, s, 1.0), 0.0)
 
 
 # --------------------------------------------------------------------------------------------

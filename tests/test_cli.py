@@ -165,6 +165,11 @@ def test_sensitivity_command_writes_a_marked_directory(tmp_path, capsys):
     assert io.written_kind(out) == "sensitivity"
     summary = io.read_json(out / "sensitivity.json")["summary"]
     assert [row["range_std"] for row in summary] == [0.0, 0.2]
+    # issue 20, item 9.3: precision at tolerance 0 and the F-score beside coverage
+    assert "| combined precision % | combined F % |" in (out / "table.md").read_text()
+    clean, noisy = summary
+    assert noisy["combined_precision"] < clean["combined_precision"]
+    assert noisy["combined_f_score"] < clean["combined_f_score"]
     assert cli.main(args) == 2  # exists: refused before the base run
     assert "--overwrite" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["sens"]

@@ -167,3 +167,42 @@ def test_oracle_mode_and_budget_fields(tiny_results, tiny_run_dir):
     assert curve["open"]["coverage"][-1] == pytest.approx(sc["combined"]["coverage"])
     assert "of the bound" in (tiny_run_dir / "table.md").read_text()
     assert (tiny_run_dir / "figures" / "budget.png").stat().st_size > 5000
+
+
+def test_noise_adds_precision_and_f_score_beside_coverage(tiny_results):
+    """Issue 20, item 9.3: with LIDAR noise on, every scenario's record gets the precision at
+    tolerance 0 (OCCUPIED voxels that are truth voxels) and the F-score, and the table shows
+    them beside coverage; a noise-free run's record and table are as before."""
+    import dataclasses
+
+    from skylight_jax import evaluation, voxels
+
+    art, cfg = tiny_results.artifacts, tiny_results.config
+    assert not cfg.noisy
+    for name in ("lander", "rover", "combined"):
+        assert not {"precision", "f_score"} & set(tiny_results.scenarios[name])
+    assert "precision" not in tiny_results.table_markdown()
+
+    truth = art["truth"]
+    # the lander's model one voxel off in x: what a 1-voxel tolerance does not see
+    shifted = np.roll(np.asarray(art["lander"].model), 1, axis=0)
+    lander = art["lander"]._replace(model=shifted, coverage=voxels.coverage(shifted, truth))
+    noisy = dataclasses.replace(cfg, rover_lidar=dataclasses.replace(cfg.rover_lidar,
+                                                                     range_noise_std=0.2))
+    assert noisy.noisy
+    ev = evaluation.evaluate(art["scene"], art["grid"], truth, noisy, lander, art["rover"],
+                             art["combined"], oracle=art["oracle"])
+    sc = ev["scenarios"]
+    for name, res in (("lander", lander), ("rover", art["rover"]),
+                      ("combined", art["combined"])):
+        occ = np.asarray(res.model) == voxels.OCCUPIED
+        assert sc[name]["precision"] == pytest.approx((occ & truth).sum() / occ.sum())
+        c, p = sc[name]["coverage"], sc[name]["precision"]
+        assert sc[name]["f_score"] == pytest.approx(2 * c * p / (c + p))
+    assert sc["lander"]["precision"] < sc["combined"]["precision"] - 0.05
+    assert sc["combined"]["coverage"] == tiny_results.scenarios["combined"]["coverage"]
+    table = evaluation.results_table({**tiny_results.summary, "scenarios": sc})
+    assert "| scenario | coverage | precision (tolerance 0) | F-score |" in table
+    assert (f"| 1. lander only | {100 * sc['lander']['coverage']:.1f}% | "
+            f"{100 * sc['lander']['precision']:.1f}% | {100 * sc['lander']['f_score']:.1f}% |"
+            ) in table

@@ -72,8 +72,12 @@ def test_readme_block_runs(lineno, source, monkeypatch):
     namespace = {"__name__": "__readme__"}
     code = compile(source, f"README.md:{lineno}", "exec")
     exec(code, namespace)
-    # What the sensitivity snippet's comment promises: one value per member.
+    # What the sensitivity snippet's comment promises: one value per member, for every key
+    # it names (coverage, and precision beside it).
     out, params = namespace.get("out"), namespace.get("params")
     if isinstance(out, dict) and "combined_coverage" in out and isinstance(params, dict):
         n = len(next(iter(params.values())))
-        assert out["combined_coverage"].shape == (n,)
+        promised = re.findall(r'"(\w+)": \(', source)
+        assert "combined_coverage" in promised and "combined_precision" in promised
+        for key in promised:
+            assert out[key].shape == (n,), key

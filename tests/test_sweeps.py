@@ -95,3 +95,33 @@ def test_moving_sensor_members_cast_with_embree_as_with_jax(tiny_results):
         else:
             np.testing.assert_allclose(emb[k], jx[k], atol=2e-3)
     assert np.all(emb["combined_coverage"] > 0.1)
+
+
+def test_precision_and_f_score_show_what_range_noise_costs(tiny_results):
+    """Issue 20, item 9.3: range noise smears returns into the truth's neighbours, so the
+    coverage rises with it and the false-occupied share (1-voxel tolerance) stays 0; the
+    precision at tolerance 0 and the F-score fall."""
+    from skylight_jax import voxels
+
+    out = sweeps.sensitivity(tiny_results, sweeps.batch_params(2, range_std=[0.0, 0.3]))
+    truth = tiny_results.artifacts["truth"]
+    n_truth = int(truth.sum())
+    for name in ("lander", "rover", "combined"):
+        cov, prec, f = (out[f"{name}_{m}"] for m in ("coverage", "precision", "f_score"))
+        occupied = out[f"{name}_occupied"]
+        # precision is the share of OCCUPIED voxels that are truth voxels (exact counts)
+        np.testing.assert_allclose(prec * occupied, cov * n_truth, atol=1e-6)
+        np.testing.assert_allclose(f, 2 * cov * prec / (cov + prec))
+        # the noise-free member bins the run's own returns: the run model's precision
+        model = np.asarray(tiny_results.artifacts[name].model) == voxels.OCCUPIED
+        assert prec[0] == pytest.approx((model & truth).sum() / model.sum())
+        assert prec[1] < prec[0] - 0.05 and f[1] < f[0]
+    assert out["combined_coverage"][1] > out["combined_coverage"][0]  # what misled
+    assert out["combined_false_occupied"][1] == 0.0
+
+
+def test_f_score():
+    from skylight_jax import voxels
+
+    np.testing.assert_allclose(voxels.f_score([0.0, 1.0, 0.5, 0.0], [0.0, 1.0, 1.0, 1.0]),
+                               [0.0, 1.0, 2 / 3, 0.0])
