@@ -179,3 +179,21 @@ def test_keys_lists_every_key(capsys):
     assert cli.main(["keys", "--preset", "paper"]) == 0
     text = capsys.readouterr().out
     assert "planner.grid_spacing_m = 5.0" in text and "scene.pit_radius = 30.0" in text
+
+
+def test_sweep_table_shows_precision_only_for_noisy_points():
+    """A sweep over range noise gets precision (tolerance 0) and F-score columns beside
+    coverage (issue 20, item 9.3); a noise-free sweep's table keeps its columns."""
+    def row(value, noisy):
+        case = {"coverage": 0.75, "path_length_m": 300.0}
+        combined = {**case, **({"precision": 0.8, "f_score": 0.774} if noisy else {})}
+        return ({"rover_lidar.range_noise_std": value},
+                {"scenarios": {"lander": case, "rover": case, "combined": combined},
+                 "timings_s": {"total": 1.0}}, "ran")
+
+    clean = cli._sweep_table([row("0", False)])
+    assert "precision" not in clean
+    table = cli._sweep_table([row("0", False), row("0.2", True)])
+    head, _, first, second = table.splitlines()
+    assert "| combined cov % | combined precision % | combined F % |" in head
+    assert "| 75.0 | - | - |" in first and "| 75.0 | 80.0 | 77.4 |" in second
