@@ -181,6 +181,11 @@ def test_sensitivity_command_writes_a_marked_directory(tmp_path, capsys):
     assert files.written_kind(out) == "sensitivity"
     summary = files.read_json(out / "sensitivity.json")["summary"]
     assert [row["range_std"] for row in summary] == [0.0, 0.2]
+    # issue 20, item 9.3: precision at tolerance 0 and the F-score beside coverage
+    assert "| combined precision % | combined F % |" in (out / "table.md").read_text()
+    clean, noisy = summary
+    assert noisy["combined_precision"] < clean["combined_precision"]
+    assert noisy["combined_f_score"] < clean["combined_f_score"]
     assert cli.main(args) == 2  # exists: refused before the base run
     assert "--overwrite" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["sens"]
@@ -249,3 +254,21 @@ def test_noisy_closed_loop_and_executed_plans_run(tmp_path, capsys):
     assert sc["rover"]["executed"] and sc["combined"]["executed"]
     assert 0 < sc["combined"]["predicted_coverage"] <= 1
     assert sc["oracle"]["coverage"] > sc["lander"]["coverage"]
+
+
+def test_sweep_table_shows_precision_only_for_noisy_points():
+    """A sweep over range noise gets precision (tolerance 0) and F-score columns beside
+    coverage (issue 20, item 9.3); a noise-free sweep's table keeps its columns."""
+    def row(value, noisy):
+        case = {"coverage": 0.75, "path_length_m": 300.0}
+        combined = {**case, **({"precision": 0.8, "f_score": 0.774} if noisy else {})}
+        return ({"rover_lidar.range_noise_std": value},
+                {"scenarios": {"lander": case, "rover": case, "combined": combined},
+                 "timings_s": {"total": 1.0}}, "ran")
+
+    clean = cli._sweep_table([row("0", False)])
+    assert "precision" not in clean
+    table = cli._sweep_table([row("0", False), row("0.2", True)])
+    head, _, first, second = table.splitlines()
+    assert "| combined cov % | combined precision % | combined F % |" in head
+    assert "| 75.0 | - | - |" in first and "| 75.0 | 80.0 | 77.4 |" in second
