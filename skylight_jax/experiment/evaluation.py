@@ -54,10 +54,27 @@ def coverage_curve(grid, truth, points, valid, frame_of_ray, lengths):
 
 def evaluate(scene, grid, truth, cfg, lander, rover, informed, *, oracle=None) -> dict:
     """The results table's numbers, coverage curves and the plan record (JSON-ready)."""
-
     radius = paths.keepout_radius(scene.pit_radius, cfg.rover.keepout_width_m)
     center = np.asarray(scene.pit_center, np.float64)
     landing = lander.mission["lander"].landing_site
+    terrain, paths_out = _terrain_record(scene, grid, cfg, rover, informed)
+    scen = _scenario_numbers(truth, cfg, lander, rover, informed, terrain)
+    if oracle is not None:
+        scen["oracle"] = {k: v for k, v in oracle.items()
+                          if k not in ("view_truth_ids", "lander_truth_ids")}
+        for key in ("lander", "rover", "combined"):
+            scen[key]["of_oracle"] = scen[key]["coverage"] / max(oracle["coverage"], 1e-12)
+    curves = _coverage_curves(grid, truth, cfg, rover, informed, landing, center, radius)
+    if oracle is not None:
+        curves["budget"] = _budget_curves(truth, cfg, informed.plan, oracle, curves)
+    return {"scenarios": scen, "curves": curves, "plan": _plan_record(informed),
+            "paths": paths_out}
+
+
+def _scenario_numbers(truth, cfg, lander, rover, informed, terrain) -> dict:
+    """Per scenario: coverage (by region), OCCUPIED voxels, frames, path length; precision
+    and F-score when noise is on; the rovers' terrain record; the lander's delta-v; the
+    informed plan's counts."""
     scen = {}
     for key, res in (("lander", lander), ("rover", rover), ("combined", informed)):
         occupied = np.asarray(res.model) == OCCUPIED
@@ -70,7 +87,6 @@ def evaluate(scene, grid, truth, cfg, lander, rover, informed, *, oracle=None) -
             scen[key].update(precision=p, f_score=float(f_score(res.coverage, p)))
         if key != "lander":
             scen[key]["path_length_m"] = res.path_length_m
-    terrain, paths_out = _terrain_record(scene, grid, cfg, rover, informed)
     for key in ("rover", "combined"):
         scen[key].update(terrain[key])
     fuel = trajectories.lander_delta_v(cfg.lander)
@@ -78,44 +94,54 @@ def evaluate(scene, grid, truth, cfg, lander, rover, informed, *, oracle=None) -
     scen["lander"]["fuel"] = fuel
     scen["combined"]["rover_frames"] = int(np.sum(informed.source == 1))
     scen["combined"]["waypoints"] = int(len(informed.plan.waypoints))
-    if oracle is not None:
-        scen["oracle"] = {k: v for k, v in oracle.items()
-                          if k not in ("view_truth_ids", "lander_truth_ids")}
-        for key in ("lander", "rover", "combined"):
-            scen[key]["of_oracle"] = scen[key]["coverage"] / max(oracle["coverage"], 1e-12)
+    return scen
+
+
+def _coverage_curves(grid, truth, cfg, rover, informed, landing, center, radius) -> dict:
+    """Coverage against metres driven, per frame, for the naive and informed rovers."""
     curves = {}
-    if rover.scans is not None and informed.scans is not None:
-        n_r = cfg.rover_lidar.n_rays
-        rpos = np.asarray(rover.poses.position)
-        o, p, v = rover.scans
-        lengths, cov = coverage_curve(grid, truth, p, v, np.arange(len(v)) // n_r,
-                                      _view_distances(rover, landing, rpos, center, radius))
-        curves["naive"] = {"length_m": lengths, "coverage": cov}
-        ipos = np.asarray(informed.plan.views.position).reshape(-1, 3)
-        o, p, v = informed.scans
-        n_lander_rays = int(np.sum(informed.source == 0)) * cfg.lander_lidar.n_rays
-        frame = np.concatenate([np.full(n_lander_rays, -1),
-                                np.arange(len(v) - n_lander_rays) // n_r])
-        lengths, cov = coverage_curve(grid, truth, p, v, frame,
-                                      _view_distances(informed, landing, ipos, center, radius))
-        curves["informed"] = {"length_m": lengths, "coverage": cov}
+    if rover.scans is None or informed.scans is None:
+        return curves
+    n_r = cfg.rover_lidar.n_rays
+    rpos = np.asarray(rover.poses.position)
+    _, p, v = rover.scans
+    lengths, cov = coverage_curve(grid, truth, p, v, np.arange(len(v)) // n_r,
+                                  _view_distances(rover, landing, rpos, center, radius))
+    curves["naive"] = {"length_m": lengths, "coverage": cov}
+    ipos = np.asarray(informed.plan.views.position).reshape(-1, 3)
+    _, p, v = informed.scans
+    n_lander_rays = int(np.sum(informed.source == 0)) * cfg.lander_lidar.n_rays
+    frame = np.concatenate([np.full(n_lander_rays, -1),
+                            np.arange(len(v) - n_lander_rays) // n_r])
+    lengths, cov = coverage_curve(grid, truth, p, v, frame,
+                                  _view_distances(informed, landing, ipos, center, radius))
+    curves["informed"] = {"length_m": lengths, "coverage": cov}
+    return curves
+
+
+def _budget_curves(truth, cfg, plan, oracle, curves) -> dict:
+    """Coverage against the route budget: the naive rover's curve, and the open (and closed)
+    greedy sequences' from the bound's per-view returns (`budget_curve`)."""
+    n_truth = int(np.asarray(truth, bool).sum())
+    budget = {}
+    if "naive" in curves:
+        budget["naive"] = {"budget_m": curves["naive"]["length_m"],
+                           "coverage": curves["naive"]["coverage"]}
+    seqs = {plan.mode: plan.records}
+    if plan.open_records is not None:
+        seqs["open"] = plan.open_records
+    for name in ("open", "closed"):
+        if name in seqs:
+            b, c = budget_curve(seqs[name], oracle, n_truth, cfg.planner.n_views,
+                                cfg.planner.views)
+            budget[name] = {"budget_m": b, "coverage": c}
+    return budget
+
+
+def _plan_record(informed) -> dict:
+    """The results.json record of the informed plan."""
     plan = informed.plan
-    if oracle is not None:
-        n_truth = int(np.asarray(truth, bool).sum())
-        budget = {}
-        if "naive" in curves:
-            budget["naive"] = {"budget_m": curves["naive"]["length_m"],
-                               "coverage": curves["naive"]["coverage"]}
-        seqs = {plan.mode: plan.records}
-        if plan.open_records is not None:
-            seqs["open"] = plan.open_records
-        for name in ("open", "closed"):
-            if name in seqs:
-                b, c = budget_curve(seqs[name], oracle, n_truth, cfg.planner.n_views,
-                                    cfg.planner.views)
-                budget[name] = {"budget_m": b, "coverage": c}
-        curves["budget"] = budget
-    plan_summary = {
+    out = {
         "waypoints": np.asarray(plan.waypoints).tolist(),
         "views": int(np.shape(plan.views.pan)[0]),
         "candidates": int(len(plan.candidates)), "candidate_views": int(plan.n_candidate_views),
@@ -133,9 +159,9 @@ def evaluate(scene, grid, truth, cfg, lander, rover, informed, *, oracle=None) -
             "predicted_seen_voxels": int(np.sum(plan.open_records["gain"]))},
     }
     if plan.terrain is not None:
-        plan_summary["terrain"] = {"candidates_dropped": plan.terrain["dropped"],
-                                   "candidates_snapped": plan.terrain["snapped"]}
-    return {"scenarios": scen, "curves": curves, "plan": plan_summary, "paths": paths_out}
+        out["terrain"] = {"candidates_dropped": plan.terrain["dropped"],
+                          "candidates_snapped": plan.terrain["snapped"]}
+    return out
 
 
 def budget_curve(records: dict, oracle: dict, n_truth: int, n_views: int,
