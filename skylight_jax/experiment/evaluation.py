@@ -288,14 +288,40 @@ def _shadow_lines(sh) -> list[str]:
 
 
 def results_table(summary: dict) -> str:
-    """The three-scenario table, ours beside the paper's (markdown)."""
+    """The three-scenario table, ours beside the paper's (markdown), then one paragraph per
+    extra record the run has (noise, bound, fuel, budget, terrain, tour, shadows)."""
     sc = summary["scenarios"]
-    meta = summary.get("meta", {})
+    plan = summary.get("plan") or {}
     rows = [
         ("1. lander only", "lander", False),
         ("2. rover only (naive path)", "rover", True),
         ("3. lander + informed rover", "combined", True),
     ]
+    if plan.get("mode", "open") != "open":
+        rows[2] = (f"3. lander + informed rover ({plan['mode']}-loop)", "combined", True)
+    lines = _main_table(summary, rows)
+    if "precision" in sc["lander"]:
+        lines += _noise_lines(sc, rows)
+    lines += _bound_fuel_budget_lines(sc, plan)
+    lines += _terrain_lines(sc, lines)
+    tour = sc["combined"].get("tour") or {}
+    if tour.get("optimized_m") is not None:
+        ref = tour.get("reference_m")
+        lines += ["", f"Informed tour: nearest neighbour {tour['nn_m']:.0f} m, 2-opt + Or-opt "
+                  f"{tour['optimized_m']:.0f} m"
+                  + (f", fast-tsp reference {ref:.0f} m" if ref is not None else "")
+                  + " (planning distances)."]
+    lines += _shadow_lines(summary.get("shadows"))
+    if sc["rover"].get("path_length_m"):
+        ratio = sc["combined"]["path_length_m"] / sc["rover"]["path_length_m"]
+        lines.append("")
+        lines.append(f"Informed / naive path length: {ratio:.2f} (paper: "
+                     f"{PAPER['combined']['path_length_m'] / PAPER['rover']['path_length_m']:.2f})")
+    return "\n".join(lines)
+
+
+def _main_table(summary, rows) -> list[str]:
+    sc, meta = summary["scenarios"], summary.get("meta", {})
     oracle = sc.get("oracle")
     lines = [
         f"Preset `{summary['config'].get('name', '?')}`, voxel "
@@ -306,9 +332,6 @@ def results_table(summary: dict) -> str:
         + (" of the bound |" if oracle else ""),
         "|---|---|---|---|---|" + ("---|" if oracle else ""),
     ]
-    plan = summary.get("plan") or {}
-    if plan.get("mode", "open") != "open":
-        rows[2] = (f"3. lander + informed rover ({plan['mode']}-loop)", "combined", True)
     for label, key, has_path in rows:
         ours = sc[key]
         paper = PAPER[key]
@@ -317,16 +340,25 @@ def results_table(summary: dict) -> str:
             + (f"{paper['path_length_m']:.0f} | {ours['path_length_m']:.0f} |" if has_path
                else "- | - |")
             + (f" {_pct(ours.get('of_oracle'))} |" if oracle else ""))
-    if "precision" in sc["lander"]:
-        lines += ["", "LIDAR noise is on: coverage counts every truth voxel holding a return, "
-                  "so returns smeared into a true voxel's neighbours raise it. Precision: the "
-                  "share of OCCUPIED voxels that are truth voxels (tolerance 0); F-score: the "
-                  "harmonic mean of the two.", "",
-                  "| scenario | coverage | precision (tolerance 0) | F-score |",
-                  "|---|---|---|---|"]
-        for label, key, _ in rows:
-            lines.append(f"| {label} | {_pct(sc[key]['coverage'])} | "
-                         f"{_pct(sc[key]['precision'])} | {_pct(sc[key]['f_score'])} |")
+    return lines
+
+
+def _noise_lines(sc, rows) -> list[str]:
+    lines = ["", "LIDAR noise is on: coverage counts every truth voxel holding a return, "
+             "so returns smeared into a true voxel's neighbours raise it. Precision: the "
+             "share of OCCUPIED voxels that are truth voxels (tolerance 0); F-score: the "
+             "harmonic mean of the two.", "",
+             "| scenario | coverage | precision (tolerance 0) | F-score |",
+             "|---|---|---|---|"]
+    for label, key, _ in rows:
+        lines.append(f"| {label} | {_pct(sc[key]['coverage'])} | "
+                     f"{_pct(sc[key]['precision'])} | {_pct(sc[key]['f_score'])} |")
+    return lines
+
+
+def _bound_fuel_budget_lines(sc, plan) -> list[str]:
+    lines = []
+    oracle = sc.get("oracle")
     if oracle:
         reg = oracle["coverage_by_region"]
         lines += ["", f"Achievable bound (lander + all {oracle['n_views']} candidate views at "
@@ -344,13 +376,19 @@ def results_table(summary: dict) -> str:
         lines += ["", f"Route budget {b['max_path_m']:.0f} m: {b['waypoints']} of "
                   f"{b['waypoints_unbudgeted']} greedy waypoints kept, path "
                   f"{b['path_length_m']:.0f} m."]
+    return lines
+
+
+def _terrain_lines(sc, table) -> list[str]:
+    """The executed drives' table (and the main table's header says so), or the hazard
+    cells the planned paths cross."""
     executed = bool(sc["rover"].get("executed") or sc["combined"].get("executed"))
     if executed:
-        lines[2] = lines[2].replace("| scenario |", "| scenario (rovers executed on the true "
+        table[2] = table[2].replace("| scenario |", "| scenario (rovers executed on the true "
                                                     "terrain) |")
-        lines += ["", "| rover | planned path m | executed path m | predicted coverage | "
-                  "executed coverage | hazard cells crossed | re-routes | views skipped |",
-                  "|---|---|---|---|---|---|---|---|"]
+        lines = ["", "| rover | planned path m | executed path m | predicted coverage | "
+                 "executed coverage | hazard cells crossed | re-routes | views skipped |",
+                 "|---|---|---|---|---|---|---|---|"]
         for label, key in (("naive rover", "rover"),
                            ("informed rover (planned on the lander model)", "combined")):
             r = sc[key]
@@ -358,21 +396,9 @@ def results_table(summary: dict) -> str:
                          f"{r['path_length_m']:.0f} | {100 * r['predicted_coverage']:.1f}% | "
                          f"{100 * r['coverage']:.1f}% | {r['hazard_cells_crossed']} | "
                          f"{r['reroutes']} | {r['views_skipped']} |")
-    elif "hazard_cells_crossed" in sc["rover"]:
-        lines += ["", "True hazard cells the planned paths cross (a point rover on a plane, "
-                  f"not executed): naive {sc['rover']['hazard_cells_crossed']}, informed "
-                  f"{sc['combined']['hazard_cells_crossed']}."]
-    tour = sc["combined"].get("tour") or {}
-    if tour.get("optimized_m") is not None:
-        ref = tour.get("reference_m")
-        lines += ["", f"Informed tour: nearest neighbour {tour['nn_m']:.0f} m, 2-opt + Or-opt "
-                  f"{tour['optimized_m']:.0f} m"
-                  + (f", fast-tsp reference {ref:.0f} m" if ref is not None else "")
-                  + " (planning distances)."]
-    lines += _shadow_lines(summary.get("shadows"))
-    if sc["rover"].get("path_length_m"):
-        ratio = sc["combined"]["path_length_m"] / sc["rover"]["path_length_m"]
-        lines.append("")
-        lines.append(f"Informed / naive path length: {ratio:.2f} (paper: "
-                     f"{PAPER['combined']['path_length_m'] / PAPER['rover']['path_length_m']:.2f})")
-    return "\n".join(lines)
+        return lines
+    if "hazard_cells_crossed" in sc["rover"]:
+        return ["", "True hazard cells the planned paths cross (a point rover on a plane, "
+                f"not executed): naive {sc['rover']['hazard_cells_crossed']}, informed "
+                f"{sc['combined']['hazard_cells_crossed']}."]
+    return []
