@@ -95,8 +95,10 @@ def _parser() -> argparse.ArgumentParser:
     output_options(t, "trade")
     t.add_argument("--speeds", default="5,7.5,10,15,20,30", metavar="V1,V2,...",
                    help="along-track speeds, m/s (default: %(default)s)")
-    t.add_argument("--pass-altitudes", default="60,102,150,200", metavar="H1,H2,...",
-                   help="altitudes over the pit centre, m (default: %(default)s)")
+    t.add_argument("--pass-altitudes", default=None, metavar="H1,H2,...",
+                   help="altitudes over the pit centre, m (default: those of 60,102,150,200 "
+                        "the preset's lander can fly, at most lander.start_altitude_m: "
+                        "60,102,150 on small)")
     t.add_argument("--aims", default=",".join(missions.AIM_PATTERNS), metavar="A1,A2,...",
                    help=f"aim patterns: {', '.join(missions.AIM_PATTERNS)} (default: all)")
     t.add_argument("--budgets", default="250,500,1000,inf", metavar="B1,B2,...",
@@ -226,7 +228,8 @@ def _trade(args) -> int:
     cfg = presets.resolve(args.preset, args.config, args.sets)
     tc = trade.TradeConfig(
         speeds_mps=tuple(_numbers("--speeds", args.speeds)),
-        pass_altitudes_m=tuple(_numbers("--pass-altitudes", args.pass_altitudes)),
+        pass_altitudes_m=(None if args.pass_altitudes is None else
+                          tuple(_numbers("--pass-altitudes", args.pass_altitudes))),
         aim_patterns=tuple(_parse_values(args.aims)),
         budgets_m=tuple(_numbers("--budgets", args.budgets)),
         keep_glide_slope=not args.fixed_descent_rate, isp_s=args.isp,

@@ -42,11 +42,15 @@ from skylight_jax import io, missions
 from skylight_jax.checks import number
 from skylight_jax.errors import ConfigError
 
-__all__ = ["TradeConfig", "designs", "run_designs_batched", "run_trade", "budget_rows",
-           "pareto_mask", "trade_table", "trade_csv", "pareto_figure", "PAPER_LANDER_COVERAGE"]
+__all__ = ["TradeConfig", "designs", "default_pass_altitudes", "run_designs_batched",
+           "run_trade", "budget_rows", "pareto_mask", "trade_table", "trade_csv",
+           "pareto_figure", "PAPER_LANDER_COVERAGE"]
 
 
 PAPER_LANDER_COVERAGE = 0.46  # paper section 5.1: the lander alone
+# The default pass altitudes, metres: round the paper preset's 102 m, those a preset's lander
+# can fly (`TradeConfig.pass_altitudes_m`).
+DEFAULT_PASS_ALTITUDES_M = (60.0, 102.0, 150.0, 200.0)
 
 
 def _floats(name, values, lo, hi, *, lo_open=False):
@@ -64,7 +68,10 @@ class TradeConfig:
     """The grid of the trade study.
 
     speeds_mps: along-track speeds of the glide, m/s (the paper flies 7.5).
-    pass_altitudes_m: altitudes over the pit centre, metres (the paper preset: 102).
+    pass_altitudes_m: altitudes over the pit centre, metres (the paper preset: 102). None
+        (the default): those of `DEFAULT_PASS_ALTITUDES_M` that the lander can fly at every
+        speed of the grid (`default_pass_altitudes`; on `small`, whose descent starts at
+        150 m, 200 m is left out). Values given are all flown, or refused.
     aim_patterns: `missions.AIM_PATTERNS` entries.
     budgets_m: rover path budgets, metres (inf: the whole plan).
     keep_glide_slope: scale the descent rate with the speed (`missions.lander_design`).
@@ -74,7 +81,7 @@ class TradeConfig:
     """
 
     speeds_mps: tuple = (5.0, 7.5, 10.0, 15.0, 20.0, 30.0)
-    pass_altitudes_m: tuple = (60.0, 102.0, 150.0, 200.0)
+    pass_altitudes_m: tuple | None = None
     aim_patterns: tuple = missions.AIM_PATTERNS
     budgets_m: tuple = (250.0, 500.0, 1000.0, math.inf)
     keep_glide_slope: bool = True
@@ -85,8 +92,9 @@ class TradeConfig:
         fix = object.__setattr__
         fix(self, "speeds_mps", _floats("speeds_mps", self.speeds_mps, 0.0, 100.0,
                                         lo_open=True))
-        fix(self, "pass_altitudes_m", _floats("pass_altitudes_m", self.pass_altitudes_m, 0.0,
-                                              10000.0, lo_open=True))
+        if self.pass_altitudes_m is not None:
+            fix(self, "pass_altitudes_m", _floats("pass_altitudes_m", self.pass_altitudes_m,
+                                                  0.0, 10000.0, lo_open=True))
         budgets = tuple(float(b) for b in self.budgets_m)
         if not budgets or any(not b >= 0 for b in budgets) or len(set(budgets)) != len(
                 budgets):
@@ -118,19 +126,50 @@ def _fmt(x: float) -> str:
     return f"{x:g}"
 
 
+def _design(lander, trade, v, h, aim):
+    return missions.lander_design(lander, along_track_speed_mps=v, pass_altitude_m=h,
+                                  aim_pattern=aim, keep_glide_slope=trade.keep_glide_slope)
+
+
+def default_pass_altitudes(lander: missions.LanderConfig, trade: TradeConfig) -> tuple:
+    """The `DEFAULT_PASS_ALTITUDES_M` that `lander` can fly at every speed of `trade`: above
+    the glide's drop from the pit to the hover point, at most its start altitude
+    (`missions.lander_design`). Raises ConfigError when none can."""
+    refused = []
+
+    def flies(h):
+        try:
+            for v in trade.speeds_mps:
+                _design(lander, trade, v, h, None)
+        except ConfigError as e:
+            refused.append(e)
+            return False
+        return True
+
+    out = tuple(h for h in DEFAULT_PASS_ALTITUDES_M if flies(h))
+    if not out:
+        raise ConfigError("none of the default pass altitudes ("
+                          f"{', '.join(_fmt(h) for h in DEFAULT_PASS_ALTITUDES_M)} m) can be "
+                          f"flown by this lander at every speed ({refused[0]}); give "
+                          "--pass-altitudes")
+    return out
+
+
 def designs(lander: missions.LanderConfig, trade: TradeConfig) -> list[tuple[str, object]]:
     """[(name, LanderConfig)]: the preset's own lander ("preset"), then the grid in the order
     speed, pass altitude, aim pattern. Raises ConfigError naming a grid point that cannot be
-    flown (a pass altitude below the glide's drop to the hover point)."""
+    flown (a pass altitude below the glide's drop to the hover point, or above the lander's
+    start altitude); the default altitudes (None) are those it can fly."""
+    alts = trade.pass_altitudes_m
+    if alts is None:
+        alts = default_pass_altitudes(lander, trade)
     out = [("preset", lander)]
     for v in trade.speeds_mps:
-        for h in trade.pass_altitudes_m:
+        for h in alts:
             for aim in trade.aim_patterns:
                 name = f"v{_fmt(v)}_h{_fmt(h)}_{aim}"
                 try:
-                    cfg = missions.lander_design(lander, along_track_speed_mps=v,
-                                                 pass_altitude_m=h, aim_pattern=aim,
-                                                 keep_glide_slope=trade.keep_glide_slope)
+                    cfg = _design(lander, trade, v, h, aim)
                 except ConfigError as e:
                     raise ConfigError(f"trade design {name}: {e}") from None
                 out.append((name, cfg))

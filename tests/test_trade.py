@@ -173,3 +173,36 @@ def test_two_processes_give_the_same_tables_as_one(study, tmp_path, monkeypatch)
     one = tmp_path / "sweep1" / "table.md"
     assert (tmp_path / "sweep" / "table.md").read_text() == one.read_text()
     assert ran[0]["points"] == [0, 2] and ran[1]["points"] == [1]
+
+
+class _Reached(Exception):
+    """Raised in place of the study's compute stage: the command got past its checks."""
+
+
+def test_trade_defaults_are_flown_on_every_preset(tmp_path, monkeypatch):
+    """Issue 20, item 9.2: ``skylight-jax trade --preset small`` as typed was refused (the
+    default 200 m pass altitude is above small's 150 m start altitude). The default altitudes
+    are the ones the preset's lander can fly; one typed by the user that it cannot fly is
+    still refused with one line."""
+    from skylight_jax import presets
+
+    def reached(cfg, tc, todo, named, progress, write):
+        raise _Reached([named[i][0] for i in todo])
+
+    monkeypatch.setattr(trade, "_compute", reached)
+    with pytest.raises(_Reached) as got:
+        cli.main(["trade", "--preset", "small", "--quiet", "--out", str(tmp_path / "t")])
+    names = got.value.args[0]
+    hs = {n.split("_")[1] for n in names if n != "preset"}
+    assert hs == {"h60", "h102", "h150"}  # 200 m > small's lander.start_altitude_m
+    assert len(names) == 1 + 6 * 3 * 3
+    for name in presets.PRESETS:  # the defaults fly on every preset, either descent rule
+        lander = presets.preset(name).lander
+        for keep in (True, False):
+            named = trade.designs(lander, trade.TradeConfig(keep_glide_slope=keep))
+            assert len(named) > 1, name
+    assert trade.designs(missions.LanderConfig(), trade.TradeConfig())[-1][0] == \
+        "v30_h200_raster_nadir"  # the quick / paper grid is the documented one
+    with pytest.raises(ConfigError, match="pass_altitude_m must be in"):
+        trade.designs(presets.preset("small").lander, trade.TradeConfig(
+            pass_altitudes_m=(200.0,)))
