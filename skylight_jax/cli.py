@@ -110,7 +110,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--frame-bucket", type=int, default=8,
                    help="pad designs to a multiple of this many frames (default 8)")
 
-    k = sub.add_parser("keys", help="list every config key of a preset with its value")
+    k = sub.add_parser("keys", help="list every config key of a preset with its value (and "
+                       "its help text where the config documents it)")
     config_options(k)
     return p
 
@@ -172,8 +173,10 @@ def check_fits(cfg) -> None:
 
 def _keys(args) -> int:
     cfg = presets.resolve(args.preset, args.config, args.sets)
+    helps = config.key_help(cfg)  # from the config classes' docstrings
     for key in config.leaf_paths(cfg):
-        print(f"{key} = {config.get_path(cfg, key)!r}")
+        line = f"{key} = {config.get_path(cfg, key)!r}"
+        print(f"{line}  # {helps[key]}" if key in helps else line)
     return 0
 
 

@@ -8,9 +8,11 @@ that owns the field, and an unknown key is reported here with the keys that are 
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 import math
 import pathlib
+import re
 import tomllib
 import types
 import typing
@@ -217,6 +219,47 @@ def leaf_paths(cfg, prefix: str = "") -> list[str]:
             out.extend(leaf_paths(value, path))
         else:
             out.append(path)
+    return out
+
+
+_DOC_ENTRY = re.compile(r"^(\w+(?:, \w+)*): (.*)$")
+_SENTENCE_END = re.compile(r"\.\s+(?=[^a-z\s])")  # ". " before a capital, quote, digit...
+HELP_CHARS = 200  # a key's help text in `key_help`: its first sentence, at most this long
+
+
+def field_docs(cls) -> dict[str, str]:
+    """Field name -> its description in the class docstring, on one line: the project's
+    ``name: text`` entries (``a, b: text`` for two fields), continuation lines indented."""
+    out: dict[str, str] = {}
+    names: list[str] = []
+    for line in (inspect.getdoc(cls) or "").splitlines():
+        m = _DOC_ENTRY.match(line)
+        if m:
+            names = m[1].split(", ")
+            for n in names:
+                out[n] = m[2].strip()
+        elif names and line.startswith(" ") and line.strip():
+            for n in names:
+                out[n] += " " + line.strip()
+        else:
+            names = []
+    fields = _fields(cls)
+    return {n: text for n, text in out.items() if n in fields}
+
+
+def key_help(cfg, prefix: str = "") -> dict[str, str]:
+    """Dotted key -> the help text of every key whose config class documents it: the first
+    sentence of its `field_docs` entry, cut at `HELP_CHARS`; for ``skylight-jax keys``."""
+    out = {}
+    docs = field_docs(type(cfg))
+    for name in _fields(cfg):
+        value = getattr(cfg, name)
+        path = f"{prefix}.{name}" if prefix else name
+        if dataclasses.is_dataclass(value):
+            out.update(key_help(value, path))
+        elif name in docs:
+            text = _SENTENCE_END.split(docs[name], maxsplit=1)[0].rstrip(".") + "."
+            out[path] = text if len(text) <= HELP_CHARS else text[:HELP_CHARS - 3] + "..."
     return out
 
 

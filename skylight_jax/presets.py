@@ -38,8 +38,8 @@ class ExperimentConfig:
     shadows: the shadow evaluation (`illumination.ShadowConfig`): every model's shadow map of
         the target's surface cells at low suns against the true mesh (results.json
         ``shadows``).
-    seed: seed of the random keys of noisy sensors (LidarSpec.range_noise_std / dropout);
-        scene randomness is scene.seed.
+    seed: seed of the LIDARs' range noise and dropout only: on a noise-free configuration
+        (every preset) it changes nothing; the scene's randomness is scene.seed.
     figures, exports: write figures/ and models/ in the run directory.
     """
 

@@ -197,3 +197,25 @@ def test_sweep_table_shows_precision_only_for_noisy_points():
     head, _, first, second = table.splitlines()
     assert "| combined cov % | combined precision % | combined F % |" in head
     assert "| 75.0 | - | - |" in first and "| 75.0 | 80.0 | 77.4 |" in second
+
+
+def test_keys_show_each_documented_keys_help(capsys):
+    """Issue 20, item 9.2: ``seed`` alone changes nothing on a noise-free preset, and
+    ``skylight-jax keys`` says so: every key documented in its config class's docstring is
+    listed with that help text after its value."""
+    from skylight_jax import config, presets
+
+    assert cli.main(["keys", "--preset", "small"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    cfg = presets.preset("small")
+    keys = config.leaf_paths(cfg)
+    assert len(lines) == len(keys)
+    by_key = dict(zip(keys, lines, strict=True))
+    for key, line in by_key.items():
+        assert line.startswith(f"{key} = {config.get_path(cfg, key)!r}"), line
+    assert "changes nothing" in by_key["seed"] and "noise-free" in by_key["seed"]
+    assert by_key["planner.grid_spacing_m"].endswith(
+        "  # candidate rover grid step, metres (section 4.5: 5 m squares).")
+    # "a, b: text" documents two fields; a multi-line entry is joined
+    assert "frames per second" in by_key["lander.frame_rate_hz"]
+    assert "write figures/ and models/" in by_key["exports"]
