@@ -41,8 +41,9 @@ class ExperimentConfig:
     shadows: the shadow evaluation (`illumination.ShadowConfig`): every model's shadow map of
         the target's surface cells at low suns against the true mesh (results.json
         ``shadows``).
-    seed: seed of the random keys of noisy sensors (LidarSpec.range_noise_std / dropout),
-        an integer in [0, 2**31 - 1] (`checks.SEED_MAX`); scene randomness is scene.seed.
+    seed: seed of the LIDARs' range noise and dropout only: on a noise-free configuration
+        (every preset) it changes nothing; an integer in [0, 2**31 - 1] (`checks.SEED_MAX`);
+        the scene's randomness is scene.seed.
     figures, exports: write figures/ and models/ in the run directory.
     """
 
