@@ -12,6 +12,7 @@ from conftest import TINY
 from skylight_jax import cli
 from skylight_jax.core import files
 from skylight_jax.experiment import runner
+from skylight_jax.studies import sweep
 
 
 def _sets(*extra):
@@ -266,9 +267,9 @@ def test_sweep_table_shows_precision_only_for_noisy_points():
                 {"scenarios": {"lander": case, "rover": case, "combined": combined},
                  "timings_s": {"total": 1.0}}, "ran")
 
-    clean = cli._sweep_table([row("0", False)])
+    clean = sweep.sweep_table([row("0", False)])
     assert "precision" not in clean
-    table = cli._sweep_table([row("0", False), row("0.2", True)])
+    table = sweep.sweep_table([row("0", False), row("0.2", True)])
     head, _, first, second = table.splitlines()
     assert "| combined cov % | combined precision % | combined F % |" in head
     assert "| 75.0 | - | - |" in first and "| 75.0 | 80.0 | 77.4 |" in second

@@ -16,7 +16,7 @@ from skylight_jax import cli
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment import scenarios
 from skylight_jax.missions import trajectories
-from skylight_jax.studies import trade
+from skylight_jax.studies import sweep, trade
 
 HERE = Path(__file__).parent
 sys.path.insert(0, str(HERE / "helpers"))
@@ -166,7 +166,7 @@ def test_two_processes_give_the_same_tables_as_one(study, tmp_path, monkeypatch)
 
     out1, res = study
     fake_sweep.patch(monkeypatch.setattr)
-    cli.outer_sweep(fake_sweep.GRID, tmp_path / "sweep1", preset="small", sets=TINY,
+    sweep.outer_sweep(fake_sweep.GRID, tmp_path / "sweep1", preset="small", sets=TINY,
                     progress=False)
     assert fake_sweep.RAN == [0, 1, 2]
     procs.run_workers(HERE / "helpers" / "dist_outer.py", lambda pid: [tmp_path])

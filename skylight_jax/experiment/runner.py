@@ -149,7 +149,6 @@ def _shadows(scene, bvh, grid, cfg, lander, rover, informed):
 def run_key(cfg: ExperimentConfig):
     """The root PRNG key of a run of `cfg`, ``PRNGKey(cfg.seed)``, or None when neither lidar
     is noisy; every stage that scans takes its key from it (`scenarios.stage_keys`)."""
-    import jax
 
     noisy = cfg.lander_lidar.noisy or cfg.rover_lidar.noisy
     return jax.random.PRNGKey(cfg.seed) if noisy else None

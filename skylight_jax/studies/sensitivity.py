@@ -1,7 +1,7 @@
 """Sweeps: shape-changing parameters as an outer loop, shape-preserving ones as one vmapped,
 sharded batch.
 
-- The outer loop (`cli.outer_sweep`, ``skylight-jax sweep``) runs the whole experiment once per
+- The outer loop (`sweep.outer_sweep`, ``skylight-jax sweep``) runs the whole experiment once per
   point of a parameter grid (voxel size, grid spacing, sensor resolution: anything that changes
   array shapes and so recompiles); it lives with the command line, which owns run directories.
 - `sensitivity` (this module) evaluates many members of a shape-preserving family (LIDAR

@@ -204,7 +204,6 @@ def _padded_members(missions_list, bucket: int, key=None):
     `bucket`; each group's poses padded with copies of its last frame (frame_valid False).
     key: for a noisy lidar, every design's frame i gets ``jax.random.split(key, n)[i]``
     (n: its frames), as `scenarios.run_lander_only` scans it with `key` ("key" column)."""
-    import jax
 
     groups: dict[int, list[int]] = {}
     for i, m in enumerate(missions_list):

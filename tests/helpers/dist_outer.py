@@ -15,16 +15,15 @@ sys.path[:0] = [str(Path(__file__).parent), str(Path(__file__).parent.parent)]
 import fake_sweep  # noqa: E402
 from conftest import TINY, tiny_config  # noqa: E402
 
-from skylight_jax import cli  # noqa: E402
 from skylight_jax.core import parallel  # noqa: E402
-from skylight_jax.studies import trade  # noqa: E402
+from skylight_jax.studies import sweep, trade  # noqa: E402
 
 
 def main():
     port, pid, out = sys.argv[1], int(sys.argv[2]), Path(sys.argv[3])
     parallel.init_distributed(f"127.0.0.1:{port}", 2, pid)
     fake_sweep.patch(setattr)
-    cli.outer_sweep(fake_sweep.GRID, out / "sweep", preset="small", sets=TINY,
+    sweep.outer_sweep(fake_sweep.GRID, out / "sweep", preset="small", sets=TINY,
                     progress=False)
     tc = trade.TradeConfig(speeds_mps=(15,), pass_altitudes_m=(40,),
                            aim_patterns=("raster",), budgets_m=(50, math.inf),

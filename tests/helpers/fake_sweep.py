@@ -3,6 +3,7 @@ splitting and aggregation logic (results derived from the point's config, no JAX
 
 from skylight_jax import cli
 from skylight_jax.core import files
+from skylight_jax.studies import sweep
 
 VALUES = ["1.0", "1.5", "2.0"]  # the swept voxel_size values
 GRID = {"voxel_size": VALUES}
@@ -16,7 +17,7 @@ def fake_run(cfg, progress=True):
 
 def fake_write_run(cfg, stage):
     v = cfg.voxel_size
-    files.write_json(stage / "config.json", cli._comparable(cfg))
+    files.write_json(stage / "config.json", sweep.comparable(cfg))
     files.write_json(stage / "results.json", {"scenarios": {
         "lander": {"coverage": v / 10}, "rover": {"coverage": v / 5, "path_length_m": 100 * v},
         "combined": {"coverage": v / 4, "path_length_m": 50 * v}}, "timings_s": {"total": 0.0}})
