@@ -5,6 +5,8 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 RUN_DIR ?= runs/quick-$(shell date +%Y%m%d-%H%M%S)
 PRESET ?= quick
+# JupyterLab refuses to start as root (containers, CI) unless told it may.
+JUPYTER_FLAGS ?= $(if $(filter 0,$(shell id -u)),--allow-root)
 
 .PHONY: run test lint paper mission polar bench notebook clean
 
@@ -37,7 +39,7 @@ polar: $(VENV)/.installed
 	$(BIN)/skylight-jax run --preset polar --out runs/polar-$(shell date +%Y%m%d-%H%M%S)
 
 notebook: $(VENV)/.installed-notebooks
-	$(BIN)/jupyter lab notebooks/
+	$(BIN)/jupyter lab $(JUPYTER_FLAGS) notebooks/
 
 lint: $(VENV)/.installed-dev
 	$(BIN)/ruff check skylight_jax tests experiments
