@@ -241,3 +241,11 @@ def test_make_notebook_starts_jupyterlab_as_root_too(tmp_path):
     lab = [ln for ln in p.stdout.splitlines() if "jupyter lab" in ln]
     assert len(lab) == 1, p.stdout
     assert ("--allow-root" in lab[0]) == (os.geteuid() == 0), lab[0]
+
+
+def test_studies_shell_commands_run_as_typed():
+    """docs/STUDIES.md (the README's measured studies) holds commands too: the same rule."""
+    text = (ROOT / "docs" / "STUDIES.md").read_text()
+    assert any(lang in SHELL_LANGS for _, lang, _ in fenced_blocks(text))
+    problems = command_problems(text)
+    assert not problems, "\n".join(problems)
