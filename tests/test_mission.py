@@ -4,6 +4,7 @@ settings at test scale)."""
 
 import json
 
+import jsonschema
 import numpy as np
 import pytest
 from conftest import tiny_config
@@ -30,7 +31,12 @@ def test_mission_preset_is_the_paper_on_terrain():
 
 def test_executed_fields(mission):
     res, out = mission
-    sc = json.loads((out / "results.json").read_text())["scenarios"]
+    summary = json.loads((out / "results.json").read_text())
+    jsonschema.validate(summary, outputs.results_schema())  # the executed-rover branch
+    planned = summary["paths"]["planned"]
+    for key in ("rover", "combined"):  # the plan's route beside the driven one
+        assert len(planned[key]) >= 2 and planned[key][0] == summary["paths"][key][0]
+    sc = summary["scenarios"]
     for key in ("rover", "combined"):
         r = sc[key]
         assert r["executed"] is True

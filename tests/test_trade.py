@@ -8,13 +8,14 @@ import math
 import sys
 from pathlib import Path
 
+import jsonschema
 import numpy as np
 import pytest
 from conftest import TINY, tiny_config
 
 from skylight_jax import cli
 from skylight_jax.core.errors import ConfigError
-from skylight_jax.experiment import scenarios
+from skylight_jax.experiment import outputs, scenarios
 from skylight_jax.missions import trajectories
 from skylight_jax.studies import sweep, trade
 
@@ -196,6 +197,8 @@ def test_noisy_run_and_trade_take_their_keys_from_the_seed(tmp_path, capsys, tin
     run = tmp_path / "run"
     assert cli.main(["run", "--preset", "small", *sets, "--out", str(run), "--quiet"]) == 0
     summary = json.loads((run / "results.json").read_text())
+    jsonschema.validate(summary, outputs.results_schema())  # the noisy branch (precision)
+    assert "precision" in summary["scenarios"]["combined"]
     assert summary["scenarios"]["oracle"]["coverage"] >= summary["scenarios"]["combined"][
         "coverage"]
     assert summary["shadows"] is not None

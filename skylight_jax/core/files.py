@@ -39,6 +39,9 @@ from skylight_jax.core.version import __version__
 
 MARKER = ".skylight-jax-run"
 SCHEMA = "skylight_jax.output/1"
+# The version of a run directory's results.json (experiment/results_schema.json holds the
+# schema itself); the run marker names it.
+RESULTS_SCHEMA = "skylight_jax.results/1"
 # The files that make a directory of each kind complete (besides the marker).
 KINDS = {"run": ("results.json", "config.json"), "sweep": ("sweep.json",),
          "sensitivity": ("sensitivity.json",), "trade": ("trade.json",)}
@@ -125,9 +128,11 @@ def write_marker(directory: str | os.PathLike, kind: str) -> pathlib.Path:
     """Marks `directory` as a `kind` directory written by this program."""
     if kind not in KINDS:
         raise ValueError(f"output kind must be one of {sorted(KINDS)}, got {kind!r}")
-    return write_json(pathlib.Path(directory) / MARKER, {
-        "schema": SCHEMA, "kind": kind, "version": __version__,
-        "written": datetime.datetime.now().isoformat(timespec="seconds")})
+    marker = {"schema": SCHEMA, "kind": kind, "version": __version__,
+              "written": datetime.datetime.now().isoformat(timespec="seconds")}
+    if kind == "run":
+        marker["results_schema"] = RESULTS_SCHEMA
+    return write_json(pathlib.Path(directory) / MARKER, marker)
 
 
 def written_kind(directory: str | os.PathLike) -> str | None:

@@ -220,7 +220,8 @@ def _view_distances(res, start, positions, center, radius) -> np.ndarray:
 
 def _terrain_record(scene, grid, cfg, rover, informed):
     """Per rover scenario: the planned and executed path facts of the terrain-aware rover
-    (issue 13), and the executed (or planned) polylines. Plans that were not executed are
+    (issue 13), and the polylines: executed (or planned) by scenario, and the planned ones
+    under "planned". Plans that were not executed are
     still checked against the true hazard map: `hazard_cells_crossed` then counts the true
     hazard cells the paper's straight legs run through."""
 
@@ -228,12 +229,14 @@ def _terrain_record(scene, grid, cfg, rover, informed):
     radius = paths.keepout_radius(float(scene.pit_radius), cfg.rover.keepout_width_m)
     frame = driving.rover_frame(grid, rover.path[:1])
     true_map = None
-    out, polylines = {}, {}
+    out, polylines, planned = {}, {}, {}
     for key, res in (("rover", rover), ("combined", informed)):
         ex = res.execution
         rec = {}
+        planned[key] = res.path  # the plan's own route (the executed one when not driven)
         if ex is not None:
             d = ex["drive"]
+            planned[key] = d.planned_path
             true_map = ex["true_map"]
             rec.update(planned_path_length_m=d.planned_length_m,
                        predicted_coverage=ex["predicted_coverage"],
@@ -258,6 +261,8 @@ def _terrain_record(scene, grid, cfg, rover, informed):
                        else None)
         out[key] = rec
         polylines[key] = np.asarray(res.path, np.float64).round(3).tolist()
+    polylines["planned"] = {k: np.asarray(v, np.float64).round(3).tolist()
+                            for k, v in planned.items()}
     return out, polylines
 
 

@@ -3,6 +3,8 @@ atomically through `files.staged_dir`."""
 
 from __future__ import annotations
 
+import importlib.resources
+import json
 import pathlib
 from typing import Any
 
@@ -17,6 +19,14 @@ from skylight_jax.sensing.sensors import LANDER_CAMERA, ROVER_CAMERA, make_pose
 from skylight_jax.terrain.illumination import sun_direction
 from skylight_jax.voxels import export
 from skylight_jax.voxels.traversal import OCCUPIED
+
+
+def results_schema() -> dict:
+    """The JSON Schema of results.json (experiment/results_schema.json; its ``$id`` is the
+    version the run marker names, `files.RESULTS_SCHEMA`)."""
+    text = importlib.resources.files("skylight_jax.experiment").joinpath(
+        "results_schema.json").read_text()
+    return json.loads(text)
 
 
 def write_run(results, out=None, *, overwrite: bool = False, stage=None) -> pathlib.Path:
