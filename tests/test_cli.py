@@ -232,7 +232,8 @@ def test_max_path_inf_is_unlimited(value, capsys):
     """``planner.max_path_m=inf`` (the README's "unlimited", and the spelling of
     ``trade --budgets``) is the unlimited default; it was refused as not finite."""
     assert cli.main(["keys", "--preset", "small", "--set", f"planner.max_path_m={value}"]) == 0
-    assert "planner.max_path_m = None" in capsys.readouterr().out.splitlines()
+    lines = capsys.readouterr().out.splitlines()
+    assert any(line.split("  #")[0] == "planner.max_path_m = None" for line in lines)
     from skylight_jax.planning.config import PlannerConfig
 
     assert PlannerConfig(max_path_m=float("inf")) == PlannerConfig()
