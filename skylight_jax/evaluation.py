@@ -146,8 +146,11 @@ def budget_curve(records: dict, oracle: dict, n_truth: int, n_views: int,
     full resolution, the truth voxels each returns from), so this needs no casting. The
     sequence stops before the first pick whose prefix tour exceeds the budget
     (`planning.PlannerConfig.max_path_m`), so the budget that keeps j picks is the running
-    maximum of the prefix tours. Returns (budget_m (n + 1,), coverage (n + 1,)) fractions;
-    the first point is the lander alone at 0 m. Exact for plans not executed on terrain.
+    maximum of the prefix routes (in the plan's tour, nearest neighbour or optimized).
+    Returns (budget_m (n + 1,), coverage (n + 1,)) fractions; the first point is the lander
+    alone at 0 m, the last the plan's route on the planning distances (its path length, but
+    for terrain distances, which are the cost-weighted geodesics the budget is held to).
+    Exact for plans not executed on terrain.
     """
     ids, offsets = oracle["view_truth_ids"]
     seen = np.zeros(int(max(ids.max(initial=0), oracle["lander_truth_ids"].max(initial=0)))

@@ -122,9 +122,9 @@ class PlannerConfig:
         counts those again: on the `paper` preset "carve" stops after 9 waypoints at
         88.4 % combined coverage, "returns" after 64 at 90.9 %.
     max_path_m: route budget, metres (None = unlimited): the greedy sequence stops before
-        the first waypoint whose route (nearest-neighbour tour of the waypoints so far,
-        along the planning distances) would exceed it; the executed drive is cut the same way
-        where the plan is executed on the true terrain.
+        the first waypoint whose route (the waypoints so far in the order of `tour`, along
+        the planning distances; `_prefix_lengths`) would exceed it; the executed drive is cut
+        the same way where the plan is executed on the true terrain.
     surface_unknown: beyond the paper: score on a model where EMPTY voxels with an OCCUPIED
         horizontal neighbour count as UNSEEN (`scoring_model`). A prior's grazing rays
         carve surface voxels they pass through before their return, and the paper's gain
@@ -535,8 +535,10 @@ class RoverPlan(NamedTuple):
     open_records: in closed mode, the open-loop greedy records on the same lander model
         (as `records`, unbudgeted), else None.
     view_index: (m,) int64 flat candidate view (position * n_views + view) of each view.
-    records also hold "view_gain" (steps, n_views) and "prefix_path_m" (steps,): the
-    nearest-neighbour tour length of the first j picks, the length the budget is held to.
+    records also hold "view_gain" (steps, n_views) and "prefix_path_m" (steps,): the route
+    length of the first j picks along the planning distances in the tour the route takes
+    (`_prefix_lengths`), the length the budget is held to; its last entry is the route's
+    tour.
     """
 
     waypoints: np.ndarray
@@ -648,7 +650,7 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
     t0 = time.perf_counter()
     for s in (seq, open_seq):
         if s is not None:
-            s["prefix_path_m"] = _prefix_lengths(_pick_dmat(geo, s["position"]))
+            s["prefix_path_m"] = _prefix_lengths(_pick_dmat(geo, s["position"]), cfg.tour)
     n_all = len(seq["position"])
     keep = _budget_keep(seq["prefix_path_m"], cfg.max_path_m)
     while True:
@@ -657,6 +659,10 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
         if cfg.max_path_m is None or route["path_length_m"] <= cfg.max_path_m or keep == 0:
             break
         keep -= 1  # the route came out longer than its tour estimate: drop the last pick
+    if cfg.tour == "opt":  # the kept picks' route is their own tour: measure along it
+        orders = route["tour"]["orders"]
+        kept["prefix_path_m"] = _prefix_lengths(_pick_dmat(geo, kept["position"]), "opt",
+                                                orders.get("optimized", orders["nn"]))
     timings["tour_s"] = time.perf_counter() - t0
     budget = None
     if cfg.max_path_m is not None:
@@ -703,24 +709,36 @@ def _pick_dmat(geo, chosen) -> np.ndarray:
     return np.asarray(on_terrain["dmat"], np.float64)[np.ix_(sel, sel)]
 
 
-def _prefix_lengths(dmat: np.ndarray) -> np.ndarray:
-    """(k,) metres: the nearest-neighbour tour length from the start of the first j picks,
-    j = 1..k, over a `_pick_dmat` matrix (picks in greedy order)."""
+def _prefix_lengths(dmat: np.ndarray, mode: str, order=None) -> np.ndarray:
+    """(k,) metres: the route length, along the planning distances, of the first j picks,
+    j = 1..k, over a `_pick_dmat` matrix (picks in greedy order), for the route's tour `mode`
+    (`PlannerConfig.tour`). "nn": the nearest-neighbour tour of those j picks, the route of a
+    plan that keeps them. "opt": the optimized tour of all k picks (`order`, start first;
+    default `_tour_order`'s) with the later picks left out: one tour search, not one per
+    prefix (k searches cost ~100 times the route's own at paper scale); on distances that
+    obey the triangle inequality it never shrinks as picks are added, and its last entry is
+    the length of the route's tour."""
+    from skylight_jax import tours
+
     k = dmat.shape[0] - 1
-    return np.asarray([_nn_length(dmat[: j + 1, : j + 1]) for j in range(1, k + 1)],
+    if mode == "nn":
+        return np.asarray([_tour_length(dmat[: j + 1, : j + 1], "nn")
+                           for j in range(1, k + 1)], np.float64)
+    order = np.asarray(_tour_order(dmat, mode) if order is None else order, np.int64)
+    return np.asarray([tours.tour_length(dmat, order[order <= j]) for j in range(1, k + 1)],
                       np.float64)
 
 
-def _nn_length(dmat: np.ndarray) -> float:
-    """Metres: the nearest-neighbour tour from row 0 over a distance matrix."""
+def _tour_length(dmat: np.ndarray, mode: str) -> float:
+    """Metres: the route's tour (`_tour_order`) from row 0 over a distance matrix."""
     from skylight_jax import tours
 
-    return float(tours.tour_length(dmat, paths.nearest_neighbour_order(dmat, 0)))
+    return float(tours.tour_length(dmat, _tour_order(dmat, mode)))
 
 
 def _budget_keep(prefix_m: np.ndarray, budget: float | None) -> int:
     """Greedy picks kept under a route budget: the sequence stops before the first pick whose
-    prefix tour (`_prefix_lengths`) would exceed `budget` metres (None: all)."""
+    prefix route (`_prefix_lengths`) would exceed `budget` metres (None: all)."""
     over = np.flatnonzero(np.asarray(prefix_m) > budget) if budget is not None else []
     return int(over[0]) if len(over) else len(prefix_m)
 
@@ -874,7 +892,7 @@ def _closed_loop(model, grid, flat_poses, view_ids, geo, rows, cfg, sspec, obser
             break
         if cfg.max_path_m is not None:
             picks = np.asarray(seq["position"] + [best])
-            if _nn_length(_pick_dmat(geo, picks)) > cfg.max_path_m:
+            if _tour_length(_pick_dmat(geo, picks), cfg.tour) > cfg.max_path_m:
                 info["budget_stopped"] = True
                 break
         vg = np.asarray(step.view_gain[0])
@@ -945,6 +963,23 @@ def _pad_rays(origins, points, valid, n: int):
             np.asarray(valid, bool)[rep])
 
 
+def _search(dmat: np.ndarray, mode: str):
+    """`tours.optimize` over a (n, n) distance matrix for ``mode == "opt"``; None where the
+    route's tour is nearest neighbour ("nn", or fewer than 4 nodes)."""
+    from skylight_jax import tours
+
+    return None if mode == "nn" or len(dmat) < 4 else tours.optimize(dmat, 0)
+
+
+def _tour_order(dmat: np.ndarray, mode: str) -> np.ndarray:
+    """The route's visiting order (start first) over a (n, n) distance matrix: the order
+    `_tour` gives, without its record (no fast-tsp reference)."""
+    best = _search(dmat, mode)
+    if best is None:
+        return paths.nearest_neighbour_order(dmat, 0)
+    return np.asarray(best["optimized"].order)
+
+
 def _tour(dmat: np.ndarray, mode: str) -> tuple[np.ndarray, dict]:
     """The visiting order (start first) and the tour record {"nn_m", "optimized_m",
     "reference_m"} over a (n, n) distance matrix, metres."""
@@ -953,9 +988,9 @@ def _tour(dmat: np.ndarray, mode: str) -> tuple[np.ndarray, dict]:
     nn = paths.nearest_neighbour_order(dmat, 0)
     record = {"nn_m": tours.tour_length(dmat, nn), "optimized_m": None, "reference_m": None,
               "orders": {"nn": nn}}
-    if mode == "nn" or len(dmat) < 4:
+    best = _search(dmat, mode)
+    if best is None:
         return nn, record
-    best = tours.optimize(dmat, 0)
     record["optimized_m"] = float(best["optimized"].length)
     record["orders"]["optimized"] = np.asarray(best["optimized"].order)
     try:

@@ -123,3 +123,28 @@ def test_executed_coverage_curves_are_monotone_in_distance(mission):
     for name in ("naive", "informed"):
         length = np.asarray(res.summary["curves"][name]["length_m"], float)
         assert np.all(np.diff(length) >= -1e-9), name
+
+
+def test_budget_curve_ends_at_the_optimized_route():
+    """With planner.tour=opt the budget curve measures the prefixes along the route's own
+    (optimized) tour, not nearest neighbour: its last budget is the plan's route length."""
+    res = experiment.run(tiny_config("planner.tour=opt", "shadows.enabled=false"),
+                         progress=False)
+    s = json.loads(res.to_json())
+    tour = s["scenarios"]["combined"]["tour"]
+    assert tour["optimized_m"] < tour["nn_m"] - 1.0  # the two tours differ here
+    budget = np.asarray(s["curves"]["budget"]["open"]["budget_m"])
+    assert len(budget) == len(s["plan"]["waypoints"]) + 1
+    assert budget[-1] == pytest.approx(s["plan"]["path_length_m"], rel=1e-9)
+    assert budget[-1] == pytest.approx(s["plan"]["records"]["prefix_path_m"][-1], rel=1e-12)
+    assert np.all(np.diff(budget) >= 0)
+
+
+def test_terrain_budget_curve_ends_at_the_planned_tour(mission):
+    """On terrain distances the curve ends at the route's optimized tour along the planning
+    geodesics (what the budget is held to), not the nearest-neighbour one."""
+    res, _ = mission
+    tour = res.summary["scenarios"]["combined"]["tour"]
+    budget = res.summary["curves"]["budget"]["open"]["budget_m"]
+    assert budget[-1] == pytest.approx(tour["optimized_m"], rel=1e-5)
+    assert tour["optimized_m"] <= tour["nn_m"] + 1e-6
