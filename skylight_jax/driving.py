@@ -22,7 +22,9 @@ drive happens on the ground-truth map (`hazards.truth_hazard_map`, from the true
 
 Every move is between cells the rover has seen (the detection range is larger than a
 move), so the executed path crosses no true hazard cell; `hazard_cells_crossed` counts them
-on the truth map anyway, as a check, for executed and planned paths alike.
+on the truth map anyway, as a check, for executed and planned paths alike. The cells are
+tested where the rover's centre goes; each cell's flags stand for its footprint window
+(`hazards` module doc, step item 5: what that misses, and why).
 
 Host-side (numpy) control flow around the jitted distance-field kernel: a drive has a
 data-dependent number of moves and re-plans, like a real rover's loop.

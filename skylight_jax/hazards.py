@@ -63,6 +63,27 @@ step: the range (max - min), over the footprint window ``(2 foot_k + 1)^2`` (``f
        max - min (the issue's literal step), which no gradient error can exceed: on flat
        ground strewn with rocks just under the limit, the rocks tilt the estimated gradient
        and the detrended range alone would invent a step taller than any rock there.
+    5. The route's centre line is tested, the footprint through the window: the rover is
+       checked only in the cells its centre enters (`driving`), but a cell's step is the
+       range over its footprint window, which at the defaults is the footprint plus one cell
+       (1.5 m for 1 m on 0.5 m cells; on 1 m cells the 3-cell minimum, wider), so it holds
+       the footprint of a rover centred anywhere in the cell (axis-aligned; tested). What
+       this misses, measured on the `mission` preset: its executed 1 m footprints reach over
+       3-6 rocks of 0.26-0.34 m a run (rocks narrower than the lattice are one raised
+       post), their centre lines 0.55-0.75 m from the rock.
+       Two causes, both the cell size: (a) a true cell's height is its highest sample (so a
+       rock on a cell edge is caught on both sides), on a slope its uphill corner, while the
+       rock stays where it is: detrended at the cell centres, a rock reads up to one cell's
+       rise (|gx| + |gy|, 0.06-0.27 m there) lower in the windows uphill of it, and 4-10 of
+       the 12 cells around each such rock pass; (b) on a diagonal heading the footprint's
+       corners reach (sqrt(2) - 1) / 2 footprint (0.21 m) past the window. An exact test
+       needs the surface below the cell size, and the cell map is what planning, the
+       geodesics and the voxel models share. A window that holds the diagonal footprint
+       (5 cells) flags these rocks, but blocks 31 % more of the paper scene's true map
+       (24,406 -> 32,036 cells), changes the hazard cells the `paper` preset's straight
+       naive lanes cross (805 -> 1361) and puts 1129 (naive) and 420 (informed) newly
+       blocked cells on the mission's executed paths. For a margin, lower `max_step_m` by
+       the terrain's rise per cell or raise `footprint_m`.
     Unknown cells in the window are left out; an unknown cell gets no STEP flag of its own.
 flags (uint8 bits): FLAG_SLOPE if slope > max_slope_deg, FLAG_STEP if step > max_step_m
     (both on known cells only), FLAG_UNKNOWN if the column is unknown (or its plane is
@@ -129,8 +150,8 @@ class TerrainConfig:
     """How the rover judges terrain (issue 13; the paper's rover is a point on a plane).
 
     footprint_m: side of the rover's square footprint, metres > 0 (assumption: 1.0 m, a
-        small rover; the step window covers it); its window must fit the map
-        (`check_footprint`).
+        small rover; the step window covers it, with the limits of the module doc's step
+        item 5); its window must fit the map (`check_footprint`).
     max_slope_deg: steepest drivable slope, degrees, in (0, 90] (assumption: 20 deg, typical
         of planetary rovers).
     max_step_m: highest drivable step or rock, metres, > 0 (assumption: 0.25 m; the paper

@@ -381,6 +381,28 @@ def test_a_footprint_wider_than_the_map_is_refused():
                            keepout_center=FAR, keepout_radius=1.0)
 
 
+@pytest.mark.parametrize("cell", [0.5, 1.0])  # the presets' cells
+def test_step_cells_hold_every_footprint_over_a_rock(cell):
+    """The rule the centre-line test rests on (module doc, step item 5): on flat ground a
+    rock post at a cell corner (the 4 cells around it read its height) flags every cell from
+    which the axis-aligned 1 m footprint of a rover centred anywhere in the cell reaches the
+    post (its edge included), and only the cells whose window holds the post; on 0.5 m cells
+    the two are the same cells (the window is the footprint plus one cell)."""
+    n = 24
+    frame = MapFrame(cell / 2, cell / 2, cell, n, n)
+    post = np.array([12 * cell, 12 * cell])
+    near = np.max(np.abs(frame.centers() - post), axis=-1)
+    z = np.where(near < cell, 0.3, 0.0)
+    hm = hazards.hazard_map(z, np.ones(frame.shape, bool), frame, CFG, keepout_center=FAR,
+                            keepout_radius=1.0)
+    step = (np.asarray(hm.flags) & FLAG_STEP) > 0
+    reach = near <= CFG.footprint_m / 2 + cell / 2 + 1e-9
+    window = near <= (hazards.window_cells(CFG, cell)[1] + 0.5) * cell + 1e-9
+    assert np.all(step[reach])
+    np.testing.assert_array_equal(step, window)
+    assert np.array_equal(reach, window) == (cell == 0.5)
+
+
 def test_surface_from_model_hand_built():
     model = np.full((3, 2, 5), voxels.UNSEEN, np.uint8)
     model[0, 0, 1] = voxels.OCCUPIED
