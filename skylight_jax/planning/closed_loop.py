@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from skylight_jax.planning.greedy import greedy_select
-from skylight_jax.planning.route import nn_length, pick_distances
+from skylight_jax.planning.route import pick_distances, tour_length_m
 from skylight_jax.planning.scoring import position_voxel_ids, score_views, scoring_model
 from skylight_jax.voxels import traversal
 
@@ -88,7 +88,7 @@ def closed_loop_plan(model, grid, flat_poses, view_ids, geo, rows, cfg, sspec, o
             break
         if cfg.max_path_m is not None:
             picks = np.asarray(seq["position"] + [best])
-            if nn_length(pick_distances(geo, picks)) > cfg.max_path_m:
+            if tour_length_m(pick_distances(geo, picks), cfg.tour) > cfg.max_path_m:
                 st.info["budget_stopped"] = True
                 break
         vg = np.asarray(step.view_gain[0])

@@ -92,9 +92,9 @@ class PlannerConfig:
         88.4 % combined coverage, "returns" after 64 at 90.9 %.
     max_path_m: route budget, metres; ``inf`` (stored as None, the default) is unlimited, as
         for ``trade --budgets``: the greedy sequence stops before
-        the first waypoint whose route (nearest-neighbour tour of the waypoints so far,
-        along the planning distances) would exceed it; the executed drive is cut the same way
-        where the plan is executed on the true terrain.
+        the first waypoint whose route (the waypoints so far in the order of `tour`, along
+        the planning distances; `route.prefix_lengths`) would exceed it; the executed drive
+        is cut the same way where the plan is executed on the true terrain.
     surface_unknown: beyond the paper: score on a model where EMPTY voxels with an OCCUPIED
         horizontal neighbour count as UNSEEN (`scoring_model`). A prior's grazing rays
         carve surface voxels they pass through before their return, and the paper's gain

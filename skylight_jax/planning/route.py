@@ -11,8 +11,8 @@ from skylight_jax.planning import tours
 from skylight_jax.planning.config import PlannerConfig
 from skylight_jax.terrain import driving, paths
 
-__all__ = ["budget_keep", "nn_length", "pick_distances", "prefix_lengths", "route_views",
-           "tour_order"]
+__all__ = ["budget_keep", "pick_distances", "prefix_lengths", "route_order", "route_views",
+           "tour_length_m", "tour_order"]
 
 
 def pick_distances(geo, chosen) -> np.ndarray:
@@ -28,23 +28,47 @@ def pick_distances(geo, chosen) -> np.ndarray:
     return np.asarray(on_terrain["dmat"], np.float64)[np.ix_(sel, sel)]
 
 
-def prefix_lengths(dmat: np.ndarray) -> np.ndarray:
-    """(k,) metres: the nearest-neighbour tour length from the start of the first j picks,
-    j = 1..k, over a `pick_distances` matrix (picks in greedy order)."""
+def prefix_lengths(dmat: np.ndarray, mode: str, order=None) -> np.ndarray:
+    """(k,) metres: the route length, along the planning distances, of the first j picks,
+    j = 1..k, over a `pick_distances` matrix (picks in greedy order), for the route's tour
+    `mode` (`PlannerConfig.tour`). "nn": the nearest-neighbour tour of those j picks, the
+    route of a plan that keeps them. "opt": the optimized tour of all k picks (`order`,
+    start first; default `route_order`'s) with the later picks left out: one tour search,
+    not one per prefix (k searches cost ~100 times the route's own at paper scale); on
+    distances that obey the triangle inequality it never shrinks as picks are added, and
+    its last entry is the length of the route's tour."""
     k = dmat.shape[0] - 1
-    return np.asarray([nn_length(dmat[: j + 1, : j + 1]) for j in range(1, k + 1)],
+    if mode == "nn":
+        return np.asarray([tour_length_m(dmat[: j + 1, : j + 1], "nn")
+                           for j in range(1, k + 1)], np.float64)
+    order = np.asarray(route_order(dmat, mode) if order is None else order, np.int64)
+    return np.asarray([tours.tour_length(dmat, order[order <= j]) for j in range(1, k + 1)],
                       np.float64)
 
 
-def nn_length(dmat: np.ndarray) -> float:
-    """Metres: the nearest-neighbour tour from row 0 over a distance matrix."""
+def tour_length_m(dmat: np.ndarray, mode: str) -> float:
+    """Metres: the route's tour (`route_order`) from row 0 over a distance matrix."""
+    return float(tours.tour_length(dmat, route_order(dmat, mode)))
 
-    return float(tours.tour_length(dmat, paths.nearest_neighbour_order(dmat, 0)))
+
+def _search(dmat: np.ndarray, mode: str):
+    """`tours.optimize` over a (n, n) distance matrix for ``mode == "opt"``; None where the
+    route's tour is nearest neighbour ("nn", or fewer than 4 nodes)."""
+    return None if mode == "nn" or len(dmat) < 4 else tours.optimize(dmat, 0)
+
+
+def route_order(dmat: np.ndarray, mode: str) -> np.ndarray:
+    """The route's visiting order (start first) over a (n, n) distance matrix: the order
+    `tour_order` gives, without its record (no fast-tsp reference)."""
+    best = _search(dmat, mode)
+    if best is None:
+        return paths.nearest_neighbour_order(dmat, 0)
+    return np.asarray(best["optimized"].order)
 
 
 def budget_keep(prefix_m: np.ndarray, budget: float | None) -> int:
     """Greedy picks kept under a route budget: the sequence stops before the first pick whose
-    prefix tour (`prefix_lengths`) would exceed `budget` metres (None: all)."""
+    prefix route (`prefix_lengths`) would exceed `budget` metres (None: all)."""
     over = np.flatnonzero(np.asarray(prefix_m) > budget) if budget is not None else []
     return int(over[0]) if len(over) else len(prefix_m)
 
@@ -96,9 +120,9 @@ def tour_order(dmat: np.ndarray, mode: str) -> tuple[np.ndarray, dict]:
     nn = paths.nearest_neighbour_order(dmat, 0)
     record = {"nn_m": tours.tour_length(dmat, nn), "optimized_m": None, "reference_m": None,
               "orders": {"nn": nn}}
-    if mode == "nn" or len(dmat) < 4:
+    best = _search(dmat, mode)
+    if best is None:
         return nn, record
-    best = tours.optimize(dmat, 0)
     record["optimized_m"] = float(best["optimized"].length)
     record["orders"]["optimized"] = np.asarray(best["optimized"].order)
     try:

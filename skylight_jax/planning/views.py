@@ -71,8 +71,10 @@ class RoverPlan(NamedTuple):
     open_records: in closed mode, the open-loop greedy records on the same lander model
         (as `records`, unbudgeted), else None.
     view_index: (m,) int64 flat candidate view (position * n_views + view) of each view.
-    records also hold "view_gain" (steps, n_views) and "prefix_path_m" (steps,): the
-    nearest-neighbour tour length of the first j picks, the length the budget is held to.
+    records also hold "view_gain" (steps, n_views) and "prefix_path_m" (steps,): the route
+    length of the first j picks along the planning distances in the tour the route takes
+    (`route.prefix_lengths`), the length the budget is held to; its last entry is the
+    route's tour.
     """
 
     waypoints: np.ndarray
@@ -240,7 +242,7 @@ def _budgeted_route(seq, open_seq, closed, poses, geo: Candidates, cfg):
     route still exceeds the budget."""
     for s in (seq, open_seq):
         if s is not None:
-            s["prefix_path_m"] = prefix_lengths(pick_distances(geo, s["position"]))
+            s["prefix_path_m"] = prefix_lengths(pick_distances(geo, s["position"]), cfg.tour)
     n_all = len(seq["position"])
     keep = budget_keep(seq["prefix_path_m"], cfg.max_path_m)
     while True:
@@ -249,6 +251,10 @@ def _budgeted_route(seq, open_seq, closed, poses, geo: Candidates, cfg):
         if cfg.max_path_m is None or route["path_length_m"] <= cfg.max_path_m or keep == 0:
             break
         keep -= 1  # the route came out longer than its tour estimate: drop the last pick
+    if cfg.tour == "opt":  # the kept picks' route is their own tour: measure along it
+        orders = route["tour"]["orders"]
+        kept["prefix_path_m"] = prefix_lengths(pick_distances(geo, kept["position"]), "opt",
+                                               orders.get("optimized", orders["nn"]))
     budget = None
     if cfg.max_path_m is not None:
         stopped = keep < n_all or bool(closed and closed["budget_stopped"])
