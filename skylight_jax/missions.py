@@ -495,7 +495,13 @@ def _far_wall_half_angle(ring_r, pit_r, half_fov):
     dx, dy = math.cos(half_fov), math.sin(half_fov)
     b = -2 * ring_r * dx
     cc = ring_r * ring_r - pit_r * pit_r
-    s = (-b + math.sqrt(b * b - 4 * cc)) / 2
+    disc = b * b - 4 * cc
+    if disc < 0:
+        # The frame's edge ray passes beside the pit (a ring far out, a wide lidar): the frame
+        # sees all the far wall there is to see from there, up to the tangent points, at
+        # pi - acos(pit_r / ring_r) (the ray's far intersection at tangency).
+        return math.pi - math.acos(min(1.0, pit_r / ring_r))
+    s = (-b + math.sqrt(disc)) / 2
     return math.atan2(s * dy, -ring_r + s * dx)
 
 

@@ -44,6 +44,7 @@ __all__ = [
     "GreedyResult",
     "RoverPlan",
     "candidate_positions",
+    "candidate_count",
     "candidate_poses",
     "scoring_model",
     "scoring_spec",
@@ -214,27 +215,93 @@ def candidate_positions(scene, cfg: PlannerConfig, *, rover=None) -> np.ndarray:
     its defaults. Returns (P, 3) float32, metres.
     """
     rover = _rover(rover)
+    xy = _candidate_xy(scene, cfg, rover)
+    z = np.asarray(scene.terrain_height(xy), np.float64) + rover.mast_height_m
+    return np.concatenate([xy, z[:, None]], axis=1).astype(np.float32)
+
+
+def _grid_axis(lo: float, hi: float, s: float) -> tuple[int, float]:
+    """(cells, offset) of the candidate grid on [lo, hi]: cell i is centred at
+    ``offset + (i + 0.5) * s``, so the grid is symmetric about the interval's centre."""
+    n = max(1, int(math.floor((hi - lo) / s + 1e-9)))
+    return n, lo + (hi - lo - n * s) / 2
+
+
+def _ring_points(r_keep: float, cfg: PlannerConfig) -> tuple[float, int]:
+    """(radius, points) of the candidate ring just outside the keep-out disk; 0 points when
+    off. The count saturates at 2**62 (a spacing of 1e-300 m asks for ~1e302)."""
+    if cfg.ring_spacing_m <= 0:
+        return 0.0, 0
+    r_ring = r_keep * (1 + 1e-4)
+    n = 2 * math.pi * r_ring / cfg.ring_spacing_m
+    return r_ring, max(3, math.ceil(n)) if n < 2**62 else 2**62
+
+
+def _candidate_xy(scene, cfg: PlannerConfig, rover) -> np.ndarray:
+    """(P, 2) float64 candidate positions of `candidate_positions`, metres."""
     (xmin, ymin), (xmax, ymax) = scene.target_bounds
     s = cfg.grid_spacing_m
-    nx = max(1, int(math.floor((xmax - xmin) / s + 1e-9)))
-    ny = max(1, int(math.floor((ymax - ymin) / s + 1e-9)))
-    # Cell centres, so the grid is symmetric about the target area's centre.
-    xs = xmin + (xmax - xmin - nx * s) / 2 + (np.arange(nx) + 0.5) * s
-    ys = ymin + (ymax - ymin - ny * s) / 2 + (np.arange(ny) + 0.5) * s
+    nx, ox = _grid_axis(xmin, xmax, s)
+    ny, oy = _grid_axis(ymin, ymax, s)
+    xs = ox + (np.arange(nx) + 0.5) * s
+    ys = oy + (np.arange(ny) + 0.5) * s
     xy = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
     center = np.asarray(scene.pit_center, np.float64)[:2]
     r_keep = paths.keepout_radius(float(scene.pit_radius), rover.keepout_width_m)
     xy = xy[np.linalg.norm(xy - center, axis=1) >= r_keep]
-    if cfg.ring_spacing_m > 0:
-        r_ring = r_keep * (1 + 1e-4)
-        n = max(3, math.ceil(2 * math.pi * r_ring / cfg.ring_spacing_m))
+    r_ring, n = _ring_points(r_keep, cfg)
+    if n:
         ang = 2 * math.pi * np.arange(n) / n
         ring = center + r_ring * np.stack([np.cos(ang), np.sin(ang)], axis=1)
         inside = ((ring[:, 0] >= xmin) & (ring[:, 0] <= xmax) & (ring[:, 1] >= ymin)
                   & (ring[:, 1] <= ymax))
         xy = np.concatenate([xy, ring[inside]])
-    z = np.asarray(scene.terrain_height(xy), np.float64) + rover.mast_height_m
-    return np.concatenate([xy, z[:, None]], axis=1).astype(np.float32)
+    return xy
+
+
+# `candidate_count`: sets of up to _COUNT_EXACT points are built and counted; larger ones are
+# counted over at most _COUNT_COLUMNS grid columns and _COUNT_ANGLES ring angles.
+_COUNT_EXACT = 1 << 20
+_COUNT_COLUMNS = 1 << 20
+_COUNT_ANGLES = 1 << 16
+
+
+def candidate_count(scene, cfg: PlannerConfig, *, rover=None) -> int:
+    """How many positions `candidate_positions` gives, without building a large grid.
+
+    scene: anything with target_bounds, pit_center and pit_radius (no terrain is read).
+    Exact when the grid and the ring hold at most 2**20 points together (it builds them);
+    beyond, counted in closed form per grid column (at most 2**20 columns, evenly sampled)
+    and over 2**16 ring angles, within a fraction of a percent, in O(2**20) memory: the
+    resource estimate of a 0.01 m grid (10**8 points on the paper's target area) takes
+    milliseconds instead of gigabytes.
+    """
+    rover = _rover(rover)
+    (xmin, ymin), (xmax, ymax) = scene.target_bounds
+    s = cfg.grid_spacing_m
+    nx, ox = _grid_axis(xmin, xmax, s)
+    ny, oy = _grid_axis(ymin, ymax, s)
+    cx, cy = (float(v) for v in np.asarray(scene.pit_center, np.float64)[:2])
+    r_keep = paths.keepout_radius(float(scene.pit_radius), rover.keepout_width_m)
+    r_ring, n_ring = _ring_points(r_keep, cfg)
+    if nx * ny + n_ring <= _COUNT_EXACT:
+        return int(len(_candidate_xy(scene, cfg, rover)))
+    cols = np.arange(nx) if nx <= _COUNT_COLUMNS else np.round(
+        np.linspace(0, nx - 1, _COUNT_COLUMNS))
+    dx = ox + (cols + 0.5) * s - cx
+    h = np.sqrt(np.maximum(r_keep ** 2 - dx ** 2, 0.0))
+    # rows j of a column inside the disk: |oy + (j + 0.5) s - cy| < h
+    first = np.maximum(np.floor((cy - h - oy) / s - 0.5) + 1, 0)
+    last = np.minimum(np.ceil((cy + h - oy) / s - 0.5) - 1, ny - 1)
+    inside = np.where(h > 0, np.maximum(last - first + 1, 0), 0)
+    kept = float(np.sum(ny - inside)) * (nx / len(cols))
+    if n_ring:
+        k = min(n_ring, _COUNT_ANGLES)
+        ang = 2 * math.pi * np.arange(k) / k
+        x, y = cx + r_ring * np.cos(ang), cy + r_ring * np.sin(ang)
+        share = np.mean((x >= xmin) & (x <= xmax) & (y >= ymin) & (y <= ymax))
+        kept += float(share) * n_ring
+    return int(round(kept))
 
 
 def _rover(rover):
@@ -607,12 +674,16 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
     center = np.asarray(scene.pit_center, np.float32)[:2]
     radius = np.float32(paths.keepout_radius(float(scene.pit_radius), rover.keepout_width_m))
     on_terrain = None
+    if not len(cand):
+        raise ConfigError(_no_candidates(cfg, rover, float(radius), None))
     if cfg.distance == "terrain":
         on_terrain = _terrain_candidates(model, grid, scene, start, cand, rover, terrain,
                                          hazard_map, center, float(radius))
         cand = on_terrain["candidates"]
         timings["terrain_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
+    if not len(cand):
+        raise ConfigError(_no_candidates(cfg, rover, float(radius), on_terrain))
     p, v = cand.shape[0], cfg.n_views
     poses = candidate_poses(cand, cfg)
     flat_poses = jax.tree_util.tree_map(lambda x: x.reshape((p * v,) + x.shape[2:]), poses)
@@ -690,6 +761,21 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
     )
     timings["route_s"] = time.perf_counter() - t0
     return plan
+
+
+def _no_candidates(cfg: PlannerConfig, rover, radius: float, on_terrain) -> str:
+    """One line: why `plan_rover_views` has no candidate position, naming the keys."""
+    if on_terrain is None:
+        return (f"planner.grid_spacing_m={cfg.grid_spacing_m:g} leaves no candidate rover "
+                f"position: every cell centre of its grid over the target area lies inside "
+                f"the keep-out disc (radius {radius:g} m: the pit plus "
+                f"rover.keepout_width_m={rover.keepout_width_m:g}); a smaller "
+                "planner.grid_spacing_m or planner.ring_spacing_m > 0 gives some")
+    return (f"no candidate rover position on the lander model's hazard map: every one of the "
+            f"planner.grid_spacing_m={cfg.grid_spacing_m:g} grid lies in a hazard or out of "
+            "reach with no passable, reachable cell within terrain.snap_radius_m (see "
+            "terrain.max_slope_deg, terrain.max_step_m); a larger terrain.snap_radius_m or "
+            "planner.distance=keepout plans anyway")
 
 
 def _pick_dmat(geo, chosen) -> np.ndarray:

@@ -10,6 +10,7 @@ override at a time (each result must be valid on its own).
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 
 from skylight_jax import config as _config
@@ -65,6 +66,11 @@ class ExperimentConfig:
         choice(c, "backend", self.backend, _BACKENDS)
         number(c, "frames_per_call", self.frames_per_call, 1, integer=True)
         number(c, "seed", self.seed, 0, SEED_MAX, integer=True)
+        # the keep-out disc (pit + ring) must leave some of the square target area outside
+        number("NaiveRoverConfig", "keepout_width_m", self.rover.keepout_width_m, 0,
+               self.scene.target_size / math.sqrt(2) - self.scene.pit_radius, hi_open=True,
+               unit="metres (target_size / sqrt(2) - pit_radius: the keep-out disc must "
+                    "leave part of the target area)")
         self.scenario  # noqa: B018 -- validates the combination (rover footprint, ...)
 
     @property

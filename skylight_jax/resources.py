@@ -21,7 +21,10 @@
 nearest value of the responsible field that fits) when a configuration needs indices beyond
 int32 (flat voxel ids with their spare slot, rays of one cast or carve call, the scoring ids,
 BVH entries; the kernels index with int32, JAX's default) or more memory than the machine
-has available (``MemAvailable`` of /proc/meminfo, or `memory_bytes`).
+has available (``MemAvailable`` of /proc/meminfo, or `memory_bytes`), or leaves the planner
+no candidate position. Of the fields that can change a problem it names the one the user set
+(a value that differs from the preset's), else the usual one. Nothing large is built: the
+candidate grid is counted (`planning.candidate_count`).
 """
 
 from __future__ import annotations
@@ -78,6 +81,8 @@ class Estimate:
     rays_per_carve: rays of the largest carve call (every frame of one scenario), expected;
         rays_per_carve_max: the same with the informed rover at its greedy budget.
     scoring_ids: entries of the planner's view-scoring output (views x rays x depth).
+    candidate_views: the planner's candidate views (positions x pans x tilts; on terrain
+        before the snapping, which can only drop some).
     bvh_entries: float32 entries of the BVH's leaf array.
     peak_bytes: the expected peak resident memory of the run, bytes.
     """
@@ -95,6 +100,7 @@ class Estimate:
     rays_per_carve: int
     rays_per_carve_max: int
     scoring_ids: int
+    candidate_views: int
     bvh_entries: int
     peak_bytes: int
     peak_parts: dict = dataclasses.field(default_factory=dict, compare=False, hash=False)
@@ -154,25 +160,44 @@ def _wall_cells(scene, h: float) -> int:
     return math.ceil(2 * math.pi * scene.outer_radius / h) * math.ceil(_wall_slant(scene) / h)
 
 
-@functools.lru_cache(maxsize=64)
-def _frames(scene_key, lander, rover, rover_lidar, planner) -> tuple[int, int, int]:
-    """(lander, naive rover, candidate views) counts; the scene enters by its target area and
-    pit only (`scene_key`), which is all the path planners read of it besides the terrain
-    height (flat here: heights move poses, not their number)."""
-    from skylight_jax import missions, planning
-
-    target_size, pit_radius = scene_key
+def _flat_site(target_size: float, pit_radius: float):
+    """A flat stand-in of a scene: the target area and the pit (centred), which is all the
+    path and candidate planners read of it besides the terrain height (zero here: heights
+    move poses, not their number)."""
     half = target_size / 2
-    flat = types.SimpleNamespace(
+    return types.SimpleNamespace(
         pit_center=np.zeros(2), pit_radius=pit_radius,
         target_bounds=((-half, -half), (half, half)),
         terrain_height=lambda xy: np.zeros(np.shape(xy)[:-1]))
+
+
+def _frames(scene_key, lander, rover, rover_lidar, planner) -> tuple[int, int, int]:
+    """(lander, naive rover, candidate views) counts; the scene enters by its target area and
+    pit only (`scene_key`, see `_flat_site`). The candidates are counted, not built
+    (`planning.candidate_count`), so a fine grid costs no memory here."""
+    return (*_mission_frames(scene_key, lander, rover, rover_lidar),
+            _candidate_views(scene_key, rover, planner))
+
+
+@functools.lru_cache(maxsize=64)
+def _mission_frames(scene_key, lander, rover, rover_lidar) -> tuple[int, int]:
+    """(lander, naive rover) frames (cached apart from the planner, which a refusal's search
+    for a value that fits varies)."""
+    from skylight_jax import missions
+
     n_lander = len(missions.lander_frame_times(lander)[0])
     heading = math.radians(lander.heading_deg)
     start = lander.landing_offset_m * np.array([math.cos(heading), math.sin(heading)])
-    n_rover = int(np.shape(missions.naive_rover_path(flat, rover_lidar, start, rover).kind)[0])
-    n_cand = len(planning.candidate_positions(flat, planner, rover=rover)) * planner.n_views
-    return n_lander, n_rover, n_cand
+    path = missions.naive_rover_path(_flat_site(*scene_key), rover_lidar, start, rover)
+    return n_lander, int(np.shape(path.kind)[0])
+
+
+@functools.lru_cache(maxsize=256)
+def _candidate_views(scene_key, rover, planner) -> int:
+    from skylight_jax import planning
+
+    return planning.candidate_count(_flat_site(*scene_key), planner, rover=rover) * \
+        planner.n_views
 
 
 def estimate(cfg) -> Estimate:
@@ -232,7 +257,8 @@ def estimate(cfg) -> Estimate:
         scene_bytes=int(scene_kept), bvh_bytes=int(bvh_kept),
         frames=(n_lander, n_rover, n_informed), rays_per_call=int(rays_call),
         rays_per_carve=int(rays_carve), rays_per_carve_max=int(rays_carve_max),
-        scoring_ids=int(scoring_ids), bvh_entries=int(math.ceil(tri * 1.25) * 9),
+        scoring_ids=int(scoring_ids), candidate_views=int(n_views),
+        bvh_entries=int(math.ceil(tri * 1.25) * 9),
         peak_bytes=int(peak), peak_parts={k: int(v) for k, v in parts.items()})
 
 
@@ -249,18 +275,33 @@ def available_memory() -> int:
     return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
 
 
-# The fields a refusal may suggest: a float field fits when larger (voxel and mesh sizes),
-# an integer field when smaller (frames per call, resolutions).
-_VOXELS = "voxel_size"
-_TRIANGLES = "scene.spacing"
-_CALL = "frames_per_call"
-_SCORING = "planner.score_resolution"
-_RAYS = "rover_lidar.resolution"
+# The fields responsible for each kind of problem, the usual one first: a refusal names the
+# first of them that the user set (`_user_keys`), else the first. A float field fits when
+# larger (voxel, mesh and grid sizes), an integer field when smaller (frames per call,
+# resolutions, the greedy budget).
+_VOXELS = ("voxel_size",)
+_TRIANGLES = ("scene.spacing",)
+_CALL = ("frames_per_call", "rover_lidar.resolution", "lander_lidar.resolution")
+_SCORING = ("planner.score_resolution", "planner.grid_spacing_m", "planner.ring_spacing_m",
+            "planner.n_pans", "planner.depth")
+_RAYS = ("rover_lidar.resolution", "lander_lidar.resolution", "planner.max_steps")
+_CANDIDATES = ("planner.grid_spacing_m", "rover.keepout_width_m")
+# Upper limits of the float fields a refusal may suggest.
+_FLOAT_LIMITS = {
+    "voxel_size": lambda cfg: 10.0,
+    "scene.spacing": lambda cfg: float(min(cfg.scene.pit_radius, cfg.scene.pit_depth) / 4),
+    "planner.grid_spacing_m": lambda cfg: float(cfg.scene.target_size),
+    "planner.ring_spacing_m": lambda cfg: 2 * math.pi * (cfg.scene.pit_radius
+                                                         + cfg.rover.keepout_width_m),
+}
 
 
-def _problems(est: Estimate, memory_bytes: int) -> list[tuple[str, str]]:
-    """What does not fit: [(reason, the field to change)]."""
+def _problems(est: Estimate, memory_bytes: int) -> list[tuple[str, tuple[str, ...]]]:
+    """What does not fit: [(reason, the fields that can change it)]; no candidate views at
+    all comes first (reason None: `_no_candidates` words it)."""
     out = []
+    if est.candidate_views == 0:
+        out.append((None, _CANDIDATES))
     if est.voxels + 1 > INT32_MAX:  # flat ids in [0, voxels]: voxels is the spare slot
         out.append((f"{est.voxels:,} voxels (+1 spare) exceed the int32 voxel ids "
                     f"({INT32_MAX:,})", _VOXELS))
@@ -278,11 +319,47 @@ def _problems(est: Estimate, memory_bytes: int) -> list[tuple[str, str]]:
         parts = dict(est.peak_parts)
         parts.pop("process", None)
         top = max(parts, key=parts.get)
-        field = {"voxels": _VOXELS, "scene+bvh": _TRIANGLES, "bvh build": _TRIANGLES,
-                 "rays": _RAYS, "figures": _VOXELS}[top]
+        fields = {"voxels": _VOXELS, "scene+bvh": _TRIANGLES, "bvh build": _TRIANGLES,
+                  "rays": _RAYS, "figures": _VOXELS}[top]
         out.append((f"~{_gb(est.peak_bytes)} of memory at the peak, more than the "
-                    f"{_gb(memory_bytes)} available", field))
+                    f"{_gb(memory_bytes)} available", fields))
     return out
+
+
+def _user_keys(cfg) -> set[str]:
+    """The keys whose values differ from those of the preset `cfg` is named after (the keys
+    the user set); none when its name is not a preset's."""
+    from skylight_jax import config, presets
+
+    if cfg.name not in presets.PRESETS:
+        return set()
+    base = presets.preset(cfg.name)
+    return {k for k in config.leaf_paths(cfg) if config.get_path(cfg, k) != config.get_path(
+        base, k)}
+
+
+def _no_candidates(cfg, key: str) -> str:
+    """One line: why the planner has no candidate position, and what `key` must be."""
+    from skylight_jax import config, paths, planning
+
+    p, r, t = cfg.planner, cfg.scene.pit_radius, cfg.scene.target_size
+    w = cfg.rover.keepout_width_m
+    r_keep = paths.keepout_radius(r, w)
+    n, offset = planning._grid_axis(-t / 2, t / 2, p.grid_spacing_m)
+    why = (f"the planner's {n} x {n} grid of {p.grid_spacing_m:g} m cells over the {t:g} m "
+           f"target area lies inside the keep-out disc (scene.pit_radius {r:g} + "
+           f"rover.keepout_width_m {w:g} = {r_keep:g} m)")
+    if key == "rover.keepout_width_m":  # the farthest cell centre must lie outside the disc
+        far = math.hypot(*(2 * [abs(offset + 0.5 * p.grid_spacing_m)]))
+        hint = f"{key} must be < {far - r:.4g} metres with this grid"
+    else:  # in a grid of k cells the centres move out with the spacing: k = 1, 2, ...
+        site = _flat_site(t, r)
+        fits = next((t / k for k in range(1, 4097) if planning.candidate_count(
+            site, dataclasses.replace(p, grid_spacing_m=t / k), rover=cfg.rover)), None)
+        hint = (f"{key} must be <= {fits:.4g} metres here (or planner.ring_spacing_m > 0)"
+                if fits else "no grid spacing leaves one; reduce rover.keepout_width_m")
+    return (f"{key}={config.get_path(cfg, key)} leaves no candidate rover position: {why}; "
+            f"{hint}")
 
 
 def _with(cfg, key: str, value):
@@ -326,9 +403,9 @@ def _nearest(cfg, key: str, memory_bytes: int):
             mid = (lo + hi) // 2
             lo, hi = (mid, hi) if ok(mid) else (lo, mid)
         return lo
-    # floats fit when larger (voxel and mesh sizes): double until one fits, up to the limit
-    limit = {"voxel_size": 10.0, "scene.spacing": float(
-        min(cfg.scene.pit_radius, cfg.scene.pit_depth) / 4)}[key]
+    # floats fit when larger (voxel, mesh and grid sizes): double until one fits, up to the
+    # limit
+    limit = _FLOAT_LIMITS[key](cfg)
     lo, hi = float(current), min(2 * float(current), limit)  # lo fails
     while not ok(hi):
         if hi >= limit:
@@ -364,7 +441,11 @@ def check(cfg, *, memory_bytes: int | None = None) -> Estimate:
         return est
     from skylight_jax import config
 
-    reason, key = problems[0]
+    reason, fields = problems[0]
+    user = _user_keys(cfg)
+    key = next((f for f in fields if f in user), fields[0])
+    if reason is None:
+        raise ConfigError(_no_candidates(cfg, key))
     current = config.get_path(cfg, key)
     fit = _nearest(cfg, key, memory_bytes)
     hint = (f"the nearest value that fits is {key}={fit}" if fit is not None else

@@ -159,3 +159,105 @@ def test_estimate_dict_is_json_ready():
     d = resources.estimate(_cfg("small")).to_dict()
     json.dumps(d)
     assert d["voxels"] == int(np.prod(d["grid_shape"]))
+
+
+_REFUSE = r"""
+import json, sys
+from skylight_jax import cli
+code = cli.main(sys.argv[1:])
+hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:"))
+print(json.dumps({"code": code, "hwm": hwm * 1024}))
+"""
+
+
+def _refuse(tmp_path, *sets, preset="paper"):
+    """`skylight-jax run --preset <preset> --set ...` in a fresh process: (exit status, its
+    one-line stderr, the process's peak resident memory)."""
+    args = ["run", "--preset", preset, "--out", str(tmp_path / "r"), "--quiet"]
+    for s in sets:
+        args += ["--set", s]
+    p = subprocess.run([sys.executable, "-c", _REFUSE, *args], capture_output=True, text=True,
+                       timeout=300, env={"JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin"})
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+    assert not (tmp_path / "r").exists() and list(tmp_path.iterdir()) == []
+    return out["code"], lines[0], out["hwm"]
+
+
+def test_a_fine_candidate_grid_is_refused_naming_it_without_building_it(tmp_path):
+    """``--set planner.grid_spacing_m=0.01`` on the paper preset: 10**8 candidate positions,
+    refused by the pre-flight naming the key the user set (it named
+    planner.score_resolution) and the nearest value that fits; the estimate counts the grid
+    instead of building it (it held 6.5 GB), so the process stays under 1 GB."""
+    code, line, hwm = _refuse(tmp_path, "planner.grid_spacing_m=0.01")
+    assert code == 2
+    assert line.startswith("skylight-jax: error: planner.grid_spacing_m=0.01 does not fit:")
+    assert "view-scoring ids exceed int32" in line
+    assert hwm < 1e9, f"{hwm / 1e9:.2f} GB before the refusal"
+    fit = float(line.rsplit("the nearest value that fits is planner.grid_spacing_m=", 1)[1])
+    assert 0.01 < fit < 5
+    resources.check(_cfg("paper", f"planner.grid_spacing_m={fit}"), memory_bytes=MACHINE)
+
+
+def test_the_candidate_count_is_the_built_grid(monkeypatch):
+    """`planning.candidate_count` in closed form (forced) equals the built candidate set."""
+    import types
+
+    from skylight_jax import planning
+
+    for target, pit, spacing, keepout, ring in [(100, 30, 5, 7.5, 0), (100, 30, 0.37, 7.5, 2),
+                                                 (60, 10, 1.3, 3, 0), (100, 30, 0.05, 20, 0.3),
+                                                 (100, 30, 40, 7.5, 0)]:
+        h = target / 2
+        site = types.SimpleNamespace(pit_center=np.zeros(2), pit_radius=pit,
+                                     target_bounds=((-h, -h), (h, h)),
+                                     terrain_height=lambda xy: np.zeros(np.shape(xy)[:-1]))
+        cfg = planning.PlannerConfig(grid_spacing_m=spacing, ring_spacing_m=ring)
+        rover = missions.NaiveRoverConfig(keepout_width_m=keepout)
+        built = len(planning.candidate_positions(site, cfg, rover=rover))
+        monkeypatch.setattr(planning, "_COUNT_EXACT", 0)
+        assert planning.candidate_count(site, cfg, rover=rover) == built
+        monkeypatch.undo()
+
+
+@pytest.mark.parametrize("sets,needle", [
+    # one cell, centred on the pit: no candidate (a ZeroDivisionError after the lander stage)
+    (["planner.grid_spacing_m=100"], "planner.grid_spacing_m=100.0 leaves no candidate rover "
+     "position: the planner's 1 x 1 grid"),
+    (["planner.grid_spacing_m=1e6"], "planner.grid_spacing_m must be <= 33.33 metres here"),
+    # the keep-out disc covers the target area (a math domain error in the naive path)
+    (["rover.keepout_width_m=1e4"], "NaiveRoverConfig.keepout_width_m must be in [0, 40.7107) "
+     "metres"),
+    # in range, but beyond the outermost cell centres
+    (["rover.keepout_width_m=40"], "rover.keepout_width_m=40.0 leaves no candidate rover "
+     "position"),
+    # the greedy budget's rays per carve call (it named rover_lidar.resolution)
+    (["planner.max_steps=100000000"], "planner.max_steps=100000000 does not fit: up to "),
+])
+def test_values_that_leave_no_plan_are_refused_up_front(sets, needle, tmp_path):
+    code, line, hwm = _refuse(tmp_path, *sets)
+    assert code == 2 and needle in line, line
+    assert hwm < 1e9
+
+
+def test_a_wide_keepout_ring_plans_the_naive_path():
+    """A keep-out ring far enough out that the naive rover's far-wall frames look past the
+    pit (a math domain error in `_far_wall_half_angle`): the estimate (which plans the naive
+    path) works and the path circles the pit with far-wall frames."""
+    cfg = _cfg("small", "rover.keepout_width_m=20")
+    resources.check(cfg, memory_bytes=MACHINE)
+    flat = resources._flat_site(cfg.scene.target_size, cfg.scene.pit_radius)
+    path = missions.naive_rover_path(flat, cfg.rover_lidar, np.array([25.0, 25.0]), cfg.rover)
+    assert np.sum(path.kind == missions.FRAME_FAR_WALL) >= 2
+
+
+def test_planning_with_no_candidate_is_one_line():
+    from skylight_jax import planning
+
+    scene = make_scene(presets.preset("small").scene)
+    grid = truth.default_grid(scene, 2.0)
+    model = np.zeros(grid.shape, np.uint8)
+    with pytest.raises(ConfigError, match=r"planner.grid_spacing_m=1000 leaves no candidate"):
+        planning.plan_rover_views(model, grid, scene, np.array([25.0, 25.0]),
+                                  planning.PlannerConfig(grid_spacing_m=1000.0))
