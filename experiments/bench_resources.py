@@ -20,20 +20,20 @@ DEFAULT = ["small", "small:voxel_size=0.5", "small:voxel_size=0.25", "quick",
 
 _CHILD = r"""
 import json, resource, sys, tempfile, time
-from skylight_jax import parallel
+from skylight_jax.core import parallel
 parallel.use_host_cores()
-from skylight_jax import experiment, presets, resources
+from skylight_jax.experiment import outputs, presets, resources, runner
 name, *sets = sys.argv[1].split(":")
 cfg = presets.preset(name)
 for s in sets:
     cfg = presets.apply_set(cfg, s)
 est = resources.estimate(cfg)
 t0 = time.perf_counter()
-res = experiment.run(cfg, progress=False)
+res = runner.run(cfg, progress=False)
 wall = time.perf_counter() - t0
 rss_run = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 with tempfile.TemporaryDirectory() as d:
-    experiment.write_run(res, d + "/run")
+    outputs.write_run(res, d + "/run")
 rss_all = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 sc = res.summary["scenarios"]
 print(json.dumps({

@@ -280,7 +280,8 @@ def test_keys_show_each_documented_keys_help(capsys):
     """Issue 20, item 9.2: ``seed`` alone changes nothing on a noise-free preset, and
     ``skylight-jax keys`` says so: every key documented in its config class's docstring is
     listed with that help text after its value."""
-    from skylight_jax import config, presets
+    from skylight_jax.core import config
+    from skylight_jax.experiment import presets
 
     assert cli.main(["keys", "--preset", "small"]) == 0
     lines = capsys.readouterr().out.splitlines()

@@ -176,7 +176,8 @@ def test_noise_adds_precision_and_f_score_beside_coverage(tiny_results):
     them beside coverage; a noise-free run's record and table are as before."""
     import dataclasses
 
-    from skylight_jax import evaluation, voxels
+    from skylight_jax.experiment import evaluation
+    from skylight_jax.voxels import traversal as voxels
 
     art, cfg = tiny_results.artifacts, tiny_results.config
     assert not cfg.noisy

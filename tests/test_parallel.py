@@ -66,7 +66,7 @@ def _fresh_python(code, **env_extra):
 
 
 def test_use_host_cores_in_a_fresh_process():
-    code = ("from skylight_jax import parallel; import jax; n = parallel.use_host_cores(); "
+    code = ("from skylight_jax.core import parallel; import jax; n = parallel.use_host_cores(); "
             "print(n, len(jax.devices()), parallel.use_host_cores())")
     out = _fresh_python(code, SKYLIGHT_HOST_DEVICES="3")
     assert out.returncode == 0, out.stderr

@@ -23,10 +23,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from skylight_jax.core.errors import ConfigError
 from skylight_jax.planning.candidates import (
     Candidates,
     candidate_poses,
     candidate_positions,
+    no_candidates_message,
     rover_config,
     terrain_candidates,
 )
@@ -203,11 +205,15 @@ def _candidate_set(model, grid, scene, start, cfg, rover, terrain, hazard_map,
     center = np.asarray(scene.pit_center, np.float32)[:2]
     radius = np.float32(paths.keepout_radius(float(scene.pit_radius), rover.keepout_width_m))
     on_terrain = None
+    if not len(cand):
+        raise ConfigError(no_candidates_message(cfg, rover, float(radius), None))
     if cfg.distance == "terrain":
         on_terrain = terrain_candidates(model, grid, scene, start, cand, rover, terrain,
                                         hazard_map, center, float(radius))
         cand = on_terrain["candidates"]
         clock.timings["terrain_s"] = clock.since_last()
+        if not len(cand):
+            raise ConfigError(no_candidates_message(cfg, rover, float(radius), on_terrain))
     return Candidates(cand, start, center, radius, on_terrain)
 
 
