@@ -8,7 +8,7 @@ PRESET ?= quick
 # JupyterLab refuses to start as root (containers, CI) unless told it may.
 JUPYTER_FLAGS ?= $(if $(filter 0,$(shell id -u)),--allow-root)
 
-.PHONY: run test lint paper mission polar bench notebook clean
+.PHONY: run test test-fast lint paper mission polar notebook clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -44,8 +44,14 @@ notebook: $(VENV)/.installed-notebooks
 lint: $(VENV)/.installed-dev
 	$(BIN)/ruff check skylight_jax tests experiments
 
+# The whole suite (CI runs this): <= 12 min on 2 cores.
 test: lint
 	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q
+
+# The inner loop after every change: unit tests and the tiny pipeline, no test marked slow
+# (subprocess runs, distributed workers, notebooks, preset-scale checks); <= 3 min on 2 cores.
+test-fast: lint
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -m "not slow"
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
