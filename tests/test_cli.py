@@ -74,6 +74,7 @@ def test_config_file_errors(tmp_path, capsys):
     assert "unknown config key 'planner.spacing'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_run_refuses_existing_then_overwrites(tmp_path, capsys):
     out = tmp_path / "run"
     assert cli.main(["run", *_sets("figures=false"), "--quiet", "--out", str(out)]) == 0
@@ -87,6 +88,7 @@ def test_run_refuses_existing_then_overwrites(tmp_path, capsys):
                      str(out)]) == 0
 
 
+@pytest.mark.slow
 def test_sweep_resumes(tmp_path, capsys):
     out = tmp_path / "sweep"
     base = ["sweep", *_sets("figures=false", "exports=false"), "--quiet", "--out", str(out),
@@ -108,6 +110,7 @@ def sweep_leftovers(out):
     return sorted(str(p) for p in out.rglob("*") if ".staging-" in p.name or ".old-" in p.name)
 
 
+@pytest.mark.slow
 def test_sweep_refuses_other_settings_then_overwrite_reruns(tmp_path, capsys):
     """Issue 12 "Why" 4: a rerun with --set seed=3 must not report seed-0 results."""
     out = tmp_path / "sweep"
@@ -173,6 +176,7 @@ def test_only_config_errors_are_user_errors(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["list.json"]
 
 
+@pytest.mark.slow
 def test_sensitivity_command_writes_a_marked_directory(tmp_path, capsys):
     out = tmp_path / "sens"
     args = ["sensitivity", *_sets("figures=false", "exports=false"), "--quiet", "--param",
@@ -240,6 +244,7 @@ def test_max_path_inf_is_unlimited(value, capsys):
     assert PlannerConfig(max_path_m=700).max_path_m == 700.0
 
 
+@pytest.mark.slow
 def test_noisy_closed_loop_and_executed_plans_run(tmp_path, capsys):
     """A noisy rover lidar in the stages that scan besides the three cases: the closed
     loop's real scans, the executed drives' predicted coverage and the bound (each used to

@@ -92,6 +92,7 @@ def test_coverage_curve_against_prefix_occupancy(tiny_results):
         assert cov[k] == pytest.approx(traversal.coverage(occ, truth), abs=1e-6)
 
 
+@pytest.mark.slow
 def test_same_config_same_results(tiny_results):
     again = runner.run(tiny_config(), progress=False)
     for name in ("lander", "rover", "combined"):

@@ -11,6 +11,9 @@ from conftest import tiny_config
 
 from skylight_jax.experiment import outputs, presets, runner
 
+# Runs experiments, processes or notebooks: the whole suite only (make test).
+pytestmark = pytest.mark.slow
+
 TERRAIN = ["planner.distance=terrain", "planner.tour=opt", "terrain.execute=true"]
 
 

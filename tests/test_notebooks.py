@@ -5,6 +5,9 @@ import pathlib
 
 import pytest
 
+# Runs experiments, processes or notebooks: the whole suite only (make test).
+pytestmark = pytest.mark.slow
+
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 

@@ -17,6 +17,9 @@ HERE = pathlib.Path(__file__).parent
 sys.path.insert(0, str(HERE / "helpers"))
 import procs  # noqa: E402
 
+# Runs experiments, processes or notebooks: the whole suite only (make test).
+pytestmark = pytest.mark.slow
+
 
 def _member(p):
     x = jnp.linspace(0.0, 1.0, 64)

@@ -231,6 +231,7 @@ def test_command_check_finds_what_a_fresh_shell_refuses():
     assert "'jupyter' is not in .venv/bin" in problems[5]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
 def test_make_notebook_starts_jupyterlab_as_root_too(tmp_path):
     """JupyterLab refuses to run as root without --allow-root; ``make notebook`` passes it

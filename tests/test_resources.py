@@ -116,6 +116,7 @@ def test_run_refuses_before_any_work(monkeypatch):
         runner.run(_cfg("paper", "voxel_size=0.05"), progress=False)
 
 
+@pytest.mark.slow
 def test_cli_refuses_voxel_005_in_seconds(tmp_path):
     out = tmp_path / "r"
     t0 = time.perf_counter()
@@ -146,6 +147,7 @@ print(json.dumps({"rss": hwm * 1024, "est": est.peak_bytes}))
 """
 
 
+@pytest.mark.slow
 def test_estimate_is_within_a_factor_of_the_measured_peak(request, tmp_path):
     """A small-preset (tiny) run and its run directory, as the CLI does them: the peak
     resident set against the estimate, within 1.5x either way (the calibration of
@@ -187,6 +189,7 @@ def _refuse(tmp_path, *sets, preset="paper"):
     return out["code"], lines[0], out["hwm"]
 
 
+@pytest.mark.slow
 def test_a_fine_candidate_grid_is_refused_naming_it_without_building_it(tmp_path):
     """``--set planner.grid_spacing_m=0.01`` on the paper preset: 10**8 candidate positions,
     refused by the pre-flight naming the key the user set (it named
@@ -224,6 +227,7 @@ def test_the_candidate_count_is_the_built_grid(monkeypatch):
         monkeypatch.undo()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sets,needle", [
     # one cell, centred on the pit: no candidate (a ZeroDivisionError after the lander stage)
     (["planner.grid_spacing_m=100"], "planner.grid_spacing_m=100.0 leaves no candidate rover "

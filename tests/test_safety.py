@@ -98,6 +98,7 @@ REFUSALS = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args,needle", REFUSALS, ids=[" ".join(a) for a, _ in REFUSALS])
 def test_refused_in_seconds_one_line_nothing_touched(user_area, args, needle,
                                                      tmp_path_factory):
@@ -114,6 +115,7 @@ def test_refused_in_seconds_one_line_nothing_touched(user_area, args, needle,
     assert not os.path.exists("/proc/x")
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only directories")
 def test_unwritable_parent_refused(user_area):
     ro = user_area / "ro"
@@ -127,6 +129,7 @@ def test_unwritable_parent_refused(user_area):
         ro.chmod(0o755)
 
 
+@pytest.mark.slow
 def test_overrides_in_any_order_on_the_command_line(tmp_path):
     """The issue's three --set, in its order: each alone would break the rim check."""
     sets = ["scene.pit_radius=45", "scene.pit_undercut=15", "scene.target_size=150"]
@@ -136,6 +139,7 @@ def test_overrides_in_any_order_on_the_command_line(tmp_path):
     assert "scene.pit_radius = 45.0" in p.stdout and "scene.target_size = 150.0" in p.stdout
 
 
+@pytest.mark.slow
 def test_keys_into_a_closed_pipe_is_quiet(tmp_path):
     """``skylight-jax keys | head -3``: the reader goes away; no traceback, status 141."""
     proc = subprocess.Popen([sys.executable, "-m", "skylight_jax.cli", "keys", "--preset",
@@ -153,6 +157,7 @@ def test_keys_into_a_closed_pipe_is_quiet(tmp_path):
     assert shell.stderr == ""
 
 
+@pytest.mark.slow
 def test_sigterm_leaves_nothing_behind(tmp_path):
     """A real run, terminated once its staging directory exists: exit 143, one line, no
     hidden ``.run.staging-*`` left and no run directory."""
@@ -198,6 +203,7 @@ INTERRUPTS = [  # (moment, signal, a library loaded by then, or what the progres
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads /proc/<pid>/maps")
 @pytest.mark.parametrize("moment,sig,marker", INTERRUPTS,
                          ids=[f"{m}-{s.name}" for m, s, _ in INTERRUPTS])
@@ -257,6 +263,7 @@ def test_in_process_main_gives_the_signals_back(capsys):
     assert "planner.grid_spacing_m" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_real_run_files_0644_marked_and_only_ours_replaced(tmp_path):
     """One real run of the tiny config: every file 0644 and directory 0755 (less the umask),
     the marker; then --overwrite replaces it, and a user's file put into it blocks that."""
@@ -297,6 +304,7 @@ def test_a_bug_keeps_its_traceback(tmp_path, monkeypatch, capsys):
     assert "error" not in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_help_is_true(capsys):
     from skylight_jax import cli
     from skylight_jax.core import config
@@ -319,6 +327,7 @@ def test_values_with_leading_minus_reach_the_parser():
     assert args.values == ["-1,-0.5"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env, needle", [
     # XLA_FLAGS cleared: the test process's forced device count would take precedence
     ({"SKYLIGHT_HOST_DEVICES": "abc", "XLA_FLAGS": ""},
@@ -342,6 +351,7 @@ def test_bad_environment_is_one_line(tmp_path, env, needle):
     assert not (tmp_path / "out").exists() and not _leftovers(tmp_path)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env, needle", [
     # no NVIDIA GPU here: JAX raised a bare AssertionError from the resource check
     ({"JAX_PLATFORMS": "cuda"}, "JAX_PLATFORMS='cuda': JAX cannot start a backend"),
@@ -356,6 +366,7 @@ def test_bad_runtime_environment_refuses_a_run(tmp_path, env, needle):
     assert not (tmp_path / "out").exists() and not _leftovers(tmp_path)
 
 
+@pytest.mark.slow
 def test_bad_runtime_environment_is_refused_before_the_scene(monkeypatch):
     from skylight_jax.core.errors import ConfigError
     from skylight_jax.experiment import runner

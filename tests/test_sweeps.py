@@ -7,6 +7,9 @@ import pytest
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.studies import sensitivity
 
+# Runs experiments, processes or notebooks: the whole suite only (make test).
+pytestmark = pytest.mark.slow
+
 FRAMES = 12  # frames per source: a coarse study keeps the test quick
 
 

@@ -23,6 +23,9 @@ HERE = Path(__file__).parent
 sys.path.insert(0, str(HERE / "helpers"))
 import procs  # noqa: E402
 
+# Runs experiments, processes or notebooks: the whole suite only (make test).
+pytestmark = pytest.mark.slow
+
 # Two designs (the preset and one grid point) whose flyovers share one padded batch.
 TRADE_ARGS = ["--speeds", "15", "--pass-altitudes", "40", "--aims", "raster",
               "--budgets", "50,inf", "--frame-bucket", "64"]
