@@ -64,7 +64,7 @@ def evaluate(scene, grid, truth, cfg, lander, rover, informed, *, oracle=None) -
                           if k not in ("view_truth_ids", "lander_truth_ids")}
         for key in ("lander", "rover", "combined"):
             scen[key]["of_oracle"] = scen[key]["coverage"] / max(oracle["coverage"], 1e-12)
-    curves = _coverage_curves(grid, truth, cfg, rover, informed, landing, center, radius)
+    curves = _coverage_curves(grid, truth, cfg, rover, informed, (landing, center, radius))
     if oracle is not None:
         curves["budget"] = _budget_curves(truth, cfg, informed.plan, oracle, curves)
     return {"scenarios": scen, "curves": curves, "plan": _plan_record(informed),
@@ -97,8 +97,10 @@ def _scenario_numbers(truth, cfg, lander, rover, informed, terrain) -> dict:
     return scen
 
 
-def _coverage_curves(grid, truth, cfg, rover, informed, landing, center, radius) -> dict:
-    """Coverage against metres driven, per frame, for the naive and informed rovers."""
+def _coverage_curves(grid, truth, cfg, rover, informed, route_geometry) -> dict:
+    """Coverage against metres driven, per frame, for the naive and informed rovers;
+    route_geometry: (landing site, keep-out centre, keep-out radius)."""
+    landing, center, radius = route_geometry
     curves = {}
     if rover.scans is None or informed.scans is None:
         return curves

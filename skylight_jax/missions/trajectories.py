@@ -535,7 +535,7 @@ def naive_rover_path(scene, spec, start, cfg: NaiveRoverConfig | None = None
     ring_r = r_keep / math.cos(math.pi / _N_RING_MIN) + 1e-3
     ring = _RingPlan(c, ring_r, r_pit, fp, *_fov_res(spec), cfg)
     frames = _coverage_frames(lanes, ring, fp, start)
-    return _mission(frames, start, scene, c, r_keep, fp, ring_r, cfg)
+    return _mission(frames, start, scene, r_keep, ring, cfg)
 
 
 _N_RING_MIN = 64  # fewest stops on the ring around the keep-out disk
@@ -674,9 +674,10 @@ def _coverage_frames(lanes: _Lanes, ring: _RingPlan, fp, start) -> list:
     return frames
 
 
-def _mission(frames, start, scene, c, r_keep, fp, ring_r, cfg) -> NaiveRoverMission:
+def _mission(frames, start, scene, r_keep, ring: _RingPlan, cfg) -> NaiveRoverMission:
     """The frames kept (outside the keep-out ring), as poses on the terrain, and the route
     through their distinct stops."""
+    c, fp, ring_r = ring.c, ring.fp, ring.ring_r
     stops_xy = np.array([f[0] for f in frames])
     keep = np.array([f[3] >= 0 for f in frames])
     # Fill frames are placed by stepping; drop any that fell inside the keep-out ring.

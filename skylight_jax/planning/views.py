@@ -129,7 +129,7 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
     rover = rover_config(rover)
     model, start = _checked_inputs(model, grid, scene, start, cfg, rover, observe)
     clock = _Clock()
-    geo = _candidate_set(model, grid, scene, start, cfg, rover, terrain, hazard_map, clock)
+    geo = _candidate_set(model, grid, scene, start, cfg, rover, (terrain, hazard_map), clock)
     p, v = geo.positions.shape[0], cfg.n_views
     poses = candidate_poses(geo.positions, cfg)
     flat_poses = jax.tree_util.tree_map(lambda x: x.reshape((p * v,) + x.shape[2:]), poses)
@@ -198,9 +198,10 @@ def _checked_inputs(model, grid, scene, start, cfg, rover, observe):
     return model, start
 
 
-def _candidate_set(model, grid, scene, start, cfg, rover, terrain, hazard_map,
-                   clock) -> Candidates:
-    """The candidate positions (on the terrain's passable cells in terrain mode)."""
+def _candidate_set(model, grid, scene, start, cfg, rover, on_map, clock) -> Candidates:
+    """The candidate positions (on the terrain's passable cells in terrain mode; on_map:
+    (`hazards.TerrainConfig` or None, the planning `HazardMap` or None))."""
+    terrain, hazard_map = on_map
     cand = candidate_positions(scene, cfg, rover=rover)
     center = np.asarray(scene.pit_center, np.float32)[:2]
     radius = np.float32(paths.keepout_radius(float(scene.pit_radius), rover.keepout_width_m))

@@ -804,11 +804,9 @@ def make_scene(cfg: SceneConfig | None = None) -> Scene:
     coords = (np.arange(2 * n_half + 1) - n_half) * h
     terrain, craters, rocks = _terrain_heightfield(cfg, dem, coords, rng_fractal, rng_craters,
                                                    rng_rocks)
-    t_verts, t_faces, rim_loop = _terrain_mesh(cfg, terrain, coords)
-    w_verts, w_faces, w_id = _wall_mesh(cfg, terrain, rng_wall)
-    floor, f_verts, f_faces, floor_loop = _floor_mesh(cfg, terrain, rng_pit, rng_floor)
-    mesh = _assemble(t_verts, t_faces, rim_loop, w_verts, w_faces, w_id, f_verts, f_faces,
-                     floor_loop)
+    floor, *floor_part = _floor_mesh(cfg, terrain, rng_pit, rng_floor)
+    mesh = _assemble(_terrain_mesh(cfg, terrain, coords), _wall_mesh(cfg, terrain, rng_wall),
+                     floor_part)
     t = cfg.target_size / 2
     return Scene(mesh=mesh, config=cfg, pit_center=np.zeros(2), pit_radius=cfg.pit_radius,
                  pit_depth=cfg.pit_depth, floor_radius=cfg.floor_radius,
@@ -932,10 +930,12 @@ def _floor_mesh(cfg, terrain, rng_pit, rng_floor):
     return floor, verts, _grid_faces(kept), _boundary_posts(kept)
 
 
-def _assemble(t_verts, t_faces, rim_loop, w_verts, w_faces, w_id, f_verts, f_faces,
-              floor_loop) -> trimesh.Trimesh:
-    """One mesh from the three parts: offsets, zipper strips at the rim and the floor's edge,
-    then unreferenced posts dropped. The part sizes go to ``metadata["skylight_jax"]``."""
+def _assemble(terrain_part, wall_part, floor_part) -> trimesh.Trimesh:
+    """One mesh from the three parts ((verts, faces, rim loop), (verts, faces, ring ids),
+    (verts, faces, edge loop)): offsets, zipper strips at the rim and the floor's edge, then
+    unreferenced posts dropped. The part sizes go to ``metadata["skylight_jax"]``."""
+    (t_verts, t_faces, rim_loop), (w_verts, w_faces, w_id) = terrain_part, wall_part
+    f_verts, f_faces, floor_loop = floor_part
     off_w = t_verts.shape[0]
     off_f = off_w + w_verts.shape[0]
     top_ring = w_id[0] + off_w
