@@ -72,7 +72,8 @@ def score_views(model, poses, *, grid: VoxelGrid, spec, gain: str = "first", dep
     depend on either. Compiled once per signature through `execution.compiled`; with traced
     arguments (inside jit) it raises TypeError: call `score_views_jit` there.
     """
-    execution.host_only("planning.score_views", "planning.score_views_jit", model, poses)
+    execution.host_only("planning.scoring.score_views", "planning.scoring.score_views_jit",
+                        model, poses)
     kw = dict(grid=grid, spec=spec, gain=gain, depth=depth, chunk_size=chunk_size,
               ray_chunk=_ray_chunk(ray_chunk, spec))
     return execution.compiled(score_views_jit, model, poses, **kw)(model, poses, **kw)

@@ -599,8 +599,8 @@ def cast_rays(
     validates on the host and raises TypeError with traced arguments; inside `jit` / `vmap`
     call `trace` instead. Returns `RayHits` of jax arrays.
     """
-    execution.host_only("raycast.cast_rays", "raycast.trace", bvh, origins, directions,
-                        max_range, why=" (it checks its inputs and picks backend and devices)")
+    execution.host_only("raycast.caster.cast_rays", "raycast.caster.trace", bvh, origins,
+                        directions, max_range, why=" (it checks its inputs and picks backend and devices)")
     if not isinstance(bvh, Bvh):
         raise ValueError(f"cast_rays.bvh must be a Bvh from build_bvh, got {type(bvh).__name__}")
     o_shape, d_shape = np.shape(origins), np.shape(directions)

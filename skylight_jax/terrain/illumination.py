@@ -446,8 +446,8 @@ def model_shadow_map(model, grid: VoxelGrid, points, suns, *, offset: float,
     execution policy's `carve_chunk`). Host wrapper: ConfigError on bad input, TypeError with
     traced arguments (call `shadow_map_jit` there).
     """
-    execution.host_only("illumination.model_shadow_map", "illumination.shadow_map_jit",
-                        model, points, suns, offset)
+    execution.host_only("terrain.illumination.model_shadow_map",
+                        "terrain.illumination.shadow_map_jit", model, points, suns, offset)
     name = "model_shadow_map"
     if not isinstance(grid, VoxelGrid):
         raise ConfigError(f"{name}.grid must be a VoxelGrid, got {type(grid).__name__}")

@@ -166,7 +166,7 @@ def default_max_steps(grid: VoxelGrid) -> int:
 
 def _host_only(where: str, kernel: str, *xs) -> None:
     """Raises TypeError when a host wrapper gets traced arguments (inside jit / vmap)."""
-    execution.host_only(f"voxels.{where}", f"voxels.{kernel}", *xs,
+    execution.host_only(f"voxels.traversal.{where}", f"voxels.traversal.{kernel}", *xs,
                         why=" (it checks its inputs and returns host values)")
 
 
