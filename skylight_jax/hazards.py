@@ -407,6 +407,11 @@ def surface_from_scene(scene, frame: MapFrame, samples: int = 3) -> tuple[np.nda
 
 # ----------------------------------------------------------------------------- the kernel
 
+# Offsets the kernel's window loops take per loop step: a fixed factor, so the program does not
+# grow with the window, and the default windows (a 5-cell fit, the 3 x 3 footprint on 0.5 m
+# cells) run as one fused step; one offset a step was 2-3 x slower there (docs/BENCHMARKS.md).
+_UNROLL_PASS, _UNROLL_OFFSETS = 5, 9
+
 
 def _shift(x, t: int, axis: int):
     """y[i] = x[i + t] along `axis`, zero (False) outside (static t)."""
@@ -447,7 +452,8 @@ def _pass(xs, lo: int, hi: int, powers, axis: int):
                 new.append(jnp.where(t != 0, acc + jax.lax.integer_pow(tf, p) * sl, acc))
         return tuple(new)
 
-    out = jax.lax.fori_loop(lo, hi + 1, add, tuple(jnp.zeros_like(xs) for _ in powers))
+    out = jax.lax.fori_loop(lo, hi + 1, add, tuple(jnp.zeros_like(xs) for _ in powers),
+                            unroll=_UNROLL_PASS)
     return dict(zip(powers, out, strict=True))
 
 
@@ -497,7 +503,7 @@ def _footprint_extremes(z, known, gx, gy, f: int):
 
     up = jnp.full(z.shape, -jnp.inf, f32)
     down = jnp.full(z.shape, jnp.inf, f32)
-    return jax.lax.fori_loop(0, w * w, visit, (up, down, up, down))
+    return jax.lax.fori_loop(0, w * w, visit, (up, down, up, down), unroll=_UNROLL_OFFSETS)
 
 
 @functools.partial(jax.jit, static_argnames=("frame", "fit_k", "foot_k", "unknown_impassable"))
