@@ -600,7 +600,8 @@ def cast_rays(
     call `trace` instead. Returns `RayHits` of jax arrays.
     """
     execution.host_only("raycast.caster.cast_rays", "raycast.caster.trace", bvh, origins,
-                        directions, max_range, why=" (it checks its inputs and picks backend and devices)")
+                        directions, max_range,
+                        why=" (it checks its inputs and picks backend and devices)")
     if not isinstance(bvh, Bvh):
         raise ValueError(f"cast_rays.bvh must be a Bvh from build_bvh, got {type(bvh).__name__}")
     o_shape, d_shape = np.shape(origins), np.shape(directions)
