@@ -21,8 +21,6 @@ from conftest import TINY
 from skylight_jax.core import files
 from skylight_jax.experiment import presets
 
-REFUSAL_S = 45  # python + jax import, under load; a run of the quick preset takes minutes
-
 
 def _cli(*args, cwd, env=None, timeout=180):
     t0 = time.perf_counter()
@@ -109,8 +107,10 @@ def test_refused_in_seconds_one_line_nothing_touched(user_area, args, needle,
     before = _tree(user_area)
     mpl = str(tmp_path_factory.mktemp("mpl"))  # matplotlib's cache, not in the user's home
     p = _cli(*args, cwd=user_area, env={"HOME": home, "MPLCONFIGDIR": mpl})
+    # one line on stderr and no progress bar: refused before the run started (no timed
+    # assertion; a run would print its stages, and write where the tree check looks)
     _assert_one_line_error(p, needle)
-    assert p.wall < REFUSAL_S, f"refused only after {p.wall:.0f} s"
+    assert "experiment:" not in p.stderr
     assert _tree(user_area) == before  # nothing deleted, nothing created, nothing left
     assert not os.path.exists("/proc/x")
 
