@@ -37,8 +37,11 @@ def test_executed_fields(mission):
     summary = json.loads((out / "results.json").read_text())
     jsonschema.validate(summary, outputs.results_schema())  # the executed-rover branch
     planned = summary["paths"]["planned"]
-    for key in ("rover", "combined"):  # the plan's route beside the driven one
-        assert len(planned[key]) >= 2 and planned[key][0] == summary["paths"][key][0]
+    for key in ("rover", "combined"):  # the plan's route beside the driven one, from the
+        # same start (the driven path starts at the centre of the start's map cell)
+        assert len(planned[key]) >= 2
+        gap = np.subtract(planned[key][0], summary["paths"][key][0])
+        assert np.hypot(*gap) <= 1.0, gap
     sc = summary["scenarios"]
     for key in ("rover", "combined"):
         r = sc[key]
