@@ -5,6 +5,8 @@ import pytest
 
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment import scenarios
+from skylight_jax.missions import trajectories
+from skylight_jax.planning.config import PlannerConfig
 from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.scene import generate as scene_mod
 from skylight_jax.voxels import traversal
@@ -93,10 +95,10 @@ def test_bad_inputs(world):
         scenarios.ScenarioConfig(frames_per_call=0)
     # The rover's resolution must be reachable with its mast and lidar: checked up front.
     with pytest.raises(ConfigError, match="NaiveRoverConfig.desired_resolution_m must be > "):
-        scenarios.ScenarioConfig.small(rover=scenarios.missions.NaiveRoverConfig(
+        scenarios.ScenarioConfig.small(rover=trajectories.NaiveRoverConfig(
             mast_height_m=100.0))
     # One keep-out width (the rover's): the planner has none of its own.
     with pytest.raises(TypeError):
-        scenarios.planning.PlannerConfig(keepout_width_m=3.0)
+        PlannerConfig(keepout_width_m=3.0)
     with pytest.raises(ValueError, match="truth"):
         scenarios.run_lander_only(scene, bvh, grid, truth[:-1], scenarios.ScenarioConfig.small())
