@@ -270,7 +270,7 @@ def test_real_run_files_0644_marked_and_only_ours_replaced(tmp_path):
     args = ["run", "--preset", "small", "--quiet", "--out", "run"]
     for s in TINY:
         args += ["--set", s]
-    p = _cli(*args, cwd=tmp_path)
+    p = _cli(*args, cwd=tmp_path, timeout=900)  # a whole (tiny) run: minutes under load
     assert p.returncode == 0, p.stderr[-3000:]
     run = tmp_path / "run"
     assert files.written_kind(run) == "run"

@@ -14,11 +14,16 @@ occupied column is drawn and nothing is subsampled.
 from __future__ import annotations
 
 import io as _io
+import os
 import pathlib
 
 import matplotlib
 
-matplotlib.use("Agg")
+# Files, not windows: Agg unless the program chose a backend (a notebook's kernel sets
+# MPLBACKEND to its inline backend, and the package is imported at the notebook's top, so
+# forcing Agg here would leave its figures unshown).
+if "MPLBACKEND" not in os.environ:
+    matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib import transforms  # noqa: E402
