@@ -1,8 +1,8 @@
-"""A stand-in for `experiment.run` / `outputs.write_run` in outer-sweep tests of the
+"""A stand-in for `runner.run` / `outputs.write_run` in outer-sweep tests of the
 splitting and aggregation logic (results derived from the point's config, no JAX work)."""
 
-from skylight_jax import cli
 from skylight_jax.core import files
+from skylight_jax.experiment import outputs, runner
 from skylight_jax.studies import sweep
 
 VALUES = ["1.0", "1.5", "2.0"]  # the swept voxel_size values
@@ -26,5 +26,5 @@ def fake_write_run(cfg, stage):
 def patch(setattr_fn):
     """Installs the fakes with `setattr_fn(obj, name, value)` (monkeypatch.setattr or
     setattr)."""
-    setattr_fn(cli.experiment, "run", fake_run)
-    setattr_fn(cli.outputs, "write_run", fake_write_run)
+    setattr_fn(runner, "run", fake_run)  # what studies.sweep.outer_sweep calls
+    setattr_fn(outputs, "write_run", fake_write_run)
