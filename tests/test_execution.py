@@ -278,7 +278,7 @@ def test_host_wrappers_refuse_traced_arguments(rays, name, call):
     o, p, _ = rays
     model = np.zeros(GRID.shape, np.uint8)
     truth = np.ones(GRID.shape, bool)
-    with pytest.raises(TypeError, match=f"voxels.{name} is a host function"):
+    with pytest.raises(TypeError, match=f"voxels.traversal.{name} is a host function"):
         jax.jit(call)(o, p, model, truth)
 
 
