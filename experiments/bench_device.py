@@ -135,8 +135,7 @@ def bench_scoring(res, repeats: int):
     flat = jax.tree_util.tree_map(lambda x: x.reshape((n,) + x.shape[2:]), poses)
     sspec = scoring_spec(cfg.rover_lidar, pcfg)
     t = _best(lambda: score_views(model, flat, grid=grid, spec=sspec, gain=pcfg.gain,
-                                           depth=pcfg.depth, chunk_size=pcfg.chunk_size,
-                                           ray_chunk=pcfg.ray_chunk or None), repeats)
+                                           depth=pcfg.depth), repeats)
     return dict(views=n, rays_per_view=sspec.n_rays, s=round(t, 4), views_per_s=round(n / t))
 
 

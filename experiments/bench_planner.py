@@ -51,9 +51,10 @@ def _block(x):
 
 
 def _ray_chunk(planner_cfg):
-    # Older trees resolve the auto lockstep chunk in PlannerConfig.traversal_chunk; newer ones
-    # leave None to the execution policy.
-    return getattr(planner_cfg, "traversal_chunk", None) or (planner_cfg.ray_chunk or None)
+    # Older trees resolve the auto lockstep chunk in PlannerConfig.traversal_chunk or
+    # ray_chunk; newer ones leave None to the execution policy (`execution.Policy`).
+    return (getattr(planner_cfg, "traversal_chunk", None)
+            or getattr(planner_cfg, "ray_chunk", 0) or None)
 
 
 def _best(fn, repeats):
@@ -75,7 +76,7 @@ def json_line(scene, bvh, grid, truth, cfg, lander, repeats):
     flat = jax.tree_util.tree_map(lambda x: x.reshape((p * v,) + x.shape[2:]), poses)
     sspec = scoring_spec(spec, pcfg)
     kw = dict(grid=grid, spec=sspec, gain=pcfg.gain, depth=pcfg.depth,
-              chunk_size=pcfg.chunk_size, ray_chunk=_ray_chunk(pcfg))
+              chunk_size=getattr(pcfg, "chunk_size", None), ray_chunk=_ray_chunk(pcfg))
     t_score = _best(lambda: _block(score_views(model, flat, **kw)), repeats)
     site = lander.mission["lander"].landing_site
     t_plan = _best(lambda: views.plan_rover_views(model, grid, scene, site, pcfg, spec=spec),
@@ -145,10 +146,10 @@ def main(argv=None):
         sspec = dataclasses.replace(spec, resolution=res)
         rc = _ray_chunk(dataclasses.replace(cfg.planner, score_resolution=res))
         kw = dict(grid=grid, spec=sspec, gain=cfg.planner.gain, depth=cfg.planner.depth)
-        _block(score_views(model, flat, chunk_size=cfg.planner.chunk_size,
+        _block(score_views(model, flat, chunk_size=getattr(cfg.planner, "chunk_size", None),
                                     ray_chunk=rc, **kw))
         t = time.perf_counter()  # timed after a compile on the same shapes
-        ids = _block(score_views(model, flat, chunk_size=cfg.planner.chunk_size,
+        ids = _block(score_views(model, flat, chunk_size=getattr(cfg.planner, "chunk_size", None),
                                           ray_chunk=rc, **kw))
         t_vec = time.perf_counter() - t
         score_views_loop(model, jax.tree_util.tree_map(lambda x: x[:1], sub), **kw)
@@ -174,7 +175,8 @@ def main(argv=None):
                                          lander.mission["lander"].landing_site, pcfg,
                                          spec=spec)
         t_plan = time.perf_counter() - t
-        rs = scenarios.scan_frames(bvh, plan.views, spec, frames_per_call=cfg.frames_per_call)
+        rs = scenarios.scan_frames(bvh, plan.views, spec,
+                                   frames_per_call=getattr(cfg, "frames_per_call", None))
         merged = traversal.merge(grid, lander.scans, rs)
         cov = traversal.coverage(merged, truth)
         plans[res] = plan

@@ -313,3 +313,58 @@ def test_no_number_key_takes_a_bool():
                 continue
             accepted.append((key, value, config.get_path(cfg, key)))
     assert accepted == []
+
+
+@pytest.mark.parametrize("how, key, env", [
+    ("set", "planner.chunk_size=16", "SKYLIGHT_VIEW_CHUNK"),
+    ("set", "planner.ray_chunk=512", "SKYLIGHT_SCORE_CHUNK"),
+    ("file", '{"frames_per_call": 8}', "SKYLIGHT_FRAMES_PER_CALL"),
+])
+def test_runtime_settings_are_not_experiment_keys(how, key, env, tmp_path, capsys, monkeypatch):
+    """The execution knobs (they change no result) left the experiment's config for the
+    runtime policy: an override of one, as typed, is a one-line exit 2 naming the environment
+    variable that sets it, before any work; nothing is written."""
+    from skylight_jax import cli
+    from skylight_jax.experiment import runner
+
+    def started(*a, **k):
+        raise AssertionError("the run started")
+
+    monkeypatch.setattr(runner, "run", started)
+    if how == "file":
+        f = tmp_path / "c.json"
+        f.write_text(key)
+        extra = ["--config", str(f)]
+    else:
+        extra = ["--set", key]
+    out = tmp_path / "run"
+    assert cli.main(["run", "--preset", "small", *extra, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert "is a runtime setting now" in err and env in err
+    assert not out.exists()
+
+
+def test_runtime_sizes_come_from_the_environment(monkeypatch):
+    """`execution.policy` takes each size from SKYLIGHT_<FIELD> when set (an integer >= 1,
+    else a one-line ConfigError naming the variable); a results.json written before the
+    knobs moved (its config holds them) still loads."""
+    from skylight_jax.core import execution
+    from skylight_jax.experiment import presets
+
+    base = execution.policy("cpu", 1)
+    monkeypatch.setenv("SKYLIGHT_FRAMES_PER_CALL", "5")
+    monkeypatch.setenv("SKYLIGHT_VIEW_CHUNK", "7")
+    p = execution.policy("cpu", 1)
+    assert (p.frames_per_call, p.view_chunk) == (5, 7)
+    assert dataclasses.replace(p, frames_per_call=base.frames_per_call,
+                               view_chunk=base.view_chunk) == base
+    monkeypatch.setenv("SKYLIGHT_VIEW_CHUNK", "0")
+    with pytest.raises(ConfigError, match="SKYLIGHT_VIEW_CHUNK must be an integer >= 1"):
+        execution.policy("cpu", 1)
+    monkeypatch.delenv("SKYLIGHT_VIEW_CHUNK")
+    old = presets.config_dict(presets.preset("small"))
+    old["frames_per_call"] = 32
+    old["planner"]["chunk_size"] = 128
+    old["planner"]["ray_chunk"] = 0
+    assert presets.config_from_dict(old) == presets.preset("small")

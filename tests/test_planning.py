@@ -142,7 +142,7 @@ from skylight_jax.voxels.grid import VoxelGrid  # noqa: E402
 
 GRID = VoxelGrid((-20.0, -20.0, -2.0), 0.5, (80, 80, 10))
 SPEC = sensors.LidarSpec(fov_deg=45.0, resolution=128, max_range=40.0)
-CFG = PlannerConfig(score_resolution=24, chunk_size=16)
+CFG = PlannerConfig(score_resolution=24)
 ROVER = trajectories.NaiveRoverConfig(keepout_width_m=1.0)  # the vehicle: keep-out and mast
 
 

@@ -91,8 +91,6 @@ def test_scan_frames_is_batching_invariant(world, results):
 
 def test_bad_inputs(world):
     scene, bvh, grid, truth = world
-    with pytest.raises(ValueError, match="ScenarioConfig.frames_per_call"):
-        scenarios.ScenarioConfig(frames_per_call=0)
     # The rover's resolution must be reachable with its mast and lidar: checked up front.
     with pytest.raises(ConfigError, match="NaiveRoverConfig.desired_resolution_m must be > "):
         scenarios.ScenarioConfig.small(rover=trajectories.NaiveRoverConfig(

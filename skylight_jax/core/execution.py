@@ -92,6 +92,15 @@ class Policy:
         (1: the calling thread only).
     host_thread_min_rays: the fewest rays a host thread is given (smaller calls use fewer
         threads; thread start-up is ~0.1 ms, Embree ~1 us a ray).
+    view_chunk: views scored per `lax.map` step of view scoring (`scoring.score_views`):
+        bounds the memory of one step.
+    frames_per_call: sensor frames (LIDAR scans, views of the achievable bound) cast per
+        call: bounds the memory of one call.
+
+    None of these changes a result; they are the runtime's, not the experiment's, and a sweep
+    does not compare on them when it resumes. Each size above can be overridden by an
+    environment variable ``SKYLIGHT_<FIELD>`` (e.g. ``SKYLIGHT_VIEW_CHUNK=32``,
+    ``SKYLIGHT_FRAMES_PER_CALL=8``), an integer >= 1 (`SIZE_OVERRIDES`).
     """
 
     platform: str
@@ -106,6 +115,8 @@ class Policy:
     geodesic_batch: int
     host_threads: int
     host_thread_min_rays: int
+    view_chunk: int
+    frames_per_call: int
 
     def score_chunk_for(self, rays_per_view: int) -> int:
         """The lockstep ray chunk for scoring views of `rays_per_view` rays each: the rays of
@@ -118,13 +129,18 @@ class Policy:
 # the device and to amortise the kernel launches of each loop step; these are GPU defaults
 # chosen for a GPU, not measured on one (docs/BENCHMARKS.md says so).
 _CPU_SIZES = dict(ray_lanes=4096, carve_chunk=4096, score_chunk=4096, score_chunk_min=1024,
-                  deal_group=8, geodesic="scipy", geodesic_batch=16, host_thread_min_rays=16384)
+                  deal_group=8, geodesic="scipy", geodesic_batch=16, host_thread_min_rays=16384,
+                  view_chunk=128, frames_per_call=32)
 _ACCELERATOR_SIZES = dict(ray_lanes=1 << 18, carve_chunk=1 << 17, score_chunk=1 << 17,
                           score_chunk_min=1 << 17, deal_group=8, geodesic="jax",
-                          geodesic_batch=128, host_thread_min_rays=16384)
+                          geodesic_batch=128, host_thread_min_rays=16384, view_chunk=128,
+                          frames_per_call=32)
 _ENV_GEODESIC = "SKYLIGHT_GEODESIC"
 _ENV_HOST_THREADS = "SKYLIGHT_HOST_THREADS"
 GEODESIC_BACKENDS = ("jax", "scipy")
+# The integer sizes an environment variable SKYLIGHT_<NAME upper-cased> may override.
+SIZE_OVERRIDES = ("ray_lanes", "carve_chunk", "score_chunk", "score_chunk_min", "deal_group",
+                  "geodesic_batch", "host_thread_min_rays", "view_chunk", "frames_per_call")
 _PLATFORMS = ("cpu", "gpu", "tpu")
 
 
@@ -172,9 +188,10 @@ def policy(platform: str | None = None, n_devices: int | None = None) -> Policy:
     (default: that backend's local device count; 1 when the backend is not present).
 
     Cached per (platform, device count, SKYLIGHT_ONE_CORE_COMPILE, SKYLIGHT_GEODESIC,
-    SKYLIGHT_HOST_THREADS). Raises ConfigError for an unknown platform, a device count < 1,
-    a SKYLIGHT_ONE_CORE_COMPILE other than 0 or 1, an unknown SKYLIGHT_GEODESIC, a bad
-    SKYLIGHT_HOST_THREADS, or a JAX_PLATFORMS that cannot start (`default_platform`).
+    SKYLIGHT_HOST_THREADS, the size overrides). Raises ConfigError for an unknown platform, a
+    device count < 1, a SKYLIGHT_ONE_CORE_COMPILE other than 0 or 1, an unknown
+    SKYLIGHT_GEODESIC, a SKYLIGHT_HOST_THREADS or size override that is not an integer >= 1,
+    or a JAX_PLATFORMS that cannot start (`default_platform`).
     """
     one_core = _one_core_setting()
     platform = default_platform() if platform is None else str(platform).lower()
@@ -190,12 +207,21 @@ def policy(platform: str | None = None, n_devices: int | None = None) -> Policy:
     if geo and geo not in GEODESIC_BACKENDS:
         raise ConfigError(f"{_ENV_GEODESIC} must be one of {GEODESIC_BACKENDS} or unset, "
                           f"got {geo!r}")
-    threads = os.environ.get(_ENV_HOST_THREADS, "").strip()
-    if threads and not (threads.isdigit() and int(threads) >= 1):
-        raise ConfigError(f"{_ENV_HOST_THREADS} must be an integer >= 1 or unset, "
-                          f"got {threads!r}")
+    threads = _env_int(_ENV_HOST_THREADS)
+    sizes = tuple((name, v) for name in SIZE_OVERRIDES
+                  if (v := _env_int(f"SKYLIGHT_{name.upper()}")) is not None)
     return _policy(platform, int(n_devices), one_core, geo,
-                   int(threads) if threads else _host_cpus())
+                   threads if threads is not None else _host_cpus(), sizes)
+
+
+def _env_int(name: str) -> int | None:
+    """The integer >= 1 in environment variable `name`, or None when it is unset or empty."""
+    text = os.environ.get(name, "").strip()
+    if not text:
+        return None
+    if not (text.isdigit() and int(text) >= 1):
+        raise ConfigError(f"{name} must be an integer >= 1 or unset, got {text!r}")
+    return int(text)
 
 
 def _host_cpus() -> int:
@@ -207,8 +233,9 @@ def _host_cpus() -> int:
 
 @functools.cache
 def _policy(platform: str, n_devices: int, one_core: str, geodesic: str,
-            host_threads: int) -> Policy:
+            host_threads: int, overrides: tuple[tuple[str, int], ...]) -> Policy:
     sizes = dict(_CPU_SIZES if platform == "cpu" else _ACCELERATOR_SIZES)
+    sizes.update(overrides)
     if geodesic:
         sizes["geodesic"] = geodesic
     return Policy(platform=platform, n_devices=n_devices,

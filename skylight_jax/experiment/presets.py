@@ -34,7 +34,6 @@ class ExperimentConfig:
     voxel_size: metres, the model and ground-truth voxel (section 4.1: 0.5 m).
     backend: ray casting backend, "auto" (JAX on GPU, Embree on CPU when installed),
         "jax" or "embree"; outputs are the same either way.
-    frames_per_call: LIDAR frames cast per call (bounds memory).
     terrain: the rover on terrain (`hazards.TerrainConfig`): hazard thresholds, geodesic
         graph, detection range, and `execute` (drive both plans on the true terrain). Used
         by ``planner.distance = "terrain"`` and by ``terrain.execute``; the `paper` preset
@@ -59,7 +58,6 @@ class ExperimentConfig:
     terrain: TerrainConfig = dataclasses.field(default_factory=TerrainConfig)
     shadows: ShadowConfig = dataclasses.field(default_factory=ShadowConfig)
     backend: str = "auto"
-    frames_per_call: int = 32
     seed: int = 0
     figures: bool = True
     exports: bool = True
@@ -68,7 +66,6 @@ class ExperimentConfig:
         c = "ExperimentConfig"
         number(c, "voxel_size", self.voxel_size, 0.05, 10.0, unit="metres")
         choice(c, "backend", self.backend, _BACKENDS)
-        number(c, "frames_per_call", self.frames_per_call, 1, integer=True)
         number(c, "seed", self.seed, 0, SEED_MAX, integer=True)
         # the keep-out disc (pit + ring) must leave some of the square target area outside
         number("NaiveRoverConfig", "keepout_width_m", self.rover.keepout_width_m, 0,
@@ -94,7 +91,7 @@ class ExperimentConfig:
 
         return ScenarioConfig(lander=self.lander, rover=self.rover, planner=self.planner,
                               lander_lidar=self.lander_lidar, rover_lidar=self.rover_lidar,
-                              frames_per_call=self.frames_per_call, backend=self.backend,
+                              backend=self.backend,
                               terrain=self.terrain)
 
 
@@ -189,9 +186,52 @@ def preset(name: str) -> ExperimentConfig:
     return PRESETS[name]()
 
 
+# Settings that were the experiment's and are now the runtime's (`execution.Policy`): they
+# change no result, so a sweep must not compare on them. An override of one names its
+# environment variable; an old results.json that holds one still loads (`config_from_dict`).
+RUNTIME_KEYS = {
+    "frames_per_call": "SKYLIGHT_FRAMES_PER_CALL",
+    "planner.chunk_size": "SKYLIGHT_VIEW_CHUNK",
+    "planner.ray_chunk": "SKYLIGHT_SCORE_CHUNK and SKYLIGHT_SCORE_CHUNK_MIN",
+}
+
+
+def _runtime_keys(d: dict) -> list[str]:
+    """The `RUNTIME_KEYS` present in the nested override dict `d`."""
+    out = []
+    for key in RUNTIME_KEYS:
+        node = d
+        for part in key.split("."):
+            node = node.get(part) if isinstance(node, dict) else None
+        if node is not None:
+            out.append(key)
+    return out
+
+
+def _refuse_runtime_keys(d: dict) -> dict:
+    if keys := _runtime_keys(d):
+        key = keys[0]
+        raise ConfigError(f"{key} is a runtime setting now, not part of the experiment (it "
+                          f"changes no result): set the environment variable "
+                          f"{RUNTIME_KEYS[key]} (an integer >= 1) instead")
+    return d
+
+
+def _drop_runtime_keys(d: dict) -> dict:
+    d = {k: (dict(v) if isinstance(v, dict) else v) for k, v in d.items()}
+    for key in _runtime_keys(d):
+        *parents, leaf = key.split(".")
+        node = d
+        for part in parents:
+            node = node[part]
+        del node[leaf]
+    return d
+
+
 def overrides(config_files=(), sets=()) -> dict:
     """The nested dict of every override: the files' tables, then the ``--set`` assignments,
-    merged key by key (a later one wins for the same key). Nothing is validated yet."""
+    merged key by key (a later one wins for the same key). Only the `RUNTIME_KEYS` are
+    refused here (naming their environment variables); nothing else is validated yet."""
     if isinstance(config_files, str | os.PathLike):
         config_files = (config_files,)
     if isinstance(sets, str):
@@ -202,7 +242,7 @@ def overrides(config_files=(), sets=()) -> dict:
     for item in sets:
         key, value = _config.parse_assignment(item)
         merged = _config.merge(merged, _config.nested(key, value))
-    return merged
+    return _refuse_runtime_keys(merged)
 
 
 def resolve(preset_name: str = "quick", config_files=(), sets=()) -> ExperimentConfig:
@@ -219,12 +259,14 @@ def resolve(preset_name: str = "quick", config_files=(), sets=()) -> ExperimentC
 def apply_set(cfg: ExperimentConfig, assignment: str) -> ExperimentConfig:
     """Applies one ``key.path=value`` override (as given to ``--set``)."""
     key, value = _config.parse_assignment(assignment)
+    _refuse_runtime_keys(_config.nested(key, value))
     return _config.override(cfg, key, value)
 
 
 def apply_file(cfg: ExperimentConfig, path) -> ExperimentConfig:
     """Applies the overrides of a TOML or JSON file (nested tables = nested configs)."""
-    return _config.from_dict(ExperimentConfig, _config.load_file(path), base=cfg)
+    return _config.from_dict(ExperimentConfig, _refuse_runtime_keys(_config.load_file(path)),
+                             base=cfg)
 
 
 def config_dict(cfg: ExperimentConfig) -> dict:
@@ -232,4 +274,6 @@ def config_dict(cfg: ExperimentConfig) -> dict:
 
 
 def config_from_dict(d: dict) -> ExperimentConfig:
-    return _config.from_dict(ExperimentConfig, d)
+    """The configuration a results.json recorded (runtime settings an older run recorded in
+    it, `RUNTIME_KEYS`, are dropped)."""
+    return _config.from_dict(ExperimentConfig, _drop_runtime_keys(d))

@@ -83,8 +83,8 @@ class Estimate:
     truth_work_bytes: working memory of the ground-truth voxelization (beyond the result).
     triangles: scene triangles; scene_bytes, bvh_bytes: what the mesh and the BVHs keep.
     frames: (lander, naive rover, informed rover) frames (the last one assumed, see above).
-    rays_per_call: rays of the largest cast call (frames_per_call frames of one lidar, or
-        all of a scenario's frames if fewer).
+    rays_per_call: rays of the largest cast call (the execution policy's frames_per_call
+        frames of one lidar, or all of a scenario's frames if fewer).
     rays_per_carve: rays of the largest carve call (every frame of one scenario), expected;
         rays_per_carve_max: the same with the informed rover at its greedy budget.
     scoring_ids: entries of the planner's view-scoring output (views x rays x depth).
@@ -217,8 +217,8 @@ def estimate(cfg) -> Estimate:
     rays_carve = max(n_lander * r_lander, n_rover * r_rover,
                      n_lander * r_lander + n_informed * r_rover)
     rays_carve_max = max(rays_carve, n_lander * r_lander + n_informed_max * r_rover)
-    # scan calls hold frames_per_call frames, or all of a scenario's if fewer
-    fpc = cfg.frames_per_call
+    # scan calls hold the runtime's frames_per_call frames, or all of a scenario's if fewer
+    fpc = execution.policy().frames_per_call
     rays_call = max(min(fpc, n_lander) * r_lander, min(fpc, max(n_rover, n_informed_max)) * r_rover)
     depth = cfg.planner.depth
     scoring_ids = n_views * cfg.planner.score_resolution ** 2 * depth
@@ -277,11 +277,11 @@ def available_memory() -> int:
 
 # The fields responsible for each kind of problem, the usual one first: a refusal names the
 # first of them that the user set (`_user_keys`), else the first. A float field fits when
-# larger (voxel, mesh and grid sizes), an integer field when smaller (frames per call,
-# resolutions, the greedy budget).
+# larger (voxel, mesh and grid sizes), an integer field when smaller (resolutions, the greedy
+# budget).
 _VOXELS = ("voxel_size",)
 _TRIANGLES = ("scene.spacing",)
-_CALL = ("frames_per_call", "rover_lidar.resolution", "lander_lidar.resolution")
+_CALL = ("rover_lidar.resolution", "lander_lidar.resolution")
 _SCORING = ("planner.score_resolution", "planner.grid_spacing_m", "planner.ring_spacing_m",
             "planner.n_pans", "planner.depth")
 _RAYS = ("rover_lidar.resolution", "lander_lidar.resolution", "planner.max_steps")

@@ -26,7 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core.checks import choice, number
+from skylight_jax.core import execution
+from skylight_jax.core.checks import choice
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.missions import trajectories
 from skylight_jax.planning import views as planning
@@ -60,8 +61,7 @@ class ScenarioConfig:
     """Settings of all three scenarios (each part's defaults are the paper's).
 
     lander, rover, planner: the mission configs. lander_lidar, rover_lidar: sensor specs
-    (section 4.3: 15 deg 128 x 128; 4.4: 45 deg 128 x 128). frames_per_call: frames cast per
-    `scan_many` call (bounds memory; the last call is padded, so it never recompiles).
+    (section 4.3: 15 deg 128 x 128; 4.4: 45 deg 128 x 128).
     backend: ray-casting backend for `sensors.scan_many`. keep_scans: keep every frame's rays
     in the result (for figures and for reusing case 1 in case 3; ~28 bytes a ray).
     The rover vehicle (mast height, keep-out width) is `rover`'s: the naive path, the informed
@@ -78,7 +78,6 @@ class ScenarioConfig:
     planner: PlannerConfig = PlannerConfig()
     lander_lidar: sensors.LidarSpec = sensors.LANDER_LIDAR
     rover_lidar: sensors.LidarSpec = sensors.ROVER_LIDAR
-    frames_per_call: int = 32
     backend: str = "auto"
     keep_scans: bool = True
     terrain: hazards.TerrainConfig = hazards.TerrainConfig()
@@ -91,7 +90,6 @@ class ScenarioConfig:
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"ScenarioConfig.{name} must be a {cls.__name__}, got "
                                   f"{type(getattr(self, name)).__name__}")
-        number("ScenarioConfig", "frames_per_call", self.frames_per_call, 1, integer=True)
         choice("ScenarioConfig", "backend", self.backend, BACKENDS)
         trajectories.rover_footprint(self.rover_lidar, self.rover.mast_height_m,
                                  self.rover.desired_resolution_m)
@@ -206,9 +204,10 @@ def informed_keys(key) -> dict:
     return _purpose_keys(key, _INFORMED_KEYS)
 
 
-def scan_frames(bvh, poses, spec: sensors.LidarSpec, *, frames_per_call: int = 32,
+def scan_frames(bvh, poses, spec: sensors.LidarSpec, *, frames_per_call: int | None = None,
                 backend: str = "auto", key=None, frame_keys=None):
-    """Scan every pose, `frames_per_call` frames at a time.
+    """Scan every pose, `frames_per_call` frames at a time (None: the execution policy's
+    `frames_per_call`; results do not depend on it).
 
     poses: `sensors.Pose` (m,). Returns (origins (m*n, 3), points (m*n, 3), valid (m*n,))
     numpy arrays, n = spec.n_rays. The last batch is padded with copies of its last pose so
@@ -231,6 +230,8 @@ def scan_frames(bvh, poses, spec: sensors.LidarSpec, *, frames_per_call: int = 3
                              f"{keys.shape[0]}")
     else:
         keys = None if key is None else jax.random.split(key, max(m, 1))
+    if frames_per_call is None:
+        frames_per_call = execution.policy().frames_per_call
     c = max(1, min(frames_per_call, m))
     for s in range(0, m, c):
         e = min(s + c, m)
@@ -292,7 +293,7 @@ def _lander_scans(scene, bvh, cfg, key, timings):
     t0 = time.perf_counter()
     mission = trajectories.lander_flyover(scene, cfg.lander)
     scans = scan_frames(bvh, mission.poses, cfg.lander_lidar,
-                        frames_per_call=cfg.frames_per_call, backend=cfg.backend, key=key)
+                        backend=cfg.backend, key=key)
     timings["lander_scan_s"] = time.perf_counter() - t0
     return mission, scans
 
@@ -432,8 +433,7 @@ def _observer(scene, bvh, cfg, key=None):
         poses = _on_ground(scene, cfg, poses, np.asarray(poses.position)[:, :2])
         k = None if key is None else jax.random.fold_in(key, calls[0])
         calls[0] += 1
-        return scan_frames(bvh, poses, cfg.rover_lidar, frames_per_call=cfg.frames_per_call,
-                           backend=cfg.backend, key=k)
+        return scan_frames(bvh, poses, cfg.rover_lidar, backend=cfg.backend, key=k)
 
     return observe
 
@@ -461,7 +461,7 @@ def _scan_rover(bvh, grid, truth, cfg, poses, keys, execution, planned, prior, t
     t0 = time.perf_counter()
     key = keys["rover"] if "rover" in keys else keys["scan"]
     scans = scan_frames(bvh, poses, cfg.rover_lidar,
-                        frames_per_call=cfg.frames_per_call, backend=cfg.backend, key=key)
+                        backend=cfg.backend, key=key)
     timings["rover_scan_s"] = time.perf_counter() - t0
     if execution is not None:
         execution["predicted_coverage"] = _predicted(bvh, grid, truth, cfg, planned, prior,
@@ -518,7 +518,6 @@ def _predicted(bvh, grid, truth, cfg, planned_poses, prior_scans, timings, execu
                                            planned_poses)
             keys = None if key is None else jax.random.split(key, m)[rest]
             sources.append(scan_frames(bvh, moved, cfg.rover_lidar,
-                                       frames_per_call=cfg.frames_per_call,
                                        backend=cfg.backend, frame_keys=keys))
     model = np.asarray(traversal.merge(grid, *sources))
     timings["predicted_s"] = time.perf_counter() - t0
@@ -545,7 +544,7 @@ def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None 
         lscans = lander.scans
     else:
         lscans = scan_frames(bvh, lmission.poses, cfg.lander_lidar,
-                             frames_per_call=cfg.frames_per_call, backend=cfg.backend,
+                             backend=cfg.backend,
                              key=k_lander)
     timings["lander_scan_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -589,10 +588,11 @@ def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander
     Every candidate view of `plan` (`planning.RoverPlan`: its candidate positions, the
     terrain-snapped ones where planned on terrain, and `cfg.planner`'s pans and tilts) is
     cast at full `cfg.rover_lidar` resolution against the true mesh from the true ground
-    height plus the mast, `views_per_call` views at a time (default `cfg.frames_per_call`;
-    only the voxel ids of each block's returns are kept, so memory stays bounded). Coverage
-    is the share of truth voxels holding a return (of the lander or of any view): carving
-    only ever writes EMPTY to voxels without one, so it is the coverage of
+    height plus the mast, `views_per_call` views at a time (default: the execution
+    policy's `frames_per_call`; only the voxel ids of each block's returns are kept, so
+    memory stays bounded). Coverage is the share of truth voxels holding a return (of the
+    lander or of any view): carving only ever writes EMPTY to voxels without one, so it is
+    the coverage of
     ``traversal.merge(lander scans, all candidate scans)`` without carving 10^7-10^8 rays.
     lander: the case-1 result. key: for a noisy rover lidar (`stage_keys`'s "oracle"): flat
     view i uses ``jax.random.split(key, n_views)[i]``, whatever `views_per_call`.
@@ -614,7 +614,7 @@ def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander
     flat = _on_ground(scene, cfg, flat, flat.position[:, :2])
     truth_flat = np.asarray(truth, bool).reshape(-1)
     n = cfg.rover_lidar.n_rays
-    block = cfg.frames_per_call if views_per_call is None else int(views_per_call)
+    block = execution.policy().frames_per_call if views_per_call is None else int(views_per_call)
     view_keys = None if key is None else jax.random.split(key, max(p * v, 1))
     ids, offsets, base, scan_s = [], [np.zeros(1, np.int64)], 0, 0.0
     for s in range(0, p * v, block):
@@ -622,7 +622,7 @@ def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander
         part = jax.tree_util.tree_map(lambda x, s=s, e=e: x[s:e], flat)
         t1 = time.perf_counter()
         _, pts, ok = scan_frames(bvh, part, cfg.rover_lidar,
-                                 frames_per_call=cfg.frames_per_call, backend=cfg.backend,
+                                 backend=cfg.backend,
                                  frame_keys=None if view_keys is None else view_keys[s:e])
         scan_s += time.perf_counter() - t1
         vox, view = _truth_ids(grid, truth_flat, pts, ok, np.repeat(np.arange(s, e), n))

@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from skylight_jax.core import execution
 from skylight_jax.planning.greedy import greedy_select
 from skylight_jax.planning.route import pick_distances, tour_length_m
 from skylight_jax.planning.scoring import position_voxel_ids, score_views, scoring_model
@@ -119,8 +120,7 @@ class _LoopState:
     def __init__(self, model, grid, view_ids, geo, cfg, sspec):
         p, v = geo.positions.shape[0], cfg.n_views
         self.grid, self.geo, self.cfg, self.p, self.v = grid, geo, cfg, p, v
-        self.kw = dict(grid=grid, spec=sspec, gain=cfg.gain, depth=cfg.depth,
-                       chunk_size=cfg.chunk_size, ray_chunk=cfg.ray_chunk or None)
+        self.kw = dict(grid=grid, spec=sspec, gain=cfg.gain, depth=cfg.depth)
         self.model = jnp.asarray(model)
         self.smodel = jnp.asarray(scoring_model(self.model, cfg))  # what views are scored on
         self.vids = np.array(view_ids)
@@ -208,7 +208,8 @@ def _rescore(st: _LoopState, flat_poses, old, changed):
     hit &= ~np.repeat(st.visited, v)
     idx = np.flatnonzero(hit)
     if len(idx):
-        st.vids[idx] = _score_subset(st.smodel, flat_poses, idx, st.kw, cfg.chunk_size)
+        st.vids[idx] = _score_subset(st.smodel, flat_poses, idx, st.kw,
+                                     execution.policy().view_chunk)
         _update_rows(st.ids, st.view_of, st.vids, np.unique(idx // v), v)
     st.info["rescored_views"] += len(idx)
     if (old.reshape(-1)[changed] == traversal.EMPTY).any():  # EMPTY -> OCCUPIED

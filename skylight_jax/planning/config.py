@@ -69,10 +69,6 @@ class PlannerConfig:
         voxel) or "all" (keep all 16).
     max_steps: static budget of greedy steps (the loop's fixed output size); hitting it with
         gain left sets `overflow`.
-    chunk_size: views scored per `lax.map` step (bounds memory; results do not depend on it).
-    ray_chunk: rays the voxel traversal steps in lockstep (performance only; results do not
-        depend on it); 0 = auto: the execution policy's choice for the machine
-        (`execution.Policy.score_chunk_for` the rays of one scoring view).
     ring_spacing_m: beyond the paper: also offer candidates on a circle just outside the
         keep-out disk, this far apart along it, metres (0 = off, the paper's grid only). The
         grid's cells nearest the disk lie up to a cell beyond its edge, from where less of
@@ -118,8 +114,6 @@ class PlannerConfig:
     distance: str = "straight"  # section 3.3
     views: str = "seeing"
     max_steps: int = 256
-    chunk_size: int = 128
-    ray_chunk: int = 0
     ring_spacing_m: float = 0.0
     tour: str = "nn"  # section 3.3: nearest neighbour
     mode: str = "open"  # section 3.3: planned once from the lander model
@@ -137,9 +131,7 @@ class PlannerConfig:
         number(c, "grid_spacing_m", self.grid_spacing_m, 0, lo_open=True, unit="metres")
         number(c, "min_distance_m", self.min_distance_m, 0, lo_open=True, unit="metres")
         number(c, "ring_spacing_m", self.ring_spacing_m, 0, unit="metres")
-        number(c, "ray_chunk", self.ray_chunk, 0, integer=True)
-        for name in ("n_pans", "score_resolution", "max_steps", "chunk_size", "depth",
-                     "min_gain"):
+        for name in ("n_pans", "score_resolution", "max_steps", "depth", "min_gain"):
             number(c, name, getattr(self, name), 1, integer=True)
         if not self.tilts_deg:
             raise ConfigError("PlannerConfig.tilts_deg must be 1+ angles in [-90, 90] degrees, "

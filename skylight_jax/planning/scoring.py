@@ -61,19 +61,22 @@ def _ray_chunk(ray_chunk, spec) -> int:
 
 
 def score_views(model, poses, *, grid: VoxelGrid, spec, gain: str = "first", depth: int = 1,
-                chunk_size: int = 64, ray_chunk: int | None = None):
+                chunk_size: int | None = None, ray_chunk: int | None = None):
     """Newly visible voxel ids for a batch of views, all at once (host wrapper).
 
     model: (nx, ny, nz) uint8 voxel states; poses: `sensors.Pose` with leading shape (n,).
     spec: the (subsampled) lidar spec whose rays are cast; gain/depth: see `PlannerConfig`.
     Returns (n, n_rays * depth) int32 flat voxel ids, -1 where a ray sees nothing new.
-    chunk_size: views per `lax.map` step (bounds memory). ray_chunk: rays the traversal steps
-    in lockstep (None: the execution policy's `score_chunk_for(spec.n_rays)`). Results do not
-    depend on either. Compiled once per signature through `execution.compiled`; with traced
-    arguments (inside jit) it raises TypeError: call `score_views_jit` there.
+    chunk_size: views per `lax.map` step (bounds memory; None: the execution policy's
+    `view_chunk`). ray_chunk: rays the traversal steps in lockstep (None: the execution policy's
+    `score_chunk_for(spec.n_rays)`). Results do not depend on either. Compiled once per
+    signature through `execution.compiled`; with traced arguments (inside jit) it raises
+    TypeError: call `score_views_jit` there.
     """
     execution.host_only("planning.scoring.score_views", "planning.scoring.score_views_jit",
                         model, poses)
+    if chunk_size is None:
+        chunk_size = execution.policy().view_chunk
     kw = dict(grid=grid, spec=spec, gain=gain, depth=depth, chunk_size=chunk_size,
               ray_chunk=_ray_chunk(ray_chunk, spec))
     return execution.compiled(score_views_jit, model, poses, **kw)(model, poses, **kw)

@@ -223,8 +223,7 @@ def _score_all(model, grid, flat_poses, sspec, cfg, p):
     if not p:
         return jnp.full((0, sspec.n_rays * cfg.depth), -1, jnp.int32)
     view_ids = score_views(jnp.asarray(scoring_model(model, cfg)), flat_poses, grid=grid,
-                           spec=sspec, gain=cfg.gain, depth=cfg.depth,
-                           chunk_size=cfg.chunk_size, ray_chunk=cfg.ray_chunk or None)
+                           spec=sspec, gain=cfg.gain, depth=cfg.depth)
     return view_ids.block_until_ready()
 
 

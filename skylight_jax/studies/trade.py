@@ -295,7 +295,6 @@ def _rover_curve(scene, bvh, grid, truth, cfg, model, landing_xy, key=None):
     prior = np.asarray(prior, np.float32).reshape(-1, 3)
     if m:
         _, pts, val = scenarios.scan_frames(bvh, plan.views, cfg.rover_lidar,
-                                            frames_per_call=cfg.frames_per_call,
                                             backend=cfg.backend, key=key)
         wp = np.concatenate([np.asarray(plan.start, np.float64)[None, :2],
                              np.asarray(plan.waypoints, np.float64)[:, :2]])
