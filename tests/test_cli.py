@@ -95,6 +95,12 @@ def test_sweep_resumes(tmp_path, capsys):
             "--param", "planner.min_gain"]
     assert cli.main([*base, "--values", "1"]) == 0
     assert (out / "points" / "planner.min_gain=1" / "results.json").is_file()
+    # A point stored before the runtime sizes left the config (its config.json holds them)
+    # is the same point: they change no result, so resume does not compare on them.
+    stored_path = out / "points" / "planner.min_gain=1" / "config.json"
+    stored = json.loads(stored_path.read_text())
+    stored["frames_per_call"], stored["planner"]["chunk_size"] = 8, 16
+    stored_path.write_text(json.dumps(stored))
     capsys.readouterr()
     assert cli.main([*base, "--values", "1,50"]) == 0
     table = (out / "table.md").read_text()

@@ -217,7 +217,9 @@ def _refuse_runtime_keys(d: dict) -> dict:
     return d
 
 
-def _drop_runtime_keys(d: dict) -> dict:
+def drop_runtime_keys(d: dict) -> dict:
+    """A copy of the nested config dict `d` without the `RUNTIME_KEYS` (a config stored
+    before they moved to the runtime)."""
     d = {k: (dict(v) if isinstance(v, dict) else v) for k, v in d.items()}
     for key in _runtime_keys(d):
         *parents, leaf = key.split(".")
@@ -276,4 +278,4 @@ def config_dict(cfg: ExperimentConfig) -> dict:
 def config_from_dict(d: dict) -> ExperimentConfig:
     """The configuration a results.json recorded (runtime settings an older run recorded in
     it, `RUNTIME_KEYS`, are dropped)."""
-    return _config.from_dict(ExperimentConfig, _drop_runtime_keys(d))
+    return _config.from_dict(ExperimentConfig, drop_runtime_keys(d))

@@ -74,7 +74,9 @@ def _resume_plan(out: pathlib.Path, names, cfgs, overwrite: bool) -> list[bool]:
             stored = files.read_json(pdir / "config.json")
         except (OSError, ValueError):
             stored = {"config.json": "<unreadable>"}
-        diff = _differences(stored, comparable(cfg))
+        # runtime sizes an older run stored in its config change no result: not compared
+        diff = _differences(presets.drop_runtime_keys(stored) if isinstance(stored, dict)
+                            else stored, comparable(cfg))
         if diff:
             mismatched.append((name, diff))
         resume.append(not diff)
