@@ -96,6 +96,9 @@ class Policy:
         bounds the memory of one step.
     frames_per_call: sensor frames (LIDAR scans, views of the achievable bound) cast per
         call: bounds the memory of one call.
+    query_chunk: point queries per `lax.map` step of the point-search kernels (nearest
+        reference point, surface normals, distance to the true surface: `localization`).
+    scan_chunk: scans per vmapped chunk of batched registration (`register_many`).
 
     None of these changes a result; they are the runtime's, not the experiment's, and a sweep
     does not compare on them when it resumes. Each size above can be overridden by an
@@ -117,6 +120,8 @@ class Policy:
     host_thread_min_rays: int
     view_chunk: int
     frames_per_call: int
+    query_chunk: int
+    scan_chunk: int
 
     def score_chunk_for(self, rays_per_view: int) -> int:
         """The lockstep ray chunk for scoring views of `rays_per_view` rays each: the rays of
@@ -130,17 +135,18 @@ class Policy:
 # chosen for a GPU, not measured on one (docs/BENCHMARKS.md says so).
 _CPU_SIZES = dict(ray_lanes=4096, carve_chunk=4096, score_chunk=4096, score_chunk_min=1024,
                   deal_group=8, geodesic="scipy", geodesic_batch=16, host_thread_min_rays=16384,
-                  view_chunk=128, frames_per_call=32)
+                  view_chunk=128, frames_per_call=32, query_chunk=2048, scan_chunk=8)
 _ACCELERATOR_SIZES = dict(ray_lanes=1 << 18, carve_chunk=1 << 17, score_chunk=1 << 17,
                           score_chunk_min=1 << 17, deal_group=8, geodesic="jax",
                           geodesic_batch=128, host_thread_min_rays=16384, view_chunk=128,
-                          frames_per_call=32)
+                          frames_per_call=32, query_chunk=1 << 16, scan_chunk=64)
 _ENV_GEODESIC = "SKYLIGHT_GEODESIC"
 _ENV_HOST_THREADS = "SKYLIGHT_HOST_THREADS"
 GEODESIC_BACKENDS = ("jax", "scipy")
 # The integer sizes an environment variable SKYLIGHT_<NAME upper-cased> may override.
 SIZE_OVERRIDES = ("ray_lanes", "carve_chunk", "score_chunk", "score_chunk_min", "deal_group",
-                  "geodesic_batch", "host_thread_min_rays", "view_chunk", "frames_per_call")
+                  "geodesic_batch", "host_thread_min_rays", "view_chunk", "frames_per_call",
+                  "query_chunk", "scan_chunk")
 _PLATFORMS = ("cpu", "gpu", "tpu")
 
 

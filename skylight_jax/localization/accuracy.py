@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from skylight_jax.core import execution
 from skylight_jax.voxels import traversal
 
 from .registration import bucket_candidates, build_bucket_grid
@@ -126,7 +127,7 @@ class SurfaceError(NamedTuple):
 
 
 def surface_error(points, vertices, faces, *, valid=None, max_dist: float = 2.0,
-                  chunk_size: int = 2048) -> SurfaceError:
+                  chunk_size: int | None = None) -> SurfaceError:
     """Distances from points to a triangle mesh: mean, 95th percentile, median, max.
 
     points: (n, 3) metres (e.g. all valid LIDAR returns of a model, or OCCUPIED voxel
@@ -135,6 +136,8 @@ def surface_error(points, vertices, faces, *, valid=None, max_dist: float = 2.0,
     max_dist: metres, the reach of the exact search (and the index cell size); points farther
     than this from every triangle count as max_dist and are reported in ``beyond``.
     The mesh is cropped to the points' bounding box plus max_dist before indexing.
+    chunk_size: points per `lax.map` step (results do not depend on it; None: the execution
+    policy's `query_chunk`).
     """
     if not (isinstance(max_dist, int | float) and math.isfinite(max_dist) and max_dist > 0):
         raise ValueError(f"surface_error.max_dist must be a finite number > 0, got {max_dist!r}")
@@ -161,6 +164,8 @@ def surface_error(points, vertices, faces, *, valid=None, max_dist: float = 2.0,
         return SurfaceError(float(max_dist), float(max_dist), float(max_dist),
                             float(max_dist), 1.0, int(pts.shape[0]))
     tri, lo_t, hi_t = tri[near], lo_t[near], hi_t[near]
+    if chunk_size is None:
+        chunk_size = execution.policy().query_chunk
     grid = build_bucket_grid(lo_t, hi_t, max_dist, max_bucket_size=256,
                              max_cells_per_item=1 << 16)
     d = np.asarray(_distances(jnp.asarray(tri, jnp.float32), grid, jnp.float32(max_dist),

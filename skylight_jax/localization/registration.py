@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from skylight_jax.core import execution
 from skylight_jax.core.checks import number
 from skylight_jax.voxels.traversal import OCCUPIED
 
@@ -219,10 +220,12 @@ def _nearest(points, grid: BucketGrid, q):
     return jnp.where(found, ids[best], -1), jnp.sqrt(jnp.where(found, d2[best], jnp.inf))
 
 
-def nearest_points(points, grid: BucketGrid, queries, *, chunk_size: int = 4096):
+def nearest_points(points, grid: BucketGrid, queries, *, chunk_size: int):
     """Nearest stored point for each query (jittable; exact within one cell_size).
 
-    points: (m, 3) the points the grid was built from; queries: (n, 3) metres.
+    points: (m, 3) the points the grid was built from; queries: (n, 3) metres; chunk_size:
+    queries per `lax.map` step (results do not depend on it; host callers pass the execution
+    policy's `query_chunk`).
     Returns ids (n,) int32 (-1 if none within reach) and distances (n,) metres (inf if none).
     """
     fn = functools.partial(_nearest, points, grid)
@@ -273,7 +276,7 @@ def _normal_one(points, grid, radius, min_neighbors, p):
 
 
 @functools.partial(jax.jit, static_argnames=("min_neighbors", "chunk_size"))
-def _normals(points, grid, radius, *, min_neighbors, chunk_size=1024):
+def _normals(points, grid, radius, *, min_neighbors, chunk_size):
     fn = functools.partial(_normal_one, points, grid, radius, min_neighbors)
     return jax.lax.map(fn, points, batch_size=chunk_size)
 
@@ -308,7 +311,8 @@ def build_reference(points, *, spacing: float = 0.3, cell_size: float = 1.0,
     pts = _voxel_average(pts, spacing).astype(np.float32)
     grid = build_bucket_grid(pts, pts, cell_size, max_bucket_size=max_bucket_size)
     pj = jnp.asarray(pts)
-    normals, ok = _normals(pj, grid, jnp.float32(normal_radius), min_neighbors=min_neighbors)
+    normals, ok = _normals(pj, grid, jnp.float32(normal_radius), min_neighbors=min_neighbors,
+                           chunk_size=execution.policy().query_chunk)
     if not bool(jnp.any(ok)):
         raise ValueError("build_reference.points: no point has a planar neighbourhood; the "
                          "reference is too sparse for normal_radius")
@@ -604,13 +608,16 @@ def register(ref: Reference, points, valid, *, init=None,
 
 def register_many(ref: Reference, points, valid, *, init=None,
                   config: RegistrationConfig = RegistrationConfig(),
-                  chunk_size: int = 8) -> Registration:
+                  chunk_size: int | None = None) -> Registration:
     """Align a batch of scans independently: one jitted call, vmapped in chunks (`lax.map`).
 
     points: (m, n, 3) metres; valid: (m, n) bool; init: optional (rotvec, translation), each
     (3,) or (m, 3). chunk_size: scans per vmapped chunk (bounds memory; results do not depend
-    on it). Returns a `Registration` with leading axis (m,).
+    on it; None: the execution policy's `scan_chunk`). Returns a `Registration` with leading
+    axis (m,).
     """
+    if chunk_size is None:
+        chunk_size = execution.policy().scan_chunk
     if not (isinstance(chunk_size, int) and chunk_size >= 1):
         raise ValueError(f"register_many.chunk_size must be an int >= 1, got {chunk_size!r}")
     pts, val = _check_inputs(ref, points, valid, config, batched=True)
