@@ -68,14 +68,15 @@ def pose_at(poses, i):
 
 
 def mosaic_frames(mission) -> list[int]:
-    """The last cycle of consecutive frames whose aims all lie on the pit's 3 x 3 raster."""
+    """The first cycle of 9 consecutive frames aimed at the pit's 3 x 3 raster (the
+    highest: the largest footprints, so neighbouring aims overlap most)."""
     aims = np.asarray(mission.aims)[:, :2]
     on = np.hypot(*aims.T) < 60.0
     best, run = [], []
     for k in range(len(aims)):
         run = run + [k] if on[k] else []
-        if len(run) >= 9:
-            best = run[-9:]
+        if len(run) == 9 and not best:
+            best = list(run)
     return best
 
 
@@ -88,6 +89,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--anchor-deg", type=float, default=0.02)
     ap.add_argument("--landing-m", type=float, default=None,
                     help="residual of a landing-point fix, metres (default: no fix)")
+    ap.add_argument("--depth", default="lidar", choices=("lidar", "camera"),
+                    help="PnP depths: the 128 x 128 LIDAR's ranges, or the ray-cast depth of "
+                    "every camera pixel (an ideal co-registered depth)")
     ap.add_argument("--scene-size", type=float, default=600.0)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -140,7 +144,8 @@ def main(argv=None) -> dict:
         rng = np.random.default_rng(args.seed + 1)
         d = rng.normal(size=3)
         fix = np.asarray(poses.position, np.float64)[-1] + args.landing_m * d / np.linalg.norm(d)
-    track = features.track_descent(frames.image, ranges, poses, anchor, fcfg,
+    depth = ranges if args.depth == "lidar" else frames.depth
+    track = features.track_descent(frames.image, depth, poses, anchor, fcfg,
                                    fov_deg=cam.fov_deg, landing_fix=fix, features=feats)
     t["poses_s"] = time.perf_counter() - t0
     err = features.pose_errors(track, poses)
@@ -164,6 +169,7 @@ def main(argv=None) -> dict:
     reasons = [features.REASONS[r] for r in track.reason]
     summary = {
         "frames": m, "resolution": cam.resolution, "detector": args.detector,
+        "depth": args.depth,
         "sun_deg": [SUN_AZIMUTH_DEG, SUN_ELEVATION_DEG],
         "anchor": {"position_m": args.anchor_m, "attitude_deg": args.anchor_deg,
                    "landing_fix_m": args.landing_m},
@@ -218,7 +224,8 @@ def _stats(rows, key):
 
 
 def _print(s):
-    print(f"frames {s['frames']}, {s['resolution']} px, {s['detector']}; timings "
+    print(f"frames {s['frames']}, {s['resolution']} px, {s['detector']}, {s['depth']} depth; "
+          f"anchor {s['anchor']}; timings "
           f"{s['timings_s']}")
     mo = s["mosaic"]
     print(f"\nFig. 4 mosaic: frames {mo['frames']} into frame {mo['root']}, placed "

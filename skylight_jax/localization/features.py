@@ -81,7 +81,8 @@ class FeatureConfig:
     min_inliers: fewest inliers for an accepted homography or PnP pose.
     min_overlap: fewest share of a reference frame's surface predicted inside the new frame
         for it to be tried as a reference, in [0, 1].
-    max_references: reference frames tried per frame, best predicted overlap first.
+    max_references: reference frames per frame, best predicted overlap first; the
+        correspondences of all of them go into one PnP.
     depth_edge_m: a LIDAR depth is refused where its four neighbours span more than this
         (metres) plus 2 % of the range: a depth edge.
     gate_m, gate_deg: a PnP pose farther than this from the dead-reckoned prediction is
@@ -89,7 +90,7 @@ class FeatureConfig:
     """
 
     detector: str = "sift"  # section 4.3
-    max_features: int = 4000
+    max_features: int = 2000
     ratio: float = 0.8
     ransac_px: float = 2.0
     min_inliers: int = 15
@@ -493,7 +494,8 @@ def track_descent(images, ranges, commanded, anchor, cfg: FeatureConfig | None =
     """Poses of every frame of a descent from its images and LIDAR ranges.
 
     images: (m, rows, cols) uint8 camera frames. ranges: (m, r, c) float metres, the
-    co-located LIDAR's range images (inf: no return). commanded: a `sensors.Pose` (m,), the
+    co-located LIDAR's range images (inf: no return; any resolution, the camera's field of
+    view). commanded: a `sensors.Pose` (m,), the
     guidance's poses (their relative motion is the dead reckoning). anchor: `sensors.Pose` of
     frame 0 as the terrain-relative-navigation fix gives it. fov_deg: the camera's (and
     LIDAR's) field of view. landing_fix: optional (3,) metres, the last frame's position from a
@@ -541,7 +543,9 @@ def track_descent(images, ranges, commanded, anchor, cfg: FeatureConfig | None =
             out["reason"][k] = REASONS.index("no_overlap")
             continue
         cands.sort(key=lambda c: (-c[0], -c[1]))
-        reason = "few_matches"
+        # The correspondences of every tried reference go into one PnP: more points, and
+        # errors of the references' own poses average rather than add.
+        Xs, xys, n_match, reason = [], [], 0, "few_matches"
         for _, j in cands[:cfg.max_references]:
             ia, ib = match(feats[j], feats[k], cfg)
             if len(ia) < cfg.min_inliers:
@@ -549,28 +553,31 @@ def track_descent(images, ranges, commanded, anchor, cfg: FeatureConfig | None =
             X = backproject(K, R[j], C[j], feats[j].xy[ia], ranges[j], (rows, cols),
                             cfg.depth_edge_m)
             good = np.all(np.isfinite(X), axis=1)
-            if good.sum() < cfg.min_inliers:
-                reason = "few_depths"
-                continue
-            sol = pnp_pose(K, X[good], feats[k].xy[ib][good], cfg)
-            if sol is None:
-                reason = "pnp_failed"
-                continue
+            n_match += len(ia)
+            Xs.append(X[good])
+            xys.append(feats[k].xy[ib][good])
+        if n_match and sum(len(x) for x in Xs) < cfg.min_inliers:
+            reason = "few_depths"
+        sol = None
+        if Xs and sum(len(x) for x in Xs) >= cfg.min_inliers:
+            X, xy = np.concatenate(Xs), np.concatenate(xys)
+            sol = pnp_pose(K, X, xy, cfg)
+            reason = "pnp_failed"
+        if sol is not None:
             Rk, Ck, inl = sol
             if np.linalg.norm(Ck - Cp) > cfg.gate_m or _angle_deg(Rk, Rp) > cfg.gate_deg:
-                reason = "implausible"
-                continue
-            uv, _ = project(K, Rk, Ck, X[good][inl])
-            R[k], C[k] = Rk, Ck
-            out["status"][k] = STATUS.index("pnp")
-            out["reason"][k] = 0
-            out["reference"][k] = j
-            out["matches"][k] = len(ia)
-            out["inliers"][k] = int(inl.sum())
-            reproj[k] = float(np.median(np.linalg.norm(uv - feats[k].xy[ib][good][inl], axis=1)))
-            break
-        else:
+                sol, reason = None, "implausible"
+        if sol is None:
             out["reason"][k] = REASONS.index(reason)
+            continue
+        uv, _ = project(K, Rk, Ck, X[inl])
+        R[k], C[k] = Rk, Ck
+        out["status"][k] = STATUS.index("pnp")
+        out["reason"][k] = 0
+        out["reference"][k] = cands[0][1]
+        out["matches"][k] = n_match
+        out["inliers"][k] = int(inl.sum())
+        reproj[k] = float(np.median(np.linalg.norm(uv - xy[inl], axis=1)))
     if landing_fix is not None:
         fix = np.asarray(landing_fix, np.float64)
         if fix.shape != (3,) or not np.all(np.isfinite(fix)):
