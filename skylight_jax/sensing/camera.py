@@ -118,8 +118,8 @@ class CameraConfig:
 
     fov_deg: field of view, degrees (section 4.3: 15 deg).
     resolution: pixels per side. The paper's camera is 1944 x 1944 (`PAPER_RESOLUTION`); the
-        default 512 keeps the descent's images, features and poses within a minute on a
-        2-core CPU (assumption, stated: resolution is a speed setting here).
+        default 384 is a speed setting (stated assumption): the descent's 67 frames are 20 M
+        rays with their shadow rays.
     photometry: one of `PHOTOMETRY` (default McEwen's lunar-Lambert).
     exposure: None (auto: the `auto_percentile` percentile of the frame's surface radiance maps
         to `auto_level` of full scale) or a fixed gain, full scale per unit reflectance.
@@ -131,7 +131,7 @@ class CameraConfig:
     """
 
     fov_deg: float = 15.0  # section 4.3
-    resolution: int = 512
+    resolution: int = 384
     photometry: str = "lunar_lambert"
     exposure: float | None = None
     auto_percentile: float = 99.0
