@@ -49,7 +49,7 @@ from skylight_jax.missions.trajectories import (
 from skylight_jax.planning import tours
 from skylight_jax.planning.config import PlannerConfig
 from skylight_jax.planning.views import RoverPlan, plan_rover_views
-from skylight_jax.raycast.bvh import Bvh, build_bvh
+from skylight_jax.raycast.bvh import Bvh, LazyBvh, build_bvh
 from skylight_jax.raycast.caster import RayHits, cast_rays, trace
 from skylight_jax.scene.generate import Scene, SceneConfig, make_scene
 from skylight_jax.sensing import noise, render
@@ -96,7 +96,7 @@ from skylight_jax.voxels.truth import default_grid, ground_truth, voxelize_surfa
 __all__ = [
     "CameraSpec", "LidarSpec", "LANDER_CAMERA", "LANDER_LIDAR", "ROVER_CAMERA", "ROVER_LIDAR",
     "Pose", "Scan", "make_pose", "make_scanner", "ray_directions", "scan", "scan_many",
-    "Bvh", "RayHits", "build_bvh", "cast_rays", "trace", "render",
+    "Bvh", "LazyBvh", "RayHits", "build_bvh", "cast_rays", "trace", "render",
     "Scene", "SceneConfig", "make_scene",
     "VoxelGrid", "default_grid", "ground_truth", "voxelize_surface",
     "UNSEEN", "EMPTY", "OCCUPIED", "occupancy", "carve", "carve_jit", "merge", "visible_unseen",

@@ -9,6 +9,7 @@ from conftest import tiny_config
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment import evaluation, outputs, presets, runner
 from skylight_jax.experiment.presets import ExperimentConfig
+from skylight_jax.raycast import caster
 
 
 @pytest.fixture(scope="session")
@@ -30,6 +31,9 @@ def test_results_schema(tiny_run_dir):
     assert res["versions"]["jax"]
     cfg = json.loads((tiny_run_dir / "config.json").read_text())
     assert cfg["name"] == "small"
+    # Where every scan goes through Embree the JAX BVH is never built (issue 23).
+    if caster.resolve_backend(cfg["backend"]) == "embree":
+        assert res["timings_s"]["bvh.build_s"] == 0.0
     # the lander's fuel: the run's own lander, g T + v + w (section 3.2's constant-velocity model)
     lander = presets.config_from_dict(cfg).lander
     t = lander.start_altitude_m / lander.descent_speed_mps

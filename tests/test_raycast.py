@@ -552,3 +552,37 @@ def test_embree_threads_split_the_rays_without_changing_a_hit(zoo, rays, monkeyp
     monkeypatch.setenv("SKYLIGHT_HOST_THREADS", "0")
     with pytest.raises(ConfigError, match="SKYLIGHT_HOST_THREADS must be an integer >= 1"):
         execution.policy("cpu", n_devices=1)
+
+
+def test_lazy_bvh_builds_only_for_the_jax_kernel(zoo, rays, monkeypatch):
+    """A `LazyBvh` gives Embree the BVH's own triangles without building it (the same hits as
+    the built BVH's Embree scene, bit for bit), builds it once on the first JAX cast, and
+    casts then exactly as that BVH."""
+    mesh, bvh = zoo
+    built = []
+    monkeypatch.setattr(bvh_module, "build_bvh",
+                        lambda *a, **k: built.append(1) or build_bvh(*a, **k))
+    lazy = bvh_module.LazyBvh(mesh.vertices, mesh.faces)
+    np.testing.assert_array_equal(lazy.triangles(), bvh_triangles(bvh))
+    np.testing.assert_array_equal(np.asarray(lazy.face_normals), np.asarray(bvh.face_normals))
+    assert lazy.n_faces == bvh.n_faces
+    o, d = aimed(rays, "overhang")
+    got = cast(lazy, o, d, backend="embree")
+    ref = cast(bvh, o, d, backend="embree")
+    assert not lazy.built and not built and lazy.build_s == 0.0
+    for a, b in zip(got, ref, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert caster.embree_scene(lazy) == caster.embree_scene(lazy)  # one scene per holder
+    got = cast(lazy, o, d, backend="jax")
+    assert lazy.built and built == [1] and lazy.build_s > 0
+    ref = cast(bvh, o, d, backend="jax")
+    for a, b in zip(got, ref, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert bvh_module.as_bvh(lazy) is lazy.get() and built == [1]
+    assert bvh_module.as_bvh(bvh) is bvh
+    with pytest.raises(ValueError, match="LazyBvh.faces"):
+        bvh_module.LazyBvh(mesh.vertices, np.zeros((0, 3), np.int64))
+    with pytest.raises(ValueError, match="LazyBvh.width"):
+        bvh_module.LazyBvh(mesh.vertices, mesh.faces, width=1)
+    with pytest.raises(ValueError, match="LazyBvh"):
+        bvh_module.as_bvh(mesh)

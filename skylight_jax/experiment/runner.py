@@ -35,7 +35,7 @@ from skylight_jax.experiment.presets import (
     config_dict,
     config_from_dict,
 )
-from skylight_jax.raycast.bvh import build_bvh
+from skylight_jax.raycast.bvh import LazyBvh
 from skylight_jax.scene.generate import make_scene
 from skylight_jax.terrain import illumination
 from skylight_jax.voxels import export, truth
@@ -170,7 +170,8 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
     try:
         scene = st("scene", make_scene, cfg.scene)
         grid, gt = st("truth", truth.ground_truth, scene, voxel_size=cfg.voxel_size)
-        bvh = st("bvh", build_bvh, scene.mesh.vertices, scene.mesh.faces)
+        # Built only if a stage casts with the JAX kernel: Embree needs just the triangles.
+        bvh = st("bvh", LazyBvh, scene.mesh.vertices, scene.mesh.faces)
         lander = st("lander", scenarios.run_lander_only, scene, bvh, grid, gt, scfg,
                     key=keys.lander)
         landing = lander.mission["lander"].landing_site[:2]
@@ -187,6 +188,7 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
         st.close()
     timings = dict(st.timings)
     timings["total"] = time.perf_counter() - t_start
+    timings["bvh.build_s"] = bvh.build_s  # inside the stage that first cast with JAX; 0: never
     for name, res in (("lander", lander), ("rover", rover), ("informed", informed)):
         for k, v in res.timings.items():
             timings[f"{name}.{k}"] = v

@@ -23,12 +23,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import threading
+import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Bvh", "build_bvh", "bvh_triangles"]
+__all__ = ["Bvh", "LazyBvh", "as_bvh", "build_bvh", "bvh_triangles"]
 
 # Boxes are grown by this fraction of the scene extent so that float rounding in the slab test
 # never culls a box whose triangle the (exact-on-edges) triangle test would hit.
@@ -326,6 +328,52 @@ def _build_tree(tri_sorted, code, width):
     return levels, kids_of, start, count, left, blo, bhi
 
 
+def _check_options(width, method, where: str) -> None:
+    if method not in ("sah", "morton"):
+        raise ValueError(f"{where}.method must be 'sah' or 'morton', got {method!r}")
+    if not isinstance(width, int) or not 2 <= width <= 16:
+        raise ValueError(f"{where}.width must be an integer in [2, 16], got {width!r}")
+
+
+def _checked_mesh(vertices, faces, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (n, 3) float64, faces (m, 3) int) of a valid mesh; ValueError naming `where`."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces)
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise ValueError(f"{where}.vertices must have shape (n, 3), got {vertices.shape}")
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] < 1:
+        raise ValueError(f"{where}.faces must have shape (n >= 1, 3), got {faces.shape}")
+    if not np.issubdtype(faces.dtype, np.integer):
+        raise ValueError(f"{where}.faces must be integers, got dtype {faces.dtype}")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise ValueError(
+            f"{where}.faces must index vertices in [0, {len(vertices) - 1}], "
+            f"got [{faces.min()}, {faces.max()}]"
+        )
+    if not np.all(np.isfinite(vertices)):
+        raise ValueError(f"{where}.vertices must be finite, got NaN or inf")
+    return vertices, faces
+
+
+def _face_normals(tri64: np.ndarray) -> np.ndarray:
+    """(n, 3) float64 unit normals of triangles (n, 3, 3) float64 (right-hand rule; zero for
+    degenerate faces)."""
+    # Cross product written out per component: np.cross is ~5x slower on (n, 3) rows.
+    e1 = (tri64[:, 1] - tri64[:, 0]).T
+    e2 = (tri64[:, 2] - tri64[:, 0]).T
+    normals = np.stack(
+        [
+            e1[1] * e2[2] - e1[2] * e2[1],
+            e1[2] * e2[0] - e1[0] * e2[2],
+            e1[0] * e2[1] - e1[1] * e2[0],
+        ],
+        axis=1,
+    )
+    del e1, e2
+    norm = np.sqrt(np.einsum("ij,ij->i", normals, normals))[:, None]
+    return np.where(norm > 0, normals / np.where(norm > 0, norm, 1.0), 0.0)
+
+
 def build_bvh(vertices, faces, *, width: int = 4, method: str = "sah") -> Bvh:
     """Build a wide BVH over a triangle mesh (host, numpy; returns jax arrays).
 
@@ -341,43 +389,12 @@ def build_bvh(vertices, faces, *, width: int = 4, method: str = "sah") -> Bvh:
     Returns a `Bvh` whose arrays live on the default device. Degenerate faces are kept (they
     are never hit) so that face indices are preserved.
     """
-    if method not in ("sah", "morton"):
-        raise ValueError(f"build_bvh.method must be 'sah' or 'morton', got {method!r}")
-    if not isinstance(width, int) or not 2 <= width <= 16:
-        raise ValueError(f"build_bvh.width must be an integer in [2, 16], got {width!r}")
-    vertices = np.asarray(vertices, dtype=np.float64)
-    faces = np.asarray(faces)
-    if vertices.ndim != 2 or vertices.shape[1] != 3:
-        raise ValueError(f"build_bvh.vertices must have shape (n, 3), got {vertices.shape}")
-    if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] < 1:
-        raise ValueError(f"build_bvh.faces must have shape (n >= 1, 3), got {faces.shape}")
-    if not np.issubdtype(faces.dtype, np.integer):
-        raise ValueError(f"build_bvh.faces must be integers, got dtype {faces.dtype}")
-    if faces.min() < 0 or faces.max() >= len(vertices):
-        raise ValueError(
-            f"build_bvh.faces must index vertices in [0, {len(vertices) - 1}], "
-            f"got [{faces.min()}, {faces.max()}]"
-        )
-    if not np.all(np.isfinite(vertices)):
-        raise ValueError("build_bvh.vertices must be finite, got NaN or inf")
-
+    _check_options(width, method, "build_bvh")
+    vertices, faces = _checked_mesh(vertices, faces, "build_bvh")
     n_faces = faces.shape[0]
     tri64 = vertices[faces]  # (n_faces, 3, 3)
     tri = tri64.astype(np.float32)
-    # Cross product written out per component: np.cross is ~5x slower on (n, 3) rows.
-    e1 = (tri64[:, 1] - tri64[:, 0]).T
-    e2 = (tri64[:, 2] - tri64[:, 0]).T
-    normals = np.stack(
-        [
-            e1[1] * e2[2] - e1[2] * e2[1],
-            e1[2] * e2[0] - e1[0] * e2[2],
-            e1[0] * e2[1] - e1[1] * e2[0],
-        ],
-        axis=1,
-    )
-    del e1, e2
-    norm = np.sqrt(np.einsum("ij,ij->i", normals, normals))[:, None]
-    normals = np.where(norm > 0, normals / np.where(norm > 0, norm, 1.0), 0.0)
+    normals = _face_normals(tri64)
 
     order, code = _morton_sort(tri64.mean(axis=1))
     if method == "sah":
@@ -520,3 +537,69 @@ def bvh_triangles(bvh: Bvh) -> np.ndarray:
     keep = ids >= 0
     out[ids[keep]] = leaves[keep]
     return out
+
+
+class LazyBvh:
+    """A triangle mesh whose `Bvh` is built on first use (host).
+
+    Embree (`embree.scene`) needs only the mesh's triangles, so a run whose casts all go
+    through Embree never pays for the BVH build (seconds for millions of triangles); the
+    first cast with the JAX kernel (`caster.cast_rays`, `as_bvh`) builds it, once. Not a
+    pytree: inside jitted code pass `get()` (a `Bvh`) or `caster.embree_scene(...)`.
+
+    vertices, faces, width, method: as `build_bvh` (checked here, so a bad mesh fails at
+    once, not at the first JAX cast).
+    n_faces: int. face_normals: (n_faces, 3) float32 jax array, the built BVH's (computed
+    without building it). built: whether the BVH was built. build_s: seconds the build took
+    (0.0 while not built).
+    """
+
+    def __init__(self, vertices, faces, *, width: int = 4, method: str = "sah"):
+        _check_options(width, method, "LazyBvh")
+        self._vertices, self._faces = _checked_mesh(vertices, faces, "LazyBvh")
+        self._options = {"width": width, "method": method}
+        self._bvh: Bvh | None = None
+        self._normals = None
+        self._lock = threading.Lock()
+        self.build_s = 0.0
+
+    @property
+    def n_faces(self) -> int:
+        return int(self._faces.shape[0])
+
+    @property
+    def built(self) -> bool:
+        return self._bvh is not None
+
+    def triangles(self) -> np.ndarray:
+        """(n_faces, 3, 3) float32, metres, in input order: what the BVH's leaves hold
+        (equal to `bvh_triangles` of the built BVH), without building it."""
+        return self._vertices[self._faces].astype(np.float32)
+
+    @property
+    def face_normals(self) -> jax.Array:
+        if self._bvh is not None:
+            return self._bvh.face_normals
+        if self._normals is None:
+            tri64 = self._vertices[self._faces]
+            self._normals = jnp.asarray(_face_normals(tri64).astype(np.float32))
+        return self._normals
+
+    def get(self) -> Bvh:
+        """The `Bvh` (`build_bvh` on the first call, then the same one)."""
+        with self._lock:
+            if self._bvh is None:
+                t0 = time.perf_counter()
+                self._bvh = build_bvh(self._vertices, self._faces, **self._options)
+                self.build_s = time.perf_counter() - t0
+                self._normals = None
+        return self._bvh
+
+
+def as_bvh(target) -> Bvh:
+    """The `Bvh` of `target`: a `Bvh` itself, or a `LazyBvh`'s (built on its first use)."""
+    if isinstance(target, LazyBvh):
+        return target.get()
+    if not isinstance(target, Bvh):
+        raise ValueError(f"expected a Bvh (build_bvh) or a LazyBvh, got {type(target).__name__}")
+    return target

@@ -38,7 +38,7 @@ from jax.sharding import PartitionSpec as P
 from skylight_jax.core import execution, parallel
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.raycast import embree
-from skylight_jax.raycast.bvh import Bvh
+from skylight_jax.raycast.bvh import Bvh, LazyBvh, as_bvh
 from skylight_jax.raycast.embree import EmbreeScene, embree_available
 
 __all__ = [
@@ -434,11 +434,12 @@ def _cast_embree_jit(scene, origins, directions, max_range):
     return _embree_hits(scene, origins, directions, _t_limit(directions, max_range))
 
 
-def embree_scene(bvh: Bvh) -> EmbreeScene:
-    """The Embree scene of `bvh` (host; built once per BVH): pass it to `trace` in place of
-    the BVH to cast with Embree from jitted code on the CPU (see `embree_backend`)."""
-    if not isinstance(bvh, Bvh):
-        raise ValueError(f"embree_scene.bvh must be a Bvh from build_bvh, got "
+def embree_scene(bvh: Bvh | LazyBvh) -> EmbreeScene:
+    """The Embree scene of `bvh` (host; built once per BVH, or per `LazyBvh` without building
+    its BVH): pass it to `trace` in place of the BVH to cast with Embree from jitted code on
+    the CPU (see `embree_backend`)."""
+    if not isinstance(bvh, Bvh | LazyBvh):
+        raise ValueError(f"embree_scene.bvh must be a Bvh from build_bvh or a LazyBvh, got "
                          f"{type(bvh).__name__}")
     return embree.scene(bvh)
 
@@ -494,7 +495,8 @@ def trace(
 
     scene: a `Bvh` (the JAX kernel, any backend) or an `EmbreeScene` from `embree_scene`
         (Embree through a host callback: for programs that run on the CPU; the rays of every
-        vmapped member go to Embree in one call).
+        vmapped member go to Embree in one call); a `LazyBvh` outside `jit` casts with its
+        `Bvh` (built then if it was not).
     origins, directions: (n, 3) float32 (t in units of ``|direction|``); max_range: metres,
     a scalar or (n,) array, may be traced. chunk_size (static, required: the kernel knows
     nothing of the machine; `default_chunk_size()` gives the execution policy's): lanes of
@@ -508,6 +510,8 @@ def trace(
     t_limit = _t_limit(directions, jnp.asarray(max_range, jnp.float32))
     if isinstance(scene, EmbreeScene):
         return _embree_hits(scene, origins, directions, t_limit)
+    if isinstance(scene, LazyBvh):
+        scene = scene.get()
     return _cast_chunked(scene, origins, directions, t_limit, chunk_size, steps_per_refill)
 
 
@@ -565,7 +569,7 @@ def _pad_rays(o, d, n_pad):
 
 
 def cast_rays(
-    bvh: Bvh,
+    bvh: Bvh | LazyBvh,
     origins,
     directions,
     max_range=math.inf,
@@ -574,7 +578,8 @@ def cast_rays(
     chunk_size: int | None = None,
     devices=None,
 ) -> RayHits:
-    """First hit of each ray against the mesh of `bvh`.
+    """First hit of each ray against the mesh of `bvh`: a `Bvh`, or a `LazyBvh`, whose BVH is
+    built only when the jax backend casts (Embree casts its triangles directly).
 
     origins: (n, 3) float32, metres.
     directions: (n, 3) float32, any non-zero length; t is measured in units of
@@ -602,8 +607,9 @@ def cast_rays(
     execution.host_only("raycast.caster.cast_rays", "raycast.caster.trace", bvh, origins,
                         directions, max_range,
                         why=" (it checks its inputs and picks backend and devices)")
-    if not isinstance(bvh, Bvh):
-        raise ValueError(f"cast_rays.bvh must be a Bvh from build_bvh, got {type(bvh).__name__}")
+    if not isinstance(bvh, Bvh | LazyBvh):
+        raise ValueError(f"cast_rays.bvh must be a Bvh from build_bvh or a LazyBvh, got "
+                         f"{type(bvh).__name__}")
     o_shape, d_shape = np.shape(origins), np.shape(directions)
     if len(o_shape) != 2 or o_shape[-1] != 3:
         raise ValueError(f"cast_rays.origins must have shape (n, 3), got {o_shape}")
@@ -626,7 +632,7 @@ def cast_rays(
         o, d = _pad_rays(origins, directions, _bucket(n, _EMBREE_BLOCK))
         hits = _cast_embree_jit(embree_scene(bvh), o, d, jnp.float32(value))
     else:
-        hits = _cast_jax(bvh, origins, directions, value, chunk_size, devices)
+        hits = _cast_jax(as_bvh(bvh), origins, directions, value, chunk_size, devices)
     if hits.t.shape[0] != n:
         hits = RayHits(t=hits.t[:n], triangle=hits.triangle[:n], point=hits.point[:n])
     return hits

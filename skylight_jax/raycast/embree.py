@@ -1,6 +1,7 @@
 """Embree's first hits on the host (the optional `embreex` package), callable from jitted code.
 
-`scene(bvh)` builds (once per BVH) an Embree scene of the BVH's triangles and returns an
+`scene(bvh)` builds (once per BVH, or per `LazyBvh` without building its BVH) an Embree scene
+of the mesh's triangles and returns an
 `EmbreeScene`: a pytree with no array leaves whose static `token` names that host scene, so it
 can be passed through `jit`, `vmap` and `lax.map` like a BVH. `first_hits(scene, ...)` is
 jittable: it calls the host on XLA's buffers (`jax.experimental.buffer_callback`, the
@@ -32,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from skylight_jax.core import execution
-from skylight_jax.raycast.bvh import Bvh, bvh_triangles
+from skylight_jax.raycast.bvh import Bvh, LazyBvh, bvh_triangles
 
 __all__ = ["EmbreeScene", "embree_available", "scene", "first_hits", "host_first_hits"]
 
@@ -45,7 +46,8 @@ VMAP_METHODS = ("expand_dims", "broadcast_all", "sequential")
 class EmbreeScene:
     """A handle on a host Embree scene (static: no array leaves; hashable).
 
-    token: names the scene in this process's registry (it lives as long as its BVH).
+    token: names the scene in this process's registry (it lives as long as its BVH or
+        `LazyBvh`).
     n_faces: faces of the mesh (triangle ids are in [0, n_faces)).
     vmap_method: how `first_hits` is batched under `vmap` (as for `jax.pure_callback`):
         'expand_dims' (one host call for all members; the default), 'broadcast_all' (the
@@ -69,7 +71,7 @@ def embree_available() -> bool:
 # token -> (Embree scene, shift (3,) float32, triangles (n_faces + 1, 9) float32 in input
 # order, then an all-zero row that misses gather)
 _SCENES: dict[int, tuple] = {}
-# id(bvh.nodes) -> (weakref to bvh.nodes, token)
+# id(bvh.nodes) or id(lazy_bvh) -> (weakref to it, token)
 _BY_BVH: dict[int, tuple] = {}
 _TOKENS = itertools.count(1)
 _LOCK = threading.Lock()
@@ -83,20 +85,25 @@ def _release(key: int, token: int) -> None:
             del _BY_BVH[key]
 
 
-def scene(bvh: Bvh, *, vmap_method: str = "expand_dims") -> EmbreeScene:
+def scene(bvh: Bvh | LazyBvh, *, vmap_method: str = "expand_dims") -> EmbreeScene:
     """The Embree scene of `bvh` (host): built on the first call for this BVH, then reused;
-    released when the BVH's arrays are. Needs embreex (see `embree_available`)."""
+    released when the BVH's arrays are. A `LazyBvh` gives its triangles without building its
+    BVH (the same float32 triangles in the same order, so the same hits). Needs embreex (see
+    `embree_available`)."""
     if vmap_method not in VMAP_METHODS:
         raise ValueError(f"vmap_method must be one of {', '.join(VMAP_METHODS)}, got "
                          f"{vmap_method!r}")
-    key = id(bvh.nodes)
+    # What the scene lives as long as: the BVH's node array, or the lazy holder itself.
+    anchor = bvh if isinstance(bvh, LazyBvh) else bvh.nodes
+    key = id(anchor)
     with _LOCK:
         entry = _BY_BVH.get(key)
-        if entry is not None and entry[0]() is bvh.nodes and entry[1] in _SCENES:
+        if entry is not None and entry[0]() is anchor and entry[1] in _SCENES:
             return EmbreeScene(entry[1], bvh.n_faces, vmap_method)
     from embreex import mesh_construction, rtcore_scene
 
-    tris = bvh_triangles(bvh)  # (n_faces, 3, 3) float32, input order: what the kernel tests
+    # (n_faces, 3, 3) float32, input order: what the kernel tests
+    tris = bvh.triangles() if isinstance(bvh, LazyBvh) else bvh_triangles(bvh)
     verts = tris.reshape(-1, 3).astype(np.float64)
     shift = verts.min(axis=0)
     es = rtcore_scene.EmbreeScene()
@@ -109,8 +116,8 @@ def scene(bvh: Bvh, *, vmap_method: str = "expand_dims") -> EmbreeScene:
         # rounded, as the float64 subtraction rounded to float32 would be.
         padded = np.concatenate([tris.reshape(-1, 9), np.zeros((1, 9), np.float32)])
         _SCENES[token] = (es, shift.astype(np.float32), padded)
-        _BY_BVH[key] = (weakref.ref(bvh.nodes), token)
-    weakref.finalize(bvh.nodes, _release, key, token)
+        _BY_BVH[key] = (weakref.ref(anchor), token)
+    weakref.finalize(anchor, _release, key, token)
     return EmbreeScene(token, bvh.n_faces, vmap_method)
 
 

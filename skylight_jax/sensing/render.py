@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from skylight_jax.raycast import caster
-from skylight_jax.raycast.bvh import Bvh
+from skylight_jax.raycast.bvh import Bvh, LazyBvh
 from skylight_jax.sensing import sensors
 
 __all__ = ["render"]
@@ -37,7 +37,7 @@ def _shade(normals, directions, hits_t, triangle, points, sun):
 
 
 def render(
-    bvh: Bvh,
+    bvh: Bvh | LazyBvh,
     pose: sensors.Pose,
     spec: sensors.CameraSpec,
     sun_dir,
@@ -49,7 +49,7 @@ def render(
 ) -> np.ndarray:
     """A Lambertian image with hard shadows, (rows, cols) float32 in [0, 1].
 
-    bvh: `Bvh` of the scene. pose: one `sensors.Pose`. spec: a `CameraSpec` (or
+    bvh: `Bvh` (or `LazyBvh`) of the scene. pose: one `sensors.Pose`. spec: a `CameraSpec` (or
     `LidarSpec`). sun_dir: (3,) vector toward the sun (normalized here;
     `illumination.sun_direction`).
     normals: optional (n_faces, 3) per-face normals (default: the BVH's face normals).

@@ -323,8 +323,9 @@ def _scan_frames(bvh, flat: Pose, spec: LidarSpec, keys, backend: str) -> Scan:
 def scan(bvh, pose: Pose, spec: LidarSpec, key=None, *, backend: str = "auto") -> Scan:
     """Simulate one LIDAR frame from one pose.
 
-    bvh: `caster.Bvh` of the scene. pose: one `Pose`. spec: `LidarSpec`. key: jax PRNG key,
-    required when the spec has range noise or dropout. backend: 'jax' | 'embree' | 'auto'.
+    bvh: `Bvh` or `LazyBvh` of the scene (`caster.cast_rays`). pose: one `Pose`. spec:
+    `LidarSpec`. key: jax PRNG key, required when the spec has range noise or dropout.
+    backend: 'jax' | 'embree' | 'auto'.
     Returns a `Scan` with n = spec.n_rays rays in row-major pixel order.
     """
     _check_spec(spec, "scan")

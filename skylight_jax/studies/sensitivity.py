@@ -26,6 +26,7 @@ from skylight_jax.core.checks import NOISE_BOUNDS, SEED_MAX
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment import scenarios
 from skylight_jax.raycast import caster
+from skylight_jax.raycast.bvh import as_bvh
 from skylight_jax.raycast.embree import EmbreeScene
 from skylight_jax.sensing import noise, sensors
 from skylight_jax.voxels import traversal
@@ -342,6 +343,8 @@ def member_and_inputs(results, params, *, max_frames=None, shared_cast=True, bac
     chosen = caster.resolve_backend(results.config.backend if backend is None else backend)
     if chosen == "embree":
         arrays = (caster.embree_scene(arrays[0]),) + arrays[1:]
+    else:
+        arrays = (as_bvh(arrays[0]),) + arrays[1:]
     return member_fn(inp["grid"], inp["lander_spec"], inp["rover_spec"]), arrays
 
 

@@ -47,7 +47,7 @@ from skylight_jax.experiment import evaluation, plots, resources, runner, scenar
 from skylight_jax.missions import trajectories
 from skylight_jax.planning import views
 from skylight_jax.raycast import caster
-from skylight_jax.raycast.bvh import build_bvh
+from skylight_jax.raycast.bvh import LazyBvh, as_bvh
 from skylight_jax.raycast.embree import EmbreeScene
 from skylight_jax.scene.generate import make_scene
 from skylight_jax.studies import sensitivity
@@ -246,9 +246,10 @@ def run_designs_batched(scene, bvh, grid, truth, landers, spec, *, backend="auto
         raise ValueError("run_designs_batched: a noisy lander lidar needs a key")
     flights = [trajectories.lander_flyover(scene, c) for c in landers]
     f = sensitivity.lander_design_member_fn(grid, spec)
-    target = bvh
     if caster.resolve_backend(backend) == "embree":
         target = caster.embree_scene(bvh)
+    else:
+        target = as_bvh(bvh)
     static = (target, jnp.asarray(np.asarray(truth, bool)))
     models = np.zeros((len(landers),) + tuple(grid.shape), np.uint8)
     covered = np.zeros(len(landers), np.int64)
@@ -339,7 +340,7 @@ def _scene_stage(cfg):
 
     scene = make_scene(cfg.scene)
     grid, gt = truth.ground_truth(scene, voxel_size=cfg.voxel_size)
-    bvh = build_bvh(scene.mesh.vertices, scene.mesh.faces)
+    bvh = LazyBvh(scene.mesh.vertices, scene.mesh.faces)
     return scene, grid, gt, bvh
 
 

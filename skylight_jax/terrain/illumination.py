@@ -92,7 +92,7 @@ from skylight_jax.core import execution
 from skylight_jax.core.checks import choice, number
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.raycast import caster
-from skylight_jax.raycast.bvh import Bvh
+from skylight_jax.raycast.bvh import Bvh, LazyBvh
 from skylight_jax.terrain import hazards
 from skylight_jax.terrain.hazards import MapFrame
 from skylight_jax.voxels import traversal
@@ -322,12 +322,12 @@ def grid_exit_distance(grid: VoxelGrid, points, suns) -> np.ndarray:
     return np.where(inside, np.min(t_hi, axis=-1), 0.0)
 
 
-def truth_shadow_map(bvh: Bvh, points, suns, *, within: VoxelGrid | None = None,
+def truth_shadow_map(bvh: Bvh | LazyBvh, points, suns, *, within: VoxelGrid | None = None,
                      max_range: float = math.inf, backend: str = "auto") -> np.ndarray:
     """The true shadow map: (m, n) int8, LIT where the ray from a point toward a sun hits no
     triangle of the mesh, else SHADOW.
 
-    bvh: `Bvh` of the scene mesh. points: (n, 3) float metres (`cell_points`).
+    bvh: `Bvh` (or `LazyBvh`) of the scene mesh. points: (n, 3) float metres (`cell_points`).
     suns: (m, 3) or (3,) vectors toward the sun (normalized here), above the horizon.
     within: a VoxelGrid: only hits before the ray leaves its box shadow (what the voxel
         models describe, module doc); None: the whole mesh.
@@ -642,7 +642,7 @@ def evaluate_shadows(scene, bvh, grid: VoxelGrid, cfg: ShadowConfig, models: dic
     every (elevation, azimuth) of `cfg`, and their agreement (`shadow_metrics`).
 
     scene: the `scene.Scene` (its true surface places the cells' points, `cell_points`);
-    bvh: its `Bvh` (the truth maps, clipped to the grid: module doc); grid: the models'
+    bvh: its `Bvh` or `LazyBvh` (the truth maps, clipped to the grid: module doc); grid: the models'
     VoxelGrid; models: name -> (nx, ny, nz) uint8 voxel model (e.g. lander, rover, combined).
     One traversal per model with UNSEEN as "unknown" gives all three policies exactly: "empty"
     is that map with UNKNOWN read as LIT, "occupied" with UNKNOWN read as SHADOW (module doc).
