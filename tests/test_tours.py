@@ -110,7 +110,7 @@ def test_small_cases_are_optimal(n):
     for seed in range(4):
         d = _uniform(n, 10 * n + seed) if seed % 2 else _disk(n, 10 * n + seed)
         best = _brute(d)
-        res = tours.optimize(d)
+        res = tours.optimize(d, solver="jax")
         assert res["optimized"].length == pytest.approx(best, rel=1e-9)
         assert tours.reference(d, duration_s=0.05).length == pytest.approx(best, rel=1e-9)
 
@@ -123,7 +123,7 @@ def test_never_longer_than_nn_and_a_permutation():
         if k % 3 == 0:                                  # clusters and duplicates
             pts = np.round(pts / 40) * 40
         d = _euclid(pts)
-        res = tours.optimize(d)
+        res = tours.optimize(d, solver="jax")
         o = res["optimized"].order
         assert o.dtype == np.int64 and o[0] == 0 and sorted(o) == list(range(n))
         assert res["optimized"].length <= res["nn"].length
@@ -138,7 +138,7 @@ def test_within_two_percent_of_fast_tsp(n, kind):
     nn_ratios = []
     for seed in range(2):
         d = make(n, seed)
-        res = tours.optimize(d)
+        res = tours.optimize(d, solver="jax")
         ref = tours.reference(d, duration_s=0.3)
         assert ref.order[0] == 0 and sorted(ref.order) == list(range(n))
         o = res["optimized"].order
@@ -177,7 +177,7 @@ def test_neighbour_moves_are_exact_and_complete():
 
 def test_other_start():
     d = _uniform(9, 2)
-    res = tours.optimize(d, start=4)
+    res = tours.optimize(d, start=4, solver="jax")
     assert res["optimized"].order[0] == 4 and res["nn"].order[0] == 4
     best = min(tours.tour_length(d, (4,) + p)
                for p in itertools.permutations([k for k in range(9) if k != 4]))
@@ -186,15 +186,15 @@ def test_other_start():
 
 
 def test_degenerate():
-    one = tours.optimize(np.zeros((1, 1)))
+    one = tours.optimize(np.zeros((1, 1)), solver="jax")
     assert list(one["optimized"].order) == [0] and one["optimized"].length == 0.0
-    two = tours.optimize(np.array([[0.0, 5.0], [5.0, 0.0]]))
+    two = tours.optimize(np.array([[0.0, 5.0], [5.0, 0.0]]), solver="jax")
     assert list(two["optimized"].order) == [0, 1] and two["optimized"].length == 5.0
     three = _euclid(np.array([[0.0, 0.0], [10.0, 0.0], [4.0, 0.0]]))
-    assert list(tours.optimize(three)["optimized"].order) == [0, 2, 1]
+    assert list(tours.optimize(three, solver="jax")["optimized"].order) == [0, 2, 1]
     assert list(tours.improve(three, [0, 1, 2]).order) == [0, 2, 1]
     dup = _euclid(np.array([[0.0, 0.0], [5.0, 5.0], [5.0, 5.0], [0.0, 0.0], [9.0, 9.0]]))
-    res = tours.optimize(dup)
+    res = tours.optimize(dup, solver="jax")
     assert res["optimized"].length == pytest.approx(9 * np.sqrt(2))
     assert tours.reference(dup).length == pytest.approx(9 * np.sqrt(2))
 
@@ -249,3 +249,77 @@ def test_bad_order_and_start():
         tours.optimize(d, kicks=-1)
     with pytest.raises(ConfigError, match="scale must be"):
         tours.reference(d, scale=1e9)
+
+
+def test_solver_choice_and_fallback(monkeypatch):
+    """'auto' is fast-tsp on a CPU host with fast-tsp installed and the JAX search on an
+    accelerator or without fast-tsp; an unknown solver, or fast-tsp asked for without the
+    package, is a one-line ConfigError."""
+    import sys
+    import types
+
+    from skylight_jax.core import execution
+
+    assert tours.fast_tsp_available()  # a main dependency
+    assert tours.tour_solver() == "fast-tsp" == tours.tour_solver("fast-tsp")
+    assert tours.tour_solver("jax") == "jax"
+    with pytest.raises(ConfigError, match="solver must be one of"):
+        tours.tour_solver("lkh")
+    with monkeypatch.context() as m:
+        m.setattr(execution, "policy", lambda *a, **k: types.SimpleNamespace(platform="gpu"))
+        assert tours.tour_solver() == "jax"
+    d = _uniform(30, 1)
+    with monkeypatch.context() as m:
+        m.setitem(sys.modules, "fast_tsp", None)  # `import fast_tsp` raises ImportError
+        assert not tours.fast_tsp_available() and tours.tour_solver() == "jax"
+        res = tours.optimize(d)
+        assert res["solver"] == "jax" and res["fast_tsp"] is None
+        assert res["optimized"] is res["jax"]
+        with pytest.raises(ConfigError, match="needs the fast-tsp package"):
+            tours.optimize(d, solver="fast-tsp")
+    both = tours.optimize(d, duration_s=0.1)
+    assert both["fast_tsp"] is not None
+    assert both["jax"].length == pytest.approx(res["jax"].length, rel=1e-12)  # deterministic
+
+
+def test_fast_tsp_open_tour_from_the_start_never_longer_than_jax():
+    """fast-tsp's tour is an open tour from node 0 (the landing site) over every node; the
+    route's tour is the shorter of it and the JAX search's, and says which found it."""
+    d = _clustered(200, 2)  # where the JAX search stays ~3.5 % above fast-tsp (DEFAULT_KICKS)
+    res = tours.optimize(d, duration_s=0.3)
+    for tour in (res["fast_tsp"], res["optimized"]):
+        assert tour.order[0] == 0 and sorted(tour.order) == list(range(200))
+        assert tour.length == pytest.approx(tours.tour_length(d, tour.order), rel=1e-12)
+    assert res["solver"] == "fast-tsp" and res["optimized"] is res["fast_tsp"]
+    assert res["optimized"].length < res["jax"].length <= res["nn"].length
+    for seed in range(6):                    # whoever wins, never longer than the JAX search
+        d = _disk(24, seed)
+        res = tours.optimize(d, duration_s=0.05)
+        assert res["optimized"].length <= res["jax"].length
+        assert res["optimized"] is (res["fast_tsp"] if res["solver"] == "fast-tsp"
+                                    else res["jax"])
+        assert res["fast_tsp"].order[0] == 0
+    small = _uniform(8, 3)                   # both optimal: a tie keeps the JAX tour
+    res = tours.optimize(small)
+    assert res["solver"] == "jax" and res["optimized"].length == pytest.approx(_brute(small))
+
+
+def test_route_tour_record_and_one_search_per_matrix(monkeypatch):
+    """The route's tour record names the solver and both searches' lengths, and
+    `route_order` gives the order `tour_order` does: one search per matrix (fast-tsp's
+    time-budgeted search may differ between two calls on a busy machine)."""
+    from skylight_jax.planning import route
+
+    d = _disk(30, 4)
+    calls = []
+    real = tours.optimize
+    monkeypatch.setattr(tours, "optimize", lambda *a, **k: calls.append(1) or real(*a, **k))
+    monkeypatch.setattr(route, "_SEARCHES", {})
+    order, rec = route.tour_order(d, "opt")
+    assert rec["solver"] in ("jax", "fast-tsp") and rec["reference_m"] is not None
+    assert rec["optimized_m"] == pytest.approx(tours.tour_length(d, order))
+    assert rec["optimized_m"] <= rec["jax_m"] <= rec["nn_m"]
+    assert rec["optimized_m"] == min(rec["jax_m"], rec["reference_m"])
+    assert np.array_equal(route.route_order(d, "opt"), order) and calls == [1]
+    nn_order, nn_rec = route.tour_order(d, "nn")
+    assert nn_rec["solver"] is None and nn_rec["optimized_m"] is None and calls == [1]

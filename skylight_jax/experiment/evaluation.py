@@ -262,8 +262,8 @@ def _terrain_record(scene, grid, cfg, rover, informed):
                        reroutes=0, views_skipped=0, waypoints_snapped=0,
                        waypoints_skipped=0, executed=False)
         tour = res.plan.tour if res.plan is not None else None
-        rec["tour"] = ({k: tour[k] for k in ("nn_m", "optimized_m", "reference_m")} if tour
-                       else None)
+        rec["tour"] = ({k: tour.get(k) for k in ("nn_m", "optimized_m", "jax_m", "reference_m",
+                                                 "solver")} if tour else None)
         out[key] = rec
         polylines[key] = np.asarray(res.path, np.float64).round(3).tolist()
     polylines["planned"] = {k: np.asarray(v, np.float64).round(3).tolist()
@@ -317,9 +317,11 @@ def results_table(summary: dict) -> str:
     tour = sc["combined"].get("tour") or {}
     if tour.get("optimized_m") is not None:
         ref = tour.get("reference_m")
-        lines += ["", f"Informed tour: nearest neighbour {tour['nn_m']:.0f} m, 2-opt + Or-opt "
-                  f"{tour['optimized_m']:.0f} m"
-                  + (f", fast-tsp reference {ref:.0f} m" if ref is not None else "")
+        jax_m = tour.get("jax_m")
+        lines += ["", f"Informed tour: nearest neighbour {tour['nn_m']:.0f} m, optimized "
+                  f"{tour['optimized_m']:.0f} m ({tour.get('solver') or 'jax'})"
+                  + (f"; 2-opt + Or-opt {jax_m:.0f} m" if jax_m is not None else "")
+                  + (f", fast-tsp {ref:.0f} m" if ref is not None else "")
                   + " (planning distances)."]
     lines += _shadow_lines(summary.get("shadows"))
     if sc["rover"].get("path_length_m"):

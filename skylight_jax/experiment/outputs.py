@@ -231,8 +231,9 @@ def _terrain_figures(plots, fdir, art, cfg, scene, grid) -> list[pathlib.Path]:
             "true hazard cells crossed)"))
     tour = art["plan"].tour
     if tour and "optimized" in tour.get("orders", {}):
+        solver = "fast-tsp" if tour.get("solver") == "fast-tsp" else "2-opt + Or-opt"
         orders = {"nearest neighbour (paper)": (tour["orders"]["nn"], tour["nn_m"]),
-                  "2-opt + Or-opt": (tour["orders"]["optimized"], tour["optimized_m"])}
+                  f"optimized ({solver})": (tour["orders"]["optimized"], tour["optimized_m"])}
         ref = tour.get("reference_m")
         out.append(plots.tour_plot(
             tour["points"], orders, fdir / "tour.png",

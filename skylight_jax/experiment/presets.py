@@ -124,8 +124,9 @@ def _small() -> ExperimentConfig:
 
 def _mission() -> ExperimentConfig:
     """The paper's scale and sensors with a rover that can really drive its plan: views
-    planned on geodesics of the lander model's hazard map, the tour improved by 2-opt and
-    Or-opt, and both rovers' plans executed on the true terrain (issue 13)."""
+    planned on geodesics of the lander model's hazard map, the tour optimized
+    (``planner.tour = "opt"``: 2-opt and Or-opt, or fast-tsp's where shorter on a CPU), and
+    both rovers' plans executed on the true terrain (issue 13)."""
     base = ExperimentConfig()
     return dataclasses.replace(
         base, name="mission",

@@ -63,8 +63,9 @@ class PlannerConfig:
         `TerrainConfig.snap_radius_m` or dropped, and score from the model's surface height
         there plus the mast; the route follows the geodesics).
     tour: "nn" (the paper: the chosen positions in greedy nearest-neighbour order from the
-        start) or "opt" (that order improved by 2-opt and Or-opt, `tours.optimize`, on the
-        same distances).
+        start) or "opt" (`tours.optimize` on the same distances: that order improved by 2-opt
+        and Or-opt in JAX and, on a CPU host with fast-tsp installed, fast-tsp's open tour
+        from the start; the shorter is the route).
     views: "seeing" (keep a chosen position's views that contribute at least one newly seen
         voxel) or "all" (keep all 16).
     max_steps: static budget of greedy steps (the loop's fixed output size); hitting it with

@@ -4,6 +4,8 @@ optimised), the budget cut, and the waypoints, views and polyline in visiting or
 
 from __future__ import annotations
 
+import hashlib
+
 import jax
 import numpy as np
 
@@ -51,10 +53,27 @@ def tour_length_m(dmat: np.ndarray, mode: str) -> float:
     return float(tours.tour_length(dmat, route_order(dmat, mode)))
 
 
+# (solver, shape, digest of the matrix) -> `tours.optimize`'s result. fast-tsp's search is
+# time-budgeted, so two searches of one matrix may differ on a busy machine: a plan's prefix
+# lengths, budget cut and route must all see the same tour (and pay for one search).
+_SEARCHES: dict = {}
+_SEARCHES_MAX = 16
+
+
 def _search(dmat: np.ndarray, mode: str):
-    """`tours.optimize` over a (n, n) distance matrix for ``mode == "opt"``; None where the
-    route's tour is nearest neighbour ("nn", or fewer than 4 nodes)."""
-    return None if mode == "nn" or len(dmat) < 4 else tours.optimize(dmat, 0)
+    """`tours.optimize` over a (n, n) distance matrix for ``mode == "opt"`` (once per matrix
+    in this process); None where the route's tour is nearest neighbour ("nn", or fewer than
+    4 nodes)."""
+    if mode == "nn" or len(dmat) < 4:
+        return None
+    d = np.ascontiguousarray(dmat, np.float64)
+    key = (tours.tour_solver(), d.shape, hashlib.sha256(d.tobytes()).digest())
+    best = _SEARCHES.get(key)
+    if best is None:
+        if len(_SEARCHES) >= _SEARCHES_MAX:
+            _SEARCHES.clear()
+        best = _SEARCHES[key] = tours.optimize(d, 0)
+    return best
 
 
 def route_order(dmat: np.ndarray, mode: str) -> np.ndarray:
@@ -114,19 +133,22 @@ def route_views(seq: dict, poses, geo, cfg: PlannerConfig) -> dict:
 
 
 def tour_order(dmat: np.ndarray, mode: str) -> tuple[np.ndarray, dict]:
-    """The visiting order (start first) and the tour record {"nn_m", "optimized_m",
-    "reference_m"} over a (n, n) distance matrix, metres."""
+    """The visiting order (start first) and the tour record over a (n, n) distance matrix:
+    {"nn_m", "optimized_m" (the route's tour), "jax_m" (the JAX 2-opt + Or-opt search's),
+    "reference_m" (fast-tsp's), metres or None where not computed, "solver" (which found the
+    route's tour: "jax" or "fast-tsp"; None for nearest neighbour), "orders"}."""
 
     nn = paths.nearest_neighbour_order(dmat, 0)
-    record = {"nn_m": tours.tour_length(dmat, nn), "optimized_m": None, "reference_m": None,
-              "orders": {"nn": nn}}
+    record = {"nn_m": tours.tour_length(dmat, nn), "optimized_m": None, "jax_m": None,
+              "reference_m": None, "solver": None, "orders": {"nn": nn}}
     best = _search(dmat, mode)
     if best is None:
         return nn, record
-    record["optimized_m"] = float(best["optimized"].length)
+    record.update(optimized_m=float(best["optimized"].length),
+                  jax_m=float(best["jax"].length), solver=best["solver"])
     record["orders"]["optimized"] = np.asarray(best["optimized"].order)
-    try:
+    if best["fast_tsp"] is not None:
+        record["reference_m"] = float(best["fast_tsp"].length)
+    elif tours.fast_tsp_available():  # the JAX search chose (an accelerator): the peer anyway
         record["reference_m"] = float(tours.reference(dmat, 0).length)
-    except ImportError:  # fast-tsp missing: the reference is optional at run time
-        pass
     return np.asarray(best["optimized"].order), record

@@ -30,7 +30,13 @@ number of real nodes n as a traced scalar, so tours of different n reuse one com
 per bucket. Host wrappers (`improve`, `optimize`, `reference`) validate, pad and unpad.
 
 `reference` is the peer: fast-tsp (MIT) on the same matrix, its closed tour turned into an
-open one from the start.
+open one from the start. `optimize` (the route's ``tour = "opt"``) uses it too on a CPU
+host where fast-tsp is installed (`tour_solver`): there both searches run and the shorter
+tour is kept, so the result is never longer than the JAX search's (issue 23: the JAX search
+was over 2 % longer than fast-tsp on 3 of 12 bench instances of 400 points). The JAX search
+stays the one for `jit` / `vmap` and accelerators. fast-tsp's search is time-budgeted
+(`FAST_TSP_S`): a tour of more than 19 nodes (start included) may come out differently on a
+busy machine; up to 19, plus the dummy, fast-tsp solves it exactly.
 """
 
 from __future__ import annotations
@@ -42,6 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from skylight_jax.core import execution
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.terrain import paths
 
@@ -53,7 +60,11 @@ __all__ = [
     "improve",
     "optimize",
     "reference",
+    "fast_tsp_available",
+    "tour_solver",
     "DEFAULT_KICKS",
+    "FAST_TSP_S",
+    "SOLVERS",
     "MAX_NODES",
 ]
 
@@ -73,6 +84,11 @@ MAX_NODES = 2047
 NEIGHBOURS = 10
 _DENSE_KICK_MAX = 96
 _MIN_BUCKET = 16
+# `optimize`'s solvers: "auto" (fast-tsp on a CPU host where it is installed, else JAX),
+# "jax" (the local search above) or "fast-tsp" (both, the shorter kept).
+SOLVERS = ("auto", "jax", "fast-tsp")
+# fast-tsp's time budget per `optimize` call, seconds (the `reference` default).
+FAST_TSP_S = 1.0
 
 
 class Tour(NamedTuple):
@@ -459,19 +475,56 @@ def improve(dist, order=None, *, max_iters: int | None = None, kicks: int = DEFA
     return after if after.length <= before.length else before
 
 
-def optimize(dist, start: int = 0, *, kicks: int = DEFAULT_KICKS, key=None) -> dict:
-    """{"nn": Tour, "optimized": Tour}: the paper's nearest-neighbour tour from `start`, and
-    that tour improved (`improve`); optimized.length <= nn.length always.
+def fast_tsp_available() -> bool:
+    """Whether the fast-tsp package can be imported."""
+    try:
+        import fast_tsp  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
-    dist: (n, n) float, metres; start: the fixed first node (the landing site).
+
+def tour_solver(solver: str = "auto") -> str:
+    """'auto' | 'jax' | 'fast-tsp' -> 'jax' or 'fast-tsp' (auto: fast-tsp where the program
+    runs on the CPU, the execution policy's platform, and fast-tsp is installed; else jax).
+    ConfigError for anything else, or for 'fast-tsp' without the package."""
+    if solver not in SOLVERS:
+        raise ConfigError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+    if solver == "auto":
+        on_host = execution.policy().platform == "cpu"
+        return "fast-tsp" if on_host and fast_tsp_available() else "jax"
+    if solver == "fast-tsp" and not fast_tsp_available():
+        raise ConfigError("solver='fast-tsp' needs the fast-tsp package (pip install fast-tsp)")
+    return solver
+
+
+def optimize(dist, start: int = 0, *, kicks: int = DEFAULT_KICKS, key=None,
+             solver: str = "auto", duration_s: float = FAST_TSP_S) -> dict:
+    """The paper's nearest-neighbour tour from `start` and the best open tour found from it.
+
+    dist: (n, n) float, metres; start: the fixed first node (the landing site). kicks, key:
+    the JAX search's (`improve`). solver: `tour_solver`'s choice; with fast-tsp, its open tour
+    (`reference`, `duration_s` seconds) is searched beside the JAX one and kept where shorter.
+    Returns {"nn": Tour, "jax": Tour (the nearest-neighbour tour improved, `improve`),
+    "fast_tsp": Tour or None (not run), "optimized": the shortest of them, "solver": "jax" or
+    "fast-tsp" (which found it; "jax" on a tie)}; optimized.length <= jax.length <= nn.length
+    always, and every order begins with `start`.
     """
     d = _check_dist(dist)
     n = d.shape[0]
     if isinstance(start, bool) or not isinstance(start, int | np.integer) or not 0 <= start < n:
         raise ConfigError(f"start must be an integer in [0, {n}), got {start!r}")
+    chosen = tour_solver(solver)
     nn_order = paths.nearest_neighbour_order(d, int(start))
     nn = Tour(nn_order, tour_length(d, nn_order))
-    return {"nn": nn, "optimized": improve(d, nn_order, kicks=kicks, key=key)}
+    local = improve(d, nn_order, kicks=kicks, key=key)
+    out = {"nn": nn, "jax": local, "fast_tsp": None, "optimized": local, "solver": "jax"}
+    if chosen == "fast-tsp":
+        peer = reference(d, int(start), duration_s=duration_s)
+        out["fast_tsp"] = peer
+        if peer.length < local.length:
+            out["optimized"], out["solver"] = peer, "fast-tsp"
+    return out
 
 
 # fast-tsp takes integer distances in [0, 65535] (uint16); real legs are scaled to at most
@@ -494,9 +547,9 @@ def reference(dist, start: int = 0, *, duration_s: float = 1.0, scale: float | N
     """
     try:
         import fast_tsp
-    except ImportError as e:  # pragma: no cover - the dev extra installs it
-        raise ImportError("tours.reference needs fast-tsp (pip install fast-tsp; it is in "
-                          "skylight-jax's dev extra)") from e
+    except ImportError as e:  # pragma: no cover - a main dependency of skylight-jax
+        raise ImportError("tours.reference needs fast-tsp (pip install fast-tsp; "
+                          "skylight-jax depends on it)") from e
     d = _check_dist(dist)
     n = d.shape[0]
     if isinstance(start, bool) or not isinstance(start, int | np.integer) or not 0 <= start < n:

@@ -116,9 +116,10 @@ def plan_rover_views(model, grid: VoxelGrid, scene, start, cfg: PlannerConfig | 
     defaults); hazard_map: the planning `hazards.HazardMap` (default: the model's,
     `hazards.model_hazard_map`).
     Returns a `RoverPlan`; its `tour` holds the tour lengths {"nn_m", "optimized_m",
-    "reference_m"} (metres on the planning distances; None where not computed) and
-    "orders" {"nn", "optimized"}: permutations of [start, greedy picks...]; and, in
-    terrain mode, `terrain` holds {"map", "frame", "dropped", "snapped", "route"}.
+    "jax_m", "reference_m"} (metres on the planning distances; None where not computed),
+    "solver" (`route.tour_order`) and "orders" {"nn", "optimized"}: permutations of [start,
+    greedy picks...]; and, in terrain mode, `terrain` holds {"map", "frame", "dropped",
+    "snapped", "route"}.
     observe: for ``cfg.mode == "closed"`` (required there): the rover's real scans of some
     candidate views, ``observe(poses) -> (origins (r, 3), points (r, 3), valid (r,))`` for a
     `sensors.Pose` (k,) of one waypoint's views, k * n_rays rays in view order (e.g. cast
