@@ -213,3 +213,19 @@ def test_noise_adds_precision_and_f_score_beside_coverage(tiny_results):
     assert (f"| 1. lander only | {100 * sc['lander']['coverage']:.1f}% | "
             f"{100 * sc['lander']['precision']:.1f}% | {100 * sc['lander']['f_score']:.1f}% |"
             ) in table
+
+
+
+@pytest.mark.slow
+def test_small_keeps_the_papers_ordering():
+    """The small preset's ring candidates (``planner.ring_spacing_m = 3``, issue 23) keep the
+    paper's ordering: lander < rover alone < lander + informed rover (measured 78.4 / 86.5 /
+    87.5 %; 82.8 % combined without the ring). The full preset, not the tiny variant: with
+    the tiny variant's 16 x 16 rover lidar and 12 m grid the ordering does not hold (85.1 %
+    rover alone, 82.6 % combined). The bound and shadows are off: they change no coverage."""
+    cfg = presets.preset("small")
+    assert cfg.planner.ring_spacing_m == 3.0
+    for s in ("planner.oracle=false", "shadows.enabled=false"):
+        cfg = presets.apply_set(cfg, s)
+    sc = runner.run(cfg, progress=False).scenarios
+    assert sc["lander"]["coverage"] < sc["rover"]["coverage"] < sc["combined"]["coverage"]

@@ -113,13 +113,21 @@ def _quick() -> ExperimentConfig:
 
 
 def _small() -> ExperimentConfig:
-    """A 120 m scene with a 10 m pit: seconds per stage; for tests and notebooks."""
+    """A 120 m scene with a 10 m pit: seconds per stage; for tests and notebooks.
+
+    Candidates also on the keep-out circle, 3 m apart (``planner.ring_spacing_m = 3``), so
+    that the paper's ordering lander < rover alone < lander + informed rover holds (issue
+    23): on the 6 m grid alone the cells nearest the 13 m keep-out disk lie up to a cell
+    beyond its edge, where the 10 m pit's near wall hides under the rim, while the naive path
+    runs along the edge; no plan on that grid beats the rover alone (combined 82.8 % < 86.5 %,
+    docs/STUDIES.md). The paper-scale presets keep the paper's grid only.
+    """
 
     sc = ScenarioConfig.small()
     return ExperimentConfig(
         name="small", scene=SceneConfig.small(), voxel_size=1.0, lander=sc.lander,
         lander_lidar=sc.lander_lidar, rover=sc.rover, rover_lidar=sc.rover_lidar,
-        planner=sc.planner)
+        planner=dataclasses.replace(sc.planner, ring_spacing_m=3.0))
 
 
 def _mission() -> ExperimentConfig:
