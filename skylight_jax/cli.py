@@ -89,23 +89,28 @@ def _parser() -> argparse.ArgumentParser:
                        "coverage (resumable)")
     config_options(t)
     output_options(t, "trade")
-    t.add_argument("--speeds", default="5,7.5,10,15,20,30", metavar="V1,V2,...",
-                   help="along-track speeds, m/s (default: %(default)s)")
-    t.add_argument("--pass-altitudes", default=None, metavar="H1,H2,...",
-                   help="altitudes over the pit centre, m (default: those of 60,102,150,200 "
-                        "the preset's lander can fly, at most lander.start_altitude_m: "
-                        "60,102,150 on small)")
-    t.add_argument("--aims", default=",".join(trajectories.AIM_PATTERNS), metavar="A1,A2,...",
-                   help=f"aim patterns: {', '.join(trajectories.AIM_PATTERNS)} (default: all)")
-    t.add_argument("--budgets", default="250,500,1000,inf", metavar="B1,B2,...",
-                   help="rover path budgets, m; inf: unlimited, the whole plan (as "
-                        "planner.max_path_m=inf) (default: %(default)s)")
+    # Shorthands for --set trade.<key>=...: the grid is the config tree's `trade` section
+    # (`presets.TradeConfig`; `skylight-jax keys` lists it with its defaults).
+    t.add_argument("--speeds", metavar="V1,V2,...",
+                   help="along-track speeds, m/s (trade.speeds_mps; default 5,7.5,10,15,20,30)")
+    t.add_argument("--pass-altitudes", metavar="H1,H2,...",
+                   help="altitudes over the pit centre, m (trade.pass_altitudes_m; default: "
+                        "those of 60,102,150,200 the preset's lander can fly, at most "
+                        "lander.start_altitude_m: 60,102,150 on small)")
+    t.add_argument("--aims", metavar="A1,A2,...",
+                   help=f"aim patterns (trade.aim_patterns): "
+                        f"{', '.join(trajectories.AIM_PATTERNS)} (default: all)")
+    t.add_argument("--budgets", metavar="B1,B2,...",
+                   help="rover path budgets, m (trade.budgets_m); inf: unlimited, the whole "
+                        "plan (as planner.max_path_m=inf) (default 250,500,1000,inf)")
     t.add_argument("--fixed-descent-rate", action="store_true",
-                   help="keep the preset's descent rate (default: scale it with the speed, "
-                        "the same approach path flown faster or slower)")
-    t.add_argument("--isp", type=float, default=320.0, help="engine Isp, s (default 320)")
-    t.add_argument("--frame-bucket", type=int, default=8,
-                   help="pad designs to a multiple of this many frames (default 8)")
+                   help="keep the preset's descent rate (trade.keep_glide_slope=false; "
+                        "default: scale it with the speed, the same approach path flown "
+                        "faster or slower)")
+    t.add_argument("--isp", metavar="S", help="engine Isp, s (trade.isp_s; default 320)")
+    t.add_argument("--frame-bucket", metavar="K",
+                   help="pad designs to a multiple of this many frames (trade.frame_bucket; "
+                        "default 8)")
 
     k = sub.add_parser("keys", help="list every config key of a preset with its value (and "
                        "its help text where the config documents it)")
@@ -198,28 +203,27 @@ def _sensitivity(args) -> int:
     return 0
 
 
-def _numbers(option: str, text: str) -> list[float]:
-    out = []
-    for v in _parse_values(text):
-        try:
-            out.append(float(v))
-        except ValueError:
-            raise ConfigError(f"{option} values must be numbers, got {v!r}") from None
+# trade's shorthand options -> the `trade` section's keys
+_TRADE_OPTIONS = (("speeds", "speeds_mps"), ("pass_altitudes", "pass_altitudes_m"),
+                  ("aims", "aim_patterns"), ("budgets", "budgets_m"), ("isp", "isp_s"),
+                  ("frame_bucket", "frame_bucket"))
+
+
+def _trade_sets(args) -> list[str]:
+    """The ``--set trade.<key>=...`` assignments of trade's shorthand options, after the
+    user's own --set (so an option given wins)."""
+    out = [f"trade.{key}={getattr(args, opt)}" for opt, key in _TRADE_OPTIONS
+           if getattr(args, opt) is not None]
+    if args.fixed_descent_rate:
+        out.append("trade.keep_glide_slope=false")
     return out
 
 
 def _trade(args) -> int:
 
     parallel.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
-    cfg = presets.resolve(args.preset, args.config, args.sets)
-    tc = trade.TradeConfig(
-        speeds_mps=tuple(_numbers("--speeds", args.speeds)),
-        pass_altitudes_m=(None if args.pass_altitudes is None else
-                          tuple(_numbers("--pass-altitudes", args.pass_altitudes))),
-        aim_patterns=tuple(_parse_values(args.aims)),
-        budgets_m=tuple(_numbers("--budgets", args.budgets)),
-        keep_glide_slope=not args.fixed_descent_rate, isp_s=args.isp,
-        frame_bucket=args.frame_bucket)
+    cfg = presets.resolve(args.preset, args.config, [*args.sets, *_trade_sets(args)])
+    tc = cfg.trade
     res = trade.run_trade(cfg, tc, args.out, progress=not args.quiet,
                           overwrite=args.overwrite)
     print(res["table"])

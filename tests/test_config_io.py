@@ -368,3 +368,23 @@ def test_runtime_sizes_come_from_the_environment(monkeypatch):
     old["planner"]["chunk_size"] = 128
     old["planner"]["ray_chunk"] = 0
     assert presets.config_from_dict(old) == presets.preset("small")
+
+
+def test_trade_grid_is_part_of_the_config_tree(capsys):
+    """The trade study's grid is the tree's `trade` section: reachable by --set (an optional
+    list too), listed by `keys`, and left out of what a run's results depend on."""
+    from skylight_jax import cli
+    from skylight_jax.experiment import presets
+
+    cfg = presets.resolve("small", sets=["trade.pass_altitudes_m=40,60",
+                                         "trade.budgets_m=100,inf", "trade.aim_patterns=nadir"])
+    assert cfg.trade.pass_altitudes_m == (40.0, 60.0)
+    assert cfg.trade.budgets_m == (100.0, float("inf"))
+    assert cfg.trade.aim_patterns == ("nadir",)
+    assert presets.resolve("small", sets=["trade.pass_altitudes_m=none"]).trade == \
+        presets.TradeConfig()
+    assert "trade" in presets.config_dict(cfg) and "trade" not in presets.run_settings(cfg)
+    assert presets.run_settings(cfg) == presets.run_settings(presets.preset("small"))
+    assert cli.main(["keys", "--preset", "small"]) == 0
+    listed = capsys.readouterr().out
+    assert "trade.speeds_mps" in listed and "trade.pass_altitudes_m" in listed

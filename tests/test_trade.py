@@ -16,6 +16,7 @@ from conftest import TINY, tiny_config
 from skylight_jax import cli
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment import outputs, scenarios
+from skylight_jax.experiment.presets import TradeConfig
 from skylight_jax.missions import trajectories
 from skylight_jax.studies import sweep, trade
 
@@ -29,8 +30,8 @@ pytestmark = pytest.mark.slow
 # Two designs (the preset and one grid point) whose flyovers share one padded batch.
 TRADE_ARGS = ["--speeds", "15", "--pass-altitudes", "40", "--aims", "raster",
               "--budgets", "50,inf", "--frame-bucket", "64"]
-TRADE = trade.TradeConfig(speeds_mps=(15,), pass_altitudes_m=(40,), aim_patterns=("raster",),
-                          budgets_m=(50, math.inf), frame_bucket=64)
+TRADE = TradeConfig(speeds_mps=(15,), pass_altitudes_m=(40,), aim_patterns=("raster",),
+                    budgets_m=(50, math.inf), frame_bucket=64)
 
 
 def test_delta_v_against_a_hand_computation():
@@ -138,14 +139,16 @@ def _trade_cli(out, *extra):
 
 
 @pytest.mark.parametrize("extra,needle", [
-    (["--speeds", "fast"], "--speeds values must be numbers"),
+    (["--speeds", "fast"], "trade.speeds_mps[0] must be a number, got 'fast'"),
     (["--speeds", "-5"], "TradeConfig.speeds_mps must be in (0, 100]"),
     (["--aims", "raster,backward"], "aim_patterns entries must be one of"),
     (["--budgets", "-1"], "budgets_m[0] must be >= 0 metres (inf: unlimited)"),
     (["--budgets", "5,5"], "budgets_m must list distinct budgets >= 0"),
     (["--pass-altitudes", "5"], "trade design v15_h5_raster"),
     (["--frame-bucket", "0"], "frame_bucket must be an integer in [1, 1024]"),
-    (["--isp", "x"], "argument --isp"),
+    (["--isp", "x"], "trade.isp_s must be a number, got 'x'"),
+    (["--set", "trade.isp_s=-5"], "TradeConfig.isp_s must be > 0 seconds"),
+    (["--set", "trade.aims=raster"], "unknown config key 'trade.aims'"),
 ])
 def test_bad_trade_inputs_exit_2_one_line(extra, needle, tmp_path, capsys):
     out = tmp_path / "t"
@@ -249,10 +252,10 @@ def test_trade_defaults_are_flown_on_every_preset(tmp_path, monkeypatch):
     for name in presets.PRESETS:  # the defaults fly on every preset, either descent rule
         lander = presets.preset(name).lander
         for keep in (True, False):
-            named = trade.designs(lander, trade.TradeConfig(keep_glide_slope=keep))
+            named = trade.designs(lander, TradeConfig(keep_glide_slope=keep))
             assert len(named) > 1, name
-    assert trade.designs(trajectories.LanderConfig(), trade.TradeConfig())[-1][0] == \
+    assert trade.designs(trajectories.LanderConfig(), TradeConfig())[-1][0] == \
         "v30_h200_raster_nadir"  # the quick / paper grid is the documented one
     with pytest.raises(ConfigError, match="pass_altitude_m must be in"):
-        trade.designs(presets.preset("small").lander, trade.TradeConfig(
+        trade.designs(presets.preset("small").lander, TradeConfig(
             pass_altitudes_m=(200.0,)))

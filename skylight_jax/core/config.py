@@ -96,6 +96,8 @@ def _coerce(path: str, value: Any, current: Any, hint: Any = None) -> Any:
             raise ConfigError(f"{path} must be a list, got {value!r}")
         proto = current[0] if current else 0.0
         return tuple(_coerce(f"{path}[{i}]", v, proto) for i, v in enumerate(value))
+    if current is None and _hint_allows_tuple(hint):  # an optional list, now None
+        return _coerce(path, value, (0.0,), tuple)
     if current is None:
         if _hint_allows_float(hint):
             try:
@@ -121,6 +123,15 @@ def _hint_allows_none(hint) -> bool:
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):
         return type(None) in typing.get_args(hint)
+    return False
+
+
+def _hint_allows_tuple(hint) -> bool:
+    if hint is tuple or typing.get_origin(hint) is tuple:
+        return True
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(a is tuple or typing.get_origin(a) is tuple for a in typing.get_args(hint))
     return False
 
 

@@ -14,10 +14,11 @@ import math
 import os
 
 from skylight_jax.core import config as _config
-from skylight_jax.core.checks import SEED_MAX, choice, number
+from skylight_jax.core.checks import SEED_MAX, budget, choice, number
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment.scenarios import BACKENDS as _BACKENDS
 from skylight_jax.experiment.scenarios import ScenarioConfig
+from skylight_jax.missions import trajectories
 from skylight_jax.missions.trajectories import LanderConfig, NaiveRoverConfig
 from skylight_jax.planning.config import PlannerConfig
 from skylight_jax.scene.generate import SceneConfig
@@ -25,6 +26,77 @@ from skylight_jax.sensing.sensors import LANDER_LIDAR, ROVER_LIDAR, LidarSpec
 from skylight_jax.terrain.hazards import TerrainConfig, check_footprint
 from skylight_jax.terrain.illumination import ShadowConfig
 from skylight_jax.voxels.grid import VoxelGrid
+
+
+def _floats(name, values, lo, hi, *, lo_open=False):
+    vals = tuple(float(number("TradeConfig", name, v, lo, hi, lo_open=lo_open))
+                 for v in values)
+    if not vals:
+        raise ConfigError(f"TradeConfig.{name} must list at least one value")
+    if len(set(vals)) != len(vals):
+        raise ConfigError(f"TradeConfig.{name} must not repeat a value, got {list(vals)}")
+    return vals
+
+
+@dataclasses.dataclass(frozen=True)
+class TradeConfig:
+    """The grid of the trade study (``skylight-jax trade``; the experiment's `trade` section,
+    which a single run does not read).
+
+    speeds_mps: along-track speeds of the glide, m/s (the paper flies 7.5).
+    pass_altitudes_m: altitudes over the pit centre, metres (the paper preset: 102). None
+        (the default): those of `trade.DEFAULT_PASS_ALTITUDES_M` that the lander can fly at
+        every speed of the grid (`trade.default_pass_altitudes`; on `small`, whose descent starts at
+        150 m, 200 m is left out). Values given are all flown, or refused.
+    aim_patterns: `missions.AIM_PATTERNS` entries.
+    budgets_m: rover path budgets, metres (inf: unlimited, the whole plan; `checks.budget`,
+        as ``planner.max_path_m``).
+    keep_glide_slope: scale the descent rate with the speed (`missions.lander_design`).
+    isp_s: engine specific impulse for the mass ratio, seconds.
+    frame_bucket: designs are padded to a multiple of this many frames so that more of them
+        share a batch shape (a padding frame costs its ray cast and adds nothing).
+    """
+
+    speeds_mps: tuple = (5.0, 7.5, 10.0, 15.0, 20.0, 30.0)
+    pass_altitudes_m: tuple | None = None
+    aim_patterns: tuple = trajectories.AIM_PATTERNS
+    budgets_m: tuple = (250.0, 500.0, 1000.0, math.inf)
+    keep_glide_slope: bool = True
+    isp_s: float = trajectories.DEFAULT_ISP_S
+    frame_bucket: int = 8
+
+    def __post_init__(self):
+        fix = object.__setattr__
+        fix(self, "speeds_mps", _floats("speeds_mps", self.speeds_mps, 0.0, 100.0,
+                                        lo_open=True))
+        if self.pass_altitudes_m is not None:
+            fix(self, "pass_altitudes_m", _floats("pass_altitudes_m", self.pass_altitudes_m,
+                                                  0.0, 10000.0, lo_open=True))
+        budgets = tuple(budget("TradeConfig", f"budgets_m[{i}]", b)
+                        for i, b in enumerate(self.budgets_m))
+        if not budgets or len(set(budgets)) != len(budgets):
+            raise ConfigError(f"TradeConfig.budgets_m must list distinct budgets >= 0 metres "
+                              f"(inf: the whole plan), got {list(self.budgets_m)}")
+        fix(self, "budgets_m", tuple(sorted(budgets)))
+        aims = tuple(self.aim_patterns)
+        for a in aims:
+            if a not in trajectories.AIM_PATTERNS:
+                raise ConfigError(f"TradeConfig.aim_patterns entries must be one of "
+                                  f"{', '.join(trajectories.AIM_PATTERNS)}, got {a!r}")
+        if not aims or len(set(aims)) != len(aims):
+            raise ConfigError(f"TradeConfig.aim_patterns must list distinct patterns, got "
+                              f"{list(aims)}")
+        fix(self, "aim_patterns", aims)
+        if not isinstance(self.keep_glide_slope, bool):
+            raise ConfigError(f"TradeConfig.keep_glide_slope must be true or false, got "
+                              f"{self.keep_glide_slope!r}")
+        number("TradeConfig", "isp_s", self.isp_s, 0.0, lo_open=True, unit="seconds")
+        number("TradeConfig", "frame_bucket", self.frame_bucket, 1, 1024, integer=True)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["budgets_m"] = [None if math.isinf(b) else b for b in self.budgets_m]
+        return d
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +113,8 @@ class ExperimentConfig:
     shadows: the shadow evaluation (`illumination.ShadowConfig`): every model's shadow map of
         the target's surface cells at low suns against the true mesh (results.json
         ``shadows``).
+    trade: the grid of the trade study (`TradeConfig`; read by ``skylight-jax trade`` only,
+        so a run or a sweep point does not depend on it: `run_settings`).
     seed: seed of the LIDARs' range noise and dropout only: on a noise-free configuration
         (every preset) it changes nothing; an integer in [0, 2**31 - 1] (`checks.SEED_MAX`);
         the scene's randomness is scene.seed.
@@ -57,6 +131,7 @@ class ExperimentConfig:
     planner: PlannerConfig = dataclasses.field(default_factory=PlannerConfig)
     terrain: TerrainConfig = dataclasses.field(default_factory=TerrainConfig)
     shadows: ShadowConfig = dataclasses.field(default_factory=ShadowConfig)
+    trade: TradeConfig = dataclasses.field(default_factory=TradeConfig)
     backend: str = "auto"
     seed: int = 0
     figures: bool = True
@@ -273,6 +348,19 @@ def apply_file(cfg: ExperimentConfig, path) -> ExperimentConfig:
 
 def config_dict(cfg: ExperimentConfig) -> dict:
     return _config.to_dict(cfg)
+
+
+# Sections of the tree that one run does not read (the studies' own settings).
+_STUDY_SECTIONS = ("trade",)
+
+
+def run_settings(cfg: ExperimentConfig) -> dict:
+    """`config_dict` without the sections one run does not read (`trade`): what a run's
+    results depend on, and what a sweep's resume and the trade study's design keys compare."""
+    d = config_dict(cfg)
+    for name in _STUDY_SECTIONS:
+        d.pop(name, None)
+    return d
 
 
 def config_from_dict(d: dict) -> ExperimentConfig:

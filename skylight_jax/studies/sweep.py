@@ -39,8 +39,9 @@ def point_name(assign: dict[str, str]) -> str:
 
 
 def comparable(cfg) -> dict:
-    """A config as its run directory's config.json holds it (JSON types)."""
-    return json.loads(json.dumps(files._jsonable(config.to_dict(cfg))))
+    """What a point's results depend on, as its run directory's config.json holds it (JSON
+    types; `presets.run_settings`: without the study sections)."""
+    return json.loads(json.dumps(files._jsonable(presets.run_settings(cfg))))
 
 
 def _differences(old, new, prefix: str = "") -> list[tuple[str, object, object]]:
@@ -75,8 +76,10 @@ def _resume_plan(out: pathlib.Path, names, cfgs, overwrite: bool) -> list[bool]:
         except (OSError, ValueError):
             stored = {"config.json": "<unreadable>"}
         # runtime sizes an older run stored in its config change no result: not compared
-        diff = _differences(presets.drop_runtime_keys(stored) if isinstance(stored, dict)
-                            else stored, comparable(cfg))
+        if isinstance(stored, dict):
+            stored = {k: v for k, v in presets.drop_runtime_keys(stored).items()
+                      if k != "trade"}
+        diff = _differences(stored, comparable(cfg))
         if diff:
             mismatched.append((name, diff))
         resume.append(not diff)

@@ -40,10 +40,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core import config, files, parallel
-from skylight_jax.core.checks import budget, number
+from skylight_jax.core import files, parallel
 from skylight_jax.core.errors import ConfigError
-from skylight_jax.experiment import evaluation, plots, resources, runner, scenarios
+from skylight_jax.experiment import evaluation, plots, presets, resources, runner, scenarios
+from skylight_jax.experiment.presets import TradeConfig
 from skylight_jax.missions import trajectories
 from skylight_jax.planning import views
 from skylight_jax.raycast import caster
@@ -54,7 +54,7 @@ from skylight_jax.studies import sensitivity
 from skylight_jax.terrain import paths
 from skylight_jax.voxels import traversal, truth
 
-__all__ = ["TradeConfig", "designs", "default_pass_altitudes", "run_designs_batched",
+__all__ = ["designs", "default_pass_altitudes", "run_designs_batched",
            "run_trade", "budget_rows", "pareto_mask", "trade_table", "trade_csv",
            "pareto_figure", "PAPER_LANDER_COVERAGE"]
 
@@ -63,76 +63,6 @@ PAPER_LANDER_COVERAGE = 0.46  # paper section 5.1: the lander alone
 # The default pass altitudes, metres: round the paper preset's 102 m, those a preset's lander
 # can fly (`TradeConfig.pass_altitudes_m`).
 DEFAULT_PASS_ALTITUDES_M = (60.0, 102.0, 150.0, 200.0)
-
-
-def _floats(name, values, lo, hi, *, lo_open=False):
-    vals = tuple(float(number("TradeConfig", name, v, lo, hi, lo_open=lo_open))
-                 for v in values)
-    if not vals:
-        raise ConfigError(f"TradeConfig.{name} must list at least one value")
-    if len(set(vals)) != len(vals):
-        raise ConfigError(f"TradeConfig.{name} must not repeat a value, got {list(vals)}")
-    return vals
-
-
-@dataclasses.dataclass(frozen=True)
-class TradeConfig:
-    """The grid of the trade study.
-
-    speeds_mps: along-track speeds of the glide, m/s (the paper flies 7.5).
-    pass_altitudes_m: altitudes over the pit centre, metres (the paper preset: 102). None
-        (the default): those of `DEFAULT_PASS_ALTITUDES_M` that the lander can fly at every
-        speed of the grid (`default_pass_altitudes`; on `small`, whose descent starts at
-        150 m, 200 m is left out). Values given are all flown, or refused.
-    aim_patterns: `missions.AIM_PATTERNS` entries.
-    budgets_m: rover path budgets, metres (inf: unlimited, the whole plan; `checks.budget`,
-        as ``planner.max_path_m``).
-    keep_glide_slope: scale the descent rate with the speed (`missions.lander_design`).
-    isp_s: engine specific impulse for the mass ratio, seconds.
-    frame_bucket: designs are padded to a multiple of this many frames so that more of them
-        share a batch shape (a padding frame costs its ray cast and adds nothing).
-    """
-
-    speeds_mps: tuple = (5.0, 7.5, 10.0, 15.0, 20.0, 30.0)
-    pass_altitudes_m: tuple | None = None
-    aim_patterns: tuple = trajectories.AIM_PATTERNS
-    budgets_m: tuple = (250.0, 500.0, 1000.0, math.inf)
-    keep_glide_slope: bool = True
-    isp_s: float = trajectories.DEFAULT_ISP_S
-    frame_bucket: int = 8
-
-    def __post_init__(self):
-        fix = object.__setattr__
-        fix(self, "speeds_mps", _floats("speeds_mps", self.speeds_mps, 0.0, 100.0,
-                                        lo_open=True))
-        if self.pass_altitudes_m is not None:
-            fix(self, "pass_altitudes_m", _floats("pass_altitudes_m", self.pass_altitudes_m,
-                                                  0.0, 10000.0, lo_open=True))
-        budgets = tuple(budget("TradeConfig", f"budgets_m[{i}]", b)
-                        for i, b in enumerate(self.budgets_m))
-        if not budgets or len(set(budgets)) != len(budgets):
-            raise ConfigError(f"TradeConfig.budgets_m must list distinct budgets >= 0 metres "
-                              f"(inf: the whole plan), got {list(self.budgets_m)}")
-        fix(self, "budgets_m", tuple(sorted(budgets)))
-        aims = tuple(self.aim_patterns)
-        for a in aims:
-            if a not in trajectories.AIM_PATTERNS:
-                raise ConfigError(f"TradeConfig.aim_patterns entries must be one of "
-                                  f"{', '.join(trajectories.AIM_PATTERNS)}, got {a!r}")
-        if not aims or len(set(aims)) != len(aims):
-            raise ConfigError(f"TradeConfig.aim_patterns must list distinct patterns, got "
-                              f"{list(aims)}")
-        fix(self, "aim_patterns", aims)
-        if not isinstance(self.keep_glide_slope, bool):
-            raise ConfigError(f"TradeConfig.keep_glide_slope must be true or false, got "
-                              f"{self.keep_glide_slope!r}")
-        number("TradeConfig", "isp_s", self.isp_s, 0.0, lo_open=True, unit="seconds")
-        number("TradeConfig", "frame_bucket", self.frame_bucket, 1, 1024, integer=True)
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["budgets_m"] = [None if math.isinf(b) else b for b in self.budgets_m]
-        return d
 
 
 def _fmt(x: float) -> str:
@@ -330,7 +260,7 @@ def _design_key(cfg, lander, trade) -> dict:
     """What a stored design result depends on (JSON types)."""
 
     return json.loads(json.dumps(files._jsonable({
-        "experiment": config.to_dict(cfg), "lander": dataclasses.asdict(lander),
+        "experiment": presets.run_settings(cfg), "lander": dataclasses.asdict(lander),
         "isp_s": trade.isp_s})))
 
 

@@ -16,6 +16,7 @@ import fake_sweep  # noqa: E402
 from conftest import TINY, tiny_config  # noqa: E402
 
 from skylight_jax.core import parallel  # noqa: E402
+from skylight_jax.experiment.presets import TradeConfig  # noqa: E402
 from skylight_jax.studies import sweep, trade  # noqa: E402
 
 
@@ -25,7 +26,7 @@ def main():
     fake_sweep.patch(setattr)
     sweep.outer_sweep(fake_sweep.GRID, out / "sweep", preset="small", sets=TINY,
                     progress=False)
-    tc = trade.TradeConfig(speeds_mps=(15,), pass_altitudes_m=(40,),
+    tc = TradeConfig(speeds_mps=(15,), pass_altitudes_m=(40,),
                            aim_patterns=("raster",), budgets_m=(50, math.inf),
                            frame_bucket=64)
     names = [n for n, _ in trade.designs(tiny_config().lander, tc)]
