@@ -8,8 +8,9 @@ Derived defaults. A field whose valid range depends on other fields (a crater di
 must fit the terrain, a roughness below the mesh spacing, ...) defaults to ``None``, which
 means "derived": the class documents the rule and its ``resolved()`` method returns a copy
 with those values filled in; an explicit value is validated against the other fields. So
-changing one field never makes an untouched default invalid. `derived(cfg)` lists the values
-a (nested) config derived, for the results record.
+changing one field never makes an untouched default invalid. One mechanism serves every such
+class (`DerivedDefaults`); `derived(cfg)` lists the values a (nested) config derived, for the
+results record.
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ from typing import Any
 
 from skylight_jax.core.errors import ConfigError
 
-__all__ = ["NOISE_BOUNDS", "SEED_MAX", "budget", "choice", "derived", "number", "range_text"]
+__all__ = ["NOISE_BOUNDS", "SEED_MAX", "DerivedDefaults", "budget", "choice", "derived",
+           "number", "range_text"]
 
 # Error magnitudes accepted by `noise.NoiseConfig` and the sensitivity batch
 # (`sweeps.BATCH_PARAMS`): name -> (low, high, unit).
@@ -107,10 +109,33 @@ def choice(cls_name: str, field: str, value, allowed) -> Any:
     return value
 
 
+class DerivedDefaults:
+    """Base of the frozen config dataclasses with derived defaults (see the module doc).
+
+    The class's ``__post_init__`` validates, works out the value of each field left None and
+    hands them to `_set_derived` ({field: value}); `resolved` and `value_of` then serve them.
+    """
+
+    _derived: dict[str, Any] = {}
+
+    def _set_derived(self, values: dict[str, Any]) -> None:
+        object.__setattr__(self, "_derived",
+                           {k: v for k, v in values.items() if getattr(self, k) is None})
+
+    def resolved(self):
+        """This config with every derived field (left None) set to its value."""
+        return dataclasses.replace(self, **self._derived) if self._derived else self
+
+    def value_of(self, name: str) -> Any:
+        """Field `name`: its value, or the derived one where it was left None."""
+        value = getattr(self, name)
+        return self._derived.get(name) if value is None else value
+
+
 def derived(cfg, prefix: str = "") -> dict[str, Any]:
     """{dotted key: value} of every field that `cfg` (a nested config) left None and derived.
 
-    A config class takes part by defining ``resolved()`` (see the module doc).
+    A config class takes part by deriving from `DerivedDefaults` (see the module doc).
     """
     out: dict[str, Any] = {}
     if not dataclasses.is_dataclass(cfg):

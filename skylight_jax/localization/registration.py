@@ -40,7 +40,7 @@ import numpy as np
 import optax
 
 from skylight_jax.core import execution
-from skylight_jax.core.checks import number
+from skylight_jax.core.checks import DerivedDefaults, number
 from skylight_jax.voxels.traversal import OCCUPIED
 
 _OFFSETS27 = np.stack(np.meshgrid(*([np.arange(-1, 2)] * 3), indexing="ij"), -1).reshape(-1, 3)
@@ -346,7 +346,7 @@ def reference_from_model(model, grid, **kwargs) -> Reference:
 
 
 @dataclasses.dataclass(frozen=True)
-class RegistrationConfig:
+class RegistrationConfig(DerivedDefaults):
     """Static settings of the registration loop (frozen, hashable; changing one recompiles).
 
     max_points: scan points used per scan (a fixed pseudo-random subset of the valid ones).
@@ -400,12 +400,7 @@ class RegistrationConfig:
         if self.min_inliers is not None:
             number(c, "min_inliers", self.min_inliers, 1, self.max_points, integer=True,
                    unit="(max_points)")
-
-    def resolved(self) -> RegistrationConfig:
-        """This config with `min_inliers` set (None: min(50, max_points))."""
-        if self.min_inliers is not None:
-            return self
-        return dataclasses.replace(self, min_inliers=min(50, self.max_points))
+        self._set_derived({"min_inliers": min(50, self.max_points)})  # None: min(50, max_points)
 
 
 class Registration(NamedTuple):

@@ -17,7 +17,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core.checks import choice, number
+from skylight_jax.core.checks import DerivedDefaults, choice, number
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.sensing import sensors
 from skylight_jax.terrain import paths
@@ -73,7 +73,7 @@ def _pose(position, pan, tilt):
 
 
 @dataclasses.dataclass(frozen=True)
-class LanderConfig:
+class LanderConfig(DerivedDefaults):
     """Lander flyover: trajectory, pointing schedule and frame rate.
 
     The paper fixes the glide (section 4.3: ~7.5 m/s along track, ~3.5 m/s down), the
@@ -151,7 +151,7 @@ class LanderConfig:
         else:
             number(c, "final_altitude_m", self.final_altitude_m, 0.0, hover,
                    unit="metres (hover_altitude_m)")
-        object.__setattr__(self, "_derived", derived)
+        self._set_derived(derived)
         number(c, "scan_start_m", self.scan_start_m, 0.0, unit=m)
         number(c, "frame_rate_hz", self.frame_rate_hz, 0.0, 1000.0, lo_open=True, unit="Hz")
         number(c, "raster_n", self.raster_n, 1, integer=True)
@@ -159,10 +159,6 @@ class LanderConfig:
         number(c, "landing_raster_n", self.landing_raster_n, 0, integer=True)
         number(c, "landing_half_width_m", self.landing_half_width_m, 0.0, unit=m)
         choice(c, "aim_pattern", self.aim_pattern, AIM_PATTERNS)
-
-    def resolved(self) -> LanderConfig:
-        """This config with the derived altitudes (left None) set to their values."""
-        return dataclasses.replace(self, **self._derived) if self._derived else self
 
 
 class LanderMission(NamedTuple):

@@ -47,7 +47,7 @@ import pathlib
 import numpy as np
 import trimesh
 
-from skylight_jax.core.checks import number
+from skylight_jax.core.checks import DerivedDefaults, number
 from skylight_jax.core.errors import ConfigError, one_line
 
 __all__ = [
@@ -73,7 +73,7 @@ _STAMP_BUDGET = 1 << 22
 
 
 @dataclasses.dataclass(frozen=True)
-class SceneConfig:
+class SceneConfig(DerivedDefaults):
     """Scene parameters; the defaults are the paper's (Sec. 5, Fig. 3).
 
     Sizes are in metres, densities per square metre. Size-frequency laws are cumulative:
@@ -199,7 +199,7 @@ class SceneConfig:
                 derived[name] = value
             else:
                 number(c, name, value, lo, hi, lo_open=name == "crater_d_max", unit=unit)
-        object.__setattr__(self, "_derived", derived)
+        self._set_derived(derived)
         number(c, "funnel_depth_ratio", self.funnel_depth_ratio, -0.5, 0.5,
                unit="(negative: a raised rim)")
         number(c, "mound_height", self.mound_height, 0, 0.5)
@@ -231,24 +231,16 @@ class SceneConfig:
         if self.fine_size is not None:
             number(c, "fine_size", self.fine_size, tg, ts, unit="metres")
 
-    def resolved(self) -> SceneConfig:
-        """This config with every derived field (left None) set to its value (class doc)."""
-        return dataclasses.replace(self, **self._derived) if self._derived else self
-
-    def _value(self, name: str) -> float:
-        value = getattr(self, name)
-        return self._derived[name] if value is None else value
-
     @property
     def funnel_width(self) -> float:
         """metres: horizontal extent of the funnel outside the rim."""
-        return self._value("funnel_width_ratio") * self.pit_radius
+        return self.value_of("funnel_width_ratio") * self.pit_radius
 
     @property
     def funnel_depth(self) -> float:
         """metres: the drop from the undisturbed terrain to the lip of the wall (negative: a
         raised rim, the lip that far above the undisturbed terrain)."""
-        return (self.funnel_depth_ratio * self.pit_depth if self._value("funnel_width_ratio") > 0
+        return (self.funnel_depth_ratio * self.pit_depth if self.value_of("funnel_width_ratio") > 0
                 else 0.0)
 
     @classmethod

@@ -110,7 +110,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core.checks import choice, number, range_text
+from skylight_jax.core.checks import DerivedDefaults, choice, number, range_text
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.core.execution import host_only
 from skylight_jax.voxels import traversal
@@ -146,7 +146,7 @@ SLOPE_WINDOW_MIN_M = 2.5
 
 
 @dataclasses.dataclass(frozen=True)
-class TerrainConfig:
+class TerrainConfig(DerivedDefaults):
     """How the rover judges terrain (issue 13; the paper's rover is a point on a plane).
 
     footprint_m: side of the rover's square footprint, metres > 0 (assumption: 1.0 m, a
@@ -217,7 +217,7 @@ class TerrainConfig:
             derived["slope_window_m"] = max(fp, SLOPE_WINDOW_MIN_M)
         else:
             number(c, "slope_window_m", self.slope_window_m, 0.0, lo_open=True, unit=m)
-        object.__setattr__(self, "_derived", derived)
+        self._set_derived(derived)
         choice(c, "unknown", self.unknown, UNKNOWN_POLICIES)
         number(c, "unknown_cost", self.unknown_cost, 1.0, unit="(metres per metre)")
         if isinstance(self.connectivity, bool) or not isinstance(self.connectivity,
@@ -230,10 +230,6 @@ class TerrainConfig:
         if not isinstance(self.execute, bool | np.bool_):
             raise ConfigError(f"TerrainConfig.execute must be true or false, "
                               f"got {self.execute!r}")
-
-    def resolved(self) -> TerrainConfig:
-        """This config with the derived slope window (left None) set to its value."""
-        return dataclasses.replace(self, **self._derived) if self._derived else self
 
 
 def window_cells(cfg: TerrainConfig, cell: float) -> tuple[int, int]:
