@@ -1,11 +1,23 @@
-"""Test-wide settings: CPU only, and two host devices so the sharding tests have a mesh."""
+"""Test-wide settings: CPU only, two host devices so the sharding tests have a mesh, and one
+persistent XLA compilation cache."""
 
 import os
+import pathlib
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 flags = os.environ.get("XLA_FLAGS", "")
 if "xla_force_host_platform_device_count" not in flags:
     os.environ["XLA_FLAGS"] = (flags + " --xla_force_host_platform_device_count=2").strip()
+# The suite starts many processes (CLI runs, notebooks, distributed workers) that compile
+# the same kernels for the same shapes: with one persistent compilation cache (set in the
+# environment, so every child process shares it) each is compiled once per machine, not once
+# per process. Kept in .pytest_cache/ (`make clean` removes it); results never depend on it.
+# SKYLIGHT_TEST_JAX_CACHE=0 turns it off.
+if os.environ.get("SKYLIGHT_TEST_JAX_CACHE", "1") != "0":
+    _cache = pathlib.Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax"
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_cache))
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
 
 import pytest  # noqa: E402
 
