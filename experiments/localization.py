@@ -115,7 +115,7 @@ def run(drifts, seeds, out: pathlib.Path, n_surface: int = 20_000):
     rows = []
     rng = np.random.default_rng(0)
     for path_name in ("naive", "informed"):
-        res = base["rover" if path_name == "naive" else "informed"]
+        res = base["rover" if path_name == "naive" else "combined"]
         (o, p, v), lander = _rover_frames(res, n_rays, cfg.lander_lidar.n_rays)
         dist = _frame_distances(o[:, 0], res.path_length_m)
         for drift in drifts:

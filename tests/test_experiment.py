@@ -26,7 +26,7 @@ def test_results_schema(tiny_run_dir):
         assert 0.0 <= sc[name]["coverage"] <= 1.0
     for name in ("rover", "combined"):
         assert sc[name]["path_length_m"] > 0
-    assert {"scene", "truth", "bvh", "lander", "rover", "informed", "total"} <= set(
+    assert {"scene", "truth", "bvh", "lander", "rover", "combined", "total"} <= set(
         res["timings_s"])
     assert res["versions"]["jax"]
     cfg = json.loads((tiny_run_dir / "config.json").read_text())
@@ -69,14 +69,14 @@ def test_results_round_trip(tiny_results, tiny_run_dir):
 
 def test_coverage_curves_end_at_the_scenario_coverage(tiny_results):
     s = tiny_results.summary
-    for curve, scen in (("naive", "rover"), ("informed", "combined")):
+    for curve, scen in (("naive", "rover"), ("combined", "combined")):
         c = s["curves"][curve]
         cov = np.asarray(c["coverage"])
         assert np.all(np.diff(cov) >= 0) and np.all(np.diff(c["length_m"]) >= -1e-9)
         # (the scenarios' coverage is a float32 ratio, the curve's a float64 one)
         assert cov[-1] == pytest.approx(s["scenarios"][scen]["coverage"], abs=1e-6)
     # case 3 starts from the lander model's coverage before the rover drives
-    assert s["curves"]["informed"]["coverage"][0] == pytest.approx(
+    assert s["curves"]["combined"]["coverage"][0] == pytest.approx(
         s["scenarios"]["lander"]["coverage"], abs=1e-6)
 
 

@@ -132,7 +132,7 @@ def test_frames_map_to_stops_in_driving_order():
 
 def test_executed_coverage_curves_are_monotone_in_distance(mission):
     res, _ = mission
-    for name in ("naive", "informed"):
+    for name in ("naive", "combined"):
         length = np.asarray(res.summary["curves"][name]["length_m"], float)
         assert np.all(np.diff(length) >= -1e-9), name
 

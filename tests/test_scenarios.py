@@ -42,7 +42,7 @@ def test_coverage_numbers_match_an_independent_count(world, results):
 
 
 def test_expected_shape_of_the_results(results):
-    lander, rover, informed = results["lander"], results["rover"], results["informed"]
+    lander, rover, informed = results["lander"], results["rover"], results["combined"]
     assert lander.coverage < rover.coverage
     assert lander.coverage < informed.coverage
     # Merging only adds OCCUPIED voxels, so case 3 contains case 1 everywhere.
@@ -56,7 +56,7 @@ def test_expected_shape_of_the_results(results):
 
 def test_informed_plan_respects_the_keepout(world, results):
     scene, *_ = world
-    informed = results["informed"]
+    informed = results["combined"]
     r_keep = scene.pit_radius + 3.0
     wp = informed.waypoints
     assert np.hypot(wp[1:, 0], wp[1:, 1]).min() >= r_keep - 1e-4

@@ -27,17 +27,17 @@ def _fields(cls_or_obj) -> dict[str, dataclasses.Field]:
 
 def to_dict(cfg) -> dict[str, Any]:
     """A JSON-ready nested dict of a (nested) config dataclass."""
+    def leaf(value):
+        if dataclasses.is_dataclass(value):
+            return to_dict(value)
+        if isinstance(value, float) and not math.isfinite(value):
+            return str(value)  # JSON has no inf; from_dict parses it back
+        return value
+
     out = {}
     for name in _fields(cfg):
         value = getattr(cfg, name)
-        if dataclasses.is_dataclass(value):
-            out[name] = to_dict(value)
-        elif isinstance(value, tuple):
-            out[name] = [to_dict(v) if dataclasses.is_dataclass(v) else v for v in value]
-        elif isinstance(value, float) and not math.isfinite(value):
-            out[name] = str(value)  # JSON has no inf; from_dict parses it back
-        else:
-            out[name] = value
+        out[name] = [leaf(v) for v in value] if isinstance(value, tuple) else leaf(value)
     return out
 
 

@@ -117,7 +117,7 @@ def _coverage_curves(grid, truth, cfg, rover, informed, route_geometry) -> dict:
                             np.arange(len(v) - n_lander_rays) // n_r])
     lengths, cov = coverage_curve(grid, truth, p, v, frame,
                                   _view_distances(informed, landing, ipos, center, radius))
-    curves["informed"] = {"length_m": lengths, "coverage": cov}
+    curves["combined"] = {"length_m": lengths, "coverage": cov}
     return curves
 
 

@@ -106,8 +106,8 @@ def write_figures(results, fdir) -> list[pathlib.Path]:
     curves = s["curves"]
     out.append(plots.coverage_curves(
         {"naive rover": (curves["naive"]["length_m"], curves["naive"]["coverage"]),
-         "lander + informed rover": (curves["informed"]["length_m"],
-                                     curves["informed"]["coverage"])},
+         "lander + informed rover": (curves["combined"]["length_m"],
+                                     curves["combined"]["coverage"])},
         fdir / "coverage_vs_path.png",
         paper_points=None if crater else {
             "naive rover": (PAPER["rover"]["path_length_m"], PAPER["rover"]["coverage"]),

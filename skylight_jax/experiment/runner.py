@@ -132,7 +132,7 @@ class _Stages:
             self._bar.close()
 
 
-STAGES = ("scene", "truth", "bvh", "lander", "rover", "informed", "oracle", "evaluate",
+STAGES = ("scene", "truth", "bvh", "lander", "rover", "combined", "oracle", "evaluate",
           "shadows")
 
 
@@ -177,7 +177,7 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
         landing = lander.mission["lander"].landing_site[:2]
         rover = st("rover", scenarios.run_rover_only, scene, bvh, grid, gt, scfg,
                    key=keys.rover, start=landing)
-        informed = st("informed", scenarios.run_informed, scene, bvh, grid, gt, scfg,
+        informed = st("combined", scenarios.run_informed, scene, bvh, grid, gt, scfg,
                       key=keys.informed, lander=lander)
         oracle = st("oracle", scenarios.oracle_bound, scene, bvh, grid, gt, scfg, lander,
                     informed.plan, key=keys.oracle)
@@ -189,7 +189,7 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
     timings = dict(st.timings)
     timings["total"] = time.perf_counter() - t_start
     timings["bvh.build_s"] = bvh.build_s  # inside the stage that first cast with JAX; 0: never
-    for name, res in (("lander", lander), ("rover", rover), ("informed", informed)):
+    for name, res in (("lander", lander), ("rover", rover), ("combined", informed)):
         for k, v in res.timings.items():
             timings[f"{name}.{k}"] = v
     summary = {

@@ -118,7 +118,7 @@ class ScenarioConfig:
 class ScenarioResult(NamedTuple):
     """One scenario's outcome (host values).
 
-    name: "lander", "rover" or "informed". model: (nx, ny, nz) uint8 voxel states.
+    name: "lander", "rover" or "combined". model: (nx, ny, nz) uint8 voxel states.
     coverage: float, fraction of truth voxels OCCUPIED in the model (section 4.1).
     coverage_by_region: dict region -> float (`traversal.region_masks` regions plus "all").
     path_length_m: rover path length (0.0 for the lander alone).
@@ -575,7 +575,7 @@ def run_informed(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None 
     mr = int(np.shape(views.pan)[0])
     poses = _cat_poses(lmission.poses, views) if mr else lmission.poses
     source = np.concatenate([np.zeros(ml, np.int8), np.ones(mr, np.int8)])
-    return _finish("informed", scene, grid, truth, cfg, [lscans, rscans], poses, source,
+    return _finish("combined", scene, grid, truth, cfg, [lscans, rscans], poses, source,
                    path=path, waypoints=waypoints, path_length=path_length,
                    plan=plan, mission={"lander": lmission}, timings=timings,
                    execution=execution)
@@ -660,10 +660,10 @@ def _truth_ids(grid, truth_flat, points, valid, tag):
 
 def run_all(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig | None = None, *,
             key=None) -> dict[str, ScenarioResult]:
-    """All three cases; case 3 reuses case 1. Returns {"lander", "rover", "informed"}."""
+    """All three cases; case 3 reuses case 1. Returns {"lander", "rover", "combined"}."""
     cfg = ScenarioConfig() if cfg is None else cfg
     keys = stage_keys(key)
     lander = run_lander_only(scene, bvh, grid, truth, cfg, key=keys.lander)
     rover = run_rover_only(scene, bvh, grid, truth, cfg, key=keys.rover)
     informed = run_informed(scene, bvh, grid, truth, cfg, key=keys.informed, lander=lander)
-    return {"lander": lander, "rover": rover, "informed": informed}
+    return {"lander": lander, "rover": rover, "combined": informed}
