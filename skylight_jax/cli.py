@@ -37,47 +37,44 @@ class _Parser(argparse.ArgumentParser):
         raise ConfigError(f"{message} (see {self.prog} --help)")
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="Lander flyover + rover reconnaissance of a lunar "
-                "skylight (JAX).", epilog="Exit status: 0 done, 2 user error (one line), "
-                "130/143 interrupted, 141 stdout closed, 1 a bug (traceback).")
-    sub = p.add_subparsers(dest="command", required=True)
+def _config_options(sp) -> None:
+    sp.add_argument("--preset", default="quick",
+                    help=f"{_PRESET_HELP} (default: quick)")
+    sp.add_argument("--config", action="append", default=[], metavar="FILE",
+                    help="a .toml or .json file of overrides (repeatable; applied before "
+                         "--set)")
+    sp.add_argument("--set", dest="sets", action="append", default=[],
+                    metavar="KEY=VALUE",
+                    help="override one config key, e.g. --set planner.grid_spacing_m=10 "
+                         "(repeatable, any order; see the keys command)")
 
-    def config_options(sp):
-        sp.add_argument("--preset", default="quick",
-                        help=f"{_PRESET_HELP} (default: quick)")
-        sp.add_argument("--config", action="append", default=[], metavar="FILE",
-                        help="a .toml or .json file of overrides (repeatable; applied before "
-                             "--set)")
-        sp.add_argument("--set", dest="sets", action="append", default=[],
-                        metavar="KEY=VALUE",
-                        help="override one config key, e.g. --set planner.grid_spacing_m=10 "
-                             "(repeatable, any order; see the keys command)")
 
-    def output_options(sp, what):
-        sp.add_argument("--out", required=True, help=f"{what} directory (must not exist, be "
-                        "empty, or be one this program wrote)")
-        sp.add_argument("--overwrite", action="store_true",
-                        help=f"replace an existing {what} directory written by this program "
-                             "(never anything else)")
-        sp.add_argument("--quiet", action="store_true", help="no progress bars")
+def _output_options(sp, what: str) -> None:
+    sp.add_argument("--out", required=True, help=f"{what} directory (must not exist, be "
+                    "empty, or be one this program wrote)")
+    sp.add_argument("--overwrite", action="store_true",
+                    help=f"replace an existing {what} directory written by this program "
+                         "(never anything else)")
+    sp.add_argument("--quiet", action="store_true", help="no progress bars")
 
-    r = sub.add_parser("run", help="run the three scenarios and write a run directory")
-    config_options(r)
-    output_options(r, "run")
 
+def _sweep_parser(sub) -> None:
+    """``sweep``: the outer-loop sweep's options."""
     s = sub.add_parser("sweep", help="outer-loop sweep over config keys (resumable)")
-    config_options(s)
-    output_options(s, "sweep")
+    _config_options(s)
+    _output_options(s, "sweep")
     s.add_argument("--param", action="append", required=True, metavar="KEY",
                    help="config key to sweep (repeat for a grid)")
     s.add_argument("--values", action="append", required=True, metavar="V1,V2,...",
                    help="comma-separated values, one --values per --param")
 
+
+def _sensitivity_parser(sub) -> None:
+    """``sensitivity``: the vmapped batch's options."""
     v = sub.add_parser("sensitivity",
                        help="vmapped + sharded batch over shape-preserving parameters")
-    config_options(v)
-    output_options(v, "sensitivity")
+    _config_options(v)
+    _output_options(v, "sensitivity")
     v.add_argument("--param", action="append", required=True, metavar="NAME",
                    help=f"a batch parameter: {', '.join(sensitivity.BATCH_PARAMS)}")
     v.add_argument("--values", action="append", required=True, metavar="V1,V2,...",
@@ -85,10 +82,13 @@ def _parser() -> argparse.ArgumentParser:
                         "too: --values -1,0.1)")
     v.add_argument("--seeds", type=int, default=1, help="random seeds per parameter point")
 
+
+def _trade_parser(sub) -> None:
+    """``trade``: shorthands for the config tree's `trade` section."""
     t = sub.add_parser("trade", help="lander designs x rover budgets: delta-v against "
                        "coverage (resumable)")
-    config_options(t)
-    output_options(t, "trade")
+    _config_options(t)
+    _output_options(t, "trade")
     # Shorthands for --set trade.<key>=...: the grid is the config tree's `trade` section
     # (`presets.TradeConfig`; `skylight-jax keys` lists it with its defaults).
     t.add_argument("--speeds", metavar="V1,V2,...",
@@ -112,9 +112,21 @@ def _parser() -> argparse.ArgumentParser:
                    help="pad designs to a multiple of this many frames (trade.frame_bucket; "
                         "default 8)")
 
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=PROG, description="Lander flyover + rover reconnaissance of a lunar "
+                "skylight (JAX).", epilog="Exit status: 0 done, 2 user error (one line), "
+                "130/143 interrupted, 141 stdout closed, 1 a bug (traceback).")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run the three scenarios and write a run directory")
+    _config_options(r)
+    _output_options(r, "run")
+    _sweep_parser(sub)
+    _sensitivity_parser(sub)
+    _trade_parser(sub)
     k = sub.add_parser("keys", help="list every config key of a preset with its value (and "
                        "its help text where the config documents it)")
-    config_options(k)
+    _config_options(k)
     return p
 
 

@@ -149,6 +149,13 @@ class SceneConfig(DerivedDefaults):
     fine_size: float | None = None
 
     def __post_init__(self):
+        ts, sp, tg, r, d, u, fw_hi = self._check_geometry()
+        self._set_derived(self._derived_limits(ts, sp, r, d, u, fw_hi))
+        self._check_surface(sp, tg, ts)
+
+    def _check_geometry(self) -> tuple:
+        """Validates the sizes; (terrain_size, spacing, target_size, pit_radius, pit_depth,
+        pit_undercut, the largest funnel_width_ratio)."""
         c = "SceneConfig"
         ts = number(c, "terrain_size", self.terrain_size, 0, lo_open=True, unit="metres")
         sp = number(c, "spacing", self.spacing, 0, lo_open=True, unit="metres")
@@ -174,6 +181,12 @@ class SceneConfig(DerivedDefaults):
         if fw_hi < 0:
             raise ConfigError(f"SceneConfig.pit_radius must be <= {ts / 2 - 4 * sp:.4g} metres "
                               f"so the pit fits the terrain, got {r}")
+        return ts, sp, tg, r, d, u, fw_hi
+
+    def _derived_limits(self, ts, sp, r, d, u, fw_hi) -> dict:
+        """Validates the fields whose range depends on the sizes; {field: derived value}
+        of those left None (the paper's value, clipped to the range)."""
+        c = "SceneConfig"
         dmin = number(c, "crater_d_min", self.crater_d_min, 0, lo_open=True, unit="metres")
         # The largest crater's keep-out disc (pit + ejecta) must leave room on the terrain:
         # a radius of at most 1.2 half-sides leaves ~5 % of the square free.
@@ -199,7 +212,11 @@ class SceneConfig(DerivedDefaults):
                 derived[name] = value
             else:
                 number(c, name, value, lo, hi, lo_open=name == "crater_d_max", unit=unit)
-        self._set_derived(derived)
+        return derived
+
+    def _check_surface(self, sp, tg, ts) -> None:
+        """Validates the shape, crater, rock and DEM fields."""
+        c = "SceneConfig"
         number(c, "funnel_depth_ratio", self.funnel_depth_ratio, -0.5, 0.5,
                unit="(negative: a raised rim)")
         number(c, "mound_height", self.mound_height, 0, 0.5)

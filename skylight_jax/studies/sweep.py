@@ -194,12 +194,8 @@ def _sweep_figure(rows, key, path):
                             title=f"Coverage against {key}")
 
 
-def run_sensitivity(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=True,
-                    overwrite=False) -> str:
-    """``skylight-jax sensitivity``: the base run, then every grid point x seed as one batch;
-    written atomically to the sensitivity directory `out` (checked before the base run)."""
-
-
+def _sensitivity_params(grid: dict[str, list[str]], seeds) -> tuple[list[dict], dict]:
+    """(the grid points, the batch's parameter columns: every point x seed), validated."""
     for name in grid:
         if name not in sensitivity.BATCH_PARAMS:
             raise ConfigError(f"unknown sensitivity parameter {name!r}; allowed: "
@@ -219,7 +215,44 @@ def run_sensitivity(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=T
             seed_col.append(s)
     if "seed" not in cols:
         cols["seed"] = seed_col
-    params = sensitivity.batch_params(len(seed_col), **{k: np.asarray(v) for k, v in cols.items()})
+    return points, sensitivity.batch_params(len(seed_col),
+                                            **{k: np.asarray(v) for k, v in cols.items()})
+
+
+_SENSITIVITY_METRICS = ("lander_coverage", "rover_coverage", "combined_coverage",
+                        "combined_false_occupied", "combined_precision", "combined_f_score")
+
+
+def _sensitivity_table(points, keys, seeds, res, members: int, wall: float):
+    """(table.md's text, the per-point summary rows: the mean over seeds of every metric)."""
+    head = keys + ["seeds", "lander cov %", "rover cov %", "combined cov %",
+                   "combined false-occ %", "combined precision %", "combined F %"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    summary = []
+    for i, assign in enumerate(points):
+        sl = slice(i * seeds, (i + 1) * seeds)
+        row = {k: float(assign[k]) for k in keys}
+        for m in res:
+            row[m] = float(np.mean(res[m][sl]))
+        summary.append(row)
+        lines.append("| " + " | ".join([assign[k] for k in keys] + [str(seeds)] + [
+            f"{100 * row[m]:.1f}" for m in _SENSITIVITY_METRICS]) + " |")
+    table = "\n".join(lines)
+    table += ("\n\nfalse-occ: OCCUPIED voxels farther than one voxel from the truth; "
+              "precision: OCCUPIED voxels that are truth voxels (tolerance 0); F: the "
+              "harmonic mean of coverage and precision. Range noise smears returns into "
+              "the truth's neighbours: coverage can rise with it, precision and F fall.")
+    table += (f"\n\n{members} members in one vmapped call over "
+              f"{len(jax.devices())} device(s): {wall:.1f} s")
+    return table, summary
+
+
+def run_sensitivity(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=True,
+                    overwrite=False) -> str:
+    """``skylight-jax sensitivity``: the base run, then every grid point x seed as one batch;
+    written atomically to the sensitivity directory `out` (checked before the base run)."""
+    points, params = _sensitivity_params(grid, seeds)
+    members = len(params["seed"])
     resources.check(cfg)
     with files.staged_dir(out, overwrite=overwrite, kind="sensitivity") as stage:
         base = runner.run(cfg, progress=progress)
@@ -227,29 +260,7 @@ def run_sensitivity(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=T
         res = sensitivity.sensitivity(base, params)
         wall = time.perf_counter() - t0
         keys = list(grid)
-        head = keys + ["seeds", "lander cov %", "rover cov %", "combined cov %",
-                       "combined false-occ %", "combined precision %", "combined F %"]
-        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        summary = []
-        for i, assign in enumerate(points):
-            sl = slice(i * seeds, (i + 1) * seeds)
-            row = {k: float(assign[k]) for k in keys}
-            for m in res:
-                row[m] = float(np.mean(res[m][sl]))
-            summary.append(row)
-            lines.append("| " + " | ".join([assign[k] for k in keys] + [str(seeds)] + [
-                f"{100 * row[m]:.1f}" for m in ("lander_coverage", "rover_coverage",
-                                                "combined_coverage",
-                                                "combined_false_occupied",
-                                                "combined_precision", "combined_f_score")])
-                + " |")
-        table = "\n".join(lines)
-        table += ("\n\nfalse-occ: OCCUPIED voxels farther than one voxel from the truth; "
-                  "precision: OCCUPIED voxels that are truth voxels (tolerance 0); F: the "
-                  "harmonic mean of coverage and precision. Range noise smears returns into "
-                  "the truth's neighbours: coverage can rise with it, precision and F fall.")
-        table += (f"\n\n{len(seed_col)} members in one vmapped call over "
-                  f"{len(jax.devices())} device(s): {wall:.1f} s")
+        table, summary = _sensitivity_table(points, keys, seeds, res, members, wall)
         files.write_json(stage / "sensitivity.json", {
             "grid": grid, "seeds": seeds, "members": {k: v.tolist() for k, v in res.items()},
             "params": {k: v.tolist() for k, v in params.items()}, "summary": summary,
@@ -264,5 +275,5 @@ def run_sensitivity(cfg, grid: dict[str, list[str]], out, *, seeds=1, progress=T
                       "combined_precision", "combined_f_score")},
             stage / "figures" / "sensitivity.png", xlabel=xk, ylabel="%",
             title=f"Coverage, precision (tolerance 0) and F-score against {xk} (vmapped "
-                  f"batch of {len(seed_col)})")
+                  f"batch of {members})")
     return table

@@ -310,6 +310,36 @@ class _Rover:
         return bool(np.any(~np.isfinite(self.known[rest[:, 0], rest[:, 1]])))
 
 
+def _drive_to(rover: _Rover, target, snap_cells: float, frame) -> tuple:
+    """Drives `rover` cell by cell toward the map cell `target` (snapped to a passable cell
+    within `snap_cells`), re-planning whenever what it sees moves the goal or blocks the
+    route. Returns (the goal it ended at or None when none is reachable, reroutes)."""
+    reroutes = 0
+    goal = rover.settle(target, snap_cells)
+    found = None if goal is None else rover.route(goal)
+    k = 0
+    while found is not None and rover.cur != goal:
+        route, verts = found
+        k += 1
+        rover.cur = route[k]
+        rover.visited.append(rover.cur)
+        rover.reveal()
+        if rover.cur == goal:
+            break
+        if rover.cur in verts:
+            rover.vertex()
+        new_goal = rover.settle(target, snap_cells)
+        if new_goal != goal or rover.blocked(route, k):
+            rover.vertex()
+            goal = new_goal
+            found = None if goal is None else rover.route(goal)
+            if found is not None:
+                reroutes += 1
+                rover.reroute_xy.append(frame.to_xy(np.asarray(rover.cur)))
+            k = 0
+    return goal, reroutes
+
+
 def drive(start_xy, waypoints_xy, plan_map, true_map, frame, cfg, *,
           connectivity: int | None = None, planned_path=None) -> Drive:
     """Executes a tour of waypoints on the true terrain (module docstring).
@@ -341,28 +371,8 @@ def drive(start_xy, waypoints_xy, plan_map, true_map, frame, cfg, *,
     inside = frame.inside(wp) if n else np.zeros(0, bool)
     for w in range(n):
         target = tuple(int(v) for v in frame.cell_of(wp[w][None])[0])
-        goal = rover.settle(target, snap_cells)
-        found = None if goal is None else rover.route(goal)
-        k = 0
-        while found is not None and rover.cur != goal:
-            route, verts = found
-            k += 1
-            rover.cur = route[k]
-            rover.visited.append(rover.cur)
-            rover.reveal()
-            if rover.cur == goal:
-                break
-            if rover.cur in verts:
-                rover.vertex()
-            new_goal = rover.settle(target, snap_cells)
-            if new_goal != goal or rover.blocked(route, k):
-                rover.vertex()
-                goal = new_goal
-                found = None if goal is None else rover.route(goal)
-                if found is not None:
-                    reroutes += 1
-                    rover.reroute_xy.append(frame.to_xy(np.asarray(rover.cur)))
-                k = 0
+        goal, rerouted = _drive_to(rover, target, snap_cells, frame)
+        reroutes += rerouted
         if goal is not None and rover.cur == goal:
             rover.vertex()
             reached[w] = True
