@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import pathlib
 import time
 
@@ -33,6 +32,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from skylight_jax.experiment.localized import anchor_fix, mosaic_frames, pose_at  # noqa: E402
 from skylight_jax.localization import features  # noqa: E402
 from skylight_jax.missions import trajectories  # noqa: E402
 from skylight_jax.raycast.bvh import build_bvh  # noqa: E402
@@ -45,39 +45,6 @@ from skylight_jax.terrain import illumination  # noqa: E402
 # (the paper's 30 m is how closely the lander follows its intended trajectory, not how well
 # it knows its pose).
 SUN_AZIMUTH_DEG, SUN_ELEVATION_DEG = 180.0, 30.0
-
-
-def _rotation(axis, angle):
-    axis = np.asarray(axis, np.float64) / np.linalg.norm(axis)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * k @ k
-
-
-def trn_fix(true_pose, pos_m: float, att_deg: float, seed: int):
-    """The TRN fix of one pose: position off by `pos_m` and attitude by `att_deg` (degrees)
-    in seeded random directions."""
-    rng = np.random.default_rng(seed)
-    R, C = camera.world_to_camera(true_pose)
-    dp = rng.normal(size=3)
-    dr = _rotation(rng.normal(size=3), math.radians(att_deg))
-    return camera.pose_from_camera(R @ dr, C + pos_m * dp / np.linalg.norm(dp))
-
-
-def pose_at(poses, i):
-    return sensors.Pose(*(np.asarray(x)[i] for x in poses))
-
-
-def mosaic_frames(mission) -> list[int]:
-    """The first cycle of 9 consecutive frames aimed at the pit's 3 x 3 raster (the
-    highest: the largest footprints, so neighbouring aims overlap most)."""
-    aims = np.asarray(mission.aims)[:, :2]
-    on = np.hypot(*aims.T) < 60.0
-    best, run = [], []
-    for k in range(len(aims)):
-        run = run + [k] if on[k] else []
-        if len(run) == 9 and not best:
-            best = list(run)
-    return best
 
 
 def main(argv=None) -> dict:
@@ -128,7 +95,7 @@ def main(argv=None) -> dict:
 
     # Fig. 4: the mosaic of the last raster cycle over the pit.
     t0 = time.perf_counter()
-    mf = mosaic_frames(mission)
+    mf = mosaic_frames(mission.aims, scene.pit_center, 60.0)
     root = mf[len(mf) // 2]
     Hs, pairs = features.chain_homographies(feats, K, shape, poses, frames.depth, mf, root,
                                             fcfg)
@@ -138,7 +105,7 @@ def main(argv=None) -> dict:
 
     # The trajectory.
     t0 = time.perf_counter()
-    anchor = trn_fix(pose_at(poses, 0), args.anchor_m, args.anchor_deg, args.seed)
+    anchor = anchor_fix(pose_at(poses, 0), args.anchor_m, args.anchor_deg, args.seed)
     fix = None
     if args.landing_m is not None:
         rng = np.random.default_rng(args.seed + 1)

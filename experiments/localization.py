@@ -32,6 +32,7 @@ import jax
 import numpy as np
 
 from skylight_jax.experiment import scenarios
+from skylight_jax.experiment.localized import frame_distances
 from skylight_jax.localization import accuracy, registration
 from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.scene.generate import SceneConfig, make_scene
@@ -40,16 +41,6 @@ from skylight_jax.voxels import traversal
 from skylight_jax.voxels.truth import default_grid, voxelize_surface
 
 DEFAULT_DRIFTS = (0.0, 0.01, 0.02, 0.05, 0.1)
-
-
-def _frame_distances(origins0: np.ndarray, path_length: float) -> np.ndarray:
-    """(m,) metres travelled up to each frame: straight legs between frame origins, scaled so
-    the total equals the mission's keep-out-aware path length (the legs that skirt the pit
-    are longer than their chords)."""
-    legs = np.r_[0.0, np.linalg.norm(np.diff(origins0, axis=0), axis=1)]
-    total = legs.sum()
-    scale = path_length / total if total > 0 and path_length > 0 else 1.0
-    return np.cumsum(legs) * scale
 
 
 def _rover_frames(result: scenarios.ScenarioResult, n_rover: int, n_lander: int):
@@ -117,7 +108,7 @@ def run(drifts, seeds, out: pathlib.Path, n_surface: int = 20_000):
     for path_name in ("naive", "informed"):
         res = base["rover" if path_name == "naive" else "informed"]
         (o, p, v), lander = _rover_frames(res, n_rays, cfg.lander_lidar.n_rays)
-        dist = _frame_distances(o[:, 0], res.path_length_m)
+        dist = frame_distances(o[:, 0], res.path_length_m)
         for drift in drifts:
             for seed in seeds:
                 t0 = time.perf_counter()

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from skylight_jax.experiment.localized import table_lines as _localization_lines
 from skylight_jax.missions import trajectories
 from skylight_jax.terrain import driving, hazards, paths
 from skylight_jax.voxels.traversal import OCCUPIED, f_score, precision
@@ -322,6 +323,7 @@ def results_table(summary: dict) -> str:
                   + (f", fast-tsp reference {ref:.0f} m" if ref is not None else "")
                   + " (planning distances)."]
     lines += _shadow_lines(summary.get("shadows"))
+    lines += _localization_lines(summary.get("localization"))
     if sc["rover"].get("path_length_m"):
         ratio = sc["combined"]["path_length_m"] / sc["rover"]["path_length_m"]
         lines.append("")

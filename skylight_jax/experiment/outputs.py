@@ -12,7 +12,7 @@ import numpy as np
 
 from skylight_jax.core import config as _config
 from skylight_jax.core import files
-from skylight_jax.experiment import plots
+from skylight_jax.experiment import localized, plots
 from skylight_jax.experiment.evaluation import PAPER
 from skylight_jax.sensing.render import render
 from skylight_jax.sensing.sensors import LANDER_CAMERA, ROVER_CAMERA, make_pose
@@ -116,6 +116,7 @@ def write_figures(results, fdir) -> list[pathlib.Path]:
     out += _budget_figure(plots, fdir, s)
     out += _terrain_figures(plots, fdir, art, cfg, scene, grid)
     out += _shadow_figures(plots, fdir, art, results.summary.get("shadows"), scene)
+    out += localized.write_figures(art.get("localization"), grid, scene, fdir)
     # Fig. 5: a rover's-eye camera image of the skylight edge, and a lander view. The sun is
     # 25 deg up in the east-north-east, behind the rover (which looks west across the pit),
     # so the far wall is lit down to where the near rim's shadow falls.

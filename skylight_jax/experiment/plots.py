@@ -644,3 +644,54 @@ def false_lit_curve(elevations, curves: dict, path, *, title=""):
     ax.legend(fontsize=8)
     ax.set_title(title)
     return _save(fig, path)
+
+
+def _fig_trajectory_error(path_m, position_m, attitude_deg, fallback, *, title=""):
+    path_m, fallback = np.asarray(path_m, float), np.asarray(fallback, bool)
+    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True, layout="constrained")
+    for ax, values, label in ((axes[0], position_m, "position error (m)"),
+                              (axes[1], attitude_deg, "attitude error (deg)")):
+        v = np.asarray(values, float)
+        ax.plot(path_m, v, "o-", ms=3, color="tab:blue")
+        ax.plot(path_m[fallback], v[fallback], "x", ms=7, color="tab:red")
+        ax.set_ylabel(label)
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    axes[1].set_xlabel("distance flown (m)")
+    _legend_below(fig, [Line2D([], [], marker="o", ms=3, color="tab:blue",
+                               label="estimated from the images (PnP)"),
+                        Line2D([], [], marker="x", ms=7, ls="none", color="tab:red",
+                               label="dead reckoning (no usable reference)")], ncol=2)
+    fig.suptitle(title)
+    return fig
+
+
+def trajectory_error(path_m, position_m, attitude_deg, fallback, path, *, title=""):
+    """Position and attitude error of an estimated trajectory against the distance flown.
+
+    path_m, position_m (metres), attitude_deg: (m,) per frame; fallback: (m,) bool, the frames
+    that fell back to dead reckoning (marked). Returns the written path.
+    """
+    return _save(_fig_trajectory_error(path_m, position_m, attitude_deg, fallback,
+                                       title=title), path)
+
+
+def _fig_surface_error_map(err, extent, *, title="", pit_radius=None):
+    fig, ax = plt.subplots(figsize=(6.4, 6.0), layout="constrained")
+    ax.set_facecolor(NO_VOXEL)
+    im = ax.imshow(np.ma.masked_invalid(np.asarray(err, float)), origin="lower",
+                   extent=extent, cmap="magma_r", vmin=0, interpolation="nearest")
+    fig.colorbar(im, ax=ax, shrink=0.8, label="distance to the true surface (m)")
+    _draw_circles(ax, pit_radius, None)
+    handles = [Patch(facecolor=NO_VOXEL, edgecolor="k", lw=0.3, label="no occupied voxel"),
+               *_circle_handles(pit_radius, None)]
+    _map_axes(ax, extent[:2], extent[2:], title, handles)
+    return fig
+
+
+def surface_error_map(err, extent, path, *, title="", pit_radius=None):
+    """A map of a model's surface error: (ny, nx) metres per voxel column (NaN: none).
+
+    extent: (x0, x1, y0, y1) metres. Returns the written path.
+    """
+    return _save(_fig_surface_error_map(err, extent, title=title, pit_radius=pit_radius), path)

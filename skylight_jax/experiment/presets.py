@@ -16,6 +16,8 @@ import os
 from skylight_jax.core import config as _config
 from skylight_jax.core.checks import SEED_MAX, choice, number
 from skylight_jax.core.errors import ConfigError
+from skylight_jax.experiment.localized import LocalizationConfig
+from skylight_jax.experiment.localized import check as _check_localization
 from skylight_jax.experiment.scenarios import BACKENDS as _BACKENDS
 from skylight_jax.experiment.scenarios import ScenarioConfig
 from skylight_jax.missions.trajectories import LanderConfig, NaiveRoverConfig
@@ -45,6 +47,10 @@ class ExperimentConfig:
         (every preset) it changes nothing; an integer in [0, 2**31 - 1] (`checks.SEED_MAX`);
         the scene's randomness is scene.seed.
     figures, exports: write figures/ and models/ in the run directory.
+    localization: where the models' poses come from (`localized.LocalizationConfig`):
+        ``poses = "truth"`` (every preset but `estimated`) or ``"estimated"`` (the models
+        are also built on the poses the lander's camera and the rovers' odometry and
+        registration give, results.json ``localization``).
     """
 
     name: str = "paper"
@@ -61,6 +67,7 @@ class ExperimentConfig:
     seed: int = 0
     figures: bool = True
     exports: bool = True
+    localization: LocalizationConfig = dataclasses.field(default_factory=LocalizationConfig)
 
     def __post_init__(self):
         c = "ExperimentConfig"
@@ -78,6 +85,7 @@ class ExperimentConfig:
         half, v = self.scene.target_size / 2, self.voxel_size
         nx, ny = VoxelGrid.covering((-half, -half, 0.0), (half, half, v), v).shape[:2]
         check_footprint(self.terrain, nx, ny, v)
+        _check_localization(self)
 
     @property
     def noisy(self) -> bool:
@@ -171,15 +179,30 @@ def _polar() -> ExperimentConfig:
                              figure_elevation_deg=1.0, latitude_deg=-85.5))
 
 
+def _estimated() -> ExperimentConfig:
+    """The paper preset with the models also built on estimated poses (issue 21): the lander's
+    trajectory from its camera (SIFT, PnP on LIDAR-backed features from a TRN fix good to
+    0.5 m and 0.02 deg, no landing fix), the camera with shot noise, the rovers' odometry
+    drifting 0.02 m / sqrt(m) and 0.02 deg / sqrt(m) (a 700 m traverse: ~0.5 m and ~0.5 deg)
+    and every rover scan registered to the lander model. The LIDARs stay noise-free, so the
+    ground-truth-pose scenarios are the paper preset's."""
+    base = ExperimentConfig()
+    return dataclasses.replace(base, name="estimated", localization=LocalizationConfig(
+        poses="estimated", camera=dataclasses.replace(base.localization.camera,
+                                                      shot_noise=True),
+        drift_pos_sigma=0.02, drift_heading_sigma_deg=0.02))
+
+
 PRESETS = {"paper": ExperimentConfig, "quick": _quick, "small": _small, "mission": _mission,
-           "polar": _polar}
+           "polar": _polar, "estimated": _estimated}
 
 
 def preset(name: str) -> ExperimentConfig:
     """A named preset: ``paper`` (the paper's parameters), ``quick`` (the same pipeline,
     coarser: minutes on a laptop CPU), ``small`` (a 10 m pit, for tests and notebooks) or
     ``mission`` (the paper's scale, the rover planned and driven on terrain) or ``polar``
-    (an 80 m crater's raised rim at latitude -85.5 deg, suns 0.5-5 deg, the mission rover)."""
+    (an 80 m crater's raised rim at latitude -85.5 deg, suns 0.5-5 deg, the mission rover)
+    or ``estimated`` (the paper's scale, the models also on estimated poses)."""
     if name not in PRESETS:
         raise ConfigError(
             f"unknown preset {name!r}; allowed: {', '.join(sorted(PRESETS))}")

@@ -28,7 +28,7 @@ import trimesh
 
 from skylight_jax.core import checks, execution, files
 from skylight_jax.core.version import __version__
-from skylight_jax.experiment import resources, scenarios
+from skylight_jax.experiment import localized, resources, scenarios
 from skylight_jax.experiment.evaluation import PAPER, evaluate, results_table
 from skylight_jax.experiment.presets import (
     ExperimentConfig,
@@ -133,7 +133,7 @@ class _Stages:
 
 
 STAGES = ("scene", "truth", "bvh", "lander", "rover", "informed", "oracle", "evaluate",
-          "shadows")
+          "shadows", "localization")
 
 
 def _shadows(scene, bvh, grid, cfg, lander, rover, informed):
@@ -166,7 +166,8 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
     t_start = time.perf_counter()
     scfg = cfg.scenario
     keys = scenarios.stage_keys(run_key(cfg))
-    st = _Stages(STAGES, progress)
+    estimated = cfg.localization.poses == "estimated"
+    st = _Stages(STAGES if estimated else STAGES[:-1], progress)
     try:
         scene = st("scene", make_scene, cfg.scene)
         grid, gt = st("truth", truth.ground_truth, scene, voxel_size=cfg.voxel_size)
@@ -183,6 +184,8 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
         evaluation = st("evaluate", evaluate, scene, grid, gt, cfg, lander, rover, informed,
                         oracle=oracle)
         shadows = st("shadows", _shadows, scene, bvh, grid, cfg, lander, rover, informed)
+        loc = (st("localization", localized.run_estimated, scene, bvh, grid, gt, cfg, lander,
+                  rover, informed) if estimated else None)
     finally:
         st.close()
     timings = dict(st.timings)
@@ -190,6 +193,8 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
     for name, res in (("lander", lander), ("rover", rover), ("informed", informed)):
         for k, v in res.timings.items():
             timings[f"{name}.{k}"] = v
+    for k, v in ({} if loc is None else loc["record"]["timings_s"]).items():
+        timings[f"localization.{k}"] = v
     summary = {
         "config": config_dict(cfg),
         "derived": checks.derived(cfg),  # the values of the config's None (derived) fields
@@ -200,6 +205,7 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
         "plan": evaluation["plan"],
         "paths": evaluation["paths"],
         "shadows": None if shadows is None else shadows["record"],
+        "localization": None if loc is None else loc["record"],
         "grid": grid.to_dict(),
         "scene": {"triangles": int(len(scene.mesh.faces)), "truth_voxels": int(gt.sum()),
                   "craters": int(len(scene.craters)), "rocks": int(len(scene.rocks))},
@@ -210,5 +216,5 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
     }
     artifacts = {"scene": scene, "grid": grid, "truth": gt, "bvh": bvh, "lander": lander,
                  "rover": rover, "combined": informed, "plan": informed.plan,
-                 "shadows": shadows, "oracle": oracle}
+                 "shadows": shadows, "oracle": oracle, "localization": loc}
     return Results(config=cfg, summary=summary, artifacts=artifacts)

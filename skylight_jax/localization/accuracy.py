@@ -10,6 +10,7 @@ and still be wrong, so these measure the wrong part:
   mesh, exact point-to-triangle distances for triangles within ``max_dist`` (found through a
   `registration.BucketGrid` of triangle boxes); farther points count as ``max_dist`` (a lower
   bound) and are reported as a fraction.
+  `surface_distances` gives the per-point distances.
 - `pose_error_stats`: position and heading error statistics along a traverse.
 """
 
@@ -35,6 +36,7 @@ __all__ = [
     "false_occupied_rate",
     "point_triangle_distance",
     "pose_error_stats",
+    "surface_distances",
     "surface_error",
 ]
 
@@ -124,20 +126,17 @@ class SurfaceError(NamedTuple):
     max: float
     beyond: float  # fraction of points with no triangle within max_dist (counted as max_dist)
     n: int
+    rms: float
 
 
-def surface_error(points, vertices, faces, *, valid=None, max_dist: float = 2.0,
-                  chunk_size: int | None = None) -> SurfaceError:
-    """Distances from points to a triangle mesh: mean, 95th percentile, median, max.
+def surface_distances(points, vertices, faces, *, valid=None, max_dist: float = 2.0,
+                      chunk_size: int | None = None) -> np.ndarray:
+    """Distance from each point to a triangle mesh, capped at max_dist (host wrapper).
 
-    points: (n, 3) metres (e.g. all valid LIDAR returns of a model, or OCCUPIED voxel
-    centres); vertices: (v, 3) metres and faces: (f, 3) int of the true mesh (e.g.
-    ``scene.mesh.vertices, scene.mesh.faces``); valid: optional (n,) bool.
-    max_dist: metres, the reach of the exact search (and the index cell size); points farther
-    than this from every triangle count as max_dist and are reported in ``beyond``.
-    The mesh is cropped to the points' bounding box plus max_dist before indexing.
-    chunk_size: points per `lax.map` step (results do not depend on it; None: the execution
-    policy's `query_chunk`).
+    points: (n, 3) metres; vertices: (v, 3) metres and faces: (f, 3) int of the true mesh;
+    valid: optional (n,) bool. Returns (k,) float64 metres for the k valid, finite points,
+    in their order; a point farther than max_dist from every triangle gets max_dist. See
+    `surface_error` for the arguments.
     """
     if not (isinstance(max_dist, int | float) and math.isfinite(max_dist) and max_dist > 0):
         raise ValueError(f"surface_error.max_dist must be a finite number > 0, got {max_dist!r}")
@@ -161,17 +160,35 @@ def surface_error(points, vertices, faces, *, valid=None, max_dist: float = 2.0,
     lo_p, hi_p = pts.min(axis=0) - max_dist, pts.max(axis=0) + max_dist
     near = np.all((hi_t >= lo_p) & (lo_t <= hi_p), axis=1)
     if not near.any():
-        return SurfaceError(float(max_dist), float(max_dist), float(max_dist),
-                            float(max_dist), 1.0, int(pts.shape[0]))
+        return np.full(pts.shape[0], float(max_dist))
     tri, lo_t, hi_t = tri[near], lo_t[near], hi_t[near]
     if chunk_size is None:
         chunk_size = execution.policy().query_chunk
     grid = build_bucket_grid(lo_t, hi_t, max_dist, max_bucket_size=256,
                              max_cells_per_item=1 << 16)
-    d = np.asarray(_distances(jnp.asarray(tri, jnp.float32), grid, jnp.float32(max_dist),
-                              jnp.asarray(pts, jnp.float32), chunk_size=chunk_size))
+    return np.asarray(_distances(jnp.asarray(tri, jnp.float32), grid, jnp.float32(max_dist),
+                                 jnp.asarray(pts, jnp.float32), chunk_size=chunk_size),
+                      np.float64)
+
+
+def surface_error(points, vertices, faces, *, valid=None, max_dist: float = 2.0,
+                  chunk_size: int | None = None) -> SurfaceError:
+    """Distances from points to a triangle mesh: mean, 95th percentile, median, max, RMS.
+
+    points: (n, 3) metres (e.g. all valid LIDAR returns of a model, or OCCUPIED voxel
+    centres); vertices: (v, 3) metres and faces: (f, 3) int of the true mesh (e.g.
+    ``scene.mesh.vertices, scene.mesh.faces``); valid: optional (n,) bool.
+    max_dist: metres, the reach of the exact search (and the index cell size); points farther
+    than this from every triangle count as max_dist and are reported in ``beyond``.
+    The mesh is cropped to the points' bounding box plus max_dist before indexing.
+    chunk_size: points per `lax.map` step (results do not depend on it; None: the execution
+    policy's `query_chunk`).
+    """
+    d = surface_distances(points, vertices, faces, valid=valid, max_dist=max_dist,
+                          chunk_size=chunk_size)
     return SurfaceError(float(d.mean()), float(np.percentile(d, 95)), float(np.median(d)),
-                        float(d.max()), float(np.mean(d >= max_dist)), int(d.size))
+                        float(d.max()), float(np.mean(d >= max_dist)), int(d.size),
+                        float(np.sqrt(np.mean(d * d))))
 
 
 class PoseErrorStats(NamedTuple):
