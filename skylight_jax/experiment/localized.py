@@ -285,18 +285,26 @@ def _register(ref, points, valid, reg_cfg):
     (rotvec (m, 3), translation (m, 3), status (m,) int into REGISTRATION_STATUS, residual
     (m,) metres). Only a converged correction is applied; any other frame keeps its
     odometry pose (a zero correction), so one bad frame never carries into the next."""
-    fit = registration.register_many(ref, points, valid, config=reg_cfg)
-    rv = np.asarray(fit.rotvec, np.float64)
-    tr = np.asarray(fit.translation, np.float64)
-    conv = np.asarray(fit.converged, bool)
-    few = np.asarray(fit.inliers) < reg_cfg.resolved().min_inliers
+    valid = np.asarray(valid, bool)
+    m = len(valid)
+    rv, tr = np.zeros((m, 3)), np.zeros((m, 3))
+    conv, inliers, residual = np.zeros(m, bool), np.zeros(m, np.int64), np.full(m, np.nan)
+    some = np.flatnonzero(valid.sum(axis=1) >= reg_cfg.resolved().min_inliers)
+    if len(some):  # a frame with too few returns is not registered at all (few_inliers)
+        fit = registration.register_many(ref, np.asarray(points)[some], valid[some],
+                                         config=reg_cfg)
+        rv[some] = np.asarray(fit.rotvec, np.float64)
+        tr[some] = np.asarray(fit.translation, np.float64)
+        conv[some] = np.asarray(fit.converged, bool)
+        inliers[some] = np.asarray(fit.inliers)
+        residual[some] = np.asarray(fit.residual, np.float64)
+    few = inliers < reg_cfg.resolved().min_inliers
     finite = np.all(np.isfinite(rv), axis=1) & np.all(np.isfinite(tr), axis=1)
     moved = np.linalg.norm(rv, axis=1) + np.linalg.norm(tr, axis=1) > 0
     status = np.select([~finite, conv, few, ~moved], [REGISTRATION_STATUS.index(s) for s in (
         "diverged", "registered", "few_inliers", "rejected")],
         REGISTRATION_STATUS.index("not_converged")).astype(np.int64)
     keep = (conv & finite)[:, None]
-    residual = np.asarray(fit.residual, np.float64)
     return (np.where(keep, rv, 0.0), np.where(keep, tr, 0.0), status,
             np.where(np.isfinite(residual), residual, np.nan))
 
