@@ -174,7 +174,7 @@ def test_only_config_errors_are_user_errors(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "table of keys" in err[0]
     assert cli.main(["keys", "--preset", "nope"]) == 2
-    allowed = "allowed: mission, paper, polar, quick, small"
+    allowed = "allowed: estimated, mission, paper, polar, quick, small"
     assert f"unknown preset 'nope'; {allowed}" in capsys.readouterr().err
     assert cli.main(["run", "--out", str(tmp_path / "r"), "--bogus"]) == 2  # argparse: 1 line
     err = capsys.readouterr().err.strip().splitlines()

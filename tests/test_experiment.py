@@ -107,7 +107,7 @@ def test_presets_and_errors():
     assert presets.preset("paper") == ExperimentConfig()
     assert presets.preset("quick").voxel_size == 1.0
     with pytest.raises(ConfigError,
-                       match="unknown preset 'fast'; allowed: mission, paper, polar, quick, small"):
+                       match="unknown preset 'fast'; allowed: estimated, mission, paper, polar, quick, small"):
         presets.preset("fast")
     with pytest.raises(ValueError, match="voxel_size must be in"):
         presets.apply_set(presets.preset("paper"), "voxel_size=0")
