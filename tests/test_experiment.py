@@ -106,8 +106,8 @@ def test_same_config_same_results(tiny_results):
 def test_presets_and_errors():
     assert presets.preset("paper") == ExperimentConfig()
     assert presets.preset("quick").voxel_size == 1.0
-    with pytest.raises(ConfigError,
-                       match="unknown preset 'fast'; allowed: estimated, mission, paper, polar, quick, small"):
+    allowed = "allowed: estimated, mission, paper, polar, quick, small"
+    with pytest.raises(ConfigError, match=f"unknown preset 'fast'; {allowed}"):
         presets.preset("fast")
     with pytest.raises(ValueError, match="voxel_size must be in"):
         presets.apply_set(presets.preset("paper"), "voxel_size=0")
