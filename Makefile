@@ -8,7 +8,7 @@ PRESET ?= quick
 # JupyterLab refuses to start as root (containers, CI) unless told it may.
 JUPYTER_FLAGS ?= $(if $(filter 0,$(shell id -u)),--allow-root)
 
-.PHONY: run test test-fast lint paper mission polar notebook clean
+.PHONY: run test test-fast test-tiers lint paper mission polar notebook clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -44,14 +44,24 @@ notebook: $(VENV)/.installed-notebooks
 lint: $(VENV)/.installed-dev
 	$(BIN)/ruff check skylight_jax tests experiments
 
-# The whole suite (CI runs this): <= 12 min on 2 cores.
+# The whole suite (CI runs this). Measured 2026-12-20 on the 2-core machine from a cold
+# compilation cache: 40 min (target 12 min, issue 20); `make test-fast` is the inner loop.
 test: lint
 	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q
 
 # The inner loop after every change: unit tests and the tiny pipeline, no test marked slow
-# (subprocess runs, distributed workers, notebooks, preset-scale checks); <= 3 min on 2 cores.
+# (subprocess runs, distributed workers, notebooks, preset-scale checks, and every test
+# measured at 3 s or more: tests/slow_tests.txt).
 test-fast: lint
 	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -m "not slow"
+
+# Re-measure the tiers: the whole suite, tests/slow_tests.txt from its timings, then the
+# fast tier once more for the fixture setups that moved into it (tests/helpers/tier.py).
+test-tiers: $(VENV)/.installed-dev
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q --junitxml=.pytest_cache/all.xml
+	$(BIN)/python tests/helpers/tier.py .pytest_cache/all.xml --fresh
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -m "not slow" --junitxml=.pytest_cache/fast.xml
+	$(BIN)/python tests/helpers/tier.py .pytest_cache/fast.xml
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

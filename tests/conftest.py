@@ -42,3 +42,18 @@ def tiny_results():
     from skylight_jax.experiment import runner
 
     return runner.run(tiny_config(), progress=False)
+
+
+# The slow tier: tests marked `slow` in their files, and those measured at 3 s or more
+# (tests/slow_tests.txt, written by tests/helpers/tier.py: `make test-tiers`).
+_SLOW_LIST = pathlib.Path(__file__).resolve().parent / "slow_tests.txt"
+
+
+def pytest_collection_modifyitems(config, items):
+    if not _SLOW_LIST.is_file():
+        return
+    listed = {line.strip() for line in _SLOW_LIST.read_text().splitlines()
+              if line.strip() and not line.startswith("#")}
+    for item in items:
+        if item.nodeid in listed:
+            item.add_marker(pytest.mark.slow)
