@@ -386,10 +386,11 @@ def config_dict(cfg: ExperimentConfig) -> dict:
 _STUDY_SECTIONS = ("trade",)
 
 
-def run_settings(cfg: ExperimentConfig) -> dict:
-    """`config_dict` without the sections one run does not read (`trade`): what a run's
-    results depend on, and what a sweep's resume and the trade study's design keys compare."""
-    d = config_dict(cfg)
+def run_settings(cfg: ExperimentConfig | dict) -> dict:
+    """`config_dict` without what one run's results do not depend on: the sections it does not
+    read (`trade`) and, in a dict stored by an older run, the `RUNTIME_KEYS`. What a sweep's
+    resume and the trade study's design keys compare."""
+    d = drop_runtime_keys(cfg) if isinstance(cfg, dict) else config_dict(cfg)
     for name in _STUDY_SECTIONS:
         d.pop(name, None)
     return d

@@ -75,10 +75,8 @@ def _resume_plan(out: pathlib.Path, names, cfgs, overwrite: bool) -> list[bool]:
             stored = files.read_json(pdir / "config.json")
         except (OSError, ValueError):
             stored = {"config.json": "<unreadable>"}
-        # runtime sizes an older run stored in its config change no result: not compared
-        if isinstance(stored, dict):
-            stored = {k: v for k, v in presets.drop_runtime_keys(stored).items()
-                      if k != "trade"}
+        if isinstance(stored, dict):  # as comparable(cfg): what the point's results depend on
+            stored = presets.run_settings(stored)
         diff = _differences(stored, comparable(cfg))
         if diff:
             mismatched.append((name, diff))
