@@ -39,21 +39,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core import parallel
+from skylight_jax.core import runtime
 from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.voxels import traversal
 from skylight_jax.voxels.grid import VoxelGrid
 
 try:  # the execution policy (older trees: traversal.default_chunk_size)
-    from skylight_jax.core import execution
+    from skylight_jax.core import runtime
 
     def carve_chunk() -> int:
-        return execution.policy().carve_chunk
+        return runtime.policy().carve_chunk
 except ImportError:  # pragma: no cover - an older tree
     def carve_chunk() -> int:
         return traversal.default_chunk_size()
 
-parallel.use_host_cores()  # before JAX starts: every core a host device (carve uses them all)
+runtime.use_host_cores()  # before JAX starts: every core a host device (carve uses them all)
 
 PIT_RADIUS = 30.0  # section 4.1: 30 m radius, about 40 m deep, 100 m square target area
 PIT_DEPTH = 40.0

@@ -7,7 +7,7 @@
 Prints one JSON object (and nothing else on stdout) with:
 
 - ``device``: platform, device kind and count, JAX version, the execution policy used
-  (`execution.policy()`: lanes, chunks, dealing, compile trick);
+  (`runtime.policy()`: lanes, chunks, dealing, compile trick);
 - ``preset``: wall seconds of `runner.run` at the preset, first run (compiles) and second
   (cached), and the three coverages;
 - ``ray_kernel``: rays/s of the JAX BVH kernel (`caster.cast_rays(backend="jax")`) on frames
@@ -23,7 +23,7 @@ Prints one JSON object (and nothing else on stdout) with:
 - ``wall_s`` and ``peak_rss_mb`` of the whole command.
 
 Timings are the best of ``--repeats`` after a compile on the same shapes. On a CPU the host
-cores are JAX devices (`parallel.use_host_cores`, as the CLI does).
+cores are JAX devices (`runtime.use_host_cores`, as the CLI does).
 """
 
 from __future__ import annotations
@@ -36,15 +36,15 @@ import resource
 import sys
 import time
 
-from skylight_jax.core import parallel
+from skylight_jax.core import runtime
 
-parallel.use_host_cores()  # before JAX starts; a no-op for the GPU's devices
+runtime.use_host_cores()  # before JAX starts; a no-op for the GPU's devices
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from skylight_jax.core import execution  # noqa: E402
+from skylight_jax.core import runtime  # noqa: E402
 from skylight_jax.experiment import (  # noqa: E402
     presets,
     runner,  # noqa: E402
@@ -77,7 +77,7 @@ def carve_steps(grid, origins, points, valid) -> int:
     """Voxels the carving walk visits: inside the grid, up to the first OCCUPIED voxel."""
     occ = traversal.occupancy(grid, points, valid)
     d = np.where(valid[:, None], points - origins, 0.0).astype(np.float32)
-    chunk = execution.policy().carve_chunk
+    chunk = runtime.policy().carve_chunk
     count = jax.jit(lambda o, dd, m: traversal.traverse_batch(
         grid, o, dd, 1.0, _count_until_occupied, jnp.int32(0), model=m, chunk_size=chunk)[0])
     return int(jnp.sum(count(origins, d, occ)))
@@ -175,7 +175,7 @@ def main(argv=None):
                           kind=getattr(dev, "device_kind", dev.platform),
                           count=len(jax.devices()), jax=jax.__version__,
                           cpu_cores=os.cpu_count(),
-                          policy=dataclasses.asdict(execution.policy()))}
+                          policy=dataclasses.asdict(runtime.policy()))}
     res, out["preset"] = bench_preset(cfg, 1 if args.small else 2)
     out["ray_kernel"] = bench_rays(res, frames, repeats)
     out["carve"] = bench_carve(res, repeats)

@@ -26,12 +26,12 @@ import time
 import jax
 import numpy as np
 
-from skylight_jax.core import parallel
+from skylight_jax.core import runtime
 from skylight_jax.experiment import runner
 from skylight_jax.experiment.presets import apply_set, preset
 from skylight_jax.studies import sensitivity
 
-parallel.use_host_cores()  # as the CLI does: every CPU core a JAX host device
+runtime.use_host_cores()  # as the CLI does: every CPU core a JAX host device
 
 
 def rss_mb():
@@ -129,7 +129,7 @@ def main():
     p.add_argument("--max-frames", type=int, default=None)
     p.add_argument("--json", action="store_true", help="preset runs only, one JSON line each")
     a = p.parse_args()
-    parallel.init_distributed()
+    runtime.init_distributed()
     if a.json:
         json_lines([s for s in a.presets.split(",") if s])
         return

@@ -52,7 +52,7 @@ def _block(x):
 
 def _ray_chunk(planner_cfg):
     # Older trees resolve the auto lockstep chunk in PlannerConfig.traversal_chunk or
-    # ray_chunk; newer ones leave None to the execution policy (`execution.Policy`).
+    # ray_chunk; newer ones leave None to the execution policy (`runtime.Policy`).
     return (getattr(planner_cfg, "traversal_chunk", None)
             or getattr(planner_cfg, "ray_chunk", 0) or None)
 

@@ -33,14 +33,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core import parallel
+from skylight_jax.core import runtime
 from skylight_jax.experiment import presets
 from skylight_jax.raycast import caster
 from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.scene.generate import SceneConfig, make_scene
 from skylight_jax.sensing import sensors
 
-parallel.use_host_cores()  # before JAX starts: every core a host device, as the CLI does
+runtime.use_host_cores()  # before JAX starts: every core a host device, as the CLI does
 
 
 def lander_poses(n: int, scene) -> sensors.Pose:
@@ -278,7 +278,7 @@ def bench_members(n_members: int, backends, max_frames=None, vmap_methods=()):
     """Seconds per member of a sensitivity batch whose members move the sensors (quick
     preset, every frame of every source), each backend timed twice in this process (the
     first call compiles); `vmap_methods` adds Embree rows batched other ways."""
-    from skylight_jax.core import parallel
+    from skylight_jax.core import runtime
     from skylight_jax.experiment import runner
     from skylight_jax.raycast import embree
     from skylight_jax.studies import sensitivity
@@ -307,12 +307,12 @@ def bench_members(n_members: int, backends, max_frames=None, vmap_methods=()):
         f, static = sensitivity.member_and_inputs(base, params, max_frames=max_frames,
                                              backend="embree")
         static = (embree.scene(base.artifacts["bvh"], vmap_method=method),) + static[1:]
-        mesh = parallel.batch_mesh()
+        mesh = runtime.batch_mesh()
         batch = sensitivity._batch_fn(f, len(static), mesh=mesh)
         times = []
         for _ in range(2):
             t0 = time.perf_counter()
-            parallel.sharded_map(batch, params, mesh=mesh, static=static)
+            runtime.sharded_map(batch, params, mesh=mesh, static=static)
             times.append(time.perf_counter() - t0)
         print(f"[members] embree vmap_method={method}: first call {times[0]:.1f} s, second "
               f"{times[1]:.2f} s = {times[1] / n_members:.2f} s per member", flush=True)

@@ -20,8 +20,8 @@ DEFAULT = ["small", "small:voxel_size=0.5", "small:voxel_size=0.25", "quick",
 
 _CHILD = r"""
 import json, resource, sys, tempfile, time
-from skylight_jax.core import parallel
-parallel.use_host_cores()
+from skylight_jax.core import runtime
+runtime.use_host_cores()
 from skylight_jax.experiment import outputs, presets, resources, runner
 name, *sets = sys.argv[1].split(":")
 cfg = presets.preset(name)

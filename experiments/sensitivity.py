@@ -13,10 +13,10 @@ import argparse
 import sys
 
 from skylight_jax import cli
-from skylight_jax.core import parallel
+from skylight_jax.core import runtime
 
 if __name__ == "__main__":
-    parallel.init_distributed()
+    runtime.init_distributed()
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--preset", default="quick")
     p.add_argument("--param", default="range_std")

@@ -22,7 +22,7 @@ import contextlib
 import os
 import sys
 
-from skylight_jax.core import config, files, interrupts, parallel
+from skylight_jax.core import config, files, interrupts, runtime
 from skylight_jax.core.errors import ConfigError, one_line
 from skylight_jax.core.interrupts import PROG
 from skylight_jax.experiment import outputs, presets, resources, runner
@@ -196,7 +196,7 @@ def _run(args) -> int:
 
 def _sweep(args) -> int:
 
-    parallel.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
+    runtime.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
     table = sweep.outer_sweep(_grid(args), args.out, preset=args.preset, config_files=args.config,
                         sets=args.sets, progress=not args.quiet, overwrite=args.overwrite)
     print(table)
@@ -206,7 +206,7 @@ def _sweep(args) -> int:
 
 def _sensitivity(args) -> int:
 
-    parallel.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
+    runtime.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
     cfg = presets.resolve(args.preset, args.config, args.sets)
     table = sweep.run_sensitivity(cfg, _grid(args), args.out, seeds=args.seeds,
                             progress=not args.quiet, overwrite=args.overwrite)
@@ -233,7 +233,7 @@ def _trade_sets(args) -> list[str]:
 
 def _trade(args) -> int:
 
-    parallel.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
+    runtime.init_distributed()  # a no-op unless SKYLIGHT_COORDINATOR is set
     cfg = presets.resolve(args.preset, args.config, [*args.sets, *_trade_sets(args)])
     tc = cfg.trade
     res = trade.run_trade(cfg, tc, args.out, progress=not args.quiet,
@@ -282,7 +282,7 @@ def main(argv=None) -> int:
     # the skylight-jax command installed it before importing JAX, an in-process call here.
     installed = interrupts.install()
     try:
-        parallel.use_host_cores()  # every CPU core a JAX device (carving, sweeps)
+        runtime.use_host_cores()  # every CPU core a JAX device (carving, sweeps)
         return _main(argv)
     except ConfigError as e:
         _say(f"error: {one_line(e)}")

@@ -346,22 +346,22 @@ def test_runtime_settings_are_not_experiment_keys(how, key, env, tmp_path, capsy
 
 
 def test_runtime_sizes_come_from_the_environment(monkeypatch):
-    """`execution.policy` takes each size from SKYLIGHT_<FIELD> when set (an integer >= 1,
+    """`runtime.policy` takes each size from SKYLIGHT_<FIELD> when set (an integer >= 1,
     else a one-line ConfigError naming the variable); a results.json written before the
     knobs moved (its config holds them) still loads."""
-    from skylight_jax.core import execution
+    from skylight_jax.core import runtime
     from skylight_jax.experiment import presets
 
-    base = execution.policy("cpu", 1)
+    base = runtime.policy("cpu", 1)
     monkeypatch.setenv("SKYLIGHT_FRAMES_PER_CALL", "5")
     monkeypatch.setenv("SKYLIGHT_VIEW_CHUNK", "7")
-    p = execution.policy("cpu", 1)
+    p = runtime.policy("cpu", 1)
     assert (p.frames_per_call, p.view_chunk) == (5, 7)
     assert dataclasses.replace(p, frames_per_call=base.frames_per_call,
                                view_chunk=base.view_chunk) == base
     monkeypatch.setenv("SKYLIGHT_VIEW_CHUNK", "0")
     with pytest.raises(ConfigError, match="SKYLIGHT_VIEW_CHUNK must be an integer >= 1"):
-        execution.policy("cpu", 1)
+        runtime.policy("cpu", 1)
     monkeypatch.delenv("SKYLIGHT_VIEW_CHUNK")
     old = presets.config_dict(presets.preset("small"))
     old["frames_per_call"] = 32

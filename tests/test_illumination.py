@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from skylight_jax.core import execution
+from skylight_jax.core import runtime
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.raycast import caster
 from skylight_jax.raycast.bvh import build_bvh
@@ -207,11 +207,11 @@ def test_no_retrace_per_call():
     fn = illumination.shadow_map_jit
     illumination.model_shadow_map(gt, grid, pts, illumination.sun_direction([10.0], [7.0]),
                                   offset=0.5)
-    before = execution.compile_count(fn)
+    before = runtime.compile_count(fn)
     for az in (50.0, 140.0, 230.0):
         illumination.model_shadow_map(gt, grid, pts, illumination.sun_direction([az], [9.0]),
                                       offset=0.3)
-    assert execution.compile_count(fn) == before
+    assert runtime.compile_count(fn) == before
 
 
 # --------------------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from skylight_jax.core import parallel
+from skylight_jax.core import runtime
 
 HERE = pathlib.Path(__file__).parent
 sys.path.insert(0, str(HERE / "helpers"))
@@ -38,7 +38,7 @@ def test_two_host_devices_present():
 def test_sharded_equals_unsharded(n):
     p = _params(n)
     ref = jax.vmap(_member)({k: jnp.asarray(v) for k, v in p.items()})
-    got = parallel.sharded_map(jax.vmap(_member), p)
+    got = runtime.sharded_map(jax.vmap(_member), p)
     np.testing.assert_array_equal(got["y"], np.asarray(ref["y"]))
     np.testing.assert_array_equal(got["v"], np.asarray(ref["v"]))
     assert got["y"].shape == (n,)
@@ -46,7 +46,7 @@ def test_sharded_equals_unsharded(n):
 
 def test_sharded_map_rejects_ragged_batches():
     with pytest.raises(ValueError, match="leading batch size"):
-        parallel.sharded_map(jax.vmap(_member), {"a": np.ones(3), "b": np.ones(4)})
+        runtime.sharded_map(jax.vmap(_member), {"a": np.ones(3), "b": np.ones(4)})
 
 
 def test_two_processes_jax_distributed(tmp_path):
@@ -69,8 +69,8 @@ def _fresh_python(code, **env_extra):
 
 
 def test_use_host_cores_in_a_fresh_process():
-    code = ("from skylight_jax.core import parallel; import jax; n = parallel.use_host_cores(); "
-            "print(n, len(jax.devices()), parallel.use_host_cores())")
+    code = ("from skylight_jax.core import runtime; import jax; n = runtime.use_host_cores(); "
+            "print(n, len(jax.devices()), runtime.use_host_cores())")
     out = _fresh_python(code, SKYLIGHT_HOST_DEVICES="3")
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["3", "3", "None"]  # set once; a second call is a no-op

@@ -328,14 +328,14 @@ def test_chunk_size_invariance_and_vmap_equals_loop(zoo, rays):
 
 @pytest.mark.parametrize("devices", [1, None])
 def test_no_retrace_per_call(zoo, rays, devices):
-    from skylight_jax.core import execution
+    from skylight_jax.core import runtime
 
     _, bvh = zoo
     o, d = rays
 
     def sizes():
-        return (execution.compile_count(caster._cast_jit),
-                execution.compile_count(caster._cast_sharded),
+        return (runtime.compile_count(caster._cast_jit),
+                runtime.compile_count(caster._cast_sharded),
                 caster._cast_embree_jit._cache_size())
 
     for backend in ("jax", "embree"):
@@ -529,7 +529,7 @@ def test_embree_threads_split_the_rays_without_changing_a_hit(zoo, rays, monkeyp
     thread, bit for bit; a bad SKYLIGHT_HOST_THREADS is a one-line ConfigError."""
     import dataclasses
 
-    from skylight_jax.core import execution
+    from skylight_jax.core import runtime
     from skylight_jax.core.errors import ConfigError
     from skylight_jax.raycast import embree
 
@@ -540,10 +540,10 @@ def test_embree_threads_split_the_rays_without_changing_a_hit(zoo, rays, monkeyp
     out = {}
     for k in ("1", "3"):
         monkeypatch.setenv("SKYLIGHT_HOST_THREADS", k)
-        pol = execution.policy("cpu", n_devices=1)
+        pol = runtime.policy("cpu", n_devices=1)
         assert pol.host_threads == int(k)
         small = dataclasses.replace(pol, host_thread_min_rays=8)
-        monkeypatch.setattr(execution, "_policy", lambda *a, small=small: small)
+        monkeypatch.setattr(runtime, "_policy", lambda *a, small=small: small)
         out[k] = embree.host_first_hits(token, o, d, limit)
         monkeypatch.undo()
     assert np.mean(out["1"][0] >= 0) > 0.2
@@ -551,7 +551,7 @@ def test_embree_threads_split_the_rays_without_changing_a_hit(zoo, rays, monkeyp
         np.testing.assert_array_equal(a, b)
     monkeypatch.setenv("SKYLIGHT_HOST_THREADS", "0")
     with pytest.raises(ConfigError, match="SKYLIGHT_HOST_THREADS must be an integer >= 1"):
-        execution.policy("cpu", n_devices=1)
+        runtime.policy("cpu", n_devices=1)
 
 
 def test_lazy_bvh_builds_only_for_the_jax_kernel(zoo, rays, monkeypatch):

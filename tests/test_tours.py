@@ -258,7 +258,7 @@ def test_solver_choice_and_fallback(monkeypatch):
     import sys
     import types
 
-    from skylight_jax.core import execution
+    from skylight_jax.core import runtime
 
     assert tours.fast_tsp_available()  # a main dependency
     assert tours.tour_solver() == "fast-tsp" == tours.tour_solver("fast-tsp")
@@ -266,7 +266,7 @@ def test_solver_choice_and_fallback(monkeypatch):
     with pytest.raises(ConfigError, match="solver must be one of"):
         tours.tour_solver("lkh")
     with monkeypatch.context() as m:
-        m.setattr(execution, "policy", lambda *a, **k: types.SimpleNamespace(platform="gpu"))
+        m.setattr(runtime, "policy", lambda *a, **k: types.SimpleNamespace(platform="gpu"))
         assert tours.tour_solver() == "jax"
     d = _uniform(30, 1)
     with monkeypatch.context() as m:

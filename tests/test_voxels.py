@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from skylight_jax.core import execution
+from skylight_jax.core import runtime
 from skylight_jax.voxels import traversal as V
 from skylight_jax.voxels.grid import VoxelGrid
 
@@ -319,7 +319,7 @@ def test_carve_does_not_recompile(rays, devices):
     origins, points, valid = rays
     jit_before = V.carve_jit._cache_size(), V._carve_per_device._cache_size()
     V.carve(GRID, origins, points, valid=valid, devices=devices)
-    count = execution.compile_count
+    count = runtime.compile_count
     before = count(V.carve_jit), count(V._carve_per_device)
     V.carve(GRID, origins + np.float32(0.01), points, valid=valid, devices=devices)
     assert (count(V.carve_jit), count(V._carve_per_device)) == before

@@ -293,7 +293,7 @@ def preset(name: str) -> ExperimentConfig:
     return PRESETS[name]()
 
 
-# Settings that were the experiment's and are now the runtime's (`execution.Policy`): they
+# Settings that were the experiment's and are now the runtime's (`runtime.Policy`): they
 # change no result, so a sweep must not compare on them. An override of one names its
 # environment variable; an old results.json that holds one still loads (`config_from_dict`).
 RUNTIME_KEYS = {

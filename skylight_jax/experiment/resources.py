@@ -37,7 +37,7 @@ import types
 
 import numpy as np
 
-from skylight_jax.core import config, execution
+from skylight_jax.core import config, runtime
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment import presets
 from skylight_jax.missions import trajectories
@@ -218,7 +218,7 @@ def estimate(cfg) -> Estimate:
                      n_lander * r_lander + n_informed * r_rover)
     rays_carve_max = max(rays_carve, n_lander * r_lander + n_informed_max * r_rover)
     # scan calls hold the runtime's frames_per_call frames, or all of a scenario's if fewer
-    fpc = execution.policy().frames_per_call
+    fpc = runtime.policy().frames_per_call
     rays_call = max(min(fpc, n_lander) * r_lander, min(fpc, max(n_rover, n_informed_max)) * r_rover)
     depth = cfg.planner.depth
     scoring_ids = n_views * cfg.planner.score_resolution ** 2 * depth
@@ -422,11 +422,11 @@ def check(cfg, *, memory_bytes: int | None = None) -> Estimate:
     memory_bytes: the memory a run may use (default: `available_memory()` now).
     Returns the `Estimate` when it fits. The message names what does not fit, the estimate,
     and the nearest value of the responsible field that fits (checked with this function).
-    The machine's runtime settings are checked first (`execution.policy`: JAX_PLATFORMS and
+    The machine's runtime settings are checked first (`runtime.policy`: JAX_PLATFORMS and
     the SKYLIGHT_* variables), so a bad one is refused here too, before any work.
     """
 
-    execution.policy()
+    runtime.policy()
     memory_bytes = available_memory() if memory_bytes is None else int(memory_bytes)
     est = estimate(cfg)
     problems = _problems(est, memory_bytes)

@@ -26,7 +26,7 @@ import jax
 import numpy as np
 import trimesh
 
-from skylight_jax.core import checks, execution, files
+from skylight_jax.core import checks, files, runtime
 from skylight_jax.core.version import __version__
 from skylight_jax.experiment import localized, resources, scenarios
 from skylight_jax.experiment.evaluation import PAPER, evaluate, results_table
@@ -214,7 +214,7 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
         "timings_s": timings,
         "versions": versions(),
         "meta": {"date": datetime.date.today().isoformat(), "machine": machine(),
-                 "execution": dataclasses.asdict(execution.policy())},
+                 "execution": dataclasses.asdict(runtime.policy())},
     }
     artifacts = {"scene": scene, "grid": grid, "truth": gt, "bvh": bvh, "lander": lander,
                  "rover": rover, "combined": informed, "plan": informed.plan,

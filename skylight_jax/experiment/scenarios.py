@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core import execution
+from skylight_jax.core import runtime
 from skylight_jax.core.checks import choice
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.missions import trajectories
@@ -231,7 +231,7 @@ def scan_frames(bvh, poses, spec: sensors.LidarSpec, *, frames_per_call: int | N
     else:
         keys = None if key is None else jax.random.split(key, max(m, 1))
     if frames_per_call is None:
-        frames_per_call = execution.policy().frames_per_call
+        frames_per_call = runtime.policy().frames_per_call
     c = max(1, min(frames_per_call, m))
     for s in range(0, m, c):
         e = min(s + c, m)
@@ -614,7 +614,7 @@ def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander
     flat = _on_ground(scene, cfg, flat, flat.position[:, :2])
     truth_flat = np.asarray(truth, bool).reshape(-1)
     n = cfg.rover_lidar.n_rays
-    block = execution.policy().frames_per_call if views_per_call is None else int(views_per_call)
+    block = runtime.policy().frames_per_call if views_per_call is None else int(views_per_call)
     view_keys = None if key is None else jax.random.split(key, max(p * v, 1))
     ids, offsets, base, scan_s = [], [np.zeros(1, np.int64)], 0, 0.0
     for s in range(0, p * v, block):

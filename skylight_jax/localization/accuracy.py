@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core import execution
+from skylight_jax.core import runtime
 from skylight_jax.voxels import traversal
 
 from .registration import bucket_candidates, build_bucket_grid
@@ -111,7 +111,7 @@ def _nearest_triangle(tri, grid, max_dist, p):
     return jnp.minimum(jnp.min(d), max_dist)
 
 
-@functools.partial(jax.jit, static_argnames=("chunk_size",))
+@functools.partial(runtime.jit, static_argnames=("chunk_size",))
 def _distances(tri, grid, max_dist, points, *, chunk_size):
     fn = functools.partial(_nearest_triangle, tri, grid, max_dist)
     return jax.lax.map(fn, points, batch_size=chunk_size)
@@ -163,12 +163,12 @@ def surface_distances(points, vertices, faces, *, valid=None, max_dist: float = 
         return np.full(pts.shape[0], float(max_dist))
     tri, lo_t, hi_t = tri[near], lo_t[near], hi_t[near]
     if chunk_size is None:
-        chunk_size = execution.policy().query_chunk
+        chunk_size = runtime.policy().query_chunk
     grid = build_bucket_grid(lo_t, hi_t, max_dist, max_bucket_size=256,
                              max_cells_per_item=1 << 16)
-    return np.asarray(_distances(jnp.asarray(tri, jnp.float32), grid, jnp.float32(max_dist),
-                                 jnp.asarray(pts, jnp.float32), chunk_size=chunk_size),
-                      np.float64)
+    out = runtime.call(_distances, jnp.asarray(tri, jnp.float32), grid, jnp.float32(max_dist),
+                       jnp.asarray(pts, jnp.float32), chunk_size=chunk_size)
+    return np.asarray(out, np.float64)
 
 
 def surface_error(points, vertices, faces, *, valid=None, max_dist: float = 2.0,

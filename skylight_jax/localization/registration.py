@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from skylight_jax.core import execution
+from skylight_jax.core import runtime
 from skylight_jax.core.checks import DerivedDefaults, number
 from skylight_jax.voxels.traversal import OCCUPIED
 
@@ -275,7 +275,7 @@ def _normal_one(points, grid, radius, min_neighbors, p):
     return evecs[:, 0], ok
 
 
-@functools.partial(jax.jit, static_argnames=("min_neighbors", "chunk_size"))
+@functools.partial(runtime.jit, static_argnames=("min_neighbors", "chunk_size"))
 def _normals(points, grid, radius, *, min_neighbors, chunk_size):
     fn = functools.partial(_normal_one, points, grid, radius, min_neighbors)
     return jax.lax.map(fn, points, batch_size=chunk_size)
@@ -311,8 +311,9 @@ def build_reference(points, *, spacing: float = 0.3, cell_size: float = 1.0,
     pts = _voxel_average(pts, spacing).astype(np.float32)
     grid = build_bucket_grid(pts, pts, cell_size, max_bucket_size=max_bucket_size)
     pj = jnp.asarray(pts)
-    normals, ok = _normals(pj, grid, jnp.float32(normal_radius), min_neighbors=min_neighbors,
-                           chunk_size=execution.policy().query_chunk)
+    normals, ok = runtime.call(_normals, pj, grid, jnp.float32(normal_radius),
+                               min_neighbors=min_neighbors,
+                               chunk_size=runtime.policy().query_chunk)
     if not bool(jnp.any(ok)):
         raise ValueError("build_reference.points: no point has a planar neighbourhood; the "
                          "reference is too sparse for normal_radius")
@@ -525,18 +526,18 @@ def _register_one(ref: Reference, points, valid, rotvec0, trans0, cfg: Registrat
                         converged)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",))
+@functools.partial(runtime.jit, static_argnames=("cfg",))
 def _register_jit(ref, points, valid, rotvec0, trans0, *, cfg):
     return _register_one(ref, points, valid, rotvec0, trans0, cfg)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "chunk_size"))
+@functools.partial(runtime.jit, static_argnames=("cfg", "chunk_size"))
 def _register_many_jit(ref, points, valid, rotvec0, trans0, *, cfg, chunk_size):
     fn = lambda a: _register_one(ref, a[0], a[1], a[2], a[3], cfg)
     return jax.lax.map(fn, (points, valid, rotvec0, trans0), batch_size=chunk_size)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",))
+@functools.partial(runtime.jit, static_argnames=("cfg",))
 def _register_sequence_jit(ref, points, valid, rotvec0, trans0, *, cfg):
     def step(carry, a):
         rv, tr = carry
@@ -598,7 +599,7 @@ def register(ref: Reference, points, valid, *, init=None,
     """
     pts, val = _check_inputs(ref, points, valid, config, batched=False)
     rv, tr = _init(init, ())
-    return _register_jit(ref, pts, val, rv, tr, cfg=config)
+    return runtime.call(_register_jit, ref, pts, val, rv, tr, cfg=config)
 
 
 def register_many(ref: Reference, points, valid, *, init=None,
@@ -612,12 +613,13 @@ def register_many(ref: Reference, points, valid, *, init=None,
     axis (m,).
     """
     if chunk_size is None:
-        chunk_size = execution.policy().scan_chunk
+        chunk_size = runtime.policy().scan_chunk
     if not (isinstance(chunk_size, int) and chunk_size >= 1):
         raise ValueError(f"register_many.chunk_size must be an int >= 1, got {chunk_size!r}")
     pts, val = _check_inputs(ref, points, valid, config, batched=True)
     rv, tr = _init(init, (pts.shape[0],))
-    return _register_many_jit(ref, pts, val, rv, tr, cfg=config, chunk_size=chunk_size)
+    return runtime.call(_register_many_jit, ref, pts, val, rv, tr, cfg=config,
+                        chunk_size=chunk_size)
 
 
 def register_sequence(ref: Reference, points, valid, *, init=None,
@@ -631,7 +633,7 @@ def register_sequence(ref: Reference, points, valid, *, init=None,
     """
     pts, val = _check_inputs(ref, points, valid, config, batched=True)
     rv, tr = _init(init, ())
-    return _register_sequence_jit(ref, pts, val, rv, tr, cfg=config)
+    return runtime.call(_register_sequence_jit, ref, pts, val, rv, tr, cfg=config)
 
 
 def window_scans(points, valid, window: int):

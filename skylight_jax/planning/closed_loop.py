@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core import execution
+from skylight_jax.core import runtime
 from skylight_jax.planning.greedy import greedy_select
 from skylight_jax.planning.route import pick_distances, tour_length_m
 from skylight_jax.planning.scoring import position_voxel_ids, score_views, scoring_model
@@ -48,7 +48,7 @@ def _update_rows(ids, view_of, vids, rows, v):
         part = rows[s:s + _ROW_BLOCK]
         padded = np.concatenate([part, np.repeat(part[-1:], _ROW_BLOCK - len(part))])
         block = vids.reshape(-1, v, m)[padded]
-        i, w = position_voxel_ids(jnp.asarray(block))
+        i, w = runtime.call(position_voxel_ids, jnp.asarray(block))
         ids[part] = np.asarray(i)[:len(part)]
         view_of[part] = np.asarray(w)[:len(part)]
 
@@ -125,8 +125,8 @@ class _LoopState:
         self.smodel = jnp.asarray(scoring_model(self.model, cfg))  # what views are scored on
         self.vids = np.array(view_ids)
         self.m = self.vids.shape[1]
-        self.ids, self.view_of = (np.array(a) for a in position_voxel_ids(
-            jnp.asarray(self.vids.reshape(p, v, self.m))))
+        ids = runtime.call(position_voxel_ids, jnp.asarray(self.vids.reshape(p, v, self.m)))
+        self.ids, self.view_of = (np.array(a) for a in ids)
         self.visited = np.zeros(p, bool)
         self.tried = np.zeros(grid.size + 1, bool)  # predicted seen by a visited position
         self.tried[grid.size] = True
@@ -145,11 +145,11 @@ def _select(st: _LoopState, flat_poses, cur, rows, row):
     while True:
         live = np.where(st.visited[:, None] | st.tried[np.where(st.ids >= 0, st.ids,
                                                                  grid.size)], -1, st.ids)
-        step = greedy_select(live, st.view_of, geo.positions, cur, geo.center, geo.radius,
-                             cfg.min_gain, cfg.min_distance_m,
-                             None if rows is None else rows[row:row + 1],
-                             n_voxels=grid.size, n_views=v, max_steps=1,
-                             keepout=cfg.distance == "keepout")
+        step = runtime.call(greedy_select, live, st.view_of, geo.positions, cur, geo.center,
+                            geo.radius, cfg.min_gain, cfg.min_distance_m,
+                            None if rows is None else rows[row:row + 1],
+                            n_voxels=grid.size, n_views=v, max_steps=1,
+                            keepout=cfg.distance == "keepout")
         best = int(step.chosen[0]) if int(step.n_steps) else None
         if best is None or st.fresh[best * v:(best + 1) * v].all():
             return best, step
@@ -197,8 +197,8 @@ def _rescore(st: _LoopState, flat_poses, old, changed):
                                     == traversal.UNSEEN).any()
     if cfg.rescore == "all" or back:
         st.vids = np.array(score_views(st.smodel, flat_poses, **st.kw))
-        st.ids, st.view_of = (np.array(a) for a in position_voxel_ids(
-            jnp.asarray(st.vids.reshape(p, v, st.m))))
+        ids = runtime.call(position_voxel_ids, jnp.asarray(st.vids.reshape(p, v, st.m)))
+        st.ids, st.view_of = (np.array(a) for a in ids)
         st.info["rescored_views"] += p * v
         st.fresh[:] = True
         return
@@ -209,7 +209,7 @@ def _rescore(st: _LoopState, flat_poses, old, changed):
     idx = np.flatnonzero(hit)
     if len(idx):
         st.vids[idx] = _score_subset(st.smodel, flat_poses, idx, st.kw,
-                                     execution.policy().view_chunk)
+                                     runtime.policy().view_chunk)
         _update_rows(st.ids, st.view_of, st.vids, np.unique(idx // v), v)
     st.info["rescored_views"] += len(idx)
     if (old.reshape(-1)[changed] == traversal.EMPTY).any():  # EMPTY -> OCCUPIED

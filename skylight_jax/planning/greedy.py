@@ -10,6 +10,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from skylight_jax.core import runtime
 from skylight_jax.terrain import paths
 
 __all__ = ["GreedyResult", "greedy_select"]
@@ -38,7 +39,7 @@ class GreedyResult(NamedTuple):
     marked: jax.Array
 
 
-@functools.partial(jax.jit, static_argnames=("n_voxels", "n_views", "max_steps", "keepout"))
+@functools.partial(runtime.jit, static_argnames=("n_voxels", "n_views", "max_steps", "keepout"))
 def greedy_select(ids, view_of, positions, start, center, radius, min_gain, min_distance,
                   dist_rows=None, *, n_voxels: int, n_views: int, max_steps: int,
                   keepout: bool = False):

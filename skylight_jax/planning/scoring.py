@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core import execution
+from skylight_jax.core import runtime
 from skylight_jax.planning.config import PlannerConfig
 from skylight_jax.sensing import sensors
 from skylight_jax.voxels import traversal
@@ -54,7 +54,7 @@ def _view_ids(model, pose, *, grid, spec, gain, depth, ray_chunk):
 
 def _ray_chunk(ray_chunk, spec) -> int:
     if ray_chunk is None:
-        return execution.policy().score_chunk_for(spec.n_rays)
+        return runtime.policy().score_chunk_for(spec.n_rays)
     if not (isinstance(ray_chunk, int) and ray_chunk >= 1):
         raise ValueError(f"ray_chunk must be an integer >= 1 or None, got {ray_chunk!r}")
     return ray_chunk
@@ -70,19 +70,19 @@ def score_views(model, poses, *, grid: VoxelGrid, spec, gain: str = "first", dep
     chunk_size: views per `lax.map` step (bounds memory; None: the execution policy's
     `view_chunk`). ray_chunk: rays the traversal steps in lockstep (None: the execution policy's
     `score_chunk_for(spec.n_rays)`). Results do not depend on either. Compiled once per
-    signature through `execution.compiled`; with traced arguments (inside jit) it raises
+    signature through `runtime.compiled`; with traced arguments (inside jit) it raises
     TypeError: call `score_views_jit` there.
     """
-    execution.host_only("planning.scoring.score_views", "planning.scoring.score_views_jit",
+    runtime.host_only("planning.scoring.score_views", "planning.scoring.score_views_jit",
                         model, poses)
     if chunk_size is None:
-        chunk_size = execution.policy().view_chunk
+        chunk_size = runtime.policy().view_chunk
     kw = dict(grid=grid, spec=spec, gain=gain, depth=depth, chunk_size=chunk_size,
               ray_chunk=_ray_chunk(ray_chunk, spec))
-    return execution.compiled(score_views_jit, model, poses, **kw)(model, poses, **kw)
+    return runtime.compiled(score_views_jit, model, poses, **kw)(model, poses, **kw)
 
 
-@functools.partial(execution.jit, static_argnames=("grid", "spec", "gain", "depth", "chunk_size",
+@functools.partial(runtime.jit, static_argnames=("grid", "spec", "gain", "depth", "chunk_size",
                                              "ray_chunk"))
 def score_views_jit(model, poses, *, grid: VoxelGrid, spec, gain: str, depth: int,
                     chunk_size: int, ray_chunk: int):
@@ -116,7 +116,7 @@ def score_views_jit(model, poses, *, grid: VoxelGrid, spec, gain: str, depth: in
     return out.reshape((n_chunks * c,) + out.shape[2:])[:n][inverse]
 
 
-@functools.partial(execution.jit, static_argnames=("grid", "spec", "gain", "depth", "ray_chunk"))
+@functools.partial(runtime.jit, static_argnames=("grid", "spec", "gain", "depth", "ray_chunk"))
 def _one_view_jit(model, pose, *, grid, spec, gain, depth, ray_chunk):
     return _view_ids(model, pose, grid=grid, spec=spec, gain=gain, depth=depth,
                      ray_chunk=ray_chunk)
@@ -126,7 +126,7 @@ def score_views_loop(model, poses, *, grid: VoxelGrid, spec, gain: str = "first"
                      depth: int = 1, ray_chunk: int | None = None) -> np.ndarray:
     """Reference / baseline: a Python loop over views, one compiled call per view.
 
-    Same inputs and output as `score_views`, as numpy (compiled through `execution.compiled`
+    Same inputs and output as `score_views`, as numpy (compiled through `runtime.compiled`
     like `score_views`, so the comparison is fair).
     """
     n = poses.pan.shape[0]
@@ -135,12 +135,12 @@ def score_views_loop(model, poses, *, grid: VoxelGrid, spec, gain: str = "first"
     rows = []
     for i in range(n):
         pose = jax.tree_util.tree_map(lambda x, i=i: x[i], poses)
-        rows.append(np.asarray(execution.compiled(_one_view_jit, model, pose, **kw)(
+        rows.append(np.asarray(runtime.compiled(_one_view_jit, model, pose, **kw)(
             model, pose, **kw)))
     return np.stack(rows)
 
 
-@jax.jit
+@runtime.jit
 def position_voxel_ids(view_ids):
     """Each position's distinct voxel ids over its views, and the first view that sees each.
 

@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core import execution
+from skylight_jax.core import runtime
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.terrain import paths
 
@@ -491,7 +491,7 @@ def tour_solver(solver: str = "auto") -> str:
     if solver not in SOLVERS:
         raise ConfigError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
     if solver == "auto":
-        on_host = execution.policy().platform == "cpu"
+        on_host = runtime.policy().platform == "cpu"
         return "fast-tsp" if on_host and fast_tsp_available() else "jax"
     if solver == "fast-tsp" and not fast_tsp_available():
         raise ConfigError("solver='fast-tsp' needs the fast-tsp package (pip install fast-tsp)")

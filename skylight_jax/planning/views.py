@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from skylight_jax.core import runtime
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.planning.candidates import (
     Candidates,
@@ -231,11 +232,11 @@ def _score_all(model, grid, flat_poses, sspec, cfg, p):
 def _greedy_sequence(view_ids, geo: Candidates, rows, grid, cfg):
     """The open-loop greedy records (numpy, greedy order) and the overflow flag."""
     p, v = geo.positions.shape[0], cfg.n_views
-    ids, view_of = position_voxel_ids(view_ids.reshape(p, v, -1))
-    res = greedy_select(ids, view_of, geo.positions, geo.start, geo.center, geo.radius,
-                        cfg.min_gain, cfg.min_distance_m, rows, n_voxels=grid.size,
-                        n_views=v, max_steps=cfg.max_steps,
-                        keepout=cfg.distance == "keepout")
+    ids, view_of = runtime.call(position_voxel_ids, view_ids.reshape(p, v, -1))
+    res = runtime.call(greedy_select, ids, view_of, geo.positions, geo.start, geo.center,
+                       geo.radius, cfg.min_gain, cfg.min_distance_m, rows, n_voxels=grid.size,
+                       n_views=v, max_steps=cfg.max_steps,
+                       keepout=cfg.distance == "keepout")
     res = jax.tree_util.tree_map(np.asarray, res)
     n = int(res.n_steps)
     seq = {"position": res.chosen[:n], "gain": res.gain[:n], "metric": res.metric[:n],

@@ -32,10 +32,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding
-from jax.sharding import PartitionSpec as P
 
-from skylight_jax.core import execution, parallel
+from skylight_jax.core import runtime
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.raycast import embree
 from skylight_jax.raycast.bvh import Bvh, LazyBvh, as_bvh
@@ -397,7 +395,7 @@ def _t_limit(directions, max_range):
     return jnp.where(norm > 0, max_range / jnp.where(norm > 0, norm, 1.0), 0.0)
 
 
-@functools.partial(execution.jit, static_argnames=("chunk_size", "steps_per_iter"))
+@functools.partial(runtime.jit, static_argnames=("chunk_size", "steps_per_iter"))
 def _cast_jit(bvh, origins, directions, max_range, chunk_size, steps_per_iter=8):
     t_limit = _t_limit(directions, max_range)
     return _cast_chunked(bvh, origins, directions, t_limit, chunk_size, steps_per_iter)
@@ -429,7 +427,7 @@ def _embree_hits(scene: EmbreeScene, origins, directions, t_limit) -> RayHits:
     return RayHits(t=t, triangle=jnp.where(hit, prim, -1).astype(jnp.int32), point=point)
 
 
-@jax.jit
+@runtime.jit
 def _cast_embree_jit(scene, origins, directions, max_range):
     return _embree_hits(scene, origins, directions, _t_limit(directions, max_range))
 
@@ -448,10 +446,10 @@ def embree_scene(bvh: Bvh | LazyBvh) -> EmbreeScene:
 # Jittable entry and host entry
 # --------------------------------------------------------------------------------------------
 
-_RAYS = execution.RAYS
+_RAYS = runtime.RAYS
 
 
-@functools.partial(execution.jit, static_argnames=("mesh", "chunk_size", "steps_per_iter"))
+@functools.partial(runtime.jit, static_argnames=("mesh", "chunk_size", "steps_per_iter"))
 def _cast_sharded(bvh, mesh, origins, directions, max_range, chunk_size, steps_per_iter=8):
     """`_cast_jit` with the rays split over the devices of a 1-D mesh (the BVH replicated);
     every device casts its share with the same kernel, so the hits are identical."""
@@ -459,9 +457,8 @@ def _cast_sharded(bvh, mesh, origins, directions, max_range, chunk_size, steps_p
     def per_device(o, d, r, b):
         return _cast_chunked(b, o, d, _t_limit(d, r), chunk_size, steps_per_iter)
 
-    return jax.shard_map(per_device, mesh=mesh, in_specs=(P(_RAYS), P(_RAYS), P(), P()),
-                         out_specs=P(_RAYS), check_vma=False)(origins, directions, max_range,
-                                                              bvh)
+    return runtime.split_map(per_device, mesh, (True, True, False, False))(
+        origins, directions, max_range, bvh)
 
 
 _REPLICA_CACHE: dict = {}
@@ -475,7 +472,7 @@ def _replicated(bvh: Bvh, mesh):
     hit = _REPLICA_CACHE.get(key)
     if hit is not None and hit[0]() is bvh.nodes:
         return hit[1]
-    replica = jax.device_put(bvh, NamedSharding(mesh, P()))
+    replica = runtime.replicate(bvh, mesh)
     if len(_REPLICA_CACHE) >= 4:
         _REPLICA_CACHE.clear()
     _REPLICA_CACHE[key] = (weakref.ref(bvh.nodes), replica)
@@ -517,8 +514,8 @@ def trace(
 
 def default_chunk_size(backend: str | None = None) -> int:
     """Lanes of the kernel's refilled pool per device for a backend (default: JAX's default
-    backend), as the execution policy chooses them (`execution.Policy.ray_lanes`)."""
-    return execution.policy(backend).ray_lanes
+    backend), as the execution policy chooses them (`runtime.Policy.ray_lanes`)."""
+    return runtime.policy(backend).ray_lanes
 
 
 def resolve_backend(backend: str) -> str:
@@ -528,7 +525,7 @@ def resolve_backend(backend: str) -> str:
         raise ConfigError(f"backend must be one of 'jax', 'embree', 'auto', got {backend!r}")
     if backend == "auto":
         # The policy's platform: Embree runs on the host, so only where the program does.
-        on_host = execution.policy().platform == "cpu"
+        on_host = runtime.policy().platform == "cpu"
         return "embree" if on_host and embree_available() else "jax"
     if backend == "embree" and not embree_available():
         raise ConfigError("backend='embree' needs the embreex package (pip install embreex)")
@@ -594,17 +591,17 @@ def cast_rays(
         policy's `ray_lanes`); results do not depend on it. The ray count is padded to a power
         of two (or a multiple of the lanes) so that varying n reuses a few compiled kernels.
     devices: jax backend only: None (every local device of JAX's default backend), an int k
-        (the first k) or a sequence of devices (`execution.mesh`); the rays are split over
+        (the first k) or a sequence of devices (`runtime.mesh`); the rays are split over
         them (the BVH replicated) and the hits gathered on the first. One XLA:CPU device casts
         on one core: with ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
-        (`parallel.use_host_cores`, the CLI's default) a CPU casts on N cores. Results do not
+        (`runtime.use_host_cores`, the CLI's default) a CPU casts on N cores. Results do not
         depend on it.
 
     A ray with a non-finite origin or direction, or a zero direction, is a miss. This entry
     validates on the host and raises TypeError with traced arguments; inside `jit` / `vmap`
     call `trace` instead. Returns `RayHits` of jax arrays.
     """
-    execution.host_only("raycast.caster.cast_rays", "raycast.caster.trace", bvh, origins,
+    runtime.host_only("raycast.caster.cast_rays", "raycast.caster.trace", bvh, origins,
                         directions, max_range,
                         why=" (it checks its inputs and picks backend and devices)")
     if not isinstance(bvh, Bvh | LazyBvh):
@@ -630,7 +627,7 @@ def cast_rays(
         )
     if backend == "embree":
         o, d = _pad_rays(origins, directions, _bucket(n, _EMBREE_BLOCK))
-        hits = _cast_embree_jit(embree_scene(bvh), o, d, jnp.float32(value))
+        hits = runtime.call(_cast_embree_jit, embree_scene(bvh), o, d, jnp.float32(value))
     else:
         hits = _cast_jax(as_bvh(bvh), origins, directions, value, chunk_size, devices)
     if hits.t.shape[0] != n:
@@ -640,19 +637,19 @@ def cast_rays(
 
 def _cast_jax(bvh, origins, directions, value, chunk_size, devices) -> RayHits:
     """The JAX kernel on one device or split over a mesh; hits padded to the bucketed count.
-    Sizes, mesh and compilation come from the execution policy (`execution`)."""
-    mesh = execution.mesh(devices, _RAYS)
+    Sizes, mesh and compilation come from the execution policy (`runtime`)."""
+    mesh = runtime.mesh(devices, _RAYS)
     n_dev = 1 if mesh is None else mesh.devices.size
-    chunk = chunk_size or execution.policy().ray_lanes
+    chunk = chunk_size or runtime.policy().ray_lanes
     per_pad = _bucket(-(-len(origins) // n_dev), chunk)
     o, d = _pad_rays(origins, directions, per_pad * n_dev)
     lanes = min(chunk, per_pad)
     if mesh is None:
         args = (bvh, o, d, jnp.float32(value))
-        return execution.compiled(_cast_jit, *args, chunk_size=lanes)(*args, chunk_size=lanes)
+        return runtime.compiled(_cast_jit, *args, chunk_size=lanes)(*args, chunk_size=lanes)
 
     # Place the rays on the mesh (they may be committed to one device).
-    o, d = (jax.device_put(x, NamedSharding(mesh, P(_RAYS))) for x in (o, d))
+    o, d = runtime.deal((o, d), mesh)
     args = (_replicated(bvh, mesh), mesh, o, d, jnp.float32(value))
-    hits = execution.compiled(_cast_sharded, *args, chunk_size=lanes)(*args, chunk_size=lanes)
-    return parallel.gather_to_first(mesh, hits)
+    hits = runtime.compiled(_cast_sharded, *args, chunk_size=lanes)(*args, chunk_size=lanes)
+    return runtime.gather_to_first(mesh, hits)

@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core import execution
+from skylight_jax.core import runtime
 from skylight_jax.raycast.bvh import Bvh, LazyBvh, bvh_triangles
 
 __all__ = ["EmbreeScene", "embree_available", "scene", "first_hits", "host_first_hits"]
@@ -174,11 +174,11 @@ def _run_threaded(es, o, d, dists):
     """Embree's first hits of (n, 3) rays: (primID (n,) int32, tfar (n,) float32).
 
     Embree releases the GIL while it traces, so the rays are split into contiguous blocks
-    over `execution.Policy.host_threads` threads (the CPUs this process may use: 2.1x on the
+    over `runtime.Policy.host_threads` threads (the CPUs this process may use: 2.1x on the
     project's 2-core CPU, docs/BENCHMARKS.md); calls under `host_thread_min_rays` rays per
     thread stay on the calling thread. The hits do not depend on the split."""
 
-    pol = execution.policy("cpu", n_devices=1)  # host threads do not depend on devices
+    pol = runtime.policy("cpu", n_devices=1)  # host threads do not depend on devices
     n = len(o)
     k = int(max(1, min(pol.host_threads, n // max(pol.host_thread_min_rays, 1))))
     prim, tfar = np.empty(n, np.int32), np.empty(n, np.float32)

@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
+from skylight_jax.core import runtime
 from skylight_jax.core.checks import choice, number
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.raycast import caster
@@ -204,7 +205,7 @@ def value_noise(points, wavelength, seed):
     return 2.0 * out - 1.0
 
 
-@jax.jit
+@runtime.jit
 def _octaves(points, wavelengths, amps, seeds):
     """Sum of value-noise octaves, normalised by the amplitudes: (n, 3) -> (n,) in [-1, 1]."""
     total = jnp.zeros(points.shape[:-1], jnp.float32)
@@ -229,9 +230,9 @@ def surface_albedo(scene, cfg: AlbedoConfig | None = None) -> np.ndarray:
     if cfg.octaves:
         wl = cfg.wavelength_m / 2.0 ** np.arange(cfg.octaves)
         amps = cfg.persistence ** np.arange(cfg.octaves)
-        n = np.asarray(_octaves(jnp.asarray(v, jnp.float32), jnp.asarray(wl, jnp.float32),
-                                jnp.asarray(amps, jnp.float32),
-                                jnp.asarray(_seeds(seed, 1, cfg.octaves), jnp.uint32)))
+        n = np.asarray(runtime.call(_octaves, jnp.asarray(v, jnp.float32),
+                                    jnp.asarray(wl, jnp.float32), jnp.asarray(amps, jnp.float32),
+                                    jnp.asarray(_seeds(seed, 1, cfg.octaves), jnp.uint32)))
     else:
         n = np.zeros(len(v))
     boost = np.zeros(len(v))
@@ -364,7 +365,7 @@ def _detail(points, t, pixel_angle, wavelengths, amps, seeds):
     return total / jnp.maximum(norm, 1e-12)
 
 
-@functools.partial(jax.jit, static_argnames=("photometry",))
+@functools.partial(runtime.jit, static_argnames=("photometry",))
 def _shade(surface: Surface, directions, t, tri, points, sun, pixel_angle, *, photometry):
     """Radiance factor before shadows, and the shadow rays (origins, directions)."""
     hit = tri >= 0
@@ -462,8 +463,8 @@ def render_frames(bvh: Bvh, surface: Surface, poses: sensors.Pose, cfg: CameraCo
         d = jax.vmap(lambda p: sensors.ray_directions(p, spec))(sub).reshape(-1, 3)
         o = jnp.repeat(jnp.asarray(pos[sl]), spec.n_rays, axis=0)
         hits = caster.cast_rays(bvh, o, d, backend=backend)
-        r, so, sd = _shade(surface, d, hits.t, hits.triangle, hits.point, sun, pixel_angle,
-                           photometry=cfg.photometry)
+        r, so, sd = runtime.call(_shade, surface, d, hits.t, hits.triangle, hits.point, sun,
+                                 pixel_angle, photometry=cfg.photometry)
         shadow = caster.cast_rays(bvh, so, sd, backend=backend)
         r = jnp.where(shadow.triangle < 0, r, 0.0)
         k = sl.stop - sl.start

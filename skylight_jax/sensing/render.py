@@ -9,10 +9,10 @@ from north) and an elevation, the package's one convention.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
+from skylight_jax.core import runtime
 from skylight_jax.raycast import caster
 from skylight_jax.raycast.bvh import Bvh, LazyBvh
 from skylight_jax.sensing import sensors
@@ -20,7 +20,7 @@ from skylight_jax.sensing import sensors
 __all__ = ["render"]
 
 
-@jax.jit
+@runtime.jit
 def _shade(normals, directions, hits_t, triangle, points, sun):
     """Lambert term and shadow-ray origins for the primary hits (n,)."""
     hit = triangle >= 0
@@ -84,7 +84,8 @@ def render(
     d = sensors.ray_directions(pose, spec)
     o = jnp.broadcast_to(jnp.asarray(pose.position, jnp.float32), d.shape)
     hits = caster.cast_rays(bvh, o, d, backend=backend)
-    lambert, s_origins, s_dirs = _shade(normals, d, hits.t, hits.triangle, hits.point, sun)
+    lambert, s_origins, s_dirs = runtime.call(_shade, normals, d, hits.t, hits.triangle,
+                                              hits.point, sun)
     shadow = caster.cast_rays(bvh, s_origins, s_dirs, backend=backend)
     lit = (lambert > 0) & (shadow.triangle < 0)
     hit = hits.triangle >= 0

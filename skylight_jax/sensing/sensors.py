@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from skylight_jax.core import runtime
 from skylight_jax.core.checks import NOISE_BOUNDS, number
 from skylight_jax.raycast import caster
 from skylight_jax.sensing import noise
@@ -286,14 +287,14 @@ def make_scanner(spec: LidarSpec, *, chunk_size: int | None = None):
     return scan_fn
 
 
-@functools.partial(jax.jit, static_argnames=("spec",))
+@functools.partial(runtime.jit, static_argnames=("spec",))
 def _finish_many(spec, origins, directions, t, keys):
     if keys is None:
         return jax.vmap(lambda o, d, tt: _finish(spec, o, d, tt, None))(origins, directions, t)
     return jax.vmap(lambda o, d, tt, k: _finish(spec, o, d, tt, k))(origins, directions, t, keys)
 
 
-_directions_jit = jax.jit(ray_directions, static_argnames=("spec",))
+_directions_jit = runtime.jit(ray_directions, static_argnames=("spec",))
 
 
 def _check_pose(pose, where: str, batched: bool) -> None:
@@ -312,12 +313,12 @@ def _scan_frames(bvh, flat: Pose, spec: LidarSpec, keys, backend: str) -> Scan:
     """Frames for m poses (leading axis m), keys (m, ...) or None; one chunked cast."""
     m = flat.position.shape[0]
     n = spec.n_rays
-    d = _directions_jit(flat, spec)  # (m, n, 3)
+    d = runtime.call(_directions_jit, flat, spec)  # (m, n, 3)
     o = jnp.broadcast_to(flat.position[:, None, :], (m, n, 3))
     # All frames' rays in one call, with the policy's lanes (on an accelerator one big pool).
     hits = caster.cast_rays(bvh, o.reshape(-1, 3), d.reshape(-1, 3), spec.max_range,
                              backend=backend)
-    return _finish_many(spec, flat.position, d, hits.t.reshape(m, n), keys)
+    return runtime.call(_finish_many, spec, flat.position, d, hits.t.reshape(m, n), keys)
 
 
 def scan(bvh, pose: Pose, spec: LidarSpec, key=None, *, backend: str = "auto") -> Scan:

@@ -6,7 +6,7 @@ sharded batch.
   array shapes and so recompiles); it lives with the command line, which owns run directories.
 - `sensitivity` (this module) evaluates many members of a shape-preserving family (LIDAR
   noise, dropout, pointing offsets, seeds) as one `jax.vmap` batch inside one jitted call,
-  sharded over every device (`skylight_jax.core.parallel`).
+  sharded over every device (`skylight_jax.core.runtime`).
 - `lander_design_member_fn` (this module) scans and carves one lander design's flyover; the
   trade study (`skylight_jax.studies.trade`) runs designs of one frame count as such a batch.
 """
@@ -19,9 +19,8 @@ import dataclasses as dc
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import PartitionSpec as P
 
-from skylight_jax.core import execution, parallel
+from skylight_jax.core import runtime
 from skylight_jax.core.checks import NOISE_BOUNDS, SEED_MAX
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment import scenarios
@@ -212,7 +211,7 @@ def lander_design_member_fn(grid, spec, *, ray_lanes: int | None = None,
     """
 
     lanes = caster.default_chunk_size() if ray_lanes is None else int(ray_lanes)
-    chunk = execution.policy().carve_chunk if carve_chunk is None else int(carve_chunk)
+    chunk = runtime.policy().carve_chunk if carve_chunk is None else int(carve_chunk)
     key = ("design", grid, spec, lanes, chunk)
     if key in _MEMBER_FNS:
         return _MEMBER_FNS[key]
@@ -262,9 +261,7 @@ def batch_fn(f, n_static: int = 6, members_per_step: int = 8, mesh=None):
             return jax.lax.map(lambda p: f(p, *static), params, batch_size=members_per_step)
 
         if mesh is not None:
-            axis = mesh.axis_names[0]
-            batch = jax.shard_map(batch, mesh=mesh, in_specs=(P(axis),) + (P(),) * n_static,
-                                  out_specs=P(axis), check_vma=False)
+            batch = runtime.split_map(batch, mesh, (True,) + (False,) * n_static)
         _BATCH_FNS[key] = batch
     return _BATCH_FNS[key]
 
@@ -355,7 +352,7 @@ def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=Tr
 
     results: `experiment.run` output (its scene, BVH, truth and the lander, naive-rover and
     informed-rover poses are reused; nothing is re-planned). params: `batch_params(...)`.
-    sharded: shard the batch over every device (`parallel.sharded_map`); False runs it on one.
+    sharded: shard the batch over every device (`runtime.sharded_map`); False runs it on one.
     max_frames: see `sensitivity_inputs`.
     shared_cast: when no member moves the sensors (every `POSE_PARAMS` column is zero), cast
       the run's frames once and let members only perturb and bin the returns; False forces
@@ -377,15 +374,15 @@ def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=Tr
     f, static = member_and_inputs(results, params, max_frames=max_frames,
                                   shared_cast=shared_cast, backend=backend)
     if sharded:
-        mesh = parallel.batch_mesh() if mesh is None else mesh
+        mesh = runtime.batch_mesh() if mesh is None else mesh
         # Members that call Embree on the host are split over the devices explicitly.
         host_calls = isinstance(static[0], EmbreeScene)
         batch = batch_fn(f, len(static), mesh=mesh if host_calls else None)
-        counts = parallel.sharded_map(batch, params, mesh=mesh, static=static)
+        counts = runtime.sharded_map(batch, params, mesh=mesh, static=static)
     else:
         batch = batch_fn(f, len(static))
 
-        counts = parallel._jitted(batch)(jax.tree_util.tree_map(np.asarray, params), *static)
+        counts = runtime.run_batch(batch, jax.tree_util.tree_map(np.asarray, params), *static)
         counts = jax.tree_util.tree_map(np.asarray, counts)
     n_truth = int(np.asarray(results.artifacts["truth"]).sum())
     out = {}

@@ -19,7 +19,7 @@ import time
 import jax
 import numpy as np
 
-from skylight_jax.core import config, files, parallel
+from skylight_jax.core import config, files, runtime
 from skylight_jax.core.errors import ConfigError, OutputExistsError
 from skylight_jax.experiment import outputs, plots, presets, resources, runner
 from skylight_jax.studies import sensitivity
@@ -107,7 +107,7 @@ def outer_sweep(grid: dict[str, list], out, *, preset: str = "quick", config_fil
       this program did not write is refused. Everything is checked before any run starts.
     Under `jax.distributed` (every process calls this with the same arguments, `out` on a
     shared filesystem) process i runs the points j with j % n == i, and process 0 writes
-    sweep.json, table.md and the figure (`parallel.process_share`, `parallel.barrier`).
+    sweep.json, table.md and the figure (`runtime.process_share`, `runtime.barrier`).
     """
     if not grid:
         raise ConfigError("a sweep needs at least one --param")
@@ -133,27 +133,27 @@ def outer_sweep(grid: dict[str, list], out, *, preset: str = "quick", config_fil
     # Under jax.distributed: every process checks the directory before process 0 opens it
     # (a half-written marker reads as a foreign directory), every process runs points
     # i % n == its index into it, and process 0 writes the table once all of them exist.
-    parallel.barrier("sweep:checked")
-    if parallel.is_first_process():
+    runtime.barrier("sweep:checked")
+    if runtime.is_first_process():
         path, _ = files.open_dir(out, kind="sweep")
         files.write_json(path / "sweep.json", {
             "grid": grid, "preset": preset, "config_files": [str(f) for f in config_files],
             "sets": list(sets), "base": config.to_dict(base),
             "points": dict(zip(names, points, strict=True))})
-    parallel.barrier("sweep:opened")
-    for i in parallel.process_share(len(points)):
+    runtime.barrier("sweep:opened")
+    for i in runtime.process_share(len(points)):
         if not resume[i]:
             with files.staged_dir(path / "points" / names[i], overwrite=True, kind="run") as stage:
                 outputs.write_run(runner.run(cfgs[i], progress=progress), stage=stage)
-    parallel.barrier("sweep:points")
+    runtime.barrier("sweep:points")
     rows = [(assign, files.read_json(path / "points" / name / "results.json"),
              "resumed" if reuse else "ran")
             for assign, name, reuse in zip(points, names, resume, strict=True)]
     table = sweep_table(rows)
-    if parallel.is_first_process():
+    if runtime.is_first_process():
         files.write_atomic(path / "table.md", table + "\n")
         _sweep_figure(rows, list(grid)[0], path / "figures" / "sweep.png")
-    parallel.barrier("sweep:written")
+    runtime.barrier("sweep:written")
     return table
 
 

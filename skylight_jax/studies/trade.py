@@ -15,7 +15,7 @@ descent rate scaled with the speed (same approach path) unless ``keep_glide_slop
 plus the preset's own lander ("preset"). The delta-v is `trajectories.lander_delta_v`.
 Designs whose flyovers have the same frame count, after padding to a multiple of
 ``frame_bucket`` frames (padding frames add no rays), run as one vmapped batch sharded over
-the devices (`sensitivity.lander_design_member_fn`, `parallel.sharded_map`); the frame counts form
+the devices (`sensitivity.lander_design_member_fn`, `runtime.sharded_map`); the frame counts form
 an outer loop. The rover part is a host loop over designs: `views.plan_rover_views` is a
 host-driven greedy. A rover budget cuts the open-loop plan where its driven distance would
 exceed the budget (the plan's coverage-vs-path curve read at the budget,
@@ -24,8 +24,8 @@ exceed the budget (the plan's coverage-vs-path curve read at the budget,
 Output directory (resumable, `files.open_dir`): ``trade.json`` (the settings), one
 ``designs/<name>.json`` per design (written atomically; a rerun reuses designs whose stored
 settings match), then ``table.md``, ``table.csv`` and ``figures/pareto.png``. Under
-`jax.distributed` each process runs designs i % n == its index (`parallel.process_share`)
-and process 0 writes the aggregate after every design exists (`parallel.barrier`).
+`jax.distributed` each process runs designs i % n == its index (`runtime.process_share`)
+and process 0 writes the aggregate after every design exists (`runtime.barrier`).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core import files, parallel
+from skylight_jax.core import files, runtime
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment import evaluation, plots, presets, resources, runner, scenarios
 from skylight_jax.experiment.presets import TradeConfig
@@ -164,7 +164,7 @@ def run_designs_batched(scene, bvh, grid, truth, landers, spec, *, backend="auto
 
     landers: list of `LanderConfig`. spec: the lander lidar. backend: 'jax',
     'embree' or 'auto' (`raycast.resolve_backend`). mesh: the batch's device mesh (default
-    this process's devices, `parallel.local_mesh`). sharded False: one device.
+    this process's devices, `runtime.local_mesh`). sharded False: one device.
     key: required for a noisy spec: every design scans as `scenarios.run_lander_only` does
     with this key (the run's lander key, `scenarios.stage_keys`).
     Returns (missions, models (d, nx, ny, nz) uint8, covered (d,), occupied (d,), batches:
@@ -185,7 +185,7 @@ def run_designs_batched(scene, bvh, grid, truth, landers, spec, *, backend="auto
     covered = np.zeros(len(landers), np.int64)
     occupied = np.zeros(len(landers), np.int64)
     batches = []
-    mesh = parallel.local_mesh() if mesh is None else mesh
+    mesh = runtime.local_mesh() if mesh is None else mesh
     host_calls = isinstance(target, EmbreeScene)
     for frames, (idx, members) in _padded_members(flights, bucket,
                                                   key if spec.noisy else None).items():
@@ -194,10 +194,10 @@ def run_designs_batched(scene, bvh, grid, truth, landers, spec, *, backend="auto
             # One design at a time per device: its carving walk already fills a CPU core.
             batch = sensitivity.batch_fn(f, len(static), members_per_step=1,
                                     mesh=mesh if host_calls else None)
-            out = parallel.sharded_map(batch, members, mesh=mesh, static=static)
+            out = runtime.sharded_map(batch, members, mesh=mesh, static=static)
         else:
             batch = sensitivity.batch_fn(f, len(static), members_per_step=1)
-            out = jax.tree_util.tree_map(np.asarray, parallel._jitted(batch)(members, *static))
+            out = jax.tree_util.tree_map(np.asarray, runtime.run_batch(batch, members, *static))
         if np.any(out["overflow"]):
             raise RuntimeError("lander design batch: a carving ray overflowed its step budget")
         models[idx] = out["model"]
@@ -351,32 +351,32 @@ def run_trade(cfg, trade: TradeConfig, out, *, progress: bool = True,
             raise ConfigError(f"trade design {name!r} in {str(out)!r} was run with other "
                               "settings; pass --overwrite to rerun, or choose a new --out")
         reuse.append(True)
-    parallel.barrier("trade:checked")  # every process has read the directory before writes
-    if parallel.is_first_process():
+    runtime.barrier("trade:checked")  # every process has read the directory before writes
+    if runtime.is_first_process():
         path, _ = files.open_dir(out, kind="trade")
         files.write_json(path / "trade.json", {"trade": trade.to_dict(),
                                             "designs": [n for n, _ in named]})
-    parallel.barrier("trade:opened")
+    runtime.barrier("trade:opened")
     t0 = time.perf_counter()
-    mine = [i for i in parallel.process_share(len(named)) if not reuse[i]]
+    mine = [i for i in runtime.process_share(len(named)) if not reuse[i]]
     meta = {}
     if mine:
         meta = _compute(cfg, trade, mine, named, progress, lambda i, rec: files.write_json(
             ddir / f"{named[i][0]}.json", {"key": keys[i], **rec}))
     wall = time.perf_counter() - t0
-    parallel.barrier("trade:designs")
+    runtime.barrier("trade:designs")
     records = [files.read_json(ddir / f"{name}.json") for name, _ in named]
     rows = [dict(r, **b) for r in records for b in budget_rows(
         r["curve"]["length_m"], r["curve"]["coverage"], trade.budgets_m)]
     summary = _summary(records, rows)
     table = trade_table(rows, summary)
-    if parallel.is_first_process():
+    if runtime.is_first_process():
         files.write_atomic(path / "table.md", table + "\n")
         files.write_atomic(path / "table.csv", trade_csv(rows))
         files.write_json(path / "summary.json", {**summary, "wall_s": wall, "run": meta,
                                               "resumed": int(sum(reuse))})
         pareto_figure(rows, summary, path / "figures" / "pareto.png")
-    parallel.barrier("trade:written")
+    runtime.barrier("trade:written")
     return {"table": table, "rows": rows, "summary": summary, "wall_s": wall}
 
 

@@ -37,6 +37,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from skylight_jax.core import runtime
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.terrain import geodesic, hazards, illumination
 
@@ -77,7 +78,7 @@ def model_map(model, grid, frame, cfg, *, keepout_center, keepout_radius):
     heights quantized to the voxel (`hazards.hazard_map`)."""
 
     base = hazards.MapFrame.from_grid(grid)
-    height, known = (np.asarray(a) for a in hazards.surface_from_model(model, grid))
+    height, known = (np.asarray(a) for a in runtime.call(hazards.surface_from_model, model, grid))
     oi = int(round((base.x0 - frame.x0) / frame.cell))
     oj = int(round((base.y0 - frame.y0) / frame.cell))
     h = np.full(frame.shape, np.nan, np.float32)

@@ -40,7 +40,7 @@ Measured (docs/BENCHMARKS.md, experiments/bench_paths.py): on the 251 x 200 miss
 ~0.3 s on a 2-core CPU, where scipy's Dijkstra on the same graph takes ~5 ms. So the host
 wrappers take a ``backend``: "jax" (this kernel; jittable, vmappable, device-resident) or
 "scipy" (Dijkstra on `to_csgraph`'s graph, identical distances to float rounding); the
-pipeline passes None, which is the execution policy's choice (`execution.Policy.geodesic`:
+pipeline passes None, which is the execution policy's choice (`runtime.Policy.geodesic`:
 scipy on the CPU, the kernel on accelerators).
 
 Host (numpy) helpers: `next_step`, `extract_path` (descend the field), `path_cost`,
@@ -57,7 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from skylight_jax.core import checks, execution
+from skylight_jax.core import checks, runtime
 from skylight_jax.core.errors import ConfigError
 
 __all__ = [
@@ -212,7 +212,7 @@ def _solve(cost, init, cell, connectivity: int):
     return d, it
 
 
-@functools.partial(jax.jit, static_argnames=("connectivity",))
+@functools.partial(runtime.jit, static_argnames=("connectivity",))
 def distance_field_jit(cost, init, *, cell, connectivity: int):
     """Geodesic distance from sources over the cost map's graph (see the module doc).
 
@@ -298,9 +298,9 @@ def _init_from(sources, cost: np.ndarray) -> np.ndarray:
 def _check_backend(backend) -> str:
 
     if backend is None:
-        return execution.policy().geodesic
-    if backend not in execution.GEODESIC_BACKENDS:
-        raise ConfigError(f"backend must be one of {execution.GEODESIC_BACKENDS} or None (the "
+        return runtime.policy().geodesic
+    if backend not in runtime.GEODESIC_BACKENDS:
+        raise ConfigError(f"backend must be one of {runtime.GEODESIC_BACKENDS} or None (the "
                           f"execution policy's), got {backend!r}")
     return backend
 
@@ -315,7 +315,7 @@ def distance_field(cost, sources, *, cell: float, connectivity: int = 16,
     cell: cell size, metres; connectivity: 8 or 16.
     backend: "jax" (`distance_field_jit`, a jax.Array), "scipy" (Dijkstra on `to_csgraph`'s
         graph, the same graph: a numpy array; initial distances other than 0 / inf need
-        "jax"), or None: the execution policy's choice (`execution.Policy.geodesic`).
+        "jax"), or None: the execution policy's choice (`runtime.Policy.geodesic`).
     limit: metres or None; distances above it are returned as +inf (Dijkstra stops its search
         there, which makes short legs on a big map cheap; the JAX field is masked to match).
     Returns (nx, ny) float32 distance, metres, +inf where unreachable or impassable.
@@ -337,7 +337,7 @@ def distance_field(cost, sources, *, cell: float, connectivity: int = 16,
         d = _dijkstra(c, np.flatnonzero(zero), cell, connectivity,
                       limit=np.inf if limit is None else limit).min(axis=0)
         return d.reshape(c.shape).astype(np.float32)
-    d = distance_field_jit(c, init, cell=cell, connectivity=connectivity)
+    d = runtime.call(distance_field_jit, c, init, cell=cell, connectivity=connectivity)
     return d if limit is None else jnp.where(d <= limit, d, jnp.inf)
 
 
@@ -345,10 +345,10 @@ def default_batch() -> int:
     """Fields computed together by `distance_matrix` on the current backend (the execution
     policy's `geodesic_batch`)."""
 
-    return execution.policy().geodesic_batch
+    return runtime.policy().geodesic_batch
 
 
-@functools.partial(jax.jit, static_argnames=("connectivity",))
+@functools.partial(runtime.jit, static_argnames=("connectivity",))
 def _rows(cost, src, cells, cell, connectivity: int):
     """(b, n) distances from each src cell (b, 2) to every cell of cells (n, 2)."""
     def one(s):
@@ -397,7 +397,8 @@ def distance_matrix(cost, cells, *, cell: float, connectivity: int = 16,
         src = a[s:s + b]
         if src.shape[0] < b:
             src = np.concatenate([src, np.repeat(src[-1:], b - src.shape[0], 0)])
-        rows.append(_rows(cost_j, jnp.asarray(src, jnp.int32), cells_j, cell, connectivity))
+        rows.append(runtime.call(_rows, cost_j, jnp.asarray(src, jnp.int32), cells_j, cell,
+                                 connectivity))
     d = np.concatenate([np.asarray(r) for r in rows])[:n]
     d = np.minimum(d, d.T)
     np.fill_diagonal(d, 0.0)

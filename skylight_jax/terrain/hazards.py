@@ -110,9 +110,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from skylight_jax.core import runtime
 from skylight_jax.core.checks import DerivedDefaults, choice, number, range_text
 from skylight_jax.core.errors import ConfigError
-from skylight_jax.core.execution import host_only
 from skylight_jax.voxels import traversal
 
 __all__ = [
@@ -356,7 +356,7 @@ class HazardMap(NamedTuple):
 # ----------------------------------------------------------------------------- surfaces
 
 
-@functools.partial(jax.jit, static_argnames=("grid",))
+@functools.partial(runtime.jit, static_argnames=("grid",))
 def surface_from_model(model, grid):
     """The top surface of a voxel model (jitted; vmap it over a batch of models).
 
@@ -502,7 +502,7 @@ def _footprint_extremes(z, known, gx, gy, f: int):
     return jax.lax.fori_loop(0, w * w, visit, (up, down, up, down), unroll=_UNROLL_OFFSETS)
 
 
-@functools.partial(jax.jit, static_argnames=("frame", "fit_k", "foot_k", "unknown_impassable"))
+@functools.partial(runtime.jit, static_argnames=("frame", "fit_k", "foot_k", "unknown_impassable"))
 def hazard_map_jit(height, known, max_slope_deg, max_step_m, unknown_cost, quantization_m,
                    keepout_center, keepout_radius, *, frame: MapFrame, fit_k: int,
                    foot_k: int, unknown_impassable: bool) -> HazardMap:
@@ -631,7 +631,7 @@ def hazard_map(height, known, frame: MapFrame, cfg: TerrainConfig, *, keepout_ce
     Returns a HazardMap. Raises ConfigError on bad input or when no cell is passable.
     """
     name = "hazard_map"
-    host_only(name, "hazard_map_jit", height, known, keepout_center, keepout_radius,
+    runtime.host_only(name, "hazard_map_jit", height, known, keepout_center, keepout_radius,
               quantization_m)
     cfg = _check_terrain(cfg)
     if not isinstance(frame, MapFrame):
@@ -654,11 +654,12 @@ def hazard_map(height, known, frame: MapFrame, cfg: TerrainConfig, *, keepout_ce
     q = number(name, "quantization_m", quantization_m, 0.0, unit="metres")
     check_footprint(cfg, frame.nx, frame.ny, frame.cell)
     fit_k, foot_k = window_cells(cfg, frame.cell)
-    hm = hazard_map_jit(height.astype(np.float32), known, np.float32(cfg.max_slope_deg),
-                        np.float32(cfg.max_step_m), np.float32(cfg.unknown_cost),
-                        np.float32(q), center.astype(np.float32), np.float32(radius),
-                        frame=frame, fit_k=fit_k, foot_k=foot_k,
-                        unknown_impassable=cfg.unknown == "impassable")
+    hm = runtime.call(hazard_map_jit, height.astype(np.float32), known,
+                      np.float32(cfg.max_slope_deg),
+                      np.float32(cfg.max_step_m), np.float32(cfg.unknown_cost),
+                      np.float32(q), center.astype(np.float32), np.float32(radius),
+                      frame=frame, fit_k=fit_k, foot_k=foot_k,
+                      unknown_impassable=cfg.unknown == "impassable")
     return _check_passable(name, hm)
 
 
@@ -668,11 +669,11 @@ def model_hazard_map(model, grid, cfg: TerrainConfig, *, keepout_center,
 
     model: (nx, ny, nz) uint8 states or bool occupancy on `grid` (a VoxelGrid).
     """
-    host_only("model_hazard_map", "surface_from_model and hazard_map_jit", model)
+    runtime.host_only("model_hazard_map", "surface_from_model and hazard_map_jit", model)
     if tuple(np.shape(model)) != tuple(grid.shape):
         raise ConfigError(f"model_hazard_map: model must have the grid's shape "
                           f"{tuple(grid.shape)}, got {tuple(np.shape(model))}")
-    height, known = surface_from_model(jnp.asarray(model), grid)
+    height, known = runtime.call(surface_from_model, jnp.asarray(model), grid)
     return hazard_map(height, known, MapFrame.from_grid(grid), cfg,
                       keepout_center=keepout_center, keepout_radius=keepout_radius,
                       quantization_m=grid.voxel_size)

@@ -88,7 +88,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core import execution
+from skylight_jax.core import runtime
 from skylight_jax.core.checks import choice, number
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.raycast import caster
@@ -395,7 +395,7 @@ def _model_origins(states, grid: VoxelGrid, points, offset):
     return points.at[:, 2].set(z)
 
 
-@functools.partial(execution.jit, static_argnames=("grid", "unseen", "chunk_size", "max_steps"))
+@functools.partial(runtime.jit, static_argnames=("grid", "unseen", "chunk_size", "max_steps"))
 def shadow_map_jit(model, grid: VoxelGrid, points, suns, offset, *, unseen: str = "unknown",
                    chunk_size: int, max_steps: int | None = None):
     """Jittable model shadow map (no input checks): returns (shadow, overflow).
@@ -408,7 +408,7 @@ def shadow_map_jit(model, grid: VoxelGrid, points, suns, offset, *, unseen: str 
         the ray's start above the model's surface (the top face of the column's highest
         OCCUPIED voxel, module doc); pass the truth points' offset.
     unseen: static policy, one of UNSEEN_POLICIES. chunk_size: static int >= 1, rays in
-        lockstep (`execution.policy().carve_chunk`). max_steps: static budget (default:
+        lockstep (`runtime.policy().carve_chunk`). max_steps: static budget (default:
         cannot overflow).
     Returns shadow (m, n) int8 (LIT 1, SHADOW 0, UNKNOWN -1; UNKNOWN only with "unknown") and
     overflow (m, n) bool. All m * n rays go through ONE `traversal.traverse_batch` call (rays are
@@ -446,7 +446,7 @@ def model_shadow_map(model, grid: VoxelGrid, points, suns, *, offset: float,
     execution policy's `carve_chunk`). Host wrapper: ConfigError on bad input, TypeError with
     traced arguments (call `shadow_map_jit` there).
     """
-    execution.host_only("terrain.illumination.model_shadow_map",
+    runtime.host_only("terrain.illumination.model_shadow_map",
                         "terrain.illumination.shadow_map_jit", model, points, suns, offset)
     name = "model_shadow_map"
     if not isinstance(grid, VoxelGrid):
@@ -462,11 +462,11 @@ def model_shadow_map(model, grid: VoxelGrid, points, suns, *, offset: float,
     off = number(name, "offset", offset, 0.0, unit="metres")
     s = _check_suns(name, suns)
     p = _check_points(name, points)
-    chunk = (execution.policy().carve_chunk if chunk_size is None
+    chunk = (runtime.policy().carve_chunk if chunk_size is None
              else number(name, "chunk_size", chunk_size, 1, integer=True))
     args = (model, grid, p, s, np.float32(off))
     kw = dict(unseen=unseen, chunk_size=int(chunk))
-    out, overflow = execution.compiled(shadow_map_jit, *args, **kw)(*args, **kw)
+    out, overflow = runtime.compiled(shadow_map_jit, *args, **kw)(*args, **kw)
     if bool(np.any(overflow)):  # the default budget cannot overflow: a bug if it does
         raise RuntimeError("model_shadow_map: a ray overflowed the default step budget")
     return np.asarray(out)

@@ -79,7 +79,7 @@ static arguments; they never look at the machine and behave the same inside and 
 `false_occupied_counts`, `traverse_batch`). The host wrappers (`carve`, `merge`,
 `visible_unseen`, `occupancy`, `coverage`, `precision`, `false_occupied_rate`) validate
 concrete inputs (NaN, shapes) and raise ValueError before any JAX work, take their chunk sizes
-and device mesh from `execution`, and return host values; called with traced arguments they
+and device mesh from `runtime`, and return host values; called with traced arguments they
 raise TypeError (call the kernel there).
 """
 
@@ -92,10 +92,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding
-from jax.sharding import PartitionSpec as P
 
-from skylight_jax.core import execution
+from skylight_jax.core import runtime
 from skylight_jax.voxels.grid import VoxelGrid
 
 __all__ = [
@@ -166,7 +164,7 @@ def default_max_steps(grid: VoxelGrid) -> int:
 
 def _host_only(where: str, kernel: str, *xs) -> None:
     """Raises TypeError when a host wrapper gets traced arguments (inside jit / vmap)."""
-    execution.host_only(f"voxels.traversal.{where}", f"voxels.traversal.{kernel}", *xs,
+    runtime.host_only(f"voxels.traversal.{where}", f"voxels.traversal.{kernel}", *xs,
                         why=" (it checks its inputs and returns host values)")
 
 
@@ -517,7 +515,7 @@ def traverse_batch(
     origins, directions: (n, 3) float, metres; t_max: () or (n,) float.
     carry0: the initial carry of every ray (the same pytree for all).
     chunk_size: static int >= 1, rays stepped in lockstep per chunk (the execution policy's
-        sizes: `execution.policy().carve_chunk` / `score_chunk_for`).
+        sizes: `runtime.policy().carve_chunk` / `score_chunk_for`).
     Rays are sorted by length before chunking (chunks then finish together) and the results
     put back in input order, so results do not depend on chunk_size.
 
@@ -625,7 +623,7 @@ def _point_ids(grid: VoxelGrid, points, valid):
     return jnp.where(ok, grid.flat(ijk), grid.size)
 
 
-@functools.partial(jax.jit, static_argnames=("grid",))
+@functools.partial(runtime.jit, static_argnames=("grid",))
 def occupancy_jit(grid: VoxelGrid, points, valid=None):
     """Jittable `occupancy` (no input checks): (nx, ny, nz) uint8, OCCUPIED or UNSEEN.
 
@@ -657,7 +655,7 @@ def occupancy(grid: VoxelGrid, points, valid=None):
     points = _check_points("points", points)
     valid = np.ones(points.shape[0], bool) if valid is None else _check_valid(valid,
                                                                               points.shape[0])
-    return occupancy_jit(grid, points, valid)
+    return runtime.call(occupancy_jit, grid, points, valid)
 
 
 def _start_model(grid: VoxelGrid, points, valid, model):
@@ -731,7 +729,7 @@ def _carve_impl(grid, origins, points, model, valid, miss_directions, miss_range
 _RAYS = "rays"
 
 
-@functools.partial(execution.jit, static_argnames=("grid", "mesh", "max_steps", "chunk_size",
+@functools.partial(runtime.jit, static_argnames=("grid", "mesh", "max_steps", "chunk_size",
                                              "deal_group"))
 def _carve_per_device(grid: VoxelGrid, mesh, origins, points, model, valid, miss_directions,
                       miss_range, *, max_steps, chunk_size, deal_group):
@@ -775,13 +773,12 @@ def _carve_per_device(grid: VoxelGrid, mesh, origins, points, model, valid, miss
         out, overflow = _carve_rays(grid, start, *segs, max_steps, chunk_size)
         return out[None], overflow[None]
 
-    in_specs = (P(), P()) + (P(_RAYS),) * len(ray_args) + (P(),) * len(prior)
-    return jax.shard_map(per_device, mesh=mesh, in_specs=in_specs,
-                         out_specs=(P(_RAYS), P(_RAYS)), check_vma=False)(
+    split = (False, False) + (True,) * len(ray_args) + (False,) * len(prior)
+    return runtime.split_map(per_device, mesh, split, out_split=(True, True))(
         points, valid, *ray_args, *prior)
 
 
-@functools.partial(jax.jit, static_argnames=("grid",))
+@functools.partial(runtime.jit, static_argnames=("grid",))
 def _max_merge(grid: VoxelGrid, *flats):
     out = functools.reduce(jnp.maximum, flats)  # each (1, size + 1): one device's model
     return out[0, : grid.size].reshape(grid.shape)
@@ -796,26 +793,21 @@ def _carve_sharded(grid: VoxelGrid, mesh, *args, max_steps, chunk_size, deal_gro
     # Every input replicated on the mesh (host arrays, and arrays committed to one device such
     # as a model from an earlier call): each device then slices its own rays locally, with no
     # cross-device gather inside the computation.
-    everywhere = NamedSharding(mesh, P())
-    args = [a if a is None or isinstance(a, int | float) else jax.device_put(a, everywhere)
-            for a in args]
+    args = runtime.replicate(list(args), mesh)
     kw = dict(max_steps=max_steps, chunk_size=chunk_size, deal_group=deal_group)
-    models, overflow = execution.compiled(_carve_per_device, grid, mesh, *args, **kw)(
+    models, overflow = runtime.compiled(_carve_per_device, grid, mesh, *args, **kw)(
         grid, mesh, *args, **kw)
-    first = mesh.devices.flat[0]
-    shards = sorted(models.addressable_shards, key=lambda sh: sh.index[0].start or 0)
-    # Whole shards (no per-shard indexing op on the other device before the copy).
-    flats = [jax.device_put(sh.data, first) for sh in shards]
-    return _max_merge(grid, *flats), jnp.any(jax.device_put(overflow, first))
+    flats = runtime.shards_to_first(mesh, models)
+    return runtime.call(_max_merge, grid, *flats), jnp.any(runtime.gather_to_first(mesh, overflow))
 
 
-@functools.partial(execution.jit, static_argnames=("grid", "max_steps", "chunk_size"))
+@functools.partial(runtime.jit, static_argnames=("grid", "max_steps", "chunk_size"))
 def carve_jit(grid: VoxelGrid, origins, points, model=None, valid=None, miss_directions=None,
               miss_range=None, *, max_steps: int | None = None, chunk_size: int):
     """Jittable carving kernel (no input checks): returns (model, overflow).
 
     Same arguments as `carve` (valid None: all rays), with `chunk_size` (static int >= 1, rays
-    stepped in lockstep per chunk; `execution.policy().carve_chunk` is the machine's choice)
+    stepped in lockstep per chunk; `runtime.policy().carve_chunk` is the machine's choice)
     required. model: (nx, ny, nz) uint8; `overflow` () bool is True when some ray ran out of
     the `max_steps` budget. Always returns both, inside or outside jit; vmappable over a
     leading batch axis of the array arguments. Results do not depend on chunk_size.
@@ -845,7 +837,7 @@ def carve(grid: VoxelGrid, origins, points, model=None, valid=None, *, miss_dire
     chunk_size: rays stepped in lockstep per chunk (default: the execution policy's
         `carve_chunk` for JAX's default backend); results do not depend on it.
     devices: where the rays are carved: None (every local device of JAX's default backend),
-        an int k (the first k) or a sequence of devices (`execution.mesh`). With several
+        an int k (the first k) or a sequence of devices (`runtime.mesh`). With several
         devices the rays are split over them and the per-device models merged by a max
         (exact, see `_carve_sharded`); results do not depend on the device count. A CPU shows
         one device unless ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` is set
@@ -884,14 +876,14 @@ def carve(grid: VoxelGrid, origins, points, model=None, valid=None, *, miss_dire
         if model is None:
             return jnp.zeros(grid.shape, _STATE_DTYPE)
         return jnp.asarray(model, _STATE_DTYPE)
-    pol = execution.policy()
+    pol = runtime.policy()
     chunk = pol.carve_chunk if chunk_size is None else int(chunk_size)
     max_steps = None if max_steps is None else int(max_steps)
-    mesh = execution.mesh(devices, _RAYS)
+    mesh = runtime.mesh(devices, _RAYS)
     args = (origins, points, model, valid, miss_directions, miss_range)
     if mesh is None:
         kw = dict(max_steps=max_steps, chunk_size=chunk)
-        out, overflow = execution.compiled(carve_jit, grid, *args, **kw)(grid, *args, **kw)
+        out, overflow = runtime.compiled(carve_jit, grid, *args, **kw)(grid, *args, **kw)
     else:
         # The result is one array on the first device, like the one-device result.
         out, overflow = _carve_sharded(grid, mesh, *args, max_steps=max_steps,
@@ -943,7 +935,7 @@ def merge(grid: VoxelGrid, *sources, model=None, max_steps: int | None = None,
 # --------------------------------------------------------------------------------------------
 
 
-@functools.partial(execution.jit,
+@functools.partial(runtime.jit,
                    static_argnames=("grid", "gain", "depth", "max_steps", "chunk_size"))
 def visible_unseen_jit(model, grid: VoxelGrid, origins, directions, max_range, *,
                        gain: str = "first", depth: int = 1, max_steps: int | None = None,
@@ -951,7 +943,7 @@ def visible_unseen_jit(model, grid: VoxelGrid, origins, directions, max_range, *
     """Jittable `visible_unseen` (no input checks): returns (ids, overflow).
 
     Same arguments as `visible_unseen`, with `chunk_size` (static int >= 1, rays stepped in
-    lockstep; `execution.policy().score_chunk_for` is the machine's choice) required. ids:
+    lockstep; `runtime.policy().score_chunk_for` is the machine's choice) required. ids:
     (n,) int32 for gain="first", (n, depth) for gain="depth"; overflow: (n,) bool. Always
     returns both; vmappable over origins / directions / max_range / model.
     """
@@ -1013,12 +1005,12 @@ def visible_unseen(model, grid: VoxelGrid, origins, directions, max_range, *, ga
     r = np.asarray(max_range, np.float64)
     if np.any(np.isnan(r)) or np.any(r < 0):
         raise ValueError(f"max_range must be >= 0 (inf allowed), got {max_range!r}")
-    chunk = (execution.policy().score_chunk_for(origins.shape[0]) if chunk_size is None
+    chunk = (runtime.policy().score_chunk_for(origins.shape[0]) if chunk_size is None
              else int(chunk_size))
     max_range = np.asarray(max_range, np.float32)
     kw = dict(gain=gain, depth=int(depth), chunk_size=chunk,
               max_steps=None if max_steps is None else int(max_steps))
-    ids, overflow = execution.compiled(visible_unseen_jit, model, grid, origins, directions,
+    ids, overflow = runtime.compiled(visible_unseen_jit, model, grid, origins, directions,
                                        max_range, **kw)(model, grid, origins, directions,
                                                         max_range, **kw)
     return (ids, overflow) if return_overflow else ids
@@ -1035,7 +1027,7 @@ def _ratio(num, den):
                      jnp.nan)
 
 
-@jax.jit
+@runtime.jit
 def coverage_jit(model, truth, region=None):
     """Jittable `coverage` (no shape checks): () float32, nan when the truth has no voxel in
     the region."""
@@ -1063,7 +1055,7 @@ def coverage(model, truth, region=None) -> float:
                          f"{tuple(np.shape(model))} and {shape}")
     if region is not None and tuple(np.shape(region)) != shape:
         raise ValueError(f"region must have shape {shape}, got {tuple(np.shape(region))}")
-    return float(coverage_jit(model, truth, region))
+    return float(runtime.call(coverage_jit, model, truth, region))
 
 
 def region_masks(grid: VoxelGrid, pit_radius: float, pit_depth: float,
@@ -1166,7 +1158,7 @@ def false_occupied_share(false_occupied, occupied):
     return np.where(n > 0, f / np.maximum(n, 1.0), 0.0)
 
 
-@functools.partial(jax.jit, static_argnames=("tolerance",))
+@functools.partial(runtime.jit, static_argnames=("tolerance",))
 def _false_occupied_jit(model, truth, tolerance: int):
     return false_occupied_counts(model, _dilate(jnp.asarray(truth, bool), tolerance))
 
@@ -1185,7 +1177,8 @@ def false_occupied_rate(model, truth, tolerance: int = 1) -> float:
     if np.ndim(model) != 3 or tuple(np.shape(model)) != tuple(np.shape(truth)):
         raise ValueError(f"model and truth must be the same 3-D shape, got "
                          f"{tuple(np.shape(model))} and {tuple(np.shape(truth))}")
-    occupied, false = jax.device_get(_false_occupied_jit(model, truth, int(tolerance)))
+    counts = runtime.call(_false_occupied_jit, model, truth, int(tolerance))
+    occupied, false = jax.device_get(counts)
     return float(false_occupied_share(int(false), int(occupied)))
 
 

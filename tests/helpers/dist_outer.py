@@ -15,14 +15,14 @@ sys.path[:0] = [str(Path(__file__).parent), str(Path(__file__).parent.parent)]
 import fake_sweep  # noqa: E402
 from conftest import TINY, tiny_config  # noqa: E402
 
-from skylight_jax.core import parallel  # noqa: E402
+from skylight_jax.core import runtime  # noqa: E402
 from skylight_jax.experiment.presets import TradeConfig  # noqa: E402
 from skylight_jax.studies import sweep, trade  # noqa: E402
 
 
 def main():
     port, pid, out = sys.argv[1], int(sys.argv[2]), Path(sys.argv[3])
-    parallel.init_distributed(f"127.0.0.1:{port}", 2, pid)
+    runtime.init_distributed(f"127.0.0.1:{port}", 2, pid)
     fake_sweep.patch(setattr)
     sweep.outer_sweep(fake_sweep.GRID, out / "sweep", preset="small", sets=TINY,
                     progress=False)
@@ -32,7 +32,7 @@ def main():
     names = [n for n, _ in trade.designs(tiny_config().lander, tc)]
     trade.run_trade(tiny_config(), tc, out / "trade", progress=False)
     (out / f"ran{pid}.json").write_text(json.dumps({
-        "points": fake_sweep.RAN, "designs": [names[i] for i in parallel.process_share(
+        "points": fake_sweep.RAN, "designs": [names[i] for i in runtime.process_share(
             len(names))]}))
     import jax
 

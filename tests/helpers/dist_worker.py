@@ -11,7 +11,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from skylight_jax.core import parallel
+from skylight_jax.core import runtime
 
 
 def member(p):
@@ -21,11 +21,11 @@ def member(p):
 
 def main():
     port, pid, out = sys.argv[1], int(sys.argv[2]), sys.argv[3]
-    parallel.init_distributed(f"127.0.0.1:{port}", 2, pid)
+    runtime.init_distributed(f"127.0.0.1:{port}", 2, pid)
     assert jax.process_count() == 2, jax.process_count()
     params = {"a": np.linspace(0.5, 3.0, 7).astype(np.float32),
               "b": np.arange(7, dtype=np.float32)}
-    res = parallel.sharded_map(jax.vmap(member), params)
+    res = runtime.sharded_map(jax.vmap(member), params)
     with open(out, "w") as f:
         json.dump({"y": res["y"].tolist(), "v": res["v"].tolist(),
                    "devices": len(jax.devices())}, f)

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from skylight_jax.core import execution
+from skylight_jax.core import runtime
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.planning.scoring import score_views, score_views_loop
 from skylight_jax.sensing import sensors
@@ -28,7 +28,7 @@ _AFFINITY = hasattr(os, "sched_setaffinity") and len(os.sched_getaffinity(0)) >=
 
 
 def test_cpu_and_gpu_policies_differ_and_gpu_is_not_clamped():
-    cpu, gpu, tpu = (execution.policy(p, 1) for p in ("cpu", "gpu", "tpu"))
+    cpu, gpu, tpu = (runtime.policy(p, 1) for p in ("cpu", "gpu", "tpu"))
     assert cpu.platform == "cpu" and gpu.platform == "gpu"
     for size in ("ray_lanes", "carve_chunk", "score_chunk"):
         assert getattr(cpu, size) <= 4096
@@ -39,34 +39,34 @@ def test_cpu_and_gpu_policies_differ_and_gpu_is_not_clamped():
     # ... and a large batch on a GPU whatever the view size (no CPU clamp).
     assert min(gpu.score_chunk_for(r) for r in (16**2, 32**2, 128**2)) >= 1 << 16
     assert not gpu.compile_on_one_core and not tpu.compile_on_one_core
-    assert execution.policy("cuda", 1) == gpu
-    assert execution.policy("cpu", 3).n_devices == 3
+    assert runtime.policy("cuda", 1) == gpu
+    assert runtime.policy("cpu", 3).n_devices == 3
 
 
 def test_policy_defaults_and_errors(monkeypatch):
-    here = execution.policy()
+    here = runtime.policy()
     assert here.platform == jax.default_backend()
     assert here.n_devices == len(jax.local_devices())
-    assert execution.policy() is here  # cached
-    assert execution.policy("gpu").n_devices == 1  # no GPU here: one assumed
+    assert runtime.policy() is here  # cached
+    assert runtime.policy("gpu").n_devices == 1  # no GPU here: one assumed
     with pytest.raises(ConfigError, match="platform must be one of"):
-        execution.policy("quantum")
+        runtime.policy("quantum")
     with pytest.raises(ConfigError, match="n_devices"):
-        execution.policy("cpu", 0)
+        runtime.policy("cpu", 0)
     monkeypatch.setenv("SKYLIGHT_ONE_CORE_COMPILE", "0")
-    assert not execution.policy("cpu", 2).compile_on_one_core
+    assert not runtime.policy("cpu", 2).compile_on_one_core
 
 
 def test_mesh():
     assert len(jax.local_devices()) == 2  # conftest
-    assert execution.mesh(1) is None
-    m = execution.mesh()
-    assert m.devices.size == 2 and m.axis_names == (execution.RAYS,)
-    assert execution.mesh(jax.local_devices()[:1]) is None
+    assert runtime.mesh(1) is None
+    m = runtime.mesh()
+    assert m.devices.size == 2 and m.axis_names == (runtime.RAYS,)
+    assert runtime.mesh(jax.local_devices()[:1]) is None
     with pytest.raises(ConfigError, match=r"devices must be in \[1, 2\]"):
-        execution.mesh(3)
+        runtime.mesh(3)
     with pytest.raises(ConfigError, match="at least one"):
-        execution.mesh([])
+        runtime.mesh([])
 
 
 # --------------------------------------------------------------------------------------------
@@ -80,52 +80,52 @@ def _loop_fn():
         traces.append(1)
         return jax.lax.fori_loop(0, k, lambda i, y: y * 1.5 + 1.0, x)
 
-    return execution.jit(body, static_argnames="k"), traces
+    return runtime.jit(body, static_argnames="k"), traces
 
 
 def test_compiled_compiles_once_per_signature_and_runs_the_cached_executable():
     f, traces = _loop_fn()
     x = np.ones(5, np.float32)
-    exe = execution.compiled(f, x, k=3)
-    assert execution.compile_count(f) == 1 and len(traces) == 1
-    assert execution.compiled(f, x + 1, k=3) is exe  # same signature: the same executable
-    assert execution.compiled(f, jnp.asarray(x), k=3) is exe  # numpy or jax array alike
-    assert execution.compile_count(f) == 1
+    exe = runtime.compiled(f, x, k=3)
+    assert runtime.compile_count(f) == 1 and len(traces) == 1
+    assert runtime.compiled(f, x + 1, k=3) is exe  # same signature: the same executable
+    assert runtime.compiled(f, jnp.asarray(x), k=3) is exe  # numpy or jax array alike
+    assert runtime.compile_count(f) == 1
     on_second = jax.device_put(x, jax.local_devices()[1])  # another placement: its own
-    np.testing.assert_array_equal(execution.compiled(f, on_second, k=3)(on_second, k=3),
+    np.testing.assert_array_equal(runtime.compiled(f, on_second, k=3)(on_second, k=3),
                                   f(x, k=3))
-    assert execution.compile_count(f) == 2
+    assert runtime.compile_count(f) == 2
     for _ in range(3):
         got = exe(x + 1, k=3)
     np.testing.assert_array_equal(got, f(x + 1, k=3))  # equals the plain jit
     np.testing.assert_allclose(got, ((2 * 1.5 + 1) * 1.5 + 1) * 1.5 + 1)
     assert f._cache_size() == 1  # only the plain call above went through the jit's dispatch
     n_traces = len(traces)
-    execution.compiled(f, np.ones(6, np.float32), k=3)  # a new shape
-    execution.compiled(f, x, k=4)  # a new static value
-    assert execution.compile_count(f) == 4 and len(traces) == n_traces + 2
+    runtime.compiled(f, np.ones(6, np.float32), k=3)  # a new shape
+    runtime.compiled(f, x, k=4)  # a new static value
+    assert runtime.compile_count(f) == 4 and len(traces) == n_traces + 2
 
 
 def test_compiled_static_positional_arguments_and_scalars():
-    f = execution.jit(lambda grid, x, s: x * grid.voxel_size + s, static_argnums=0)
-    exe = execution.compiled(f, GRID, np.ones(3, np.float32), 2.0)
-    assert execution.compiled(f, GRID, np.zeros(3, np.float32), 7.5) is exe  # scalar: by type
+    f = runtime.jit(lambda grid, x, s: x * grid.voxel_size + s, static_argnums=0)
+    exe = runtime.compiled(f, GRID, np.ones(3, np.float32), 2.0)
+    assert runtime.compiled(f, GRID, np.zeros(3, np.float32), 7.5) is exe  # scalar: by type
     np.testing.assert_allclose(exe(GRID, np.zeros(3, np.float32), 7.5), [7.5] * 3)
 
 
 def test_compiled_errors_propagate():
-    f = execution.jit(lambda x, y: x + y)
+    f = runtime.jit(lambda x, y: x + y)
     with pytest.raises(TypeError):
-        execution.compiled(f, np.ones(3, np.float32), np.ones(4, np.float32))
-    g = execution.jit(lambda x, table: x + len(table), static_argnames="table")
+        runtime.compiled(f, np.ones(3, np.float32), np.ones(4, np.float32))
+    g = runtime.jit(lambda x, table: x + len(table), static_argnames="table")
     with pytest.raises(ValueError, match="hashable"):  # JAX's own message
-        execution.compiled(g, np.ones(3, np.float32), table=np.zeros(2))
-    with pytest.raises(TypeError, match="execution.jit"):
-        execution.compiled(lambda x: x, np.ones(3))
-    with pytest.raises(TypeError, match="execution.jit"):
-        execution.compiled(jax.jit(lambda x: x), np.ones(3))
+        runtime.compiled(g, np.ones(3, np.float32), table=np.zeros(2))
+    with pytest.raises(TypeError, match="runtime.jit"):
+        runtime.compiled(lambda x: x, np.ones(3))
+    with pytest.raises(TypeError, match="runtime.jit"):
+        runtime.compiled(jax.jit(lambda x: x), np.ones(3))
     with pytest.raises(TypeError, match="concrete"):
-        jax.jit(lambda x: execution.compiled(f, x, x))(np.ones(3, np.float32))
+        jax.jit(lambda x: runtime.compiled(f, x, x))(np.ones(3, np.float32))
 
 
 def test_compile_trick_wraps_only_the_compile(monkeypatch):
@@ -136,15 +136,15 @@ def test_compile_trick_wraps_only_the_compile(monkeypatch):
         entered.append(1)
         yield
 
-    monkeypatch.setattr(execution, "_process_on_one_cpu", recorder)
+    monkeypatch.setattr(runtime, "_process_on_one_cpu", recorder)
     f, _ = _loop_fn()
     x = np.ones(4, np.float32)
-    execution.compiled(f, x, k=2)(x, k=2)
-    execution.compiled(f, x, k=2)(x, k=2)
-    assert len(entered) == int(execution.policy().compile_on_one_core)
+    runtime.compiled(f, x, k=2)(x, k=2)
+    runtime.compiled(f, x, k=2)(x, k=2)
+    assert len(entered) == int(runtime.policy().compile_on_one_core)
     n = len(entered)
     monkeypatch.setenv("SKYLIGHT_ONE_CORE_COMPILE", "0")  # the opt-out
-    execution.compiled(f, x, k=5)
+    runtime.compiled(f, x, k=5)
     assert len(entered) == n
 
 
@@ -172,7 +172,7 @@ def test_one_cpu_compile_restores_every_thread_exactly():
         done.wait(10)
 
     c = threading.Thread(target=child)
-    with execution._process_on_one_cpu():
+    with runtime._process_on_one_cpu():
         assert os.sched_getaffinity(0) == {min(cpus)}
         assert os.sched_getaffinity(seen["tid"]) == {min(cpus)}
         c.start()  # a thread started during the compile inherits the one-CPU set ...
@@ -185,7 +185,7 @@ def test_one_cpu_compile_restores_every_thread_exactly():
     done.set()
     t.join()
     c.join()
-    with pytest.raises(RuntimeError, match="inside"), execution._process_on_one_cpu():
+    with pytest.raises(RuntimeError, match="inside"), runtime._process_on_one_cpu():
         raise RuntimeError("inside")  # restored on errors too
     assert os.sched_getaffinity(0) == cpus
 
