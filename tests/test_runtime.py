@@ -1,7 +1,8 @@
-"""The execution policy: sizes per backend (no CPU clamp on accelerators), the device mesh,
-`compiled` (one AOT compile per signature, the cached executable is what runs, the CPU compile
-trick only around the compile with every thread's CPU set restored), chunk-size invariance of
-the kernels, and host wrappers that never change behaviour under jit."""
+"""The runtime: the execution policy's sizes per backend (no CPU clamp on accelerators), the
+device mesh and the shard helpers, `compiled` and `call` (one AOT compile per signature, the
+cached executable is what runs, the CPU compile trick only around the compile with every
+thread's CPU set restored), chunk-size invariance of the kernels, and host wrappers that never
+change behaviour under jit."""
 
 import contextlib
 import os
@@ -67,6 +68,58 @@ def test_mesh():
         runtime.mesh(3)
     with pytest.raises(ConfigError, match="at least one"):
         runtime.mesh([])
+
+
+def test_shard_helpers_place_split_and_merge():
+    """replicate puts every array whole on each device, deal splits rows in device order,
+    split_map runs a function per device on its rows (replicated arguments whole), and
+    shards_to_first / gather_to_first bring the pieces back onto the first device."""
+    m = runtime.mesh()
+    x = np.arange(12, dtype=np.float32).reshape(6, 2)
+    w = np.float32(10.0)
+    rep = runtime.replicate({"x": x, "none": None, "k": 3}, m)
+    assert rep["none"] is None and rep["k"] == 3
+    assert rep["x"].sharding.is_fully_replicated
+    assert all(np.array_equal(sh.data, x) for sh in rep["x"].addressable_shards)
+    rows = runtime.deal(x, m)
+    assert [np.asarray(sh.data).tolist() for sh in
+            sorted(rows.addressable_shards, key=lambda sh: sh.index[0].start or 0)] == \
+        [x[:3].tolist(), x[3:].tolist()]
+
+    def per_device(a, b):  # this device's rows, b whole: one row of partial sums each
+        return (a.sum(axis=0, keepdims=True) + b)
+
+    out = runtime.split_map(per_device, m, (True, False))(rows, runtime.replicate(w, m))
+    pieces = runtime.shards_to_first(m, out)
+    first = m.devices.flat[0]
+    assert [p.devices() for p in pieces] == [{first}, {first}]
+    assert np.allclose(np.concatenate([np.asarray(p) for p in pieces]),
+                       np.stack([x[:3].sum(0), x[3:].sum(0)]) + w)
+    whole = runtime.gather_to_first(m, out)
+    assert whole.devices() == {first} and whole.shape == (2, 2)
+
+
+def test_call_is_compiled_and_equals_the_jitted_function():
+    f = runtime.jit(lambda a, n: jnp.cumsum(a) * n, static_argnames="n")
+    a = np.arange(5, dtype=np.float32)
+    before = runtime.compile_count(f)
+    assert np.array_equal(runtime.call(f, a, n=2), f(a, n=2))
+    assert np.array_equal(runtime.call(f, a + 1, n=2), f(a + 1, n=2))  # same signature
+    assert runtime.compile_count(f) == before + 1
+    runtime.call(f, a, n=3)  # a static value is part of the signature
+    assert runtime.compile_count(f) == before + 2
+    with pytest.raises(TypeError, match="made by runtime.jit"):
+        runtime.call(jax.jit(lambda a: a), a)
+
+
+def test_run_batch_keeps_one_jit_per_batch_function():
+    def batch(p, scale):
+        return p["a"] * scale
+
+    params = {"a": np.ones(3, np.float32)}
+    out = runtime.run_batch(batch, params, np.float32(2.0))
+    assert np.array_equal(out, np.full(3, 2.0, np.float32))
+    assert runtime.jit_batch(batch) is runtime.jit_batch(batch)
 
 
 # --------------------------------------------------------------------------------------------

@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -443,30 +444,32 @@ def _rover_record(drive) -> dict:
             "position_error_registered_m": _stats(drive["error_registered_m"])}
 
 
-def run_estimated(scene, bvh, grid, truth, cfg, lander, rover, informed) -> dict:
-    """The localization stage: the three models on estimated poses (module doc).
+class _LanderTrack(NamedTuple):
+    """The lander's camera stage: its frames, their features, the track and its errors."""
 
-    lander, rover, informed: the ground-truth-pose `scenarios.ScenarioResult`s of the run
-    (their scans kept). Returns {"record": results.json's ``localization``, "mosaic": (h, w)
-    uint8, "models": {"lander", "rover", "combined"}: estimated-pose models,
-    "combined_surface": {"centres", "distances_m"}, "plan": the estimated-pose `RoverPlan`}.
-    """
+    frames: camera.CameraFrames
+    feats: list
+    track: features.Track
+    err: dict
+    fixed: int
+    true_pose: tuple  # (R, C) world-to-camera of the true poses
+    est_pose: tuple  # (R, C) of the estimated ones
+
+
+def _track_lander(scene, bvh, cfg, lander, key, timings) -> _LanderTrack:
+    """Renders the descent's frames and tracks the lander from them (PnP on LIDAR-backed
+    features, `features.track_descent`)."""
     lc = cfg.localization
-    timings = {}
-    t0 = time.perf_counter()
-    mission = lander.mission["lander"]
-    poses = mission.poses
+    poses = lander.mission["lander"].poses
     m = int(np.shape(poses.pan)[0])
-    if lander.scans is None:
-        raise ValueError("run_estimated needs the lander scenario's scans (keep_scans)")
     lo, lp, lv = (np.asarray(a) for a in lander.scans)
     ranges = np.where(lv, np.linalg.norm(lp - lo, axis=1), np.inf).reshape(
         m, *cfg.lander_lidar.shape)
-    k_cam, k_naive, k_informed, k_scan = jax.random.split(jax.random.PRNGKey(lc.seed), 4)
+    t0 = time.perf_counter()
     surface = camera.make_surface(scene, bvh)
     sun = illumination.sun_direction(lc.sun_azimuth_deg, lc.sun_elevation_deg)
     frames = camera.render_frames(bvh, surface, poses, lc.camera, sun,
-                                  key=k_cam if lc.camera.noisy else None, backend=cfg.backend)
+                                  key=key if lc.camera.noisy else None, backend=cfg.backend)
     timings["render_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -483,23 +486,94 @@ def run_estimated(scene, bvh, grid, truth, cfg, lander, rover, informed) -> dict
     track = track._replace(R=R_est, C=C_est)
     err = features.pose_errors(track, poses)
     timings["track_s"] = time.perf_counter() - t0
+    return _LanderTrack(frames, feats, track, err, fixed, (Rt, Ct), (R_est, C_est))
 
+
+def _lander_mosaic(scene, cfg, lander, lt: _LanderTrack, timings):
+    """Fig. 4: the first raster cycle's frames stitched by features: (mosaic (h, w) uint8,
+    its results.json record or None when no frame looks at the pit)."""
     t0 = time.perf_counter()
+    lc = cfg.localization
+    mission = lander.mission["lander"]
     shape = lc.camera.spec.shape
     K = camera.intrinsics(lc.camera.fov_deg, shape)
     mf = mosaic_frames(mission.aims, scene.pit_center,
                        cfg.lander.raster_half_width_m * math.sqrt(2) + 1.0)
-    mosaic = np.zeros((1, 1), np.uint8)
-    mosaic_rec = None
+    mosaic, record = np.zeros((1, 1), np.uint8), None
     if mf:
         root = mf[len(mf) // 2]
-        Hs, pairs = features.chain_homographies(feats, K, shape, poses, frames.depth, mf,
-                                                root, lc.features)
-        mosaic, _ = features.mosaic([frames.image[i] for i in mf], Hs)
-        mosaic_rec = _mosaic_record(mf, root, Hs, pairs)
+        Hs, pairs = features.chain_homographies(lt.feats, K, shape, mission.poses,
+                                                lt.frames.depth, mf, root, lc.features)
+        mosaic, _ = features.mosaic([lt.frames.image[i] for i in mf], Hs)
+        record = _mosaic_record(mf, root, Hs, pairs)
     timings["mosaic_s"] = time.perf_counter() - t0
+    return mosaic, record
+
+
+def _estimated_rovers(scene, bvh, grid, cfg, lander, rover, lander_est, ref, keys, timings):
+    """The naive and informed rovers on estimated poses: (naive drive, rover model, the
+    estimated-pose plan, informed drive, combined model).
+
+    lander_est: (l_scans, lander_model, start_error) of the estimated-pose lander; keys:
+    (naive, informed, scan) PRNG keys."""
+    lc = cfg.localization
+    l_scans, lander_model, start_error = lander_est
+    k_naive, k_informed, k_scan = keys
+    noisy = cfg.rover_lidar.noisy
+    k_sn, k_si = jax.random.split(k_scan)
+    t0 = time.perf_counter()
+    naive = drive_estimated(scene, bvh, cfg, rover.poses, rover.path_length_m, start_error,
+                            k_naive, ref, register=lc.register,
+                            scan_key=k_sn if noisy else None)
+    rover_model = np.asarray(traversal.merge(grid, naive["scans"]))
+    timings["naive_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
+    site = np.asarray(lander.mission["lander"].landing_site, np.float64)[:2]
+    plan = planning.plan_rover_views(lander_model, grid, scene, site + start_error[:2],
+                                     cfg.planner, spec=cfg.rover_lidar, rover=cfg.rover,
+                                     terrain=cfg.terrain)
+    timings["plan_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    inf = drive_estimated(scene, bvh, cfg, plan.views, plan.path_length_m, start_error,
+                          k_informed, ref, register=lc.register,
+                          scan_key=k_si if noisy else None)
+    combined_model = np.asarray(traversal.merge(grid, l_scans, inf["scans"]))
+    timings["informed_s"] = time.perf_counter() - t0
+    return naive, rover_model, plan, inf, combined_model
+
+
+def _accuracy_table(grid, truth, scene, truth_models: dict, est_models: dict):
+    """{scenario: {"truth": accuracy, "estimated": accuracy}} and the estimated combined
+    model's surface points ({"centres", "distances_m"}, for the figure)."""
+    acc = model_accuracy({**truth_models, **{f"{k}_est": v for k, v in est_models.items()}},
+                         grid, truth, scene)
+    combined_surface = {k: acc["combined_est"][k] for k in ("centres", "distances_m")}
+    for rec in acc.values():
+        rec.pop("centres"), rec.pop("distances_m")
+    return {k: {"truth": acc[k], "estimated": acc[f"{k}_est"]} for k in truth_models}, \
+        combined_surface
+
+
+def run_estimated(scene, bvh, grid, truth, cfg, lander, rover, informed) -> dict:
+    """The localization stage: the three models on estimated poses (module doc).
+
+    lander, rover, informed: the ground-truth-pose `scenarios.ScenarioResult`s of the run
+    (their scans kept). Returns {"record": results.json's ``localization``, "mosaic": (h, w)
+    uint8, "models": {"lander", "rover", "combined"}: estimated-pose models,
+    "combined_surface": {"centres", "distances_m"}, "plan": the estimated-pose `RoverPlan`}.
+    """
+    lc = cfg.localization
+    if lander.scans is None:
+        raise ValueError("run_estimated needs the lander scenario's scans (keep_scans)")
+    timings = {}
+    k_cam, *k_rovers = jax.random.split(jax.random.PRNGKey(lc.seed), 4)
+    lt = _track_lander(scene, bvh, cfg, lander, k_cam, timings)
+    mosaic, mosaic_rec = _lander_mosaic(scene, cfg, lander, lt, timings)
+
+    t0 = time.perf_counter()
+    _, lp, lv = (np.asarray(a) for a in lander.scans)
+    (Rt, Ct), (R_est, C_est) = lt.true_pose, lt.est_pose
     l_scans = (*place_frames(lp, Rt, Ct, R_est, C_est), lv)
     lander_model = np.asarray(traversal.merge(grid, l_scans))
     ref_kw, _ = _registration_settings(cfg.voxel_size)
@@ -508,41 +582,19 @@ def run_estimated(scene, bvh, grid, truth, cfg, lander, rover, informed) -> dict
     start_error[2] = 0.0
     timings["lander_model_s"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    noisy = cfg.rover_lidar.noisy
-    k_sn, k_si = jax.random.split(k_scan)
-    naive = drive_estimated(scene, bvh, cfg, rover.poses, rover.path_length_m, start_error,
-                            k_naive, ref, register=lc.register,
-                            scan_key=k_sn if noisy else None)
-    rover_model = np.asarray(traversal.merge(grid, naive["scans"]))
-    timings["naive_s"] = time.perf_counter() - t0
+    naive, rover_model, plan, inf, combined_model = _estimated_rovers(
+        scene, bvh, grid, cfg, lander, rover, (l_scans, lander_model, start_error), ref,
+        k_rovers, timings)
 
     t0 = time.perf_counter()
-    landing_est = np.asarray(mission.landing_site, np.float64)[:2] + start_error[:2]
-    plan = planning.plan_rover_views(lander_model, grid, scene, landing_est, cfg.planner,
-                                     spec=cfg.rover_lidar, rover=cfg.rover, terrain=cfg.terrain)
-    timings["plan_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    inf = drive_estimated(scene, bvh, cfg, plan.views, plan.path_length_m, start_error,
-                          k_informed, ref, register=lc.register,
-                          scan_key=k_si if noisy else None)
-    combined_model = np.asarray(traversal.merge(grid, l_scans, inf["scans"]))
-    timings["informed_s"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    acc = model_accuracy({"lander": lander.model, "rover": rover.model,
-                          "combined": informed.model, "lander_est": lander_model,
-                          "rover_est": rover_model, "combined_est": combined_model},
-                         grid, truth, scene)
-    combined_surface = {k: acc["combined_est"][k] for k in ("centres", "distances_m")}
-    for rec in acc.values():
-        rec.pop("centres"), rec.pop("distances_m")
-    table = {k: {"truth": acc[k], "estimated": acc[f"{k}_est"]}
-             for k in ("lander", "rover", "combined")}
+    est = {"lander": lander_model, "rover": rover_model, "combined": combined_model}
+    table, combined_surface = _accuracy_table(
+        grid, truth, scene, {"lander": lander.model, "rover": rover.model,
+                             "combined": informed.model}, est)
     timings["accuracy_s"] = time.perf_counter() - t0
     record = {
         "poses": lc.poses, "register": lc.register,
-        "lander_track": _track_record(track, err, fixed),
+        "lander_track": _track_record(lt.track, lt.err, lt.fixed),
         "mosaic": mosaic_rec,
         "rovers": {"naive": _rover_record(naive), "combined": _rover_record(inf)},
         "start_error_m": start_error.tolist(),
@@ -552,9 +604,7 @@ def run_estimated(scene, bvh, grid, truth, cfg, lander, rover, informed) -> dict
         "models": table,
         "timings_s": timings,
     }
-    return {"record": record, "mosaic": mosaic, "plan": plan,
-            "models": {"lander": lander_model, "rover": rover_model,
-                       "combined": combined_model},
+    return {"record": record, "mosaic": mosaic, "plan": plan, "models": est,
             "combined_surface": combined_surface}
 
 

@@ -489,6 +489,94 @@ def _prior(R_prev, C_prev, Rc_prev, Cc_prev, Rc, Cc):
     return (Rc @ Rc_prev.T) @ R_prev, C_prev + (Cc - Cc_prev)
 
 
+class _Descent(NamedTuple):
+    """A descent's checked inputs for `track_descent`."""
+
+    images: np.ndarray  # (m, rows, cols) uint8
+    ranges: np.ndarray  # (m, r, c) float64
+    Rc: np.ndarray  # (m, 3, 3) commanded world-to-camera rotations
+    Cc: np.ndarray  # (m, 3) commanded camera centres
+    K: np.ndarray  # (3, 3) intrinsics
+    feats: list  # `Features` per frame
+
+
+def _check_descent(images, ranges, commanded, fov_deg, features, cfg) -> _Descent:
+    images = np.asarray(images)
+    if images.ndim != 3 or images.dtype != np.uint8:
+        raise ConfigError(f"track_descent.images must be (m, rows, cols) uint8, got "
+                          f"{images.shape} {images.dtype}")
+    m, rows, cols = images.shape
+    ranges = np.asarray(ranges, np.float64)
+    if ranges.ndim != 3 or ranges.shape[0] != m:
+        raise ConfigError(f"track_descent.ranges must be (m={m}, r, c), got {ranges.shape}")
+    Rc, Cc = camera.world_to_camera(commanded)
+    if Rc.shape != (m, 3, 3):
+        raise ConfigError(f"track_descent.commanded must hold {m} poses, got {Rc.shape[:-2]}")
+    feats = [detect(img, cfg) for img in images] if features is None else list(features)
+    if len(feats) != m:
+        raise ConfigError(f"track_descent.features must hold {m} frames, got {len(feats)}")
+    return _Descent(images, ranges, Rc, Cc, camera.intrinsics(fov_deg, (rows, cols)), feats)
+
+
+def _references(ds: _Descent, k: int, R, C, prior_pose, cfg) -> list[tuple[float, int]]:
+    """Earlier frames j < k whose LIDAR footprint frame k's prior pose overlaps, as
+    (overlap, j), most overlap first (ties: the latest frame)."""
+    shape = ds.images.shape[1:]
+    cands = []
+    for j in range(k):
+        if len(ds.feats[j].xy) < cfg.min_inliers:
+            continue
+        ov = overlap(ds.K, shape, camera.pose_from_camera(R[j], C[j]), ds.ranges[j],
+                     prior_pose)
+        if ov >= max(cfg.min_overlap, 1e-9):
+            cands.append((ov, j))
+    cands.sort(key=lambda c: (-c[0], -c[1]))
+    return cands
+
+
+def _locate(ds: _Descent, k: int, refs, R, C, prior, cfg):
+    """Frame k's pose by one PnP on the correspondences of every tried reference (more
+    points, and errors of the references' own poses average rather than add):
+    (solution (R, C, inliers) or None, reason, matches, X, xy)."""
+    shape = ds.images.shape[1:]
+    Xs, xys, n_match, reason = [], [], 0, "few_matches"
+    for j in refs[:cfg.max_references]:
+        ia, ib = match(ds.feats[j], ds.feats[k], cfg)
+        if len(ia) < cfg.min_inliers:
+            continue
+        X = backproject(ds.K, R[j], C[j], ds.feats[j].xy[ia], ds.ranges[j], shape,
+                        cfg.depth_edge_m)
+        good = np.all(np.isfinite(X), axis=1)
+        n_match += len(ia)
+        Xs.append(X[good])
+        xys.append(ds.feats[k].xy[ib][good])
+    n_points = sum(len(x) for x in Xs)
+    if n_match and n_points < cfg.min_inliers:
+        reason = "few_depths"
+    if not (Xs and n_points >= cfg.min_inliers):
+        return None, reason, n_match, None, None
+    X, xy = np.concatenate(Xs), np.concatenate(xys)
+    sol = pnp_pose(ds.K, X, xy, cfg)
+    if sol is None:
+        return None, "pnp_failed", n_match, X, xy
+    Rp, Cp = prior
+    if np.linalg.norm(sol[1] - Cp) > cfg.gate_m or _angle_deg(sol[0], Rp) > cfg.gate_deg:
+        return None, "implausible", n_match, X, xy
+    return sol, "", n_match, X, xy
+
+
+def _spread_fix(C, landing_fix):
+    """Centres C (m, 3) with the last frame moved onto `landing_fix` and the correction
+    spread back linearly in the distance flown."""
+    fix = np.asarray(landing_fix, np.float64)
+    if fix.shape != (3,) or not np.all(np.isfinite(fix)):
+        raise ConfigError(f"track_descent.landing_fix must be a finite (3,) position, got "
+                          f"{landing_fix!r}")
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))]
+    w = s / s[-1] if s[-1] > 0 else np.linspace(0.0, 1.0, len(C))
+    return C + w[:, None] * (fix - C[-1])
+
+
 def track_descent(images, ranges, commanded, anchor, cfg: FeatureConfig | None = None, *,
                   fov_deg: float, landing_fix=None, features=None) -> Track:
     """Poses of every frame of a descent from its images and LIDAR ranges.
@@ -503,75 +591,31 @@ def track_descent(images, ranges, commanded, anchor, cfg: FeatureConfig | None =
     flown. features: optional precomputed `detect` results, one per frame.
     """
     cfg = _check_config(cfg)
-    images = np.asarray(images)
-    if images.ndim != 3 or images.dtype != np.uint8:
-        raise ConfigError(f"track_descent.images must be (m, rows, cols) uint8, got "
-                          f"{images.shape} {images.dtype}")
-    m, rows, cols = images.shape
-    ranges = np.asarray(ranges, np.float64)
-    if ranges.ndim != 3 or ranges.shape[0] != m:
-        raise ConfigError(f"track_descent.ranges must be (m={m}, r, c), got {ranges.shape}")
-    Rc, Cc = camera.world_to_camera(commanded)
-    if Rc.shape != (m, 3, 3):
-        raise ConfigError(f"track_descent.commanded must hold {m} poses, got {Rc.shape[:-2]}")
-    K = camera.intrinsics(fov_deg, (rows, cols))
-    feats = [detect(img, cfg) for img in images] if features is None else list(features)
-    if len(feats) != m:
-        raise ConfigError(f"track_descent.features must hold {m} frames, got {len(feats)}")
-    R = np.zeros((m, 3, 3))
-    C = np.zeros((m, 3))
+    ds = _check_descent(images, ranges, commanded, fov_deg, features, cfg)
+    m = len(ds.images)
+    R, C = np.zeros((m, 3, 3)), np.zeros((m, 3))
     R[0], C[0] = camera.world_to_camera(anchor)
     out = {k: np.zeros(m, np.int64) for k in ("status", "reason", "matches", "inliers")}
     out["reference"] = np.full(m, -1, np.int64)
     reproj = np.full(m, np.nan)
     for k in range(1, m):
-        Rp, Cp = _prior(R[k - 1], C[k - 1], Rc[k - 1], Cc[k - 1], Rc[k], Cc[k])
+        Rp, Cp = _prior(R[k - 1], C[k - 1], ds.Rc[k - 1], ds.Cc[k - 1], ds.Rc[k], ds.Cc[k])
         R[k], C[k] = Rp, Cp
         out["status"][k] = STATUS.index("dead_reckoning")
-        if len(feats[k].xy) < cfg.min_inliers:
+        if len(ds.feats[k].xy) < cfg.min_inliers:
             out["reason"][k] = REASONS.index("few_features")
             continue
-        pk = camera.pose_from_camera(Rp, Cp)
-        cands = []
-        for j in range(k):
-            if len(feats[j].xy) < cfg.min_inliers:
-                continue
-            ov = overlap(K, (rows, cols), camera.pose_from_camera(R[j], C[j]), ranges[j], pk)
-            if ov >= max(cfg.min_overlap, 1e-9):
-                cands.append((ov, j))
+        cands = _references(ds, k, R, C, camera.pose_from_camera(Rp, Cp), cfg)
         if not cands:
             out["reason"][k] = REASONS.index("no_overlap")
             continue
-        cands.sort(key=lambda c: (-c[0], -c[1]))
-        # The correspondences of every tried reference go into one PnP: more points, and
-        # errors of the references' own poses average rather than add.
-        Xs, xys, n_match, reason = [], [], 0, "few_matches"
-        for _, j in cands[:cfg.max_references]:
-            ia, ib = match(feats[j], feats[k], cfg)
-            if len(ia) < cfg.min_inliers:
-                continue
-            X = backproject(K, R[j], C[j], feats[j].xy[ia], ranges[j], (rows, cols),
-                            cfg.depth_edge_m)
-            good = np.all(np.isfinite(X), axis=1)
-            n_match += len(ia)
-            Xs.append(X[good])
-            xys.append(feats[k].xy[ib][good])
-        if n_match and sum(len(x) for x in Xs) < cfg.min_inliers:
-            reason = "few_depths"
-        sol = None
-        if Xs and sum(len(x) for x in Xs) >= cfg.min_inliers:
-            X, xy = np.concatenate(Xs), np.concatenate(xys)
-            sol = pnp_pose(K, X, xy, cfg)
-            reason = "pnp_failed"
-        if sol is not None:
-            Rk, Ck, inl = sol
-            if np.linalg.norm(Ck - Cp) > cfg.gate_m or _angle_deg(Rk, Rp) > cfg.gate_deg:
-                sol, reason = None, "implausible"
+        sol, reason, n_match, X, xy = _locate(ds, k, [j for _, j in cands], R, C, (Rp, Cp),
+                                              cfg)
         if sol is None:
             out["reason"][k] = REASONS.index(reason)
             continue
-        uv, _ = project(K, Rk, Ck, X[inl])
-        R[k], C[k] = Rk, Ck
+        R[k], C[k], inl = sol
+        uv, _ = project(ds.K, R[k], C[k], X[inl])
         out["status"][k] = STATUS.index("pnp")
         out["reason"][k] = 0
         out["reference"][k] = cands[0][1]
@@ -579,17 +623,11 @@ def track_descent(images, ranges, commanded, anchor, cfg: FeatureConfig | None =
         out["inliers"][k] = int(inl.sum())
         reproj[k] = float(np.median(np.linalg.norm(uv - xy[inl], axis=1)))
     if landing_fix is not None:
-        fix = np.asarray(landing_fix, np.float64)
-        if fix.shape != (3,) or not np.all(np.isfinite(fix)):
-            raise ConfigError(f"track_descent.landing_fix must be a finite (3,) position, got "
-                              f"{landing_fix!r}")
-        s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))]
-        w = s / s[-1] if s[-1] > 0 else np.linspace(0.0, 1.0, m)
-        C = C + w[:, None] * (fix - C[-1])
+        C = _spread_fix(C, landing_fix)
     out["status"][0] = STATUS.index("anchor")
     return Track(R=R, C=C, status=out["status"], reason=out["reason"],
                  reference=out["reference"], matches=out["matches"], inliers=out["inliers"],
-                 features=np.array([len(f.xy) for f in feats]), reproj_px=reproj)
+                 features=np.array([len(f.xy) for f in ds.feats]), reproj_px=reproj)
 
 
 def pose_errors(track: Track, truth) -> dict[str, np.ndarray]:
