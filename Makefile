@@ -44,16 +44,22 @@ notebook: $(VENV)/.installed-notebooks
 lint: $(VENV)/.installed-dev
 	$(BIN)/ruff check skylight_jax tests experiments
 
-# The whole suite (CI runs this). Measured 2026-12-20 on the 2-core machine from a cold
-# compilation cache: 40 min (target 12 min, issue 20); `make test-fast` is the inner loop.
+# Test workers (pytest-xdist processes; each test file runs whole in one of them, so its
+# module fixtures are built once). Two suit the project's 2-core machine; `TEST_WORKERS=1`
+# runs in this process, without xdist.
+TEST_WORKERS ?= 2
+PYTEST_WORKERS := $(if $(filter 1,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
+
+# The whole suite (CI runs this). Measured on the 2-core machine from a cold compilation
+# cache: 40 min in one process (2026-12-20, quiet); `make test-fast` is the inner loop.
 test: lint
-	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q $(PYTEST_WORKERS)
 
 # The inner loop after every change: unit tests and the tiny pipeline, no test marked slow
 # (subprocess runs, distributed workers, notebooks, preset-scale checks, and every test
 # measured at 3 s or more: tests/slow_tests.txt).
 test-fast: lint
-	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -m "not slow"
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -m "not slow" $(PYTEST_WORKERS)
 
 # Re-measure the tiers: the whole suite, tests/slow_tests.txt from its timings, then the
 # fast tier once more for the fixture setups that moved into it (tests/helpers/tier.py).

@@ -18,6 +18,10 @@ if os.environ.get("SKYLIGHT_TEST_JAX_CACHE", "1") != "0":
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_cache))
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
+    # A size limit makes JAX lock the cache directory around every read and write (filelock),
+    # so that the test workers (pytest-xdist) and their child processes never read an entry
+    # another process is still writing. 8 GiB: nothing is ever evicted in practice.
+    os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(8 << 30))
 
 import pytest  # noqa: E402
 
