@@ -295,6 +295,54 @@ def _shadow_lines(sh) -> list[str]:
         lines.append(f"| {labels.get(name, name)} | {_pct(u['false_lit_rate'][k])} | "
                      f"{_pct(e['false_lit_rate'][k])} | {_pct(u['iou'][k])} | "
                      f"{_pct(u['accuracy'][k])} | {_pct(u['unknown_share'][k])} |")
+    return lines + _lit_share_lines(sh, labels)
+
+
+def _clock_lines(ck) -> list[str]:
+    """The mission clock table of `results_table` (empty without a clock record)."""
+    if not ck or not ck.get("scenarios"):
+        return []
+    site = ck["site"]
+    lines = ["", f"Mission clock (site {site['latitude_deg']:g} deg latitude, "
+                 f"{site['longitude_deg']:g} deg longitude, {site['sun_model']} sun):", "",
+             "| rover | duration | drive | stops | views | sun elevation | dark views | "
+             "lit share of what a view saw | pit floor returns lit |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, c in ck["scenarios"].items():
+        el = [e for e in c["per_view"]["sun_elevation_deg"] if e is not None]
+        sun = f"{min(el):.1f}-{max(el):.1f} deg" if el else "-"
+        lines.append(f"| {name} | {c['duration_h']:.2f} h | {c['drive_m']:.0f} m | "
+                     f"{c['stops']} | {c['views']} | {sun} | {c['dark_views']} | "
+                     f"{_pct(c['mean_lit_share'])} | {_pct(c['floor_lit_share'])} |")
+    return lines
+
+
+def _lit_share_lines(sh, labels) -> list[str]:
+    """Lit share per sun elevation: both truths, and each model without and with the far
+    field (UNSEEN unknown: unknown cells are not lit)."""
+    el, far = sh["elevations_deg"], sh.get("far_field")
+    occ = sh.get("truth_lit_share_by_occluders")
+    if not occ:
+        return []
+    head = " | ".join(f"{e:g} deg" for e in el)
+    lines = ["", f"Lit share of the surface cells per sun elevation (mean over the azimuths; "
+                 f"models scored against the {sh['truth']} truth, UNSEEN unknown"
+                 + ("" if far is None else f"; far field: a {far['posting_m']:g} m DEM, "
+                                           f"{far['sectors']} horizon sectors") + "):", "",
+             f"| map | {head} |", "|---|" + "---|" * len(el)]
+
+    def row(label, vals):
+        lines.append(f"| {label} | " + " | ".join(_pct(v) for v in vals) + " |")
+
+    row("truth, whole scene", occ["scene"])
+    row("truth, grid box only", occ["box"])
+    if far is not None:
+        row("truth, grid box + far field", far["truth_box_lit_share"])
+    for name, pol in sh["models"].items():
+        row(labels.get(name, name), pol["unknown"]["lit_share"])
+        if far is not None and name in far["models"]:
+            row(f"{labels.get(name, name)} + far field",
+                far["models"][name]["unknown"]["lit_share"])
     return lines
 
 
@@ -325,6 +373,7 @@ def results_table(summary: dict) -> str:
                   + (f", fast-tsp {ref:.0f} m" if ref is not None else "")
                   + " (planning distances)."]
     lines += _shadow_lines(summary.get("shadows"))
+    lines += _clock_lines(summary.get("clock"))
     lines += _localization_lines(summary.get("localization"))
     if sc["rover"].get("path_length_m"):
         ratio = sc["combined"]["path_length_m"] / sc["rover"]["path_length_m"]

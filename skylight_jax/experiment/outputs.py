@@ -194,7 +194,8 @@ def _shadow_figures(plots, fdir, art, record, scene) -> list[pathlib.Path]:
         {names.get(k, k): v for k, v in sh["maps"].items()}, sh["extent"],
         fdir / "shadows.png", pit_radius=scene.pit_radius,
         title=f"Shadows at sun elevation {fs['elevation_deg']:g} deg, azimuth "
-              f"{fs['azimuth_deg']:g} deg (models: UNSEEN voxels as unknown)")]
+              f"{fs['azimuth_deg']:g} deg, truth: {record.get('truth', 'box')} (models: UNSEEN "
+              f"voxels as unknown)")]
     styles = {"lander": "C0", "rover": "C1", "combined": "C2"}
     curves = {}
     for name, pol in record["models"].items():
@@ -203,6 +204,10 @@ def _shadow_figures(plots, fdir, art, record, scene) -> list[pathlib.Path]:
                                                               f"{c}-")
         curves[f"{names.get(name, name)}, UNSEEN empty"] = (pol["empty"]["false_lit_rate"],
                                                             f"{c}--")
+        far = (record.get("far_field") or {}).get("models", {}).get(name)
+        if far is not None:
+            curves[f"{names.get(name, name)} + far field, UNSEEN unknown"] = (
+                far["unknown"]["false_lit_rate"], f"{c}:")
     out.append(plots.false_lit_curve(
         record["elevations_deg"], curves, fdir / "false_lit.png",
         title=f"Shadow predicted lit, mean over {len(record['azimuths_deg'])} azimuths"))

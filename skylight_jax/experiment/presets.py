@@ -21,6 +21,7 @@ from skylight_jax.experiment.localized import check as _check_localization
 from skylight_jax.experiment.scenarios import BACKENDS as _BACKENDS
 from skylight_jax.experiment.scenarios import ScenarioConfig
 from skylight_jax.missions import trajectories
+from skylight_jax.missions.clock import ClockConfig
 from skylight_jax.missions.trajectories import LanderConfig, NaiveRoverConfig
 from skylight_jax.planning.config import PlannerConfig
 from skylight_jax.scene.generate import SceneConfig
@@ -113,8 +114,8 @@ class ExperimentConfig:
         by ``planner.distance = "terrain"`` and by ``terrain.execute``; the `paper` preset
         uses neither (the paper's point rover on a plane), `mission` both.
     shadows: the shadow evaluation (`illumination.ShadowConfig`): every model's shadow map of
-        the target's surface cells at low suns against the true mesh (results.json
-        ``shadows``).
+        the target's surface cells at low suns against the true mesh (the whole scene by
+        default), with and without the far field's horizon (results.json ``shadows``).
     trade: the grid of the trade study (`TradeConfig`; read by ``skylight-jax trade`` only,
         so a run or a sweep point does not depend on it: `run_settings`).
     seed: seed of the LIDARs' range noise and dropout only: on a noise-free configuration
@@ -125,6 +126,9 @@ class ExperimentConfig:
         ``poses = "truth"`` (every preset but `estimated`) or ``"estimated"`` (the models
         are also built on the poses the lander's camera and the rovers' odometry and
         registration give, results.json ``localization``).
+    clock: the rovers' mission clock (`clock.ClockConfig`): drive speed, time per stop and
+        per view, the start time and the site; the time, sun and lit share of every view
+        (results.json ``clock``).
     """
 
     name: str = "paper"
@@ -143,6 +147,7 @@ class ExperimentConfig:
     figures: bool = True
     exports: bool = True
     localization: LocalizationConfig = dataclasses.field(default_factory=LocalizationConfig)
+    clock: ClockConfig = dataclasses.field(default_factory=ClockConfig)
 
     def __post_init__(self):
         c = "ExperimentConfig"
@@ -160,6 +165,10 @@ class ExperimentConfig:
         half, v = self.scene.target_size / 2, self.voxel_size
         nx, ny = VoxelGrid.covering((-half, -half, 0.0), (half, half, v), v).shape[:2]
         check_footprint(self.terrain, nx, ny, v)
+        if self.shadows.far_posting_m is not None:  # the far field: coarser than the model
+            number("ShadowConfig", "far_posting_m", self.shadows.far_posting_m, v,
+                   self.scene.terrain_size, unit="metres (between voxel_size and the scene's "
+                                                 "terrain_size; null: no far field)")
         _check_localization(self)
 
     @property
@@ -247,7 +256,8 @@ def _polar() -> ExperimentConfig:
     its paths cross 1029 (naive) and 187 (informed) true hazard cells on the rim flank and
     its craters for the same coverage; planned on terrain and executed they cross none.
     Sun: latitude -85.5 deg (the sun's highest elevation there is 6.0 deg), elevations 0.5,
-    1, 2, 3, 5 deg, azimuths every 45 deg; the shadow figure at 1 deg.
+    1, 2, 3, 5 deg, azimuths every 45 deg; the shadow figure at 1 deg. The clock starts at
+    264 h (the sun at 2.8 deg, azimuth 46 deg, longitude 0).
     """
     base = ExperimentConfig()
     return dataclasses.replace(
@@ -260,7 +270,8 @@ def _polar() -> ExperimentConfig:
         terrain=TerrainConfig(execute=True),
         shadows=ShadowConfig(elevations_deg=(0.5, 1.0, 2.0, 3.0, 5.0),
                              azimuths_deg=tuple(45.0 * k for k in range(8)),
-                             figure_elevation_deg=1.0, latitude_deg=-85.5))
+                             figure_elevation_deg=1.0, latitude_deg=-85.5),
+        clock=ClockConfig(latitude_deg=-85.5, longitude_deg=0.0, start_h=264.0))
 
 
 def _estimated() -> ExperimentConfig:

@@ -3,7 +3,7 @@
     scene  -> ground truth -> BVH -> lander (case 1) -> naive rover (case 2)
            -> plan from the lander model -> informed rover + lander (case 3)
            -> the achievable bound (every candidate view, `scenarios.oracle_bound`)
-           -> evaluation -> shadows
+           -> evaluation -> shadows -> clock
 
 `run(config) -> Results` holds every stage's output. The configuration and presets live in
 `presets`, the numbers in `evaluation`, the run directory in `outputs` (`write_run`); their
@@ -35,6 +35,7 @@ from skylight_jax.experiment.presets import (
     config_dict,
     config_from_dict,
 )
+from skylight_jax.missions import clock
 from skylight_jax.raycast.bvh import LazyBvh
 from skylight_jax.scene.generate import make_scene
 from skylight_jax.terrain import illumination
@@ -133,7 +134,7 @@ class _Stages:
 
 
 STAGES = ("scene", "truth", "bvh", "lander", "rover", "combined", "oracle", "evaluate",
-          "shadows", "localization")
+          "shadows", "clock", "localization")
 
 
 def _shadows(scene, bvh, grid, cfg, lander, rover, informed):
@@ -144,6 +145,31 @@ def _shadows(scene, bvh, grid, cfg, lander, rover, informed):
     models = {"lander": lander.model, "rover": rover.model, "combined": informed.model}
     return illumination.evaluate_shadows(scene, bvh, grid, cfg.shadows, models,
                                          backend=cfg.backend)
+
+
+def _clock(scene, bvh, cfg, rover, informed):
+    """The clock stage (`clock.mission_clock` for each rover), None when disabled or
+    without the scans (each rover's frames are the last of its scans)."""
+
+    if not cfg.clock.enabled:
+        return None
+    rays = cfg.rover_lidar.resolution ** 2
+    floor = (scene.floor_radius, -0.5 * scene.pit_depth)
+    out = {}
+    for res in (rover, informed):
+        if res.scans is None:
+            return None
+        mine = np.flatnonzero(np.asarray(res.source) == 1)
+        tail = len(mine) * rays
+        scans = tuple(np.asarray(x)[len(x) - tail:] for x in res.scans)
+        xy = np.asarray(res.poses.position)[mine, :2]
+        out[res.name] = clock.mission_clock(cfg.clock, bvh, res.path, xy, scans, floor=floor,
+                                            backend=cfg.backend)
+    return {"site": {"latitude_deg": cfg.clock.latitude_deg,
+                     "longitude_deg": cfg.clock.longitude_deg,
+                     "sun_model": "analytic (illumination.sun_at)"},
+            "floor": {"radius_m": float(floor[0]), "below_z_m": float(floor[1])},
+            "scenarios": out}
 
 
 def run_key(cfg: ExperimentConfig):
@@ -185,6 +211,7 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
         evaluation = st("evaluate", evaluate, scene, grid, gt, cfg, lander, rover, informed,
                         oracle=oracle)
         shadows = st("shadows", _shadows, scene, bvh, grid, cfg, lander, rover, informed)
+        clocks = st("clock", _clock, scene, bvh, cfg, rover, informed)
         loc = (st("localization", localized.run_estimated, scene, bvh, grid, gt, cfg, lander,
                   rover, informed) if estimated else None)
     finally:
@@ -207,6 +234,7 @@ def run(cfg: ExperimentConfig, *, progress: bool = True) -> Results:
         "plan": evaluation["plan"],
         "paths": evaluation["paths"],
         "shadows": None if shadows is None else shadows["record"],
+        "clock": clocks,
         "localization": None if loc is None else loc["record"],
         "grid": grid.to_dict(),
         "scene": {"triangles": int(len(scene.mesh.faces)), "truth_voxels": int(gt.sum()),

@@ -30,7 +30,11 @@ from that point toward the sun.
 * Truth (`truth_shadow_map`): the rays against the true mesh with `caster.cast_rays`; lit
   when nothing is hit. ``within=grid`` counts only hits before the ray leaves the grid's box,
   the region the voxel models describe (terrain beyond the target area, which no model holds,
-  then casts no shadow); without it the whole scene casts shadows.
+  then casts no shadow); without it the whole scene casts shadows.  The runner's truth is the whole
+  scene (`ShadowConfig.truth = "scene"`, the physical truth; "box" keeps the clipped one).
+* The far field (`horizon`): the models know nothing beyond the grid's box, so each is also
+  scored with the horizon mask of a coarse DEM of the surroundings (`with_horizon`: SHADOW
+  where the sun is at or below the far horizon, the model's verdict elsewhere).
 * A model (`shadow_map_jit`, host wrapper `model_shadow_map`): the same rays through the
   voxel model with the package's one traversal kernel (`traversal.traverse_batch`) and a new
   reduction (`_shadow_reduce`): the first OCCUPIED voxel ends the ray in shadow. UNSEEN voxels
@@ -93,7 +97,7 @@ from skylight_jax.core.checks import choice, number
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.raycast import caster
 from skylight_jax.raycast.bvh import Bvh, LazyBvh
-from skylight_jax.terrain import hazards
+from skylight_jax.terrain import hazards, horizon
 from skylight_jax.terrain.hazards import MapFrame
 from skylight_jax.voxels import traversal
 from skylight_jax.voxels.grid import VoxelGrid
@@ -109,18 +113,24 @@ __all__ = [
     "SunTrack",
     "sun_direction",
     "sun_track",
+    "sun_at",
     "cell_points",
     "grid_exit_distance",
     "truth_shadow_map",
     "shadow_map_jit",
     "model_shadow_map",
     "shadow_metrics",
+    "TRUTH_OCCLUDERS",
     "ShadowConfig",
+    "with_horizon",
     "evaluate_shadows",
 ]
 
 LIT, SHADOW, UNKNOWN = 1, 0, -1  # int8 values of a shadow map
 UNSEEN_POLICIES = ("empty", "occupied", "unknown")
+# What casts the truth's shadows: the whole scene mesh (the physical truth) or only what lies
+# in the voxel grid's box (what the near-field models can know).
+TRUTH_OCCLUDERS = ("scene", "box")
 
 SYNODIC_MONTH_DAYS = 29.530589  # one lunar day: sunrise to sunrise at a site
 # The sun's declination in the Moon's frame returns with the eclipse (draconic) year: the
@@ -235,19 +245,47 @@ def sun_track(latitude_deg: float, n: int, *, obliquity_deg: float = LUNAR_OBLIQ
     Returns a SunTrack (night samples included; `SunTrack.above` keeps the day). Raises
     ConfigError with a one-line message naming the field for bad input.
     """
-    phi = math.radians(number("sun_track", "latitude_deg", latitude_deg, -90.0, 90.0,
-                              unit="degrees"))
     n = number("sun_track", "n", n, 1, 10_000_000, integer=True)
-    eps = number("sun_track", "obliquity_deg", obliquity_deg, 0.0, 90.0, unit="degrees")
-    season = number("sun_track", "season", season, unit="(fraction of the eclipse year)")
     k = np.arange(n, dtype=np.float64)
-    t = k * SYNODIC_MONTH_DAYS / n
-    hour = -180.0 + 360.0 * k / n
+    return _sun_model("sun_track", latitude_deg, k * SYNODIC_MONTH_DAYS / n, 0.0,
+                      obliquity_deg, declination_deg, season)
+
+
+def sun_at(latitude_deg: float, t_days, *, longitude_deg: float = 0.0,
+           obliquity_deg: float = LUNAR_OBLIQUITY_DEG, declination_deg: float | None = None,
+           season: float = 0.0) -> SunTrack:
+    """The sun at given times at a site: `sun_track`'s model (the same formulas) sampled at
+    `t_days` instead of uniformly over a month, at any longitude.
+
+    t_days: () or (n,) float, days since the epoch: local midnight at longitude 0 (the
+    `sun_track` of a site at longitude 0 starts there). The local hour angle is
+    ``H = -180 deg + 360 deg * t / 29.530589 d + longitude_deg`` (east positive: a site east
+    of longitude 0 sees the sun earlier). longitude_deg: degrees in [-360, 360]. The other
+    arguments as `sun_track`. Returns a SunTrack of (n,) fields (t_days as given).
+    """
+    t = np.asarray(t_days, np.float64).reshape(-1)
+    if not np.all(np.isfinite(t)):
+        raise ConfigError(f"sun_at.t_days must be finite, got {int(np.sum(~np.isfinite(t)))} "
+                          f"non-finite value(s)")
+    lon = number("sun_at", "longitude_deg", longitude_deg, -360.0, 360.0, unit="degrees")
+    return _sun_model("sun_at", latitude_deg, t, lon, obliquity_deg, declination_deg, season)
+
+
+def _sun_model(name, latitude_deg, t, longitude_deg, obliquity_deg, declination_deg,
+               season) -> SunTrack:
+    """`sun_track`'s formulas at times t (n,) days and a longitude (degrees)."""
+    phi = math.radians(number(name, "latitude_deg", latitude_deg, -90.0, 90.0,
+                              unit="degrees"))
+    eps = number(name, "obliquity_deg", obliquity_deg, 0.0, 90.0, unit="degrees")
+    season = number(name, "season", season, unit="(fraction of the eclipse year)")
+    hour = -180.0 + 360.0 * t / SYNODIC_MONTH_DAYS + longitude_deg
+    inside = (hour >= -180.0) & (hour < 180.0)  # sun_track's samples stay bit-identical
+    hour = np.where(inside, hour, np.mod(hour + 180.0, 360.0) - 180.0)
     if declination_deg is None:
         dec = eps * np.sin(2.0 * np.pi * (season + t / ECLIPSE_YEAR_DAYS))
     else:
-        dec = np.full(n, number("sun_track", "declination_deg", declination_deg, -90.0, 90.0,
-                                unit="degrees"))
+        dec = np.full(t.shape, number(name, "declination_deg", declination_deg, -90.0, 90.0,
+                                      unit="degrees"))
     h, d = np.radians(hour), np.radians(dec)
     east = -np.cos(d) * np.sin(h)
     north = np.sin(d) * math.cos(phi) - np.cos(d) * math.sin(phi) * np.cos(h)
@@ -337,11 +375,21 @@ def truth_shadow_map(bvh: Bvh | LazyBvh, points, suns, *, within: VoxelGrid | No
     """
     s = _check_suns("truth_shadow_map", suns)
     p = _check_points("truth_shadow_map", points)
+    return _truth_from_hits(_hit_distances(bvh, p, s, max_range, backend), p, s, within)
+
+
+def _hit_distances(bvh, p, s, max_range, backend) -> np.ndarray:
+    """(m, n) float64 metres to the first triangle from each point toward each sun (inf:
+    none); checked (n, 3) points, (m, 3) suns."""
     m, n = s.shape[0], p.shape[0]
     origins = np.broadcast_to(p[None], (m, n, 3)).reshape(-1, 3)
     dirs = np.broadcast_to(s[:, None], (m, n, 3)).reshape(-1, 3)
     hits = caster.cast_rays(bvh, origins, dirs, max_range, backend=backend)
-    t = np.asarray(hits.t, np.float64).reshape(m, n)
+    return np.asarray(hits.t, np.float64).reshape(m, n)
+
+
+def _truth_from_hits(t, p, s, within: VoxelGrid | None) -> np.ndarray:
+    """The truth map from `_hit_distances` (within: only hits inside that grid's box)."""
     limit = np.inf if within is None else grid_exit_distance(within, p, s)
     return np.where(t < limit, SHADOW, LIT).astype(np.int8)
 
@@ -376,10 +424,19 @@ def _shadow_reduce(unseen: str):
     return reduce
 
 
-def _model_origins(states, grid: VoxelGrid, points, offset):
+def _states(model):
+    """uint8 voxel states of a uint8 model or a bool occupancy (True OCCUPIED, else EMPTY)."""
+    model = jnp.asarray(model)
+    if model.dtype == jnp.bool_:
+        return jnp.where(model, traversal.OCCUPIED, traversal.EMPTY).astype(jnp.uint8)
+    return model.astype(jnp.uint8)
+
+
+def _model_origins(states, grid: VoxelGrid, points, offset, face: float = 1.0):
     """(n, 3) float32 ray starts in the model (module doc: offset above the top face of the
     column's highest OCCUPIED voxel, at least a hair; the given point where the column holds
-    no OCCUPIED voxel or lies outside the grid)."""
+    no OCCUPIED voxel or lies outside the grid). face: where in that voxel the surface is
+    taken, in voxels from its bottom (1: the top face; 0.5: the centre)."""
     points = jnp.asarray(points, jnp.float32)
     v = grid.voxel_size
     nx, ny, nz = grid.shape
@@ -389,7 +446,7 @@ def _model_origins(states, grid: VoxelGrid, points, offset):
     k = jnp.arange(nz, dtype=jnp.int32)
     top = jnp.max(jnp.where(states == traversal.OCCUPIED, k, -1), axis=-1)  # (nx, ny)
     top = jnp.where(inside, top[ij[:, 0], ij[:, 1]], -1)
-    face = grid.origin[2] + (top.astype(jnp.float32) + 1.0) * v
+    face = grid.origin[2] + (top.astype(jnp.float32) + face) * v
     lift = jnp.maximum(jnp.asarray(offset, jnp.float32), _LIFT_EPS * v)
     z = jnp.where(top >= 0, face + lift, points[:, 2])
     return points.at[:, 2].set(z)
@@ -418,11 +475,7 @@ def shadow_map_jit(model, grid: VoxelGrid, points, suns, offset, *, unseen: str 
     if unseen not in UNSEEN_POLICIES:
         raise ConfigError(f"shadow_map_jit.unseen must be one of {UNSEEN_POLICIES}, "
                           f"got {unseen!r}")
-    model = jnp.asarray(model)
-    if model.dtype == jnp.bool_:
-        states = jnp.where(model, traversal.OCCUPIED, traversal.EMPTY).astype(jnp.uint8)
-    else:
-        states = model.astype(jnp.uint8)
+    states = _states(model)
     origins = _model_origins(states, grid, points, offset)
     suns = jnp.asarray(suns, jnp.float32)
     m, n = suns.shape[0], origins.shape[0]
@@ -584,6 +637,23 @@ class ShadowConfig:
         ``90 - |latitude| + LUNAR_OBLIQUITY_DEG`` (the highest noon of `sun_track`'s model);
         results.json records it, with the share of a lunar day (`sun_track`, the seasonal
         model at its mean season) that the sun spends below each elevation.
+    truth: what casts the true shadows the models are scored against (one of
+        TRUTH_OCCLUDERS): "scene" (default), the whole scene mesh, the physical truth;
+        "box", only the triangles inside the voxel grid's box (terrain beyond the target area
+        casts no shadow: what a near-field model could at best know). results.json records
+        both truths' lit shares either way.
+    far_posting_m: metres, the posting of the far-field DEM (`horizon.far_field_dem`: the
+        scene's surface resampled, the orbital DEM a mission would have; default 2 m, an
+        LROC NAC stereo DTM's posting), or None (no far field). Measured at `polar`, 0.5 deg
+        sun, the box-only truth plus the far field against the whole-scene truth: 5 m
+        leaves 5.0 points of false light, 2 m 1.8, 1 m 0.8, 0.5 m 0.1 (a coarse DEM smooths
+        the small peaks that cast the longest shadows). Every model is then also scored with the far
+        field's horizon mask (`with_horizon`, results.json ``far_field``). Must lie between
+        the voxel size and the scene's terrain_size (`ExperimentConfig` checks).
+    horizon_sectors: azimuth sectors of the horizon mask, an integer in [4, 3600] (default
+        24: 15 deg, whose centres ``k * 360 / sectors`` hold the presets' azimuths, every
+        45 deg; the mask is exact at the centres, linear between them; the cost grows with
+        the sectors: ~17 s per model at `polar` on the loaded 2-core CPU with 24).
     """
 
     enabled: bool = True
@@ -592,6 +662,9 @@ class ShadowConfig:
     offset_m: float = 1.0
     figure_elevation_deg: float = 3.0
     latitude_deg: float | None = None
+    truth: str = "scene"
+    far_posting_m: float | None = 2.0
+    horizon_sectors: int = 24
 
     def __post_init__(self):
         c = "ShadowConfig"
@@ -615,6 +688,11 @@ class ShadowConfig:
                         f"{c}.elevations_deg[{k}] must be <= {top:.4g} degrees (the highest "
                         f"sun at latitude_deg {lat:g}: 90 - |latitude| + "
                         f"{LUNAR_OBLIQUITY_DEG}), got {v!r}")
+        choice(c, "truth", self.truth, TRUTH_OCCLUDERS)
+        if self.far_posting_m is not None:
+            number(c, "far_posting_m", self.far_posting_m, 0.0, lo_open=True,
+                   unit="metres (or null: no far field)")
+        number(c, "horizon_sectors", self.horizon_sectors, 4, 3600, integer=True)
         number(c, "figure_elevation_deg", self.figure_elevation_deg, 0.0, 90.0, lo_open=True,
                hi_open=True, unit="degrees")  # a bool would pass `in` below as 1 or 0
         if self.figure_elevation_deg not in self.elevations_deg:
@@ -636,19 +714,45 @@ def _per_elevation(metrics: dict, n_el: int, n_az: int) -> dict:
     return out
 
 
+def with_horizon(shadow_map, below_horizon) -> np.ndarray:
+    """A near-field shadow map (m, n) int8 combined with a far-field horizon mask's verdict
+    (m, n) bool (`horizon.HorizonMask.shadowed`): SHADOW where the sun is at or below the far
+    horizon (whatever the near field says, UNKNOWN included), the near-field map elsewhere."""
+    m = np.asarray(shadow_map)
+    b = np.asarray(below_horizon, bool)
+    if b.shape != m.shape:
+        raise ConfigError(f"with_horizon: below_horizon must have the map's shape {m.shape}, "
+                          f"got {b.shape}")
+    return np.where(b, np.int8(SHADOW), m).astype(np.int8)
+
+
+def _by_policy(pred, truth, n_el, n_az) -> dict:
+    """Per-elevation metrics of an "unknown"-policy map under each UNSEEN policy."""
+    out = {}
+    for policy, fill in (("unknown", None), ("empty", LIT), ("occupied", SHADOW)):
+        p = pred if fill is None else np.where(pred == UNKNOWN, fill, pred).astype(np.int8)
+        out[policy] = _per_elevation(shadow_metrics(p, truth), n_el, n_az)
+    return out
+
+
 def evaluate_shadows(scene, bvh, grid: VoxelGrid, cfg: ShadowConfig, models: dict, *,
                      backend: str = "auto") -> dict:
     """Shadow maps of the target area's surface cells from the truth and from each model, at
     every (elevation, azimuth) of `cfg`, and their agreement (`shadow_metrics`).
 
     scene: the `scene.Scene` (its true surface places the cells' points, `cell_points`);
-    bvh: its `Bvh` or `LazyBvh` (the truth maps, clipped to the grid: module doc); grid: the models'
-    VoxelGrid; models: name -> (nx, ny, nz) uint8 voxel model (e.g. lander, rover, combined).
+    bvh: its `Bvh` or `LazyBvh` (the truth maps: the whole mesh or the grid's box, by
+    ``cfg.truth``; one cast gives both); grid: the models' VoxelGrid; models: name ->
+    (nx, ny, nz) uint8 voxel model (e.g. lander, rover, combined).
     One traversal per model with UNSEEN as "unknown" gives all three policies exactly: "empty"
     is that map with UNKNOWN read as LIT, "occupied" with UNKNOWN read as SHADOW (module doc).
-    Returns {"record": JSON-ready dict (results.json ``shadows``), "maps": the truth's and
-    every model's (nx, ny) int8 map at the figure sun (figure elevation, first azimuth),
-    "extent": (x0, x1, y0, y1) metres}.
+    With ``cfg.far_posting_m``, every model is scored again with the far field
+    (`with_horizon`): the horizon mask of the far-field DEM beyond the grid's box
+    (`horizon.horizon_mask`), seen from the model's surface (its top voxel's centre) plus the
+    offset, and so is the box-only truth (from the true points: the
+    DEM's own error). Returns {"record": JSON-ready dict (results.json ``shadows``), "maps":
+    the truth's and every model's (nx, ny) int8 map at the figure sun (figure elevation, first
+    azimuth; "combined + far field" too when both exist), "extent": (x0, x1, y0, y1) metres}.
     """
 
     frame = hazards.MapFrame.from_grid(grid)
@@ -658,16 +762,41 @@ def evaluate_shadows(scene, bvh, grid: VoxelGrid, cfg: ShadowConfig, models: dic
     az = np.asarray(cfg.azimuths_deg, np.float64)
     ee, aa = np.meshgrid(el, az, indexing="ij")
     suns = sun_direction(aa.ravel(), ee.ravel())
-    truth = truth_shadow_map(bvh, points, suns, within=grid, backend=backend)
+    p, s = _check_points("evaluate_shadows", points), _check_suns("evaluate_shadows", suns)
+    t_hit = _hit_distances(bvh, p, s, math.inf, backend)
+    truths = {"scene": _truth_from_hits(t_hit, p, s, None),
+              "box": _truth_from_hits(t_hit, p, s, grid)}
+    truth = truths[cfg.truth]
+    n_el, n_az = len(el), len(az)
+
+    def lit_share(m):
+        return _per_elevation({"s": (m == LIT).mean(axis=1)}, n_el, n_az)["s"]
+
     fig_sun = int(np.flatnonzero(el == cfg.figure_elevation_deg)[0]) * len(az)
     maps = {"truth": truth[fig_sun].reshape(frame.shape)}
     record = {"offset_m": float(cfg.offset_m), "elevations_deg": el.tolist(),
               "azimuths_deg": az.tolist(), "cells": int(points.shape[0]),
               "figure_sun": {"elevation_deg": float(el[fig_sun // len(az)]),
                              "azimuth_deg": float(az[0])},
-              "truth_lit_share": _per_elevation(
-                  {"s": (truth == LIT).mean(axis=1)}, len(el), len(az))["s"],
-              "models": {}}
+              "truth": cfg.truth, "truth_lit_share": lit_share(truth),
+              "truth_lit_share_by_occluders": {k: lit_share(v) for k, v in truths.items()},
+              "models": {}, "far_field": None}
+    far = None
+    if cfg.far_posting_m is not None:
+        dem = horizon.far_field_dem(scene, cfg.far_posting_m)
+        near = (grid.lower[:2], grid.upper[:2])
+
+        def far(pts):
+            mask = horizon.horizon_mask(dem, pts, cfg.horizon_sectors, exclude=near)
+            return mask.shadowed(suns)
+
+        box_far = with_horizon(truths["box"], far(p))
+        record["far_field"] = {
+            "posting_m": float(dem.posting), "sectors": int(cfg.horizon_sectors),
+            "dem_shape": list(dem.z.shape),
+            "truth_box_lit_share": lit_share(box_far),
+            "truth_box_metrics": _per_elevation(shadow_metrics(box_far, truth), n_el, n_az),
+            "models": {}}
     if cfg.latitude_deg is not None:
         # how much of a lunar month the sun spends in (0, e] at the site, zero declination
         track_el = sun_track(cfg.latitude_deg, 7200, declination_deg=0.0).elevation_deg
@@ -678,11 +807,17 @@ def evaluate_shadows(scene, bvh, grid: VoxelGrid, cfg: ShadowConfig, models: dic
         pred = model_shadow_map(model, grid, points, suns, offset=cfg.offset_m,
                                 unseen="unknown")
         maps[name] = pred[fig_sun].reshape(frame.shape)
-        by_policy = {}
-        for policy, fill in (("unknown", None), ("empty", LIT), ("occupied", SHADOW)):
-            p = pred if fill is None else np.where(pred == UNKNOWN, fill, pred).astype(np.int8)
-            by_policy[policy] = _per_elevation(shadow_metrics(p, truth), len(el), len(az))
-        record["models"][name] = by_policy
+        record["models"][name] = _by_policy(pred, truth, n_el, n_az)
+        if far is not None:
+            # Against the DEM's true heights the model's surface is its top voxel's centre
+            # (unbiased: the true surface lies anywhere in that voxel); the top face would
+            # raise the eye by half a voxel on average, lowering every far horizon.
+            starts = np.asarray(_model_origins(_states(model), grid, p, cfg.offset_m,
+                                               face=0.5))
+            pred_far = with_horizon(pred, far(starts))
+            record["far_field"]["models"][name] = _by_policy(pred_far, truth, n_el, n_az)
+            if name == "combined":
+                maps["combined + far field"] = pred_far[fig_sun].reshape(frame.shape)
     x0, y0, cell = frame.x0, frame.y0, frame.cell
     extent = (x0 - cell / 2, x0 + (frame.nx - 0.5) * cell, y0 - cell / 2,
               y0 + (frame.ny - 0.5) * cell)
