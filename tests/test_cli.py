@@ -41,9 +41,10 @@ def test_unknown_key_subprocess_exit_2_no_traceback(tmp_path):
     (["--set", "planner.gain=best"], "PlannerConfig.gain must be one of"),
     (["--set", "rover_lidar.dropout=1.5"], "LidarSpec.dropout must be in [0, 1)"),
     (["--set", "planner.n_pans=2.5"], "planner.n_pans must be an integer"),
-    (["--set", "shadows.far_posting_m=0.1"], "ShadowConfig.far_posting_m must be in [1, 300]"),
-    (["--set", "shadows.far_posting_m=700"], "ShadowConfig.far_posting_m must be in [1, 300]"),
+    (["--set", "shadows.far_posting_m=0.1"], "far_posting_m must be in [1, 300]"),
+    (["--set", "shadows.far_posting_m=700"], "far_posting_m must be in [1, 300]"),
     (["--set", "shadows.truth=mesh"], "ShadowConfig.truth must be one of"),
+    (["--set", "clock.start_h=0"], "ClockConfig.start_h must put the sun above the horizon"),
     (["--set", "nonsense"], "key.path=value"),
     (["--preset", "fastest"], "unknown preset 'fastest'"),
 ])

@@ -139,6 +139,38 @@ def test_shadow_record(tiny_results):
     assert f"Shadows at {sh['figure_sun']['elevation_deg']:g} deg sun" in table
 
 
+def test_far_field_and_clock_records(tiny_results):
+    """Issue 22: both truths and the far field in ``shadows``; the clock of both rovers: the
+    duration is drive length / speed + stops + views, one record per rover frame."""
+    sh = tiny_results.summary["shadows"]
+    occ = sh["truth_lit_share_by_occluders"]
+    assert sh["truth"] == "scene" and sh["truth_lit_share"] == occ["scene"]
+    assert all(a <= b + 1e-12 for a, b in zip(occ["scene"], occ["box"], strict=True))
+    far = sh["far_field"]
+    assert set(far["models"]) == set(sh["models"]) and far["posting_m"] == 2.0
+    for name, pol in far["models"].items():  # the far field only adds shadow
+        for a, b in zip(pol["empty"]["lit_share"], sh["models"][name]["empty"]["lit_share"],
+                        strict=True):
+            assert a <= b + 1e-12
+    ck = tiny_results.summary["clock"]
+    cfg = tiny_results.config.clock
+    for name in ("rover", "combined"):
+        c, res = ck["scenarios"][name], tiny_results.artifacts[name]
+        assert c["views"] == int(np.sum(np.asarray(res.source) == 1))
+        assert c["duration_s"] == pytest.approx(c["drive_m"] / cfg.drive_speed_m_s
+                                                + c["stops"] * cfg.stop_s
+                                                + c["views"] * cfg.per_view_s)
+        # the clock drives the route's polyline; path_length_m measures its arcs exactly
+        assert c["drive_m"] == pytest.approx(res.path_length_m, rel=1e-4)
+        pv = c["per_view"]
+        assert len(pv["t_h"]) == len(pv["lit_share"]) == c["views"]
+        assert all(b >= a for a, b in zip(pv["t_h"], pv["t_h"][1:], strict=False))
+        assert c["dark_views"] == sum(e <= 0 for e in pv["sun_elevation_deg"])
+        assert all(x is None or 0 <= x <= 1 for x in pv["lit_share"])
+    assert "Mission clock" in tiny_results.table_markdown()
+    assert "truth, grid box + far field" in tiny_results.table_markdown()
+
+
 def test_shadow_config_errors():
     from skylight_jax.terrain import illumination
 
