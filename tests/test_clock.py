@@ -130,3 +130,34 @@ def test_sun_at_is_sun_track_in_time_and_longitude():
     np.testing.assert_allclose(east.azimuth_deg, later.azimuth_deg, atol=1e-9)
     with pytest.raises(ConfigError, match="sun_at.longitude_deg"):
         illumination.sun_at(0.0, t, longitude_deg=400.0)
+
+
+def test_waiting_for_the_floor_light():
+    """The 'floor' (a 3 m disc) lies west of a 4 m wall with the morning sun in the east:
+    taken as it comes it is mostly in the wall's shadow; the rule waits (in whole steps) until
+    half of it is lit, and the duration grows by exactly the wait."""
+    plane = trimesh.creation.box(extents=(60.0, 60.0, 0.2))
+    plane.apply_translation((0.0, 0.0, -0.1))
+    wall = trimesh.creation.box(extents=(2.0, 20.0, 4.0))
+    wall.apply_translation((4.0, 0.0, 2.0))  # x in [3, 5]
+    bvh = build_bvh(*(lambda m: (m.vertices, m.faces))(trimesh.util.concatenate([plane, wall])))
+    g = np.linspace(-2.9, 2.9, 30)
+    gx, gy = np.meshgrid(g, g)
+    keep = np.hypot(gx, gy) < 2.9
+    pts = np.stack([gx[keep], gy[keep], np.zeros(keep.sum())], axis=1)
+    scans = (pts + np.array([-6.0, 0.0, 3.0]), pts, np.ones(len(pts), bool))
+    cfg = dataclasses.replace(CFG, latitude_deg=0.0, longitude_deg=0.0, max_wait_h=200.0,
+                              wait_step_h=4.0, floor_lit_min=0.5,
+                              start_h=(180.0 - 60.0) / 360.0 * 708.73)  # sun ~30 deg, east
+    rec = clock.mission_clock(cfg, bvh, np.array([[-6.0, 0.0], [-5.0, 0.0]]),
+                              np.array([[-6.0, 0.0]]), scans, floor=(3.0, 1.0))
+    w = rec["waiting"]
+    assert rec["floor_lit_share"] < 0.5 <= w["floor_lit_share"]
+    assert w["stops_waited"] == 1 and w["wait_s"] > 0
+    assert (w["wait_s"] / 3600.0 / 4.0) == pytest.approx(round(w["wait_s"] / 3600.0 / 4.0))
+    assert w["duration_s"] == pytest.approx(rec["duration_s"] + w["wait_s"])
+    # one step less was not enough
+    t_view = np.array(w["t_h"]) * 3600.0 - 4.0 * 3600.0
+    before = clock.view_light(bvh, scans, cfg.sun(t_view), points_per_view=cfg.points_per_view,
+                              floor=(3.0, 1.0))
+    assert before["floor_lit"].sum() / before["floor_sampled"].sum() < 0.5

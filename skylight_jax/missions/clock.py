@@ -35,7 +35,7 @@ from skylight_jax.raycast import caster
 from skylight_jax.terrain import illumination
 
 __all__ = ["ClockConfig", "ViewTimes", "view_times", "stops_of_frames", "view_light",
-           "mission_clock"]
+           "wait_for_floor", "mission_clock"]
 
 _HOUR = 3600.0
 _DAY = 86400.0
@@ -60,6 +60,11 @@ class ClockConfig:
         8.3 N, 33.2 E).
     points_per_view: returns per view (an evenly spaced sample of its valid ones) whose
         shadow ray gives the view's lit share, an integer in [1, 1_000_000].
+    max_wait_h, wait_step_h, floor_lit_min: the waiting rule (`wait_for_floor`), evaluated
+        beside the views taken as they come: at a stop whose views see the pit floor while
+        less than floor_lit_min (a fraction in [0, 1]) of the floor they see is lit, the
+        rover waits, checking every wait_step_h hours (> 0), up to max_wait_h hours (>= 0;
+        0: the rule is not evaluated).
     """
 
     enabled: bool = True
@@ -72,6 +77,9 @@ class ClockConfig:
     latitude_deg: float = 8.3
     longitude_deg: float = 33.2
     points_per_view: int = 2048
+    max_wait_h: float = 96.0
+    wait_step_h: float = 4.0
+    floor_lit_min: float = 0.5
 
     def __post_init__(self):
         c = "ClockConfig"
@@ -84,6 +92,9 @@ class ClockConfig:
         number(c, "latitude_deg", self.latitude_deg, -90.0, 90.0, unit="degrees")
         number(c, "longitude_deg", self.longitude_deg, -360.0, 360.0, unit="degrees")
         number(c, "points_per_view", self.points_per_view, 1, 1_000_000, integer=True)
+        number(c, "max_wait_h", self.max_wait_h, 0.0, 1e4, unit="hours")
+        number(c, "wait_step_h", self.wait_step_h, 0.0, 1e4, lo_open=True, unit="hours")
+        number(c, "floor_lit_min", self.floor_lit_min, 0.0, 1.0, unit="(a fraction)")
         start = number(c, "start_h", self.start_h, 0.0, 1e6, unit="hours")
         el = float(self.sun(np.array([start * _HOUR])).elevation_deg[0])
         if el <= 0.0:
@@ -188,7 +199,7 @@ def view_times(cfg: ClockConfig, path, view_xy) -> ViewTimes:
 
 
 def view_light(bvh, scans, suns: illumination.SunTrack, *, points_per_view: int,
-               floor=None, backend: str = "auto") -> dict:
+               floor=None, floor_only: bool = False, backend: str = "auto") -> dict:
     """Each view's lit share of what it saw, at its own sun. Host.
 
     bvh: the true mesh's `Bvh` / `LazyBvh`. scans: (origins (v*r, 3), points (v*r, 3),
@@ -196,6 +207,7 @@ def view_light(bvh, scans, suns: illumination.SunTrack, *, points_per_view: int,
     (one per view). points_per_view: the returns sampled per view (evenly spaced among its
     valid ones); each casts one ray toward the view's sun from ``5 cm`` back toward the
     sensor. floor: (xy radius metres, z metres below which) of the pit floor, or None.
+    floor_only: cast the floor's returns only (the other counts are then of those).
     Returns (v,) arrays: "lit_share" (of the sampled returns; nan: no return; 0 in
     darkness), "sampled", "floor_sampled", "floor_lit" (counts), "floor_lit_share" (nan: none
     on the floor), "dark" (bool: the sun at or below the horizon).
@@ -220,6 +232,9 @@ def view_light(bvh, scans, suns: illumination.SunTrack, *, points_per_view: int,
     on_floor = np.zeros(len(idx), bool)
     if floor is not None:
         on_floor = (np.hypot(pts[:, 0], pts[:, 1]) < floor[0]) & (pts[:, 2] < floor[1])
+        if floor_only:
+            idx, owner, pts, on_floor = idx[on_floor], owner[on_floor], pts[on_floor], \
+                on_floor[on_floor]
     lit = np.zeros(len(idx), bool)
     day = ~dark[owner]
     if np.any(day):
@@ -243,6 +258,56 @@ def view_light(bvh, scans, suns: illumination.SunTrack, *, points_per_view: int,
                 "floor_lit_share": np.where(nf > 0, nf_lit / nf, np.nan), "dark": dark}
 
 
+def wait_for_floor(cfg: ClockConfig, bvh, scans, times: ViewTimes, floor, *,
+                   sees_floor=None, backend: str = "auto") -> dict:
+    """The waiting rule: wait at a stop until the pit floor its views see is lit. Host.
+
+    Stops are taken in the route's order. At a stop whose views see the floor (sampled floor
+    returns, `view_light`), the floor's lit share over them is evaluated at the views' times
+    plus the waits so far plus w = 0, wait_step_h, ... up to max_wait_h; the rover waits the
+    first w at which the share reaches floor_lit_min, else the earliest w of the largest
+    share (no wait when waiting gains nothing). Every later view is delayed by the waits
+    before it. The light is the true mesh's (`view_light`): an oracle of the light, as a
+    planner would predict it from a good model and the ephemeris.
+    scans: the views' (origins, points, valid); times: `view_times` of the route.
+    sees_floor: optional (v,) bool, the views with floor returns (others are not cast).
+    Returns {"t_s": (v,) float the views' times with the waits, "waits_s": (k,) per stop,
+    "floor_lit": (v,), "floor_sampled": (v,) counts at those times}.
+    """
+    o, p, ok = (np.asarray(x) for x in scans)
+    v = len(times.t_s)
+    r = len(p) // max(v, 1)
+    n_stops = len(times.arrive_s)
+    waits = np.zeros(n_stops)
+    lit, sampled = np.zeros(v, np.int64), np.zeros(v, np.int64)
+    step, top = cfg.wait_step_h * _HOUR, cfg.max_wait_h * _HOUR
+    options = np.arange(0.0, top + 0.5 * step, step) if top > 0 else np.zeros(1)
+    delay = 0.0
+    for k in range(n_stops):
+        views = np.flatnonzero(times.stop == k)
+        a, b = int(views[0]), int(views[-1]) + 1
+        if sees_floor is not None and not np.any(sees_floor[a:b]):
+            continue
+        part = (o[a * r:b * r], p[a * r:b * r], ok[a * r:b * r])
+        best = None
+        for w in options:
+            got = view_light(bvh, part, cfg.sun(times.t_s[a:b] + delay + w),
+                             points_per_view=cfg.points_per_view, floor=floor,
+                             floor_only=True, backend=backend)
+            n = int(got["floor_sampled"].sum())
+            share = got["floor_lit"].sum() / n if n else 1.0
+            if best is None or share > best[0] + 1e-12:
+                best = (share, w, got)
+            if n == 0 or share >= cfg.floor_lit_min:
+                break
+        waits[k] = best[1]
+        delay += best[1]
+        lit[a:b], sampled[a:b] = best[2]["floor_lit"], best[2]["floor_sampled"]
+    return {"t_s": times.t_s + np.repeat(np.cumsum(waits), np.bincount(times.stop,
+                                                                       minlength=n_stops)),
+            "waits_s": waits, "floor_lit": lit, "floor_sampled": sampled}
+
+
 def mission_clock(cfg: ClockConfig, bvh, path, poses_xy, scans, *, floor=None,
                   backend: str = "auto") -> dict:
     """The clock of one rover route and the light of its views: JSON-ready (results.json
@@ -263,6 +328,18 @@ def mission_clock(cfg: ClockConfig, bvh, path, poses_xy, scans, *, floor=None,
         return None if den == 0 else float(num / den)
 
     lit = light["lit_share"]
+    waiting = None
+    if cfg.max_wait_h > 0 and floor is not None and len(times.t_s):
+        w = wait_for_floor(cfg, bvh, scans, times, floor,
+                           sees_floor=light["floor_sampled"] > 0, backend=backend)
+        waiting = {"rule": f"wait at a stop (every {cfg.wait_step_h:g} h, up to "
+                           f"{cfg.max_wait_h:g} h) until >= {cfg.floor_lit_min:g} of the pit "
+                           f"floor its views see is lit",
+                   "duration_s": times.duration_s + float(w["waits_s"].sum()),
+                   "wait_s": float(w["waits_s"].sum()),
+                   "stops_waited": int(np.sum(w["waits_s"] > 0)),
+                   "floor_lit_share": ratio(w["floor_lit"].sum(), w["floor_sampled"].sum()),
+                   "t_h": js(w["t_s"] / _HOUR)}
     return {
         "duration_s": times.duration_s, "duration_h": times.duration_s / _HOUR,
         "drive_s": times.drive_s, "stops_s": times.stops_s, "views_s": times.views_s,
@@ -277,4 +354,5 @@ def mission_clock(cfg: ClockConfig, bvh, path, poses_xy, scans, *, floor=None,
                      "sun_azimuth_deg": js(sun.azimuth_deg),
                      "sun_elevation_deg": js(sun.elevation_deg),
                      "lit_share": js(lit), "floor_lit_share": js(light["floor_lit_share"])},
+        "waiting": waiting,
     }
