@@ -314,7 +314,14 @@ def _clock_lines(ck) -> list[str]:
         lines.append(f"| {name} | {c['duration_h']:.2f} h | {c['drive_m']:.0f} m | "
                      f"{c['stops']} | {c['views']} | {sun} | {c['dark_views']} | "
                      f"{_pct(c['mean_lit_share'])} | {_pct(c['floor_lit_share'])} |")
-    return lines
+        w = c.get("waiting")
+        if w:
+            lines.append(f"| {name}, waiting rule ({w['stops_waited']} stops waited, "
+                         f"{w['wait_s'] / 3600:.0f} h) | {w['duration_s'] / 3600:.2f} h | - | - "
+                         f"| - | - | - | - | {_pct(w['floor_lit_share'])} |")
+    rule = next((c["waiting"]["rule"] for c in ck["scenarios"].values() if c.get("waiting")),
+                None)
+    return lines + ([] if rule is None else ["", f"Waiting rule: {rule}."])
 
 
 def _lit_share_lines(sh, labels) -> list[str]:
