@@ -652,8 +652,9 @@ class ShadowConfig:
         the voxel size and the scene's terrain_size (`ExperimentConfig` checks).
     horizon_sectors: azimuth sectors of the horizon mask, an integer in [4, 3600] (default
         24: 15 deg, whose centres ``k * 360 / sectors`` hold the presets' azimuths, every
-        45 deg; the mask is exact at the centres, linear between them; the cost grows with
-        the sectors: ~17 s per model at `polar` on the loaded 2-core CPU with 24).
+        45 deg; the mask is exact at the centres, linear between them; its cost grows
+        linearly with the sectors and with terrain_size / far_posting_m:
+        experiments/bench_far_field.py times it).
     """
 
     enabled: bool = True
