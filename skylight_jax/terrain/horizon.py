@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core import execution
+from skylight_jax.core import runtime
 from skylight_jax.core.checks import number
 from skylight_jax.core.errors import ConfigError
 
@@ -88,7 +88,7 @@ def _bilinear(z, x0, y0, h, x, y):
     return z0 * (1 - ty) + z1 * ty, on
 
 
-@functools.partial(execution.jit, static_argnames=("n_steps", "chunk_size"))
+@functools.partial(runtime.jit, static_argnames=("n_steps", "chunk_size"))
 def horizon_jit(z, x0, y0, posting, points, azimuths_rad, box_lo, box_hi, step, *,
                 n_steps: int, chunk_size: int):
     """Jittable horizon elevations (no input checks): (k, n) float32 radians.
@@ -192,5 +192,5 @@ def horizon_mask(dem: FarFieldDem, points, sectors: int, *, exclude=None,
             p.astype(np.float32), np.radians(az).astype(np.float32), lo.astype(np.float32),
             hi.astype(np.float32), np.float32(step))
     kw = dict(n_steps=n_steps, chunk_size=int(chunk))
-    out = execution.compiled(horizon_jit, *args, **kw)(*args, **kw)
+    out = runtime.call(horizon_jit, *args, **kw)
     return HorizonMask(az, np.degrees(np.asarray(out)).astype(np.float32))
