@@ -27,6 +27,7 @@ from skylight_jax.core.errors import ConfigError, one_line
 from skylight_jax.core.interrupts import PROG
 from skylight_jax.experiment import outputs, presets, resources, runner
 from skylight_jax.missions import trajectories
+from skylight_jax.raycast import caster
 from skylight_jax.studies import sensitivity, sweep, trade
 
 _PRESET_HELP = " | ".join(presets.PRESETS)
@@ -165,9 +166,11 @@ def _grid(args) -> dict[str, list[str]]:
 
 
 def check_fits(cfg) -> None:
-    """Refuses a configuration that cannot fit memory or int32 indices (`resources.check`)
-    before anything is staged."""
+    """Refuses a configuration that cannot fit memory or int32 indices (`resources.check`),
+    or whose ray-casting backend is not installed (`caster.check_backend`), before anything
+    is staged."""
 
+    caster.check_backend(cfg.backend)
     resources.check(cfg)
 
 

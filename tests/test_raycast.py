@@ -336,7 +336,7 @@ def test_no_retrace_per_call(zoo, rays, devices):
     def sizes():
         return (execution.compile_count(caster._cast_jit),
                 execution.compile_count(caster._cast_sharded),
-                caster._cast_embree_jit._cache_size())
+                caster._cast_host_jit._cache_size())
 
     for backend in ("jax", "embree"):
         cast(bvh, o, d, backend=backend, devices=devices)

@@ -18,11 +18,11 @@ from skylight_jax.core.checks import SEED_MAX, budget, choice, number
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment.localized import LocalizationConfig
 from skylight_jax.experiment.localized import check as _check_localization
-from skylight_jax.experiment.scenarios import BACKENDS as _BACKENDS
 from skylight_jax.experiment.scenarios import ScenarioConfig
 from skylight_jax.missions import trajectories
 from skylight_jax.missions.trajectories import LanderConfig, NaiveRoverConfig
 from skylight_jax.planning.config import PlannerConfig
+from skylight_jax.raycast.caster import BACKENDS
 from skylight_jax.scene.generate import SceneConfig
 from skylight_jax.sensing.sensors import LANDER_LIDAR, ROVER_LIDAR, LidarSpec
 from skylight_jax.terrain.hazards import TerrainConfig, check_footprint
@@ -106,8 +106,9 @@ class ExperimentConfig:
     """Every parameter of one experiment; the defaults are the paper preset.
 
     voxel_size: metres, the model and ground-truth voxel (section 4.1: 0.5 m).
-    backend: ray casting backend, "auto" (JAX on GPU, Embree on CPU when installed),
-        "jax" or "embree"; outputs are the same either way.
+    backend: ray casting backend, "auto" (Embree on the CPU, Warp on a CUDA GPU, when
+        installed; else JAX), "jax", "embree" or "warp" (the gpu extra); outputs are the
+        same either way (`caster.cast_rays`).
     terrain: the rover on terrain (`hazards.TerrainConfig`): hazard thresholds, geodesic
         graph, detection range, and `execute` (drive both plans on the true terrain). Used
         by ``planner.distance = "terrain"`` and by ``terrain.execute``; the `paper` preset
@@ -147,7 +148,7 @@ class ExperimentConfig:
     def __post_init__(self):
         c = "ExperimentConfig"
         number(c, "voxel_size", self.voxel_size, 0.05, 10.0, unit="metres")
-        choice(c, "backend", self.backend, _BACKENDS)
+        choice(c, "backend", self.backend, BACKENDS)
         number(c, "seed", self.seed, 0, SEED_MAX, integer=True)
         # the keep-out disc (pit + ring) must leave some of the square target area outside
         number("NaiveRoverConfig", "keepout_width_m", self.rover.keepout_width_m, 0,

@@ -33,6 +33,7 @@ from skylight_jax.missions import trajectories
 from skylight_jax.planning import views as planning
 from skylight_jax.planning.candidates import candidate_poses
 from skylight_jax.planning.config import PlannerConfig
+from skylight_jax.raycast.caster import BACKENDS
 from skylight_jax.sensing import sensors
 from skylight_jax.terrain import driving, hazards, paths
 from skylight_jax.voxels import traversal
@@ -49,11 +50,7 @@ __all__ = [
     "oracle_bound",
     "stage_keys",
     "informed_keys",
-    "BACKENDS",
 ]
-
-# Ray-casting backends: "auto" (JAX on accelerators, Embree on the CPU when installed).
-BACKENDS = ("auto", "jax", "embree")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,8 +59,9 @@ class ScenarioConfig:
 
     lander, rover, planner: the mission configs. lander_lidar, rover_lidar: sensor specs
     (section 4.3: 15 deg 128 x 128; 4.4: 45 deg 128 x 128).
-    backend: ray-casting backend for `sensors.scan_many`. keep_scans: keep every frame's rays
-    in the result (for figures and for reusing case 1 in case 3; ~28 bytes a ray).
+    backend: ray-casting backend for `sensors.scan_many` (one of `caster.BACKENDS`).
+    keep_scans: keep every frame's rays in the result (for figures and for reusing case 1
+    in case 3; ~28 bytes a ray).
     The rover vehicle (mast height, keep-out width) is `rover`'s: the naive path, the informed
     planner and the "rim" region of the coverage table all use it. Validation checks that
     the rover's desired resolution can be reached with its mast and lidar

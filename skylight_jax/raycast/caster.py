@@ -16,8 +16,10 @@ host entry `cast_rays` that picks a backend (this kernel or Embree) and devices.
   distance from it too, so both backends report the same t.
 * `cast_rays` (host): validates, buckets the ray count (a few compiled shapes), and runs the
   kernel on one device or split over several (`_cast_sharded`, the BVH replicated), or runs
-  Embree. Lane counts and devices are explicit arguments of the kernels; the defaults come
-  from the execution policy, not from the kernels.
+  a host backend's first hits (Embree on the CPU, Warp on a CUDA GPU or the CPU), whose t
+  this module's triangle test recomputes (`_host_hits`). Lane counts and devices are
+  explicit arguments of the kernels; the defaults come from the execution policy, not from
+  the kernels.
 
 Conventions (docs/DESIGN.md): a miss is ``t = inf`` and ``triangle = -1``.
 """
@@ -37,18 +39,28 @@ from jax.sharding import PartitionSpec as P
 
 from skylight_jax.core import execution, parallel
 from skylight_jax.core.errors import ConfigError
-from skylight_jax.raycast import embree
+from skylight_jax.raycast import embree, warp
 from skylight_jax.raycast.bvh import Bvh, LazyBvh, as_bvh
 from skylight_jax.raycast.embree import EmbreeScene, embree_available
+from skylight_jax.raycast.warp import WARP_EXTRA, WarpScene, warp_available, warp_devices
 
 __all__ = [
+    "BACKENDS",
     "RayHits",
     "cast_rays",
     "trace",
     "default_chunk_size",
     "embree_scene",
+    "warp_scene",
+    "jit_scene",
+    "one_call_scene",
+    "check_backend",
     "resolve_backend",
 ]
+
+# Ray-casting backends: "auto" (Embree on the CPU when installed, Warp on CUDA GPUs when
+# installed, else the JAX kernel), "jax", "embree", "warp".
+BACKENDS = ("auto", "jax", "embree", "warp")
 
 # Directions' zero components are replaced by this (signed) value before inverting, so that
 # slab products are finite: |lo - o| * 1 / _TINY stays far below float32's max.
@@ -414,24 +426,30 @@ def _triangle_t(o, d, verts):
     return _ray_triangles(_prepare_ray(o, d), verts[None])[0]
 
 
-def _embree_hits(scene: EmbreeScene, origins, directions, t_limit) -> RayHits:
-    """First hits of (n, 3) rays with per-ray limits (n,) from Embree (host callback), with t
-    and point recomputed by `_ray_triangles` on the hit face. Jittable and vmappable."""
-    prim, verts, t_embree = embree.first_hits(scene, origins, directions, t_limit)
+def _host_hits(scene: EmbreeScene | WarpScene, origins, directions, t_limit) -> RayHits:
+    """First hits of (n, 3) rays with per-ray limits (n,) from Embree (host callback) or Warp
+    (foreign call on the program's device), with t and point recomputed by `_ray_triangles`
+    on the hit face, so every backend reports the same t for the same face. Jittable and
+    vmappable."""
     ok = jax.vmap(_ray_ok)(origins, directions, t_limit)
     o_safe, d_safe = jax.vmap(_sanitize)(origins, directions, ok)
+    if isinstance(scene, WarpScene):
+        prim, verts, t_first = warp.first_hits(scene, o_safe, d_safe,
+                                               jnp.where(ok, t_limit, -1.0))
+    else:
+        prim, verts, t_first = embree.first_hits(scene, origins, directions, t_limit)
     t = jax.vmap(_triangle_t)(o_safe, d_safe, verts)
-    # Embree may accept a ray the watertight test puts on the other side of an edge; keep its
-    # distance then.
-    t = jnp.where(jnp.isfinite(t), t, t_embree)
+    # The backend may accept a ray the watertight test puts on the other side of an edge;
+    # keep its distance then.
+    t = jnp.where(jnp.isfinite(t), t, t_first)
     hit = ok & (prim >= 0) & (t < t_limit)
     t, point = jax.vmap(_hit_record)(origins, o_safe, d_safe, ok, hit, t)
     return RayHits(t=t, triangle=jnp.where(hit, prim, -1).astype(jnp.int32), point=point)
 
 
 @jax.jit
-def _cast_embree_jit(scene, origins, directions, max_range):
-    return _embree_hits(scene, origins, directions, _t_limit(directions, max_range))
+def _cast_host_jit(scene, origins, directions, max_range):
+    return _host_hits(scene, origins, directions, _t_limit(directions, max_range))
 
 
 def embree_scene(bvh: Bvh | LazyBvh) -> EmbreeScene:
@@ -442,6 +460,34 @@ def embree_scene(bvh: Bvh | LazyBvh) -> EmbreeScene:
         raise ValueError(f"embree_scene.bvh must be a Bvh from build_bvh or a LazyBvh, got "
                          f"{type(bvh).__name__}")
     return embree.scene(bvh)
+
+
+def warp_scene(bvh: Bvh | LazyBvh) -> WarpScene:
+    """The Warp scene of `bvh` (host; made once per BVH, or per `LazyBvh` without building its
+    BVH; its meshes are built on each device's first cast): pass it to `trace` in place of
+    the BVH to cast with Warp from jitted code on a CUDA GPU or the CPU (`raycast.warp`)."""
+    if not isinstance(bvh, Bvh | LazyBvh):
+        raise ValueError(f"warp_scene.bvh must be a Bvh from build_bvh or a LazyBvh, got "
+                         f"{type(bvh).__name__}")
+    return warp.scene(bvh)
+
+
+def one_call_scene(scene) -> bool:
+    """Whether `trace` casts `scene` in one backend call per batch (an `EmbreeScene` or a
+    `WarpScene`: vmap every frame into that call) rather than with the JAX kernel (map
+    frames in chunks of lanes)."""
+    return isinstance(scene, EmbreeScene | WarpScene)
+
+
+def jit_scene(bvh: Bvh | LazyBvh, backend: str):
+    """What `trace` takes for a resolved backend ('jax', 'embree' or 'warp', as
+    `resolve_backend` gives): the `Bvh` (built now if lazy), the `EmbreeScene` or the
+    `WarpScene`."""
+    if backend == "embree":
+        return embree_scene(bvh)
+    if backend == "warp":
+        return warp_scene(bvh)
+    return as_bvh(bvh)
 
 
 # --------------------------------------------------------------------------------------------
@@ -493,10 +539,12 @@ def trace(
 ) -> RayHits:
     """The jittable form of `cast_rays`: no host checks, jit- and vmap-friendly.
 
-    scene: a `Bvh` (the JAX kernel, any backend) or an `EmbreeScene` from `embree_scene`
+    scene: a `Bvh` (the JAX kernel, any backend), an `EmbreeScene` from `embree_scene`
         (Embree through a host callback: for programs that run on the CPU; the rays of every
-        vmapped member go to Embree in one call); a `LazyBvh` outside `jit` casts with its
-        `Bvh` (built then if it was not).
+        vmapped member go to Embree in one call) or a `WarpScene` from `warp_scene` (Warp's
+        mesh queries as a foreign call on the program's device, CUDA or CPU; vmapped members
+        go in one launch); a `LazyBvh` outside `jit` casts with its `Bvh` (built then if it
+        was not).
     origins, directions: (n, 3) float32 (t in units of ``|direction|``); max_range: metres,
     a scalar or (n,) array, may be traced. chunk_size (static, required: the kernel knows
     nothing of the machine; `default_chunk_size()` gives the execution policy's): lanes of
@@ -508,8 +556,8 @@ def trace(
     origins = jnp.asarray(origins, jnp.float32)
     directions = jnp.asarray(directions, jnp.float32)
     t_limit = _t_limit(directions, jnp.asarray(max_range, jnp.float32))
-    if isinstance(scene, EmbreeScene):
-        return _embree_hits(scene, origins, directions, t_limit)
+    if one_call_scene(scene):
+        return _host_hits(scene, origins, directions, t_limit)
     if isinstance(scene, LazyBvh):
         scene = scene.get()
     return _cast_chunked(scene, origins, directions, t_limit, chunk_size, steps_per_refill)
@@ -521,17 +569,33 @@ def default_chunk_size(backend: str | None = None) -> int:
     return execution.policy(backend).ray_lanes
 
 
-def resolve_backend(backend: str) -> str:
-    """'jax' | 'embree' | 'auto' -> 'jax' or 'embree' (auto: jax on accelerators, Embree on
-    the CPU when embreex is installed). Raises ConfigError for anything else."""
-    if backend not in ("jax", "embree", "auto"):
-        raise ConfigError(f"backend must be one of 'jax', 'embree', 'auto', got {backend!r}")
-    if backend == "auto":
-        # The policy's platform: Embree runs on the host, so only where the program does.
-        on_host = execution.policy().platform == "cpu"
-        return "embree" if on_host and embree_available() else "jax"
+def check_backend(backend: str) -> None:
+    """Refuses, without starting JAX, a backend that is not in `BACKENDS` or whose package is
+    not installed (ConfigError, one line naming the package or extra)."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend must be one of {', '.join(map(repr, BACKENDS))}, got "
+                          f"{backend!r}")
     if backend == "embree" and not embree_available():
         raise ConfigError("backend='embree' needs the embreex package (pip install embreex)")
+    if backend == "warp" and not warp_available():
+        raise ConfigError(f"backend='warp' {WARP_EXTRA}")
+
+
+def resolve_backend(backend: str) -> str:
+    """'jax' | 'embree' | 'warp' | 'auto' -> 'jax', 'embree' or 'warp'. auto, by the
+    execution policy's platform: Embree on the CPU when embreex is installed, Warp on a GPU
+    when warp-lang is installed and sees a CUDA device, else the JAX kernel. Raises
+    ConfigError for an unknown backend, a missing package (`check_backend`), or 'warp' where
+    Warp cannot run (a TPU, or a GPU without CUDA for Warp)."""
+    check_backend(backend)
+    platform = execution.policy().platform  # where the program runs
+    if backend == "auto":
+        if platform == "cpu":
+            return "embree" if embree_available() else "jax"
+        return "warp" if platform == "gpu" and warp_devices("gpu") else "jax"
+    if backend == "warp" and not warp_devices(platform):
+        raise ConfigError(f"backend='warp' runs on the CPU or on CUDA GPUs that Warp sees; "
+                          f"JAX's platform here is {platform!r} (use backend='jax' or 'auto')")
     return backend
 
 
@@ -547,8 +611,9 @@ def _check_max_range(max_range) -> float:
     return value
 
 
-# Rays per padding block of the Embree path (its compiled program is cheap elementwise work).
-_EMBREE_BLOCK = 1 << 16
+# Rays per padding block of the Embree and Warp paths (their compiled program is cheap
+# elementwise work around one call).
+_HOST_BLOCK = 1 << 16
 
 
 def _bucket(n: int, block: int) -> int:
@@ -586,10 +651,13 @@ def cast_rays(
         ``|direction|`` (metres for unit directions).
     max_range: metres (a distance, whatever ``|direction|``), > 0; hits farther than it are
         misses.
-    backend: 'jax' (the reference kernel), 'embree' (host, needs embreex) or 'auto' (Embree
-        on the CPU when installed, else jax). Both give the same `RayHits`: the same triangle
-        but where a ray passes within float rounding of an edge (>= 99.9 % of rays agree in
-        the tests), and t from the same float32 test (equal to ~1 ulp, rtol 2e-6).
+    backend: 'jax' (the reference kernel), 'embree' (host, needs embreex), 'warp' (Warp's
+        mesh queries on the program's device, CUDA or CPU; needs the gpu extra) or 'auto'
+        (`resolve_backend`: Embree on the CPU, Warp on CUDA, when installed, else jax). All
+        give the same `RayHits`: the same triangle but where a ray passes within float
+        rounding of an edge (>= 99.9 % of rays agree with the kernel in the tests; Warp and
+        Embree agreed on every ray tested), and t from the same float32 test (equal to
+        ~1 ulp, rtol 2e-6).
     chunk_size: lanes per device of the jax backend's refilled pool (default: the execution
         policy's `ray_lanes`); results do not depend on it. The ray count is padded to a power
         of two (or a multiple of the lanes) so that varying n reuses a few compiled kernels.
@@ -628,9 +696,10 @@ def cast_rays(
             triangle=jnp.zeros((0,), jnp.int32),
             point=jnp.zeros((0, 3), jnp.float32),
         )
-    if backend == "embree":
-        o, d = _pad_rays(origins, directions, _bucket(n, _EMBREE_BLOCK))
-        hits = _cast_embree_jit(embree_scene(bvh), o, d, jnp.float32(value))
+    if backend in ("embree", "warp"):
+        # One call on the default device (Embree threads over the host's cores itself).
+        o, d = _pad_rays(origins, directions, _bucket(n, _HOST_BLOCK))
+        hits = _cast_host_jit(jit_scene(bvh, backend), o, d, jnp.float32(value))
     else:
         hits = _cast_jax(as_bvh(bvh), origins, directions, value, chunk_size, devices)
     if hits.t.shape[0] != n:

@@ -24,16 +24,15 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import itertools
 import threading
-import weakref
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from skylight_jax.core import execution
-from skylight_jax.raycast.bvh import Bvh, LazyBvh, bvh_triangles
+from skylight_jax.raycast.bvh import Bvh, LazyBvh
+from skylight_jax.raycast.handles import HostScenes, anchor_of, mesh_triangles
 
 __all__ = ["EmbreeScene", "embree_available", "scene", "first_hits", "host_first_hits"]
 
@@ -70,19 +69,7 @@ def embree_available() -> bool:
 
 # token -> (Embree scene, shift (3,) float32, triangles (n_faces + 1, 9) float32 in input
 # order, then an all-zero row that misses gather)
-_SCENES: dict[int, tuple] = {}
-# id(bvh.nodes) or id(lazy_bvh) -> (weakref to it, token)
-_BY_BVH: dict[int, tuple] = {}
-_TOKENS = itertools.count(1)
-_LOCK = threading.Lock()
-
-
-def _release(key: int, token: int) -> None:
-    with _LOCK:
-        _SCENES.pop(token, None)
-        entry = _BY_BVH.get(key)
-        if entry is not None and entry[1] == token:
-            del _BY_BVH[key]
+_SCENES = HostScenes("Embree")
 
 
 def scene(bvh: Bvh | LazyBvh, *, vmap_method: str = "expand_dims") -> EmbreeScene:
@@ -93,31 +80,23 @@ def scene(bvh: Bvh | LazyBvh, *, vmap_method: str = "expand_dims") -> EmbreeScen
     if vmap_method not in VMAP_METHODS:
         raise ValueError(f"vmap_method must be one of {', '.join(VMAP_METHODS)}, got "
                          f"{vmap_method!r}")
-    # What the scene lives as long as: the BVH's node array, or the lazy holder itself.
-    anchor = bvh if isinstance(bvh, LazyBvh) else bvh.nodes
-    key = id(anchor)
-    with _LOCK:
-        entry = _BY_BVH.get(key)
-        if entry is not None and entry[0]() is anchor and entry[1] in _SCENES:
-            return EmbreeScene(entry[1], bvh.n_faces, vmap_method)
+    anchor = anchor_of(bvh)
+    token = _SCENES.find(anchor)
+    if token is not None:
+        return EmbreeScene(token, bvh.n_faces, vmap_method)
     from embreex import mesh_construction, rtcore_scene
 
-    # (n_faces, 3, 3) float32, input order: what the kernel tests
-    tris = bvh.triangles() if isinstance(bvh, LazyBvh) else bvh_triangles(bvh)
+    tris = mesh_triangles(bvh)  # (n_faces, 3, 3) float32, input order: what the kernel tests
     verts = tris.reshape(-1, 3).astype(np.float64)
     shift = verts.min(axis=0)
     es = rtcore_scene.EmbreeScene()
     mesh_construction.TriangleMesh(
         es, (verts - shift).astype(np.float32),
         np.arange(len(verts), dtype=np.int32).reshape(-1, 3))
-    token = next(_TOKENS)
-    with _LOCK:
-        # The shift is a float32 vertex coordinate: a float32 subtraction of it is correctly
-        # rounded, as the float64 subtraction rounded to float32 would be.
-        padded = np.concatenate([tris.reshape(-1, 9), np.zeros((1, 9), np.float32)])
-        _SCENES[token] = (es, shift.astype(np.float32), padded)
-        _BY_BVH[key] = (weakref.ref(anchor), token)
-    weakref.finalize(anchor, _release, key, token)
+    # The shift is a float32 vertex coordinate: a float32 subtraction of it is correctly
+    # rounded, as the float64 subtraction rounded to float32 would be.
+    padded = np.concatenate([tris.reshape(-1, 9), np.zeros((1, 9), np.float32)])
+    token = _SCENES.add(anchor, (es, shift.astype(np.float32), padded))
     return EmbreeScene(token, bvh.n_faces, vmap_method)
 
 
@@ -141,11 +120,7 @@ def host_first_hits(token: int, origins, directions, t_limit):
 def _first_hits_into(token, origins, directions, t_limit, face, verts, t) -> None:
     """`host_first_hits` writing into preallocated C-contiguous outputs face (...), verts
     (..., 9), t (...) (for the callback: XLA's own output buffers, no copies)."""
-    entry = _SCENES.get(token)
-    if entry is None:
-        raise ValueError("this EmbreeScene was released with its BVH; call "
-                         "raycast.embree_scene(bvh) again")
-    es, shift, tris = entry
+    es, shift, tris = _SCENES.get(token)
     lead = face.shape
     o = np.ascontiguousarray(np.broadcast_to(np.asarray(origins, np.float32), lead + (3,)))
     d = np.ascontiguousarray(np.broadcast_to(np.asarray(directions, np.float32), lead + (3,)))

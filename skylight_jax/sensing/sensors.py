@@ -270,8 +270,9 @@ def make_scanner(spec: LidarSpec, *, chunk_size: int | None = None):
     Returns ``scan_fn(bvh, pose, key=None) -> Scan`` for one pose (position (3,), scalar
     angles); ``key`` is needed when the spec has noise or dropout. ``chunk_size`` (static) is
     the lane count of the caster's refilled pool (`caster.trace`; default the execution
-    policy's `ray_lanes`); results do not depend on it. ``bvh`` may also be a
-    `caster.EmbreeScene` (Embree through a host callback, for programs run on the CPU).
+    policy's `ray_lanes`); results do not depend on it. ``bvh`` may also be an
+    `EmbreeScene` (Embree through a host callback, for programs run on the CPU) or a
+    `WarpScene` (Warp on a CUDA GPU or the CPU), from `caster.jit_scene`.
     """
     _check_spec(spec, "make_scanner")
     chunk = chunk_size or caster.default_chunk_size()

@@ -26,8 +26,6 @@ from skylight_jax.core.checks import NOISE_BOUNDS, SEED_MAX
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment import scenarios
 from skylight_jax.raycast import caster
-from skylight_jax.raycast.bvh import as_bvh
-from skylight_jax.raycast.embree import EmbreeScene
 from skylight_jax.sensing import noise, sensors
 from skylight_jax.voxels import traversal
 
@@ -75,7 +73,7 @@ def _observe(params, key, bvh, poses, spec, scan_fn, *, lander: bool, frames_per
     places every return along the *commanded* ray (the error the robot does not know).
 
     bvh: a `caster.Bvh` (the JAX kernel casts `frames_per_step` frames at a time, static)
-    or a `EmbreeScene` (all frames in one host call)."""
+    or an `EmbreeScene` / `WarpScene` (all frames in one backend call)."""
 
 
     k_point, k_pose, k_lidar = jax.random.split(key, 3)
@@ -85,8 +83,8 @@ def _observe(params, key, bvh, poses, spec, scan_fn, *, lander: bool, frames_per
     if lander:
         actual = noise.lander_pose_error(k_pose, actual, params["lander_pos_std"],
                                          jnp.deg2rad(params["lander_att_std_deg"]))
-    if isinstance(bvh, EmbreeScene):
-        # Every frame (and, under vmap, every member) reaches Embree in one host call.
+    if caster.one_call_scene(bvh):
+        # Every frame (and, under vmap, every member) reaches Embree or Warp in one call.
         scans = jax.vmap(lambda p: scan_fn(bvh, p))(actual)
     else:
         scans = jax.lax.map(lambda p: scan_fn(bvh, p), actual, batch_size=frames_per_step)
@@ -157,10 +155,10 @@ def member_fn(grid, lander_spec, rover_spec, *, ray_lanes: int | None = None):
     voxels not within one voxel of the truth. Pure JAX: vmap it over a batch of `params`
     (see `batch_params`); `sensitivity` turns the counts into rates.
 
-    bvh: a `caster.Bvh` (the JAX kernel, any backend) or a `EmbreeScene` (Embree
-    through a host callback; for programs run on the CPU). ray_lanes (static): the JAX
-    kernel's rays in flight per member, as whole frames (default: the execution policy's
-    `ray_lanes`); results do not depend on it.
+    bvh: a `caster.Bvh` (the JAX kernel, any backend), an `EmbreeScene` (Embree through a
+    host callback; for programs run on the CPU) or a `WarpScene` (Warp, CUDA or CPU).
+    ray_lanes (static): the JAX kernel's rays in flight per member, as whole frames
+    (default: the execution policy's `ray_lanes`); results do not depend on it.
     """
 
     lanes = caster.default_chunk_size() if ray_lanes is None else int(ray_lanes)
@@ -205,10 +203,11 @@ def lander_design_member_fn(grid, spec, *, ray_lanes: int | None = None,
     voxels OCCUPIED in it and its OCCUPIED voxels. member: {"position": (m, 3), "pan": (m,),
     "tilt": (m,) radians, "frame_valid": (m,) bool}; frames with frame_valid False are padding
     (copies of a real frame) whose rays add nothing, so designs with different frame counts
-    share one shape. bvh: a `bvh.Bvh` (the JAX kernel) or an `embree.EmbreeScene` (Embree
-    through a host callback, CPU programs). A noisy spec needs member["key"]: (m, 2) one PRNG
-    key a frame. Pure JAX: vmap it over designs (`batch_fn`); results equal
-    `scenarios.run_lander_only` of each design (with the keys `trade._padded_members` gives).
+    share one shape. bvh: a `bvh.Bvh` (the JAX kernel), an `embree.EmbreeScene` (Embree
+    through a host callback, CPU programs) or a `warp.WarpScene` (Warp, CUDA or CPU). A
+    noisy spec needs member["key"]: (m, 2) one PRNG key a frame. Pure JAX: vmap it over
+    designs (`batch_fn`); results equal `scenarios.run_lander_only` of each design (with the
+    keys `trade._padded_members` gives).
     """
 
     lanes = caster.default_chunk_size() if ray_lanes is None else int(ray_lanes)
@@ -228,7 +227,7 @@ def lander_design_member_fn(grid, spec, *, ray_lanes: int | None = None,
             xs, one = (poses, member["key"]), lambda pk: scan_fn(bvh, *pk)
         else:
             xs, one = poses, lambda p: scan_fn(bvh, p)
-        if isinstance(bvh, EmbreeScene):
+        if caster.one_call_scene(bvh):
             scans = jax.vmap(one)(xs)
         else:
             scans = jax.lax.map(one, xs, batch_size=per_step)
@@ -341,10 +340,7 @@ def member_and_inputs(results, params, *, max_frames=None, shared_cast=True, bac
         return lidar_member_fn(inp["grid"]), inp["arrays"][1:3] + _shared_scans(results, inp)
     arrays = inp["arrays"]
     chosen = caster.resolve_backend(results.config.backend if backend is None else backend)
-    if chosen == "embree":
-        arrays = (caster.embree_scene(arrays[0]),) + arrays[1:]
-    else:
-        arrays = (as_bvh(arrays[0]),) + arrays[1:]
+    arrays = (caster.jit_scene(arrays[0], chosen),) + arrays[1:]
     return member_fn(inp["grid"], inp["lander_spec"], inp["rover_spec"]), arrays
 
 
@@ -378,8 +374,8 @@ def sensitivity(results, params: dict[str, np.ndarray], *, mesh=None, sharded=Tr
                                   shared_cast=shared_cast, backend=backend)
     if sharded:
         mesh = parallel.batch_mesh() if mesh is None else mesh
-        # Members that call Embree on the host are split over the devices explicitly.
-        host_calls = isinstance(static[0], EmbreeScene)
+        # Members that call Embree or Warp are split over the devices explicitly.
+        host_calls = caster.one_call_scene(static[0])
         batch = batch_fn(f, len(static), mesh=mesh if host_calls else None)
         counts = parallel.sharded_map(batch, params, mesh=mesh, static=static)
     else:

@@ -47,8 +47,7 @@ from skylight_jax.experiment.presets import TradeConfig
 from skylight_jax.missions import trajectories
 from skylight_jax.planning import views
 from skylight_jax.raycast import caster
-from skylight_jax.raycast.bvh import LazyBvh, as_bvh
-from skylight_jax.raycast.embree import EmbreeScene
+from skylight_jax.raycast.bvh import LazyBvh
 from skylight_jax.scene.generate import make_scene
 from skylight_jax.studies import sensitivity
 from skylight_jax.terrain import paths
@@ -163,7 +162,7 @@ def run_designs_batched(scene, bvh, grid, truth, landers, spec, *, backend="auto
     """Lander models of many designs: one vmapped (sharded) batch per padded frame count.
 
     landers: list of `LanderConfig`. spec: the lander lidar. backend: 'jax',
-    'embree' or 'auto' (`raycast.resolve_backend`). mesh: the batch's device mesh (default
+    'embree', 'warp' or 'auto' (`caster.resolve_backend`). mesh: the batch's device mesh (default
     this process's devices, `parallel.local_mesh`). sharded False: one device.
     key: required for a noisy spec: every design scans as `scenarios.run_lander_only` does
     with this key (the run's lander key, `scenarios.stage_keys`).
@@ -176,17 +175,14 @@ def run_designs_batched(scene, bvh, grid, truth, landers, spec, *, backend="auto
         raise ValueError("run_designs_batched: a noisy lander lidar needs a key")
     flights = [trajectories.lander_flyover(scene, c) for c in landers]
     f = sensitivity.lander_design_member_fn(grid, spec)
-    if caster.resolve_backend(backend) == "embree":
-        target = caster.embree_scene(bvh)
-    else:
-        target = as_bvh(bvh)
+    target = caster.jit_scene(bvh, caster.resolve_backend(backend))
     static = (target, jnp.asarray(np.asarray(truth, bool)))
     models = np.zeros((len(landers),) + tuple(grid.shape), np.uint8)
     covered = np.zeros(len(landers), np.int64)
     occupied = np.zeros(len(landers), np.int64)
     batches = []
     mesh = parallel.local_mesh() if mesh is None else mesh
-    host_calls = isinstance(target, EmbreeScene)
+    host_calls = caster.one_call_scene(target)  # Embree or Warp: a call per device's share
     for frames, (idx, members) in _padded_members(flights, bucket,
                                                   key if spec.noisy else None).items():
         t0 = time.perf_counter()
