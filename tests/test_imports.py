@@ -220,7 +220,8 @@ STAGES = ["core", "scene", "raycast", "sensing", "voxels", "localization", "terr
 # that only some commands need.
 LAZY_OK = {"embreex", "matplotlib", "matplotlib.pyplot", "rasterio", "fast_tsp", "octomap",
            "tqdm.auto", "importlib.metadata", "jax.experimental.buffer_callback", "pyembree",
-           "trimesh.ray.ray_pyembree", "scipy.sparse.csgraph", "scipy", "skfmm"}
+           "trimesh.ray.ray_pyembree", "scipy.sparse.csgraph", "scipy", "skfmm",
+           "warp"}
 
 
 def _stage(module: str) -> int | None:
