@@ -19,6 +19,7 @@ are plain host-side calls into the jitted kernels of `sensors`, `voxels` and `pl
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import NamedTuple
 
@@ -33,7 +34,7 @@ from skylight_jax.missions import trajectories
 from skylight_jax.planning import views as planning
 from skylight_jax.planning.candidates import candidate_poses
 from skylight_jax.planning.config import PlannerConfig
-from skylight_jax.raycast.caster import BACKENDS
+from skylight_jax.raycast import caster
 from skylight_jax.sensing import sensors
 from skylight_jax.terrain import driving, hazards, paths
 from skylight_jax.voxels import traversal
@@ -88,7 +89,7 @@ class ScenarioConfig:
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"ScenarioConfig.{name} must be a {cls.__name__}, got "
                                   f"{type(getattr(self, name)).__name__}")
-        choice("ScenarioConfig", "backend", self.backend, BACKENDS)
+        choice("ScenarioConfig", "backend", self.backend, caster.BACKENDS)
         trajectories.rover_footprint(self.rover_lidar, self.rover.mast_height_m,
                                  self.rover.desired_resolution_m)
 
@@ -614,16 +615,28 @@ def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander
     n = cfg.rover_lidar.n_rays
     block = execution.policy().frames_per_call if views_per_call is None else int(views_per_call)
     view_keys = None if key is None else jax.random.split(key, max(p * v, 1))
+    target = caster.jit_scene(bvh, caster.resolve_backend(cfg.backend))
+    one_call = caster.one_call_scene(target)
+    truth_dev = jnp.asarray(truth_flat) if one_call else None
     ids, offsets, base, scan_s = [], [np.zeros(1, np.int64)], 0, 0.0
     for s in range(0, p * v, block):
         e = min(s + block, p * v)
-        part = jax.tree_util.tree_map(lambda x, s=s, e=e: x[s:e], flat)
         t1 = time.perf_counter()
-        _, pts, ok = scan_frames(bvh, part, cfg.rover_lidar,
-                                 backend=cfg.backend,
-                                 frame_keys=None if view_keys is None else view_keys[s:e])
+        if one_call:
+            # Every call the same shape: the last block padded with its last view.
+            take = np.minimum(np.arange(s, s + block), e - 1)
+            part = jax.tree_util.tree_map(lambda x, take=take: jnp.asarray(x[take]), flat)
+            vox = np.asarray(_view_truth_voxels(
+                target, truth_dev, part, None if view_keys is None else view_keys[take],
+                grid=grid, spec=cfg.rover_lidar))[:e - s].reshape(-1)
+            view = np.repeat(np.arange(s, e), n)[vox >= 0]
+            vox = vox[vox >= 0].astype(np.int64)
+        else:
+            part = jax.tree_util.tree_map(lambda x, s=s, e=e: x[s:e], flat)
+            _, pts, ok = scan_frames(bvh, part, cfg.rover_lidar, backend=cfg.backend,
+                                     frame_keys=None if view_keys is None else view_keys[s:e])
+            vox, view = _truth_ids(grid, truth_flat, pts, ok, np.repeat(np.arange(s, e), n))
         scan_s += time.perf_counter() - t1
-        vox, view = _truth_ids(grid, truth_flat, pts, ok, np.repeat(np.arange(s, e), n))
         key = np.unique(view * grid.size + vox)  # sorted by view, then voxel
         ids.append(key % grid.size)
         offsets.append(base + np.searchsorted(key // grid.size, np.arange(s, e), side="right"))
@@ -644,6 +657,32 @@ def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander
             "truth_voxels_seen": int(np.sum(model == traversal.OCCUPIED)),
             "time_s": time.perf_counter() - t0, "scan_s": scan_s,
             "view_truth_ids": (ids, offsets), "lander_truth_ids": lander_ids}
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "spec"))
+def _view_truth_voxels(scene, truth_flat, poses, keys, *, grid: VoxelGrid,
+                       spec: sensors.LidarSpec):
+    """(m, n) int32: the flat id of the truth voxel each ray of m views returns from, -1 for
+    none (no return, outside the grid, or not a truth voxel). One program per block of views
+    for a scene cast in one call (`caster.one_call_scene`: Embree, Warp): its rays reach the
+    library at once, and only these ids come back to the host, not the scans.
+
+    The distances are the library's own (``exact_t=False``, skipping the kernel's triangle
+    test on each hit face, which was most of the bound's cost after Embree itself): they
+    agree with the test's to ~1e-6 relative on the same face, so a return changes voxel only
+    within float rounding of a voxel face; the bound moves by far less than 0.1 point
+    (measured in docs/BENCHMARKS.md, tested against the exact merge).
+    truth_flat: (grid.size,) bool; poses: `sensors.Pose` (m,); keys: (m, 2) or None.
+    """
+    scan_fn = sensors.make_scanner(spec, chunk_size=1, exact_t=False)
+    if keys is None:
+        scans = jax.vmap(lambda pose: scan_fn(scene, pose))(poses)
+    else:
+        scans = jax.vmap(lambda pose, k: scan_fn(scene, pose, k))(poses, keys)
+    ijk = grid.index(scans.points)
+    ok = scans.valid & grid.inside(ijk)
+    vox = jnp.where(ok, grid.flat(ijk), 0)
+    return jnp.where(ok & truth_flat[vox], vox, -1).astype(jnp.int32)
 
 
 def _truth_ids(grid, truth_flat, points, valid, tag):

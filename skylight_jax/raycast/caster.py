@@ -426,11 +426,12 @@ def _triangle_t(o, d, verts):
     return _ray_triangles(_prepare_ray(o, d), verts[None])[0]
 
 
-def _host_hits(scene: EmbreeScene | WarpScene, origins, directions, t_limit) -> RayHits:
+def _host_hits(scene: EmbreeScene | WarpScene, origins, directions, t_limit,
+               exact_t: bool = True) -> RayHits:
     """First hits of (n, 3) rays with per-ray limits (n,) from Embree (host callback) or Warp
     (foreign call on the program's device), with t and point recomputed by `_ray_triangles`
-    on the hit face, so every backend reports the same t for the same face. Jittable and
-    vmappable."""
+    on the hit face, so every backend reports the same t for the same face (exact_t False:
+    the library's own t, skipping that test). Jittable and vmappable."""
     ok = jax.vmap(_ray_ok)(origins, directions, t_limit)
     o_safe, d_safe = jax.vmap(_sanitize)(origins, directions, ok)
     if isinstance(scene, WarpScene):
@@ -438,10 +439,13 @@ def _host_hits(scene: EmbreeScene | WarpScene, origins, directions, t_limit) -> 
                                                jnp.where(ok, t_limit, -1.0))
     else:
         prim, verts, t_first = embree.first_hits(scene, origins, directions, t_limit)
-    t = jax.vmap(_triangle_t)(o_safe, d_safe, verts)
-    # The backend may accept a ray the watertight test puts on the other side of an edge;
-    # keep its distance then.
-    t = jnp.where(jnp.isfinite(t), t, t_first)
+    if exact_t:
+        t = jax.vmap(_triangle_t)(o_safe, d_safe, verts)
+        # The backend may accept a ray the watertight test puts on the other side of an
+        # edge; keep its distance then.
+        t = jnp.where(jnp.isfinite(t), t, t_first)
+    else:
+        t = t_first
     hit = ok & (prim >= 0) & (t < t_limit)
     t, point = jax.vmap(_hit_record)(origins, o_safe, d_safe, ok, hit, t)
     return RayHits(t=t, triangle=jnp.where(hit, prim, -1).astype(jnp.int32), point=point)
@@ -536,6 +540,7 @@ def trace(
     *,
     chunk_size: int,
     steps_per_refill: int = 8,
+    exact_t: bool = True,
 ) -> RayHits:
     """The jittable form of `cast_rays`: no host checks, jit- and vmap-friendly.
 
@@ -551,13 +556,16 @@ def trace(
     the kernel's refilled pool (unused by an `EmbreeScene`). steps_per_refill (static):
     traversal steps between refills (a finished lane idles for at most this many steps).
     Results do not depend on either, nor on the scene's backend beyond the tolerance
-    `cast_rays` documents.
+    `cast_rays` documents. exact_t (static) False: an `EmbreeScene` or `WarpScene` reports
+    its library's own t (float32, within ~1e-6 relative of the kernel's test, the same
+    triangle), skipping the kernel's triangle test on the hit face: for reductions that only
+    bin the points (the achievable bound); the JAX kernel ignores it.
     """
     origins = jnp.asarray(origins, jnp.float32)
     directions = jnp.asarray(directions, jnp.float32)
     t_limit = _t_limit(directions, jnp.asarray(max_range, jnp.float32))
     if one_call_scene(scene):
-        return _host_hits(scene, origins, directions, t_limit)
+        return _host_hits(scene, origins, directions, t_limit, exact_t)
     if isinstance(scene, LazyBvh):
         scene = scene.get()
     return _cast_chunked(scene, origins, directions, t_limit, chunk_size, steps_per_refill)

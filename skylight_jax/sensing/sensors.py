@@ -264,7 +264,7 @@ def _check_spec(spec, where: str) -> None:
         raise ValueError(f"{where}.spec must be a LidarSpec, got {type(spec).__name__}")
 
 
-def make_scanner(spec: LidarSpec, *, chunk_size: int | None = None):
+def make_scanner(spec: LidarSpec, *, chunk_size: int | None = None, exact_t: bool = True):
     """A pure scan function for one LIDAR spec (JAX ray caster; jit and vmap it freely).
 
     Returns ``scan_fn(bvh, pose, key=None) -> Scan`` for one pose (position (3,), scalar
@@ -272,7 +272,8 @@ def make_scanner(spec: LidarSpec, *, chunk_size: int | None = None):
     the lane count of the caster's refilled pool (`caster.trace`; default the execution
     policy's `ray_lanes`); results do not depend on it. ``bvh`` may also be an
     `EmbreeScene` (Embree through a host callback, for programs run on the CPU) or a
-    `WarpScene` (Warp on a CUDA GPU or the CPU), from `caster.jit_scene`.
+    `WarpScene` (Warp on a CUDA GPU or the CPU), from `caster.jit_scene`; ``exact_t`` False
+    takes those libraries' own distances (`caster.trace`).
     """
     _check_spec(spec, "make_scanner")
     chunk = chunk_size or caster.default_chunk_size()
@@ -281,7 +282,7 @@ def make_scanner(spec: LidarSpec, *, chunk_size: int | None = None):
         _check_key(spec, key, "scan_fn")
         d = ray_directions(pose, spec)
         o = jnp.broadcast_to(pose.position, d.shape)
-        hits = caster.trace(bvh, o, d, spec.max_range, chunk_size=chunk)
+        hits = caster.trace(bvh, o, d, spec.max_range, chunk_size=chunk, exact_t=exact_t)
         return _finish(spec, pose.position, d, hits.t, key)
 
     return scan_fn
