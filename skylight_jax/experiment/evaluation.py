@@ -182,7 +182,8 @@ def budget_curve(records: dict, oracle: dict, n_truth: int, n_views: int,
     Returns (budget_m (n + 1,), coverage (n + 1,)) fractions; the first point is the lander
     alone at 0 m, the last the plan's route on the planning distances (its path length, but
     for terrain distances, which are the cost-weighted geodesics the budget is held to).
-    Exact for plans not executed on terrain.
+    Exact for plans not executed on terrain, up to returns within float rounding of a voxel
+    face where the bound binned the library's own distances (`scenarios.oracle_bound`).
     """
     ids, offsets = oracle["view_truth_ids"]
     seen = np.zeros(int(max(ids.max(initial=0), oracle["lander_truth_ids"].max(initial=0)))

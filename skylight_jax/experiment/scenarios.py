@@ -593,11 +593,17 @@ def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander
     lander or of any view): carving only ever writes EMPTY to voxels without one, so it is
     the coverage of
     ``traversal.merge(lander scans, all candidate scans)`` without carving 10^7-10^8 rays.
+    Where the backend casts in one call (Embree on the CPU, Warp: `caster.one_call_scene`),
+    each block is cast and binned in one program (`_view_truth_voxels`) with the library's
+    own distances, so a return within float rounding of a voxel face may fall on the other
+    side of it than in the rover's own scans (on the quick preset a few views' ids moved, the
+    coverage not at all: docs/BENCHMARKS.md); the JAX kernel's path scans with `scan_frames`
+    as the stages do.
     lander: the case-1 result. key: for a noisy rover lidar (`stage_keys`'s "oracle"): flat
     view i uses ``jax.random.split(key, n_views)[i]``, whatever `views_per_call`.
     Returns None when ``cfg.planner.oracle`` is off, else
     {"coverage", "coverage_by_region", "n_positions", "n_views", "rays_per_view",
-    "truth_voxels_seen", "time_s", "scan_s" (of it, casting), "view_truth_ids": (CSR ids
+    "truth_voxels_seen", "time_s", "scan_s" (of it, casting and binning), "view_truth_ids": (CSR ids
     (q,) int64 of the truth voxels each view returns from, offsets (n_views + 1,) int64;
     flat view = position * n_views + view), "lander_truth_ids": (q_l,) int64}; the last
     two are for `evaluation`'s curves.
