@@ -33,6 +33,7 @@ on a machine shared with other work are upper bounds: the load averages say how 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import importlib.metadata
 import json
@@ -124,15 +125,20 @@ def bench_rays(bvh, o, d, max_range: float, repeats: int):
             out[name] = dict(skipped=str(e))
             continue
         kw = dict(backend=backend, devices=dev) if backend == "jax" else dict(backend=backend)
-        t0 = time.perf_counter()
-        hits = caster.cast_rays(bvh, o, d, max_range, **kw)
-        jax.block_until_ready(hits)
-        first = time.perf_counter() - t0
-        t = _best(lambda kw=kw: caster.cast_rays(bvh, o, d, max_range, **kw).t, repeats)
+        # Embree runs on the host: on an accelerator machine its program goes to the CPU.
+        host = backend == "embree" and jax.default_backend() != "cpu"
+        place = jax.default_device(jax.devices("cpu")[0]) if host else contextlib.nullcontext()
+        with place:
+            t0 = time.perf_counter()
+            hits = caster.cast_rays(bvh, o, d, max_range, **kw)
+            jax.block_until_ready(hits)
+            first = time.perf_counter() - t0
+            t = _best(lambda kw=kw: caster.cast_rays(bvh, o, d, max_range, **kw).t, repeats)
         tri = np.asarray(hits.triangle)
         if ref is None:
             ref = tri
-        out[name] = dict(first_call_s=round(first, 3), s=round(t, 4),
+        out[name] = dict(on="host CPU" if host else jax.default_backend(),
+                         first_call_s=round(first, 3), s=round(t, 4),
                          rays_per_s=round(len(o) / t),
                          same_triangle_as_jax=round(float(np.mean(tri == ref)), 6))
         out["_hits"] = hits  # the last backend's hits (all equal the kernel's but for ties)
