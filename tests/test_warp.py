@@ -187,3 +187,19 @@ def test_warp_where_warp_cannot_run_is_one_line(monkeypatch):
     monkeypatch.setattr(caster, "warp_devices", lambda p: p in ("cpu", "gpu"))
     with pytest.raises(ConfigError, match="platform here is 'tpu'"):
         caster.resolve_backend("warp")
+
+
+@needs_both
+def test_moving_sensor_members_cast_with_warp_as_with_embree(tiny_results):
+    """Sensitivity members that move the sensors cast inside the jitted, vmapped batch,
+    sharded over both host devices (`caster.jit_scene`): Warp gives Embree's counts exactly."""
+    from skylight_jax.studies import sensitivity
+
+    p = sensitivity.batch_params(2, pointing_std_deg=[0.5, 0.0], lander_pos_std=[0.0, 1.0],
+                                 seed=[0, 1])
+    emb = sensitivity.sensitivity(tiny_results, p, max_frames=4, backend="embree")
+    wrp = sensitivity.sensitivity(tiny_results, p, max_frames=4, backend="warp")
+    assert emb.keys() == wrp.keys()
+    for k in emb:
+        np.testing.assert_array_equal(np.asarray(wrp[k]), np.asarray(emb[k]), err_msg=k)
+    assert np.all(emb["combined_coverage"] > 0.05)
