@@ -11,7 +11,7 @@ and BVH, casts frames of the naive rover's coverage path (the planned poses) and
 without running the experiment's stages. Keys of the JSON object:
 
 - ``device``: platform, device kind and count, JAX / Warp / embreex versions, CPU cores,
-  load average at the start, the execution policy (`execution.policy()`);
+  load average at the start, the execution policy (`runtime.policy()`);
 - ``scene``: the preset, faces, voxels, BVH build seconds;
 - ``rays``: per backend that can run here (``jax`` on one and on all devices, ``warp`` on
   the default device where warp-lang is installed, ``embree`` on the CPU where embreex is),
@@ -26,7 +26,7 @@ without running the experiment's stages. Keys of the JSON object:
   accelerator only);
 - ``wall_s``, ``peak_rss_mb`` and ``load_average`` (at the end) of the whole command.
 
-On a CPU the host cores are JAX devices (`parallel.use_host_cores`, as the CLI does). Timings
+On a CPU the host cores are JAX devices (`runtime.use_host_cores`, as the CLI does). Timings
 on a machine shared with other work are upper bounds: the load averages say how shared.
 """
 
@@ -42,15 +42,15 @@ import resource
 import sys
 import time
 
-from skylight_jax.core import parallel
+from skylight_jax.core import runtime
 
-parallel.use_host_cores()  # before JAX starts; a no-op for the GPU's devices
+runtime.use_host_cores()  # before JAX starts; a no-op for the GPU's devices
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from skylight_jax.core import execution  # noqa: E402
+from skylight_jax.core import runtime  # noqa: E402
 from skylight_jax.core.errors import ConfigError  # noqa: E402
 from skylight_jax.experiment import presets, runner  # noqa: E402
 from skylight_jax.missions import trajectories  # noqa: E402
@@ -91,7 +91,7 @@ def carve_steps(grid, origins, points, valid) -> int:
     """Voxels the carving walk visits: inside the grid, up to the first OCCUPIED voxel."""
     occ = traversal.occupancy(grid, points, valid)
     d = np.where(valid[:, None], points - origins, 0.0).astype(np.float32)
-    chunk = execution.policy().carve_chunk
+    chunk = runtime.policy().carve_chunk
     count = jax.jit(lambda o, dd, m: traversal.traverse_batch(
         grid, o, dd, 1.0, _count_until_occupied, jnp.int32(0), model=m, chunk_size=chunk)[0])
     return int(jnp.sum(count(origins, d, occ)))
@@ -227,7 +227,7 @@ def main(argv=None):
                           count=len(jax.devices()), jax=jax.__version__,
                           warp=_version("warp-lang"), embreex=_version("embreex"),
                           cpu_cores=os.cpu_count(), load_average=round(os.getloadavg()[0], 2),
-                          policy=dataclasses.asdict(execution.policy()))}
+                          policy=dataclasses.asdict(runtime.policy()))}
 
     scene = make_scene(cfg.scene)
     grid, _ = truth.ground_truth(scene, voxel_size=cfg.voxel_size)

@@ -173,7 +173,7 @@ def test_warp_without_the_extra_is_one_line(monkeypatch, tmp_path, capsys):
     ("cpu", True, True, "embree"), ("cpu", False, True, "jax"), ("gpu", True, True, "warp"),
     ("gpu", True, False, "jax"), ("tpu", True, True, "jax")])
 def test_auto_picks_embree_on_cpu_and_warp_on_cuda(monkeypatch, platform, embree, warp, want):
-    monkeypatch.setattr(caster.execution, "policy",
+    monkeypatch.setattr(caster.runtime, "policy",
                         lambda *a, **k: types.SimpleNamespace(platform=platform))
     monkeypatch.setattr(caster, "embree_available", lambda: embree)
     monkeypatch.setattr(caster, "warp_devices", lambda p: warp and p in ("cpu", "gpu"))
@@ -181,7 +181,7 @@ def test_auto_picks_embree_on_cpu_and_warp_on_cuda(monkeypatch, platform, embree
 
 
 def test_warp_where_warp_cannot_run_is_one_line(monkeypatch):
-    monkeypatch.setattr(caster.execution, "policy",
+    monkeypatch.setattr(caster.runtime, "policy",
                         lambda *a, **k: types.SimpleNamespace(platform="tpu"))
     monkeypatch.setattr(caster, "warp_available", lambda: True)
     monkeypatch.setattr(caster, "warp_devices", lambda p: p in ("cpu", "gpu"))

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from skylight_jax.core import execution
+from skylight_jax.core import runtime
 from skylight_jax.core.checks import choice
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.missions import trajectories
@@ -230,7 +230,7 @@ def scan_frames(bvh, poses, spec: sensors.LidarSpec, *, frames_per_call: int | N
     else:
         keys = None if key is None else jax.random.split(key, max(m, 1))
     if frames_per_call is None:
-        frames_per_call = execution.policy().frames_per_call
+        frames_per_call = runtime.policy().frames_per_call
     c = max(1, min(frames_per_call, m))
     for s in range(0, m, c):
         e = min(s + c, m)
@@ -619,7 +619,7 @@ def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander
     flat = _on_ground(scene, cfg, flat, flat.position[:, :2])
     truth_flat = np.asarray(truth, bool).reshape(-1)
     n = cfg.rover_lidar.n_rays
-    block = execution.policy().frames_per_call if views_per_call is None else int(views_per_call)
+    block = runtime.policy().frames_per_call if views_per_call is None else int(views_per_call)
     view_keys = None if key is None else jax.random.split(key, max(p * v, 1))
     target = caster.jit_scene(bvh, caster.resolve_backend(cfg.backend))
     one_call = caster.one_call_scene(target)
@@ -632,9 +632,10 @@ def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander
             # Every call the same shape: the last block padded with its last view.
             take = np.minimum(np.arange(s, s + block), e - 1)
             part = jax.tree_util.tree_map(lambda x, take=take: jnp.asarray(x[take]), flat)
-            vox = np.asarray(_view_truth_voxels(
-                target, truth_dev, part, None if view_keys is None else view_keys[take],
-                grid=grid, spec=cfg.rover_lidar))[:e - s].reshape(-1)
+            vox = np.asarray(runtime.call(
+                _view_truth_voxels, target, truth_dev, part,
+                None if view_keys is None else view_keys[take], grid=grid,
+                spec=cfg.rover_lidar))[:e - s].reshape(-1)
             view = np.repeat(np.arange(s, e), n)[vox >= 0]
             vox = vox[vox >= 0].astype(np.int64)
         else:
@@ -665,7 +666,7 @@ def oracle_bound(scene, bvh, grid: VoxelGrid, truth, cfg: ScenarioConfig, lander
             "view_truth_ids": (ids, offsets), "lander_truth_ids": lander_ids}
 
 
-@functools.partial(jax.jit, static_argnames=("grid", "spec"))
+@functools.partial(runtime.jit, static_argnames=("grid", "spec"))
 def _view_truth_voxels(scene, truth_flat, poses, keys, *, grid: VoxelGrid,
                        spec: sensors.LidarSpec):
     """(m, n) int32: the flat id of the truth voxel each ray of m views returns from, -1 for
