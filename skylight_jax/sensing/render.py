@@ -55,7 +55,7 @@ def render(
     normals: optional (n_faces, 3) per-face normals (default: the BVH's face normals).
     resolution: overrides spec.resolution for quick figures (same field of view).
     ambient: brightness in [0, 1) of shadowed surfaces (0: black shadows, as on the Moon).
-    backend: 'jax' | 'embree' | 'auto', as `caster.cast_rays`.
+    backend: 'jax' | 'embree' | 'warp' | 'auto', as `caster.cast_rays`.
     Pixel value = ambient + (1 - ambient) * max(0, n . s) where lit, ambient in shadow, 0 for
     sky.
     """

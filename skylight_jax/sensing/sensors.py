@@ -328,7 +328,7 @@ def scan(bvh, pose: Pose, spec: LidarSpec, key=None, *, backend: str = "auto") -
 
     bvh: `Bvh` or `LazyBvh` of the scene (`caster.cast_rays`). pose: one `Pose`. spec:
     `LidarSpec`. key: jax PRNG key, required when the spec has range noise or dropout.
-    backend: 'jax' | 'embree' | 'auto'.
+    backend: 'jax' | 'embree' | 'warp' | 'auto' (`caster.resolve_backend`).
     Returns a `Scan` with n = spec.n_rays rays in row-major pixel order.
     """
     _check_spec(spec, "scan")
