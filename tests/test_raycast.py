@@ -336,7 +336,7 @@ def test_no_retrace_per_call(zoo, rays, devices):
     def sizes():
         return (runtime.compile_count(caster._cast_jit),
                 runtime.compile_count(caster._cast_sharded),
-                caster._cast_embree_jit._cache_size())
+                runtime.compile_count(caster._cast_host_jit))
 
     for backend in ("jax", "embree"):
         cast(bvh, o, d, backend=backend, devices=devices)
