@@ -14,14 +14,17 @@ if "xla_force_host_platform_device_count" not in flags:
 # per process. Kept in .pytest_cache/ (`make clean` removes it); results never depend on it.
 # SKYLIGHT_TEST_JAX_CACHE=0 turns it off.
 if os.environ.get("SKYLIGHT_TEST_JAX_CACHE", "1") != "0":
-    _cache = pathlib.Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax"
-    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_cache))
+    # One cache per pytest-xdist worker (and the processes it starts): JAX writes a cache
+    # entry without a lock, so two workers sharing a directory could read a half-written one.
+    # (The workers inherit the controlling process's environment, hence the replacement of
+    # its default directory by the worker's own.)
+    _base = pathlib.Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax"
+    _worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR", str(_base)) == str(_base):
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = str(
+            _base.with_name(f"jax-{_worker}") if _worker else _base)
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
-    # A size limit makes JAX lock the cache directory around every read and write (filelock),
-    # so that the test workers (pytest-xdist) and their child processes never read an entry
-    # another process is still writing. 8 GiB: nothing is ever evicted in practice.
-    os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(8 << 30))
 
 import pytest  # noqa: E402
 

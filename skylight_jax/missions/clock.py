@@ -198,27 +198,20 @@ def view_times(cfg: ClockConfig, path, view_xy) -> ViewTimes:
                      max(total_m, float(s[-1]) if n_stops else 0.0))
 
 
-def view_light(bvh, scans, suns: illumination.SunTrack, *, points_per_view: int,
-               floor=None, floor_only: bool = False, backend: str = "auto") -> dict:
-    """Each view's lit share of what it saw, at its own sun. Host.
+class _Returns(NamedTuple):
+    """The returns sampled from v views for the light test."""
 
-    bvh: the true mesh's `Bvh` / `LazyBvh`. scans: (origins (v*r, 3), points (v*r, 3),
-    valid (v*r,)) of the v views, r rays each, views in order. suns: a SunTrack of v samples
-    (one per view). points_per_view: the returns sampled per view (evenly spaced among its
-    valid ones); each casts one ray toward the view's sun from ``5 cm`` back toward the
-    sensor. floor: (xy radius metres, z metres below which) of the pit floor, or None.
-    floor_only: cast the floor's returns only (the other counts are then of those).
-    Returns (v,) arrays: "lit_share" (of the sampled returns; nan: no return; 0 in
-    darkness), "sampled", "floor_sampled", "floor_lit" (counts), "floor_lit_share" (nan: none
-    on the floor), "dark" (bool: the sun at or below the horizon).
-    """
+    owner: np.ndarray  # (n,) int64 the view of each sampled return
+    start: np.ndarray  # (n, 3) float32 shadow-ray origins (5 cm back toward the sensor)
+    on_floor: np.ndarray  # (n,) bool
+    v: int
+
+
+def _sample_returns(scans, v: int, points_per_view: int, floor, floor_only: bool) -> _Returns:
     o, p, ok = (np.asarray(x) for x in scans)
-    el = np.asarray(suns.elevation_deg, np.float64)
-    v = len(el)
     r = len(p) // max(v, 1)
     if r * v != len(p):
         raise ConfigError(f"view_light: {len(p)} rays do not split into {v} views")
-    dark = el <= 0.0
     picks = []
     for k in range(v):
         idx = k * r + np.flatnonzero(ok[k * r:(k + 1) * r])
@@ -233,29 +226,69 @@ def view_light(bvh, scans, suns: illumination.SunTrack, *, points_per_view: int,
     if floor is not None:
         on_floor = (np.hypot(pts[:, 0], pts[:, 1]) < floor[0]) & (pts[:, 2] < floor[1])
         if floor_only:
-            idx, owner, pts, on_floor = idx[on_floor], owner[on_floor], pts[on_floor], \
-                on_floor[on_floor]
-    lit = np.zeros(len(idx), bool)
-    day = ~dark[owner]
-    if np.any(day):
-        sd = np.zeros((v, 3), np.float32)
-        sd[~dark] = illumination.sun_direction(np.asarray(suns.azimuth_deg)[~dark],
-                                               el[~dark]).reshape(-1, 3)
-        back = o[idx].astype(np.float64) - pts
-        back /= np.maximum(np.linalg.norm(back, axis=1, keepdims=True), 1e-12)
-        start = (pts + _LIFT_M * back)[day].astype(np.float32)
-        hits = caster.cast_rays(bvh, start, sd[owner[day]], backend=backend)
-        lit[day] = ~np.isfinite(np.asarray(hits.t))
+            idx, owner, pts, on_floor = (a[on_floor] for a in (idx, owner, pts, on_floor))
+    back = o[idx].astype(np.float64) - pts
+    back /= np.maximum(np.linalg.norm(back, axis=1, keepdims=True), 1e-12)
+    return _Returns(owner, (pts + _LIFT_M * back).astype(np.float32), on_floor, v)
 
+
+def _lit(bvh, ret: _Returns, suns: list[illumination.SunTrack], backend: str) -> np.ndarray:
+    """(len(suns), n) bool: each sampled return lit under each of the sun tracks (v samples
+    each, one per view), all cast in one call; nothing is lit where its view's sun is at or
+    below the horizon."""
+    n = len(ret.owner)
+    lit = np.zeros((len(suns), n), bool)
+    day = np.stack([np.asarray(s.elevation_deg, np.float64) > 0.0 for s in suns])  # (s, v)
+    day_ray = day[:, ret.owner]  # (s, n)
+    if not np.any(day_ray):
+        return lit
+    sd = np.zeros((len(suns), ret.v, 3), np.float32)
+    for i, s in enumerate(suns):
+        el = np.asarray(s.elevation_deg, np.float64)
+        if np.any(day[i]):
+            sd[i, day[i]] = illumination.sun_direction(np.asarray(s.azimuth_deg)[day[i]],
+                                                       el[day[i]]).reshape(-1, 3)
+    which, ray = np.nonzero(day_ray)
+    hits = caster.cast_rays(bvh, ret.start[ray], sd[which, ret.owner[ray]], backend=backend)
+    lit[which, ray] = ~np.isfinite(np.asarray(hits.t))
+    return lit
+
+
+def view_light(bvh, scans, suns: illumination.SunTrack, *, points_per_view: int,
+               floor=None, floor_only: bool = False, backend: str = "auto") -> dict:
+    """Each view's lit share of what it saw, at its own sun. Host.
+
+    bvh: the true mesh's `Bvh` / `LazyBvh`. scans: (origins (v*r, 3), points (v*r, 3),
+    valid (v*r,)) of the v views, r rays each, views in order. suns: a SunTrack of v samples
+    (one per view). points_per_view: the returns sampled per view (evenly spaced among its
+    valid ones); each casts one ray toward the view's sun from ``5 cm`` back toward the
+    sensor. floor: (xy radius metres, z metres below which) of the pit floor, or None.
+    floor_only: cast the floor's returns only (the other counts are then of those).
+    Returns (v,) arrays: "lit_share" (of the sampled returns; nan: no return; 0 in
+    darkness), "sampled", "floor_sampled", "floor_lit" (counts), "floor_lit_share" (nan: none
+    on the floor), "dark" (bool: the sun at or below the horizon).
+    """
+    el = np.asarray(suns.elevation_deg, np.float64)
+    ret = _sample_returns(scans, len(el), points_per_view, floor, floor_only)
+    return _light_counts(ret, _lit(bvh, ret, [suns], backend)[0], el <= 0.0)
+
+
+def _light_counts(ret: _Returns, lit: np.ndarray, dark: np.ndarray) -> dict:
     def count(mask):
-        return np.bincount(owner[mask], minlength=v)
+        return np.bincount(ret.owner[mask], minlength=ret.v)
 
-    n, n_lit = count(np.ones(len(idx), bool)), count(lit)
-    nf, nf_lit = count(on_floor), count(on_floor & lit)
+    n, n_lit = count(np.ones(len(ret.owner), bool)), count(lit)
+    nf, nf_lit = count(ret.on_floor), count(ret.on_floor & lit)
     with np.errstate(invalid="ignore", divide="ignore"):
         return {"lit_share": np.where(n > 0, n_lit / n, np.nan), "sampled": n,
                 "floor_sampled": nf, "floor_lit": nf_lit,
                 "floor_lit_share": np.where(nf > 0, nf_lit / nf, np.nan), "dark": dark}
+
+
+def _best_wait(shares: np.ndarray, floor_lit_min: float) -> int:
+    """The option taken: the first share reaching floor_lit_min, else the first largest."""
+    reach = np.flatnonzero(shares >= floor_lit_min)
+    return int(reach[0]) if len(reach) else int(np.argmax(shares))
 
 
 def wait_for_floor(cfg: ClockConfig, bvh, scans, times: ViewTimes, floor, *,
@@ -264,11 +297,11 @@ def wait_for_floor(cfg: ClockConfig, bvh, scans, times: ViewTimes, floor, *,
 
     Stops are taken in the route's order. At a stop whose views see the floor (sampled floor
     returns, `view_light`), the floor's lit share over them is evaluated at the views' times
-    plus the waits so far plus w = 0, wait_step_h, ... up to max_wait_h; the rover waits the
-    first w at which the share reaches floor_lit_min, else the earliest w of the largest
-    share (no wait when waiting gains nothing). Every later view is delayed by the waits
-    before it. The light is the true mesh's (`view_light`): an oracle of the light, as a
-    planner would predict it from a good model and the ephemeris.
+    plus the waits so far plus w = 0, wait_step_h, ... up to max_wait_h (every w in one
+    cast); the rover waits the first w at which the share reaches floor_lit_min, else the
+    earliest w of the largest share (no wait when waiting gains nothing). Every later view
+    is delayed by the waits before it. The light is the true mesh's (`view_light`): an
+    oracle of the light, as a planner would predict it from a good model and the ephemeris.
     scans: the views' (origins, points, valid); times: `view_times` of the route.
     sees_floor: optional (v,) bool, the views with floor returns (others are not cast).
     Returns {"t_s": (v,) float the views' times with the waits, "waits_s": (k,) per stop,
@@ -289,20 +322,17 @@ def wait_for_floor(cfg: ClockConfig, bvh, scans, times: ViewTimes, floor, *,
         if sees_floor is not None and not np.any(sees_floor[a:b]):
             continue
         part = (o[a * r:b * r], p[a * r:b * r], ok[a * r:b * r])
-        best = None
-        for w in options:
-            got = view_light(bvh, part, cfg.sun(times.t_s[a:b] + delay + w),
-                             points_per_view=cfg.points_per_view, floor=floor,
-                             floor_only=True, backend=backend)
-            n = int(got["floor_sampled"].sum())
-            share = got["floor_lit"].sum() / n if n else 1.0
-            if best is None or share > best[0] + 1e-12:
-                best = (share, w, got)
-            if n == 0 or share >= cfg.floor_lit_min:
-                break
-        waits[k] = best[1]
-        delay += best[1]
-        lit[a:b], sampled[a:b] = best[2]["floor_lit"], best[2]["floor_sampled"]
+        ret = _sample_returns(part, b - a, cfg.points_per_view, floor, True)
+        if len(ret.owner) == 0:
+            continue  # no floor return: nothing to wait for
+        suns = [cfg.sun(times.t_s[a:b] + delay + w) for w in options]
+        lit_all = _lit(bvh, ret, suns, backend)  # (options, n)
+        pick = _best_wait(lit_all.sum(axis=1) / len(ret.owner), cfg.floor_lit_min)
+        got = _light_counts(ret, lit_all[pick],
+                            np.asarray(suns[pick].elevation_deg, np.float64) <= 0.0)
+        waits[k] = options[pick]
+        delay += options[pick]
+        lit[a:b], sampled[a:b] = got["floor_lit"], got["floor_sampled"]
     return {"t_s": times.t_s + np.repeat(np.cumsum(waits), np.bincount(times.stop,
                                                                        minlength=n_stops)),
             "waits_s": waits, "floor_lit": lit, "floor_sampled": sampled}
