@@ -628,14 +628,28 @@ def _bucket(n: int, block: int) -> int:
 
 
 def _pad_rays(o, d, n_pad):
-    """Pad (n, 3) rays to n_pad with zero-direction rays (a miss that costs one step)."""
-    o = jnp.asarray(o, jnp.float32)
-    d = jnp.asarray(d, jnp.float32)
+    """Pad (n, 3) rays to n_pad with zero-direction rays (a miss that costs one step).
+    Host arrays are padded on the host: an eager `jnp.pad` would compile once per ray count,
+    which is every call for callers whose counts vary (the light tests of the clock)."""
+    if not isinstance(o, jax.Array) and not isinstance(d, jax.Array):
+        o, d = np.asarray(o, np.float32), np.asarray(d, np.float32)
+        pad = np.pad
+    else:
+        o, d = jnp.asarray(o, jnp.float32), jnp.asarray(d, jnp.float32)
+        pad = jnp.pad
     n = o.shape[0]
     if n_pad != n:
-        o = jnp.pad(o, ((0, n_pad - n), (0, 0)))
-        d = jnp.pad(d, ((0, n_pad - n), (0, 0)))
+        o = pad(o, ((0, n_pad - n), (0, 0)))
+        d = pad(d, ((0, n_pad - n), (0, 0)))
     return o, d
+
+
+def _trim(hits: RayHits, n: int) -> RayHits:
+    """The first n hits. On the CPU the padded hits are cut on the host and put back (a
+    memcpy); an eager slice would compile once per ray count."""
+    if runtime.policy().platform == "cpu":
+        return RayHits(*(jax.device_put(np.asarray(x)[:n]) for x in hits))
+    return RayHits(*(x[:n] for x in hits))
 
 
 def cast_rays(
@@ -708,7 +722,7 @@ def cast_rays(
     else:
         hits = _cast_jax(as_bvh(bvh), origins, directions, value, chunk_size, devices)
     if hits.t.shape[0] != n:
-        hits = RayHits(t=hits.t[:n], triangle=hits.triangle[:n], point=hits.point[:n])
+        hits = _trim(hits, n)
     return hits
 
 
