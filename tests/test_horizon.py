@@ -11,6 +11,7 @@ import math
 import numpy as np
 import pytest
 
+from skylight_jax.core import runtime
 from skylight_jax.core.errors import ConfigError
 from skylight_jax.raycast.bvh import build_bvh
 from skylight_jax.terrain import hazards, horizon, illumination
@@ -63,6 +64,17 @@ def test_near_field_excluded_and_sector_interpolation():
     np.testing.assert_allclose(m.elevation_at([360.0 + 45.0])[0], m.elevation_deg[1])
     small = horizon.horizon_mask(dem, pts, 8, chunk_size=7)
     np.testing.assert_allclose(small.elevation_deg, m.elevation_deg, atol=1e-5)
+
+
+def test_points_split_over_devices_give_the_one_device_result(monkeypatch):
+    """With two host devices the points are dealt to them (an odd count: padded); the
+    horizon equals the one-device result exactly."""
+    dem, pts = _ridge_dem(), _west_points()[:-3]  # 97 points
+    assert runtime.mesh() is not None and len(pts) % 2 == 1
+    split = horizon.horizon_mask(dem, pts, 12)
+    monkeypatch.setattr(runtime, "mesh", lambda *a, **k: None)
+    one = horizon.horizon_mask(dem, pts, 12)
+    np.testing.assert_array_equal(split.elevation_deg, one.elevation_deg)
 
 
 def test_horizon_bad_input():

@@ -122,6 +122,21 @@ def horizon_jit(z, x0, y0, posting, points, azimuths_rad, box_lo, box_hi, step, 
     return out.T
 
 
+@functools.partial(runtime.jit, static_argnames=("mesh", "n_steps", "chunk_size"))
+def _horizon_sharded(z, x0, y0, posting, points, azimuths_rad, box_lo, box_hi, step, *,
+                     mesh, n_steps: int, chunk_size: int):
+    """`horizon_jit` with the points split over the devices of a 1-D mesh: (n, k), rows in
+    the points' order (every device runs the same kernel on its rows)."""
+
+    def per_device(pts, *rest):
+        return horizon_jit(*rest[:4], pts, *rest[4:], n_steps=n_steps,
+                           chunk_size=chunk_size).T
+
+    split = (True,) + (False,) * 8
+    return runtime.split_map(per_device, mesh, split)(
+        points, z, x0, y0, posting, azimuths_rad, box_lo, box_hi, step)
+
+
 def _reach(dem: FarFieldDem, points: np.ndarray) -> float:
     """Metres: the farthest any point is from a corner of the DEM (no ray from a point
     leaves the lattice later)."""
@@ -192,5 +207,16 @@ def horizon_mask(dem: FarFieldDem, points, sectors: int, *, exclude=None,
             p.astype(np.float32), np.radians(az).astype(np.float32), lo.astype(np.float32),
             hi.astype(np.float32), np.float32(step))
     kw = dict(n_steps=n_steps, chunk_size=int(chunk))
-    out = runtime.call(horizon_jit, *args, **kw)
-    return HorizonMask(az, np.degrees(np.asarray(out)).astype(np.float32))
+    # The points dealt to the local devices (one XLA:CPU device runs on one core), padded to
+    # whole chunks per device: every device then runs the same chunk program, and the
+    # horizon does not depend on the device count to the last bit (XLA's code for a shorter
+    # chunk may round differently).
+    mesh = runtime.mesh() or runtime.batch_mesh(jax.local_devices()[:1])
+    n_dev = mesh.devices.size
+    pad = -len(p) % (n_dev * kw["chunk_size"])
+    pts = np.concatenate([args[4], np.repeat(args[4][-1:], pad, axis=0)])
+    rest = args[:4] + args[5:]
+    out = runtime.call(_horizon_sharded, *rest[:4], runtime.deal(pts, mesh), *rest[4:],
+                       mesh=mesh, **kw)
+    out = np.asarray(runtime.gather_to_first(mesh, out))[:len(p)].T
+    return HorizonMask(az, np.degrees(out).astype(np.float32))
