@@ -60,6 +60,8 @@ __all__ = [
     "make_surface",
     "lunar_lambert_l",
     "reflectance",
+    "render_radiance",
+    "expose",
     "render_frames",
     "intrinsics",
     "world_to_camera",
@@ -427,28 +429,29 @@ def _expose(radiance, cfg: CameraConfig) -> float:
     return cfg.auto_level / max(float(np.percentile(lit, cfg.auto_percentile)), 1e-12)
 
 
-def render_frames(bvh: Bvh, surface: Surface, poses: sensors.Pose, cfg: CameraConfig,
-                  sun_dir, key=None, *, backend: str = "auto",
-                  frames_per_cast: int = 8) -> CameraFrames:
-    """Render the camera's frames from poses (m,) (host; casts through `caster.cast_rays`).
+def _check_poses(poses: sensors.Pose) -> sensors.Pose:
+    pos = np.asarray(poses.position, np.float32)
+    if pos.shape == (3,):
+        return jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], poses)
+    if pos.ndim != 2 or pos.shape[1] != 3:
+        raise ConfigError(f"render_frames.poses must have position (m, 3), got {pos.shape}")
+    return poses
 
-    bvh, surface: the scene (`make_surface`). poses: a `sensors.Pose` with position (m, 3)
-    (or one pose, (3,)). cfg: `CameraConfig`. sun_dir: (3,) toward the sun (normalised here).
-    key: PRNG key for shot / read noise (required when the config has noise; frame i uses
-    ``jax.random.split(key, m)[i]``). frames_per_cast: frames per ray-casting call (memory).
+
+def render_radiance(bvh: Bvh, surface: Surface, poses: sensors.Pose, cfg: CameraConfig,
+                    sun_dir, *, backend: str = "auto",
+                    frames_per_cast: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """The scene as the camera sees it before exposure (host; casts through
+    `caster.cast_rays`): (radiance (m, rows, cols) float32 reflectance, zero in shadow and
+    sky; depth (m, rows, cols) float32 metres along each pixel's unit ray, inf: sky).
+
+    Arguments as `render_frames`.
     """
     if not isinstance(cfg, CameraConfig):
         raise ConfigError(f"render_frames.cfg must be a CameraConfig, got {type(cfg).__name__}")
-    if cfg.noisy and key is None:
-        raise ConfigError("render_frames.key is required when CameraConfig.shot_noise or "
-                          "read_noise_e > 0")
     sun = jnp.asarray(_check_sun(sun_dir), jnp.float32)
+    poses = _check_poses(poses)
     pos = np.asarray(poses.position, np.float32)
-    if pos.shape == (3,):
-        poses = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], poses)
-        pos = pos[None]
-    if pos.ndim != 2 or pos.shape[1] != 3:
-        raise ConfigError(f"render_frames.poses must have position (m, 3), got {pos.shape}")
     spec = cfg.spec
     rows, cols = spec.shape
     pixel_angle = jnp.float32(2 * math.tan(math.radians(cfg.fov_deg) / 2) / cols)
@@ -469,7 +472,26 @@ def render_frames(bvh: Bvh, surface: Surface, poses: sensors.Pose, cfg: CameraCo
         k = sl.stop - sl.start
         radiance[sl] = np.asarray(r).reshape(k, rows, cols)
         depth[sl] = np.asarray(hits.t).reshape(k, rows, cols)
-    gain = np.array([_expose(radiance[i], cfg) for i in range(m)])
+    return radiance, depth
+
+
+def expose(radiance, cfg: CameraConfig, key=None, *, gain=None) -> tuple[np.ndarray,
+                                                                         np.ndarray]:
+    """8-bit images from radiance (m, rows, cols): (image (m, rows, cols) uint8, gain (m,)
+    float64 full scale per unit reflectance).
+
+    gain: None (each frame's from `cfg`: fixed or auto exposure) or (m,) gains to use (a
+    stereo pair shares its left camera's). key: PRNG key for shot / read noise (required when
+    the config has noise; frame i uses ``jax.random.split(key, m)[i]``).
+    """
+    if cfg.noisy and key is None:
+        raise ConfigError("render_frames.key is required when CameraConfig.shot_noise or "
+                          "read_noise_e > 0")
+    radiance = np.asarray(radiance, np.float32)
+    m = radiance.shape[0]
+    if gain is None:
+        gain = np.array([_expose(radiance[i], cfg) for i in range(m)])
+    gain = np.asarray(gain, np.float64).reshape(m)
     electrons = np.clip(radiance * gain[:, None, None], 0.0, None) * cfg.full_well_e
     if cfg.noisy:
         keys = jax.random.split(key, m)
@@ -482,7 +504,28 @@ def render_frames(bvh: Bvh, surface: Surface, poses: sensors.Pose, cfg: CameraCo
                 e = e + cfg.read_noise_e * jax.random.normal(kr, e.shape)
             electrons[i] = np.asarray(e)
     image = np.clip(np.rint(electrons / cfg.full_well_e * 255.0), 0, 255).astype(np.uint8)
-    lit = (radiance > 0).reshape(m, -1).mean(axis=1)
+    return image, gain
+
+
+def render_frames(bvh: Bvh, surface: Surface, poses: sensors.Pose, cfg: CameraConfig,
+                  sun_dir, key=None, *, backend: str = "auto",
+                  frames_per_cast: int = 8) -> CameraFrames:
+    """Render the camera's frames from poses (m,) (host; casts through `caster.cast_rays`).
+
+    bvh, surface: the scene (`make_surface`). poses: a `sensors.Pose` with position (m, 3)
+    (or one pose, (3,)). cfg: `CameraConfig`. sun_dir: (3,) toward the sun (normalised here).
+    key: PRNG key for shot / read noise (required when the config has noise; frame i uses
+    ``jax.random.split(key, m)[i]``). frames_per_cast: frames per ray-casting call (memory).
+    """
+    if not isinstance(cfg, CameraConfig):
+        raise ConfigError(f"render_frames.cfg must be a CameraConfig, got {type(cfg).__name__}")
+    if cfg.noisy and key is None:
+        raise ConfigError("render_frames.key is required when CameraConfig.shot_noise or "
+                          "read_noise_e > 0")
+    radiance, depth = render_radiance(bvh, surface, poses, cfg, sun_dir, backend=backend,
+                                      frames_per_cast=frames_per_cast)
+    image, gain = expose(radiance, cfg, key)
+    lit = (radiance > 0).reshape(radiance.shape[0], -1).mean(axis=1)
     return CameraFrames(image, radiance, depth, gain, lit)
 
 
