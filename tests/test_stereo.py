@@ -18,7 +18,8 @@ from skylight_jax.terrain import illumination
 # Tiny pair: 160 px keeps each render to ~100 k rays.
 CFG = stereo.StereoConfig(camera=dataclasses.replace(stereo.ROVER_STEREO_CAMERA,
                                                      resolution=160),
-                          baseline_m=0.3, min_range_m=1.5, max_range_m=30.0)
+                          baseline_m=0.3, min_range_m=1.5, max_range_m=30.0,
+                          max_sigma_m=None)
 
 
 def _grid_mesh(half: float, spacing: float, extra=()):
@@ -123,6 +124,22 @@ def test_no_returns_in_shadow():
     assert scan.valid[~shadow].mean() > 0.5
     assert not scan.valid[shadow].any()
     assert np.all(scan.points[scan.valid, 0] < 0.3)
+
+
+def test_returns_limited_where_the_error_model_allows():
+    cfg = dataclasses.replace(CFG, max_sigma_m=0.5)
+    fb = cfg.focal_px * cfg.baseline_m
+    limit = cfg.range_limit_m
+    assert limit == pytest.approx(np.sqrt(0.5 * fb / cfg.sigma_d_px))
+    assert float(stereo.depth_sigma(limit, cfg)) == pytest.approx(0.5)
+    rows, cols = cfg.camera.spec.shape
+    heads = _nadir(50.0)
+    for z, kept in ((0.9 * limit, True), (1.1 * limit, False), (1.2, False)):
+        disp = np.full((1, rows, cols), fb / z, np.float32)
+        o, p, v = stereo.points_from_disparity(heads, disp, cfg)
+        assert v.all() == kept and v.any() == kept
+        if kept:  # nadir: the depth is the height drop
+            np.testing.assert_allclose(o[:, 2] - p[:, 2], z, rtol=1e-4)
 
 
 @pytest.mark.parametrize("field, value", [("baseline_m", 0.0), ("baseline_m", -0.3),

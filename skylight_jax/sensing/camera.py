@@ -107,7 +107,7 @@ class AlbedoConfig:
         number(c, "octaves", self.octaves, 0, 12, integer=True)
         number(c, "wavelength_m", self.wavelength_m, 0.0, lo_open=True, unit="metres")
         number(c, "persistence", self.persistence, 0.0, 1.0, lo_open=True)
-        number(c, "detail_octaves", self.detail_octaves, 0, 8, integer=True)
+        number(c, "detail_octaves", self.detail_octaves, 0, 12, integer=True)
         number(c, "detail_contrast", self.detail_contrast, 0.0, 1.0)
         number(c, "fresh_fraction", self.fresh_fraction, 0.0, 1.0)
         number(c, "ejecta_gain", self.ejecta_gain, 0.0, 5.0)

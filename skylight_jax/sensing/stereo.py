@@ -16,7 +16,8 @@ disparity where the left image is dark (below `dark_level` counts: shadow or sky
 textureless (grey-level standard deviation in the matching block below `texture_min`), and
 where SGBM's uniqueness or left-right checks reject it. Depth ``z = f b / d`` along the
 boresight, with the error model ``sigma_z = z**2 sigma_d / (f b)`` (`depth_sigma`), and the
-returns limited to [min_range_m, max_range_m]. `scan_stereo` gives the points as
+returns limited to [min_range_m, `range_limit_m`] (at most max_range_m, and where sigma_z
+<= max_sigma_m). `scan_stereo` gives the points as
 (origins, points, valid), the same arrays as a LIDAR's `scenarios.scan_frames`, so they are
 carved by the same traversal (`traversal.carve`).
 
@@ -47,6 +48,7 @@ from skylight_jax.sensing import camera, sensors
 __all__ = [
     "SGBM_MODES",
     "ROVER_STEREO_CAMERA",
+    "ROVER_ALBEDO",
     "StereoConfig",
     "StereoCalibration",
     "StereoFrames",
@@ -68,6 +70,11 @@ SGBM_MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
 # 20 ke- full well with shot noise and 10 e- read noise (assumption, a typical CMOS sensor).
 ROVER_STEREO_CAMERA = camera.CameraConfig(fov_deg=45.0, resolution=1000, shot_noise=True,
                                           read_noise_e=10.0)
+# The rover sees the ground from 2-40 m, where a pixel is 2-30 mm: regolith texture down to
+# the lattice spacing / 128 (8 hit-point octaves; the lander camera's default is 4), so that
+# the close ground is not smooth value noise (measured on `mission`, 256 px, 8 views: 4
+# octaves 90.3 %, 8 octaves 92.6 % of lit textured pixels within 1 px).
+ROVER_ALBEDO = camera.AlbedoConfig(detail_octaves=8)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,9 +87,14 @@ class StereoConfig:
     min_range_m: the nearest depth matched, metres: sets SGBM's disparity search range
         (``f b / min_range_m`` rounded up to a multiple of 16).
     max_range_m: the farthest depth returned, metres (sigma_z grows as z**2).
+    max_sigma_m: return only depths whose model error sigma_z is at most this, metres
+        (default 0.5, the paper's voxel; None: no limit): `range_limit_m`.
     sigma_d_px: disparity error (px, 1 sigma) of the error model (`depth_sigma`); the default
         0.25 px is what `experiments/rover_stereo.py` measures for SGBM on these images.
-    block_size: SGBM's matching block, odd, 3-11 px. mode: one of `SGBM_MODES`.
+    block_size: SGBM's matching block, odd, 3-11 px. mode: one of `SGBM_MODES`; default
+        "hh", the full 8-path SGBM (measured on `mission`, 256 px: 90.3 % of lit, textured
+        pixels within 1 px of the truth, against 72.2 % for the 5-path "sgbm", whose
+        disparities on the slanted ground near the rover are biased low by ~0.6 px).
     uniqueness: SGBM's uniqueness ratio, percent. disp12_max_diff: its left-right check, px.
     speckle_window, speckle_range: SGBM's speckle filter (pixels, disparity units).
     dark_level: left-image grey level (counts) below which a pixel is dark: no return.
@@ -95,9 +107,10 @@ class StereoConfig:
     baseline_m: float = 0.3
     min_range_m: float = 2.0
     max_range_m: float = 40.0
+    max_sigma_m: float | None = 0.5
     sigma_d_px: float = 0.25
     block_size: int = 5
-    mode: str = "sgbm"
+    mode: str = "hh"
     uniqueness: int = 10
     disp12_max_diff: int = 1
     speckle_window: int = 100
@@ -115,6 +128,9 @@ class StereoConfig:
         number(c, "min_range_m", self.min_range_m, 0.0, 1000.0, lo_open=True, unit="metres")
         number(c, "max_range_m", self.max_range_m, self.min_range_m, 10000.0, lo_open=True,
                unit="metres (above min_range_m)")
+        if self.max_sigma_m is not None:
+            number(c, "max_sigma_m", self.max_sigma_m, 0.0, 1000.0, lo_open=True,
+                   unit="metres")
         number(c, "sigma_d_px", self.sigma_d_px, 0.0, 10.0, lo_open=True, unit="pixels")
         number(c, "block_size", self.block_size, 3, 11, integer=True, unit="pixels")
         if self.block_size % 2 == 0:
@@ -137,6 +153,15 @@ class StereoConfig:
     def focal_px(self) -> float:
         """The focal length in pixels (OpenCV's fx = fy)."""
         return float(camera.intrinsics(self.camera.fov_deg, self.camera.spec.shape)[0, 0])
+
+    @property
+    def range_limit_m(self) -> float:
+        """The farthest depth returned: max_range_m, or nearer where the error model's
+        sigma_z reaches max_sigma_m (``z = sqrt(max_sigma_m f b / sigma_d)``)."""
+        if self.max_sigma_m is None:
+            return float(self.max_range_m)
+        z = math.sqrt(self.max_sigma_m * self.focal_px * self.baseline_m / self.sigma_d_px)
+        return float(min(self.max_range_m, z))
 
     @property
     def num_disparities(self) -> int:
@@ -314,13 +339,13 @@ def depth_sigma(z, cfg: StereoConfig):
 def points_from_disparity(heads: sensors.Pose, disp, cfg: StereoConfig):
     """Stereo returns of disparities (m, rows, cols): (origins (m*n, 3), points (m*n, 3),
     valid (m*n,)) numpy, as a LIDAR's `scenarios.scan_frames`; origins are the left camera
-    centres, invalid rays (no disparity, depth outside [min_range_m, max_range_m]) have the
-    point at the origin."""
+    centres, invalid rays (no disparity, depth outside [min_range_m, `range_limit_m`]) have
+    the point at the origin."""
     c_left, d, cos = _unit_rays(heads, cfg)
     dd = np.asarray(disp, np.float64).reshape(cos.shape)
     ok = np.isfinite(dd) & (dd > 0)
     z = cfg.focal_px * cfg.baseline_m / np.where(ok, dd, 1.0)
-    ok &= (z >= cfg.min_range_m) & (z <= cfg.max_range_m)
+    ok &= (z >= cfg.min_range_m) & (z <= cfg.range_limit_m)
     t = np.where(ok, z / np.maximum(cos, 1e-9), 0.0)
     origins = np.broadcast_to(c_left[:, None, :], d.shape)
     points = origins + t[..., None] * d
