@@ -90,7 +90,8 @@ class StereoConfig:
     max_sigma_m: return only depths whose model error sigma_z is at most this, metres
         (default 0.5, the paper's voxel; None: no limit): `range_limit_m`.
     sigma_d_px: disparity error (px, 1 sigma) of the error model (`depth_sigma`); the default
-        0.25 px is what `experiments/rover_stereo.py` measures for SGBM on these images.
+        0.3 px: the robust (MAD) disparity error measured with `experiments/rover_stereo.py`
+        on `mission` (0.28 px at 256 px, 0.39 px at 1000 px; 8 views, sun 30 deg).
     block_size: SGBM's matching block, odd, 3-11 px. mode: one of `SGBM_MODES`; default
         "hh", the full 8-path SGBM (measured on `mission`, 256 px: 90.3 % of lit, textured
         pixels within 1 px of the truth, against 72.2 % for the 5-path "sgbm", whose
@@ -108,7 +109,7 @@ class StereoConfig:
     min_range_m: float = 2.0
     max_range_m: float = 40.0
     max_sigma_m: float | None = 0.5
-    sigma_d_px: float = 0.25
+    sigma_d_px: float = 0.3
     block_size: int = 5
     mode: str = "hh"
     uniqueness: int = 10

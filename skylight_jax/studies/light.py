@@ -51,6 +51,7 @@ __all__ = [
     "finest_gsd",
     "appearance_shares",
     "model_metrics",
+    "voxel_distances",
     "StereoChecks",
     "compare_sensors",
 ]
@@ -92,23 +93,40 @@ def appearance_shares(finest, truth, thresholds=GSD_THRESHOLDS_M) -> dict:
     return {float(g): float(np.mean(f <= g)) if f.size else 0.0 for g in thresholds}
 
 
-def model_metrics(model, truth, grid: VoxelGrid, scene, masks: dict | None = None) -> dict:
+def model_metrics(model, truth, grid: VoxelGrid, scene, masks: dict | None = None,
+                  distances=None) -> dict:
     """Coverage (and per region of `masks`), surface accuracy of the OCCUPIED voxels (RMS and
-    p95 distance of their centres to the true mesh, metres) and the false-occupied share."""
+    p95 distance of their centres to the true mesh, metres, capped at 4 voxels) and the
+    false-occupied share.
+
+    distances: optional (ids (k,) sorted flat voxel ids, d (k,) metres) of a superset of the
+    OCCUPIED voxels (`voxel_distances`), so that many models of one scene share one search.
+    """
     model = np.asarray(model)
     out = {"coverage": float(traversal.coverage(model, truth))}
     for name, m in (masks or {}).items():
         out[f"coverage_{name}"] = float(traversal.coverage(model, truth, m))
-    occ = np.argwhere(model == traversal.OCCUPIED)
+    occ = np.flatnonzero(model.reshape(-1) == traversal.OCCUPIED)
     if len(occ):
-        err = accuracy.surface_error(grid.voxel_centers(occ), scene.mesh.vertices,
-                                     scene.mesh.faces, max_dist=4.0 * grid.voxel_size)
-        out.update(rms_m=err.rms, p95_m=err.p95)
+        ids, dist = voxel_distances(grid, scene, occ) if distances is None else distances
+        d = dist[np.searchsorted(ids, occ)]
+        out.update(rms_m=float(np.sqrt(np.mean(d * d))), p95_m=float(np.percentile(d, 95)))
     else:
         out.update(rms_m=float("nan"), p95_m=float("nan"))
     out["false_occupied"] = float(accuracy.false_occupied_rate(model, truth))
     out["occupied_voxels"] = int(len(occ))
     return out
+
+
+def voxel_distances(grid: VoxelGrid, scene, ids) -> tuple[np.ndarray, np.ndarray]:
+    """(sorted unique ids (k,), distances (k,) metres) from the centres of the flat voxel ids
+    to the true mesh (`accuracy.surface_distances`, capped at 4 voxels)."""
+    ids = np.unique(np.asarray(ids, np.int64))
+    if ids.size == 0:
+        return ids, np.zeros(0)
+    centres = grid.voxel_centers(grid.unflat(ids))
+    return ids, accuracy.surface_distances(centres, scene.mesh.vertices, scene.mesh.faces,
+                                           max_dist=4.0 * grid.voxel_size)
 
 
 @dataclasses.dataclass
@@ -233,7 +251,7 @@ def compare_sensors(scene, bvh, grid: VoxelGrid, truth, rovers: dict, cfg: stere
         prior = np.zeros(grid.shape, np.uint8) if prior is None else np.asarray(prior)
         m = int(np.shape(heads.pan)[0])
         rec = {"views": m, "lidar": {}, "stereo": {}, "both": {}}
-        lidar_models = {}
+        lidar_models, stereo_models = {}, {}
         for rng in ranges_m:
             spec = dataclasses.replace(lidar, max_range=float(rng))
             t0 = time.perf_counter()
@@ -241,29 +259,35 @@ def compare_sensors(scene, bvh, grid: VoxelGrid, truth, rovers: dict, cfg: stere
             t1 = time.perf_counter()
             mod = np.asarray(traversal.carve(grid, scans[0], scans[1], valid=scans[2]))
             t2 = time.perf_counter()
-            lidar_models[rng] = mod
-            rec["lidar"][rng] = {**model_metrics(np.maximum(mod, prior), truth, grid, scene,
-                                                 masks),
-                                 "scan_s": t1 - t0, "carve_s": t2 - t1}
-            progress(f"{name}: lidar {rng:g} m: coverage "
-                     f"{rec['lidar'][rng]['coverage']:.3f} ({t1 - t0:.1f} s scan)")
+            lidar_models[rng] = np.maximum(mod, prior)
+            rec["lidar"][rng] = {"scan_s": t1 - t0, "carve_s": t2 - t1}
+            progress(f"{name}: lidar {rng:g} m: {m} views ({t1 - t0:.1f} s scan, "
+                     f"{t2 - t1:.1f} s carve)")
         for e_i, el in enumerate(elevations_deg):
             sun = illumination.sun_direction(azimuth_deg, el)
             timings = {}
             smod, finest, checks = _stereo_pass(
                 bvh, surface, grid, heads, cfg, sun, jax.random.fold_in(key, 100 * r_i + e_i),
                 backend=backend, batch=batch, timings=timings)
-            rec["stereo"][el] = {**model_metrics(np.maximum(smod, prior), truth, grid, scene,
-                                                 masks),
-                                 "appearance": appearance_shares(finest, truth),
+            stereo_models[el] = np.maximum(smod, prior)
+            rec["stereo"][el] = {"appearance": appearance_shares(finest, truth),
                                  "checks": checks, **timings}
-            for rng in ranges_m:
-                both = np.maximum(np.maximum(lidar_models[rng], smod), prior)
-                rec["both"].setdefault(rng, {})[el] = model_metrics(both, truth, grid, scene,
-                                                                     masks)
-            progress(f"{name}: stereo sun {el:g} deg: coverage "
-                     f"{rec['stereo'][el]['coverage']:.3f}, within 1 px "
+            progress(f"{name}: stereo sun {el:g} deg: within 1 px "
                      f"{checks['within_1px']:.3f} ({timings['stereo_scan_s']:.1f} s scan)")
+        t0 = time.perf_counter()
+        union = np.zeros(grid.size, bool)
+        for mod in (*lidar_models.values(), *stereo_models.values()):
+            union |= mod.reshape(-1) == traversal.OCCUPIED
+        dist = voxel_distances(grid, scene, np.flatnonzero(union))
+        for rng, mod in lidar_models.items():
+            rec["lidar"][rng].update(model_metrics(mod, truth, grid, scene, masks, dist))
+        for el, mod in stereo_models.items():
+            rec["stereo"][el].update(model_metrics(mod, truth, grid, scene, masks, dist))
+            for rng, lmod in lidar_models.items():
+                rec["both"].setdefault(rng, {})[el] = model_metrics(
+                    np.maximum(lmod, mod), truth, grid, scene, masks, dist)
+        rec["metrics_s"] = time.perf_counter() - t0
+        progress(f"{name}: metrics {rec['metrics_s']:.1f} s")
         out[name] = rec
     settings = {"resolution": cfg.camera.resolution, "fov_deg": cfg.camera.fov_deg,
                 "baseline_m": cfg.baseline_m, "focal_px": cfg.focal_px,
