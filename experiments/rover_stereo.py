@@ -168,6 +168,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--timing-views", type=int, default=16)
     ap.add_argument("--rovers", nargs="+", default=["naive", "informed"])
+    ap.add_argument("--timing-only", action="store_true",
+                    help="only the 1000 px views of the targets, no table")
     args = ap.parse_args(argv)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -185,10 +187,10 @@ def main(argv=None) -> dict:
     masks = {k: masks[k] for k in ("pit_floor", "pit_wall") if k in masks}
     scfg = stereo.StereoConfig(camera=dataclasses.replace(stereo.ROVER_STEREO_CAMERA,
                                                           resolution=args.resolution))
-    res = light.compare_sensors(scene, bvh, grid, gt, rovers, scfg, lidar=cfg.rover_lidar,
-                                ranges_m=tuple(args.ranges),
-                                elevations_deg=tuple(args.elevations),
-                                azimuth_deg=args.azimuth, masks=masks, batch=args.batch)
+    res = {"rovers": {}} if args.timing_only else light.compare_sensors(
+        scene, bvh, grid, gt, rovers, scfg, lidar=cfg.rover_lidar, ranges_m=tuple(args.ranges),
+        elevations_deg=tuple(args.elevations), azimuth_deg=args.azimuth, masks=masks,
+        batch=args.batch)
     res["scenarios"] = base
     if args.timing_views > 0 and "informed" in rovers:
         res["timing"] = _timing(bvh, scene, grid, gt, rovers["informed"][0],

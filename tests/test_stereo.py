@@ -71,20 +71,29 @@ def test_calibration_follows_opencv():
     np.testing.assert_allclose(np.abs(z_cv), np.abs(z_ours), rtol=1e-5)
 
 
-@pytest.mark.parametrize("height", [4.0, 8.0])
-def test_depth_on_plane_matches_error_model(plane, height):
+def test_depth_on_plane_matches_error_model(plane):
+    """A textured plane seen at nadir from 4 m and 8 m: the disparity error measured at 4 m
+    predicts, through sigma_z = z**2 sigma_d / (f b), the depth error at 8 m (within 1.5 x);
+    both are within 2 x of the default model's sigma_d."""
     bvh, surface = plane
     sun = illumination.sun_direction(135.0, 50.0)
-    heads = _nadir(height)
+    heights = (4.0, 8.0)
+    heads = sensors.make_pose(np.array([[0.0, 0.0, h] for h in heights]), 0.0, -90.0)
     scan = stereo.scan_stereo(bvh, surface, heads, CFG, sun)
-    valid = scan.valid
-    assert valid.mean() > 0.5
-    z = height - scan.points[valid, 2]  # depth along the nadir boresight
-    err = z - height
-    rms = float(np.sqrt(np.mean(err ** 2)))
-    model = float(stereo.depth_sigma(height, CFG))
-    assert abs(float(np.median(err))) < 2 * model
-    assert model / 1.5 <= rms <= 1.5 * model, (rms, model)
+    fb = CFG.focal_px * CFG.baseline_m
+    n = CFG.camera.spec.n_rays
+    rms = []
+    for i, h in enumerate(heights):
+        valid = scan.valid[i * n:(i + 1) * n]
+        assert valid.mean() > 0.5
+        err = (h - scan.points[i * n:(i + 1) * n][valid, 2]) - h  # depth = height drop
+        assert abs(float(np.median(err))) < float(stereo.depth_sigma(h, CFG))
+        rms.append(float(np.sqrt(np.mean(err ** 2))))
+        assert 0.5 <= rms[-1] / float(stereo.depth_sigma(h, CFG)) <= 2.0
+    d = scan.disparity[0][np.isfinite(scan.disparity[0])]
+    sigma_d = float(np.sqrt(np.mean((d - fb / heights[0]) ** 2)))
+    predicted = heights[1] ** 2 * sigma_d / fb
+    assert predicted / 1.5 <= rms[1] <= 1.5 * predicted, (rms, predicted)
 
 
 def test_disparity_against_ray_caster_on_tiny_scene():

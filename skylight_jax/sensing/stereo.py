@@ -70,11 +70,14 @@ SGBM_MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
 # 20 ke- full well with shot noise and 10 e- read noise (assumption, a typical CMOS sensor).
 ROVER_STEREO_CAMERA = camera.CameraConfig(fov_deg=45.0, resolution=1000, shot_noise=True,
                                           read_noise_e=10.0)
-# The rover sees the ground from 2-40 m, where a pixel is 2-30 mm: regolith texture down to
-# the lattice spacing / 128 (8 hit-point octaves; the lander camera's default is 4), so that
-# the close ground is not smooth value noise (measured on `mission`, 256 px, 8 views: 4
-# octaves 90.3 %, 8 octaves 92.6 % of lit textured pixels within 1 px).
-ROVER_ALBEDO = camera.AlbedoConfig(detail_octaves=8)
+# The rover sees the ground from 2-40 m, where a 1000 px pixel is 2-30 mm. Regolith is
+# textured down to its grains; the lander camera's albedo (4 hit-point octaves, persistence
+# 0.7, contrast 0.4) leaves that ground smooth at 1000 px. The rover's cameras see the same
+# procedural albedo with 8 hit-point octaves (to the lattice spacing / 128), persistence 0.9
+# and full detail contrast (assumption). Measured on `mission` (2 views 1.5 m above the
+# ground, 1000 px, sun 30 deg, SGBM "hh" 5 px): 76.4 % of lit, textured pixels within 1 px
+# of the ray caster's disparity with the lander's albedo, 98.2 % with this one.
+ROVER_ALBEDO = camera.AlbedoConfig(detail_octaves=8, detail_contrast=1.0, persistence=0.9)
 
 
 @dataclasses.dataclass(frozen=True)
