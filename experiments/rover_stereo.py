@@ -122,13 +122,15 @@ def _table(res) -> str:
                             f"{_pct(m.get('coverage_pit_floor'))} | "
                             f"{_pct(m.get('coverage_pit_wall'))} | {m['rms_m']:.3f} | "
                             f"{m['p95_m']:.3f} | {_pct(m['false_occupied'])} |")
-    rows += ["", "| rover | sun el deg | appearance <= 0.2 m/px % | <= 0.5 % | <= 1 % | "
-                 "disparity within 1 px % | matched % | stereo scan s |", "|" + "---|" * 8]
+    rows += ["", "| rover | sun el deg | appearance <= 0.2 / 0.5 / 1 m/px % | the same at "
+                 "1000 px % | disparity within 1 px % | matched % | stereo scan s |",
+             "|" + "---|" * 7]
     for name, r in res["rovers"].items():
         for el, m in r["stereo"].items():
-            a, c = m["appearance"], m["checks"]
-            rows.append(f"| {name} | {el} | {_pct(a['0.2'])} | {_pct(a['0.5'])} | "
-                        f"{_pct(a['1.0'])} | {_pct(c['within_1px'])} | {_pct(c['matched'])} | "
+            a, b, c = m["appearance"], m["appearance_1000px"], m["checks"]
+            rows.append(f"| {name} | {el} | {_pct(a['0.2'])} / {_pct(a['0.5'])} / "
+                        f"{_pct(a['1.0'])} | {_pct(b['0.2'])} / {_pct(b['0.5'])} / "
+                        f"{_pct(b['1.0'])} | {_pct(c['within_1px'])} | {_pct(c['matched'])} | "
                         f"{m['stereo_scan_s']:.1f} |")
     t = res.get("timing")
     if t:
@@ -168,6 +170,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--timing-views", type=int, default=16)
     ap.add_argument("--rovers", nargs="+", default=["naive", "informed"])
+    ap.add_argument("--no-checks", action="store_true",
+                    help="no check against the ray caster in the table's pass")
     ap.add_argument("--timing-only", action="store_true",
                     help="only the 1000 px views of the targets, no table")
     args = ap.parse_args(argv)
@@ -190,7 +194,7 @@ def main(argv=None) -> dict:
     res = {"rovers": {}} if args.timing_only else light.compare_sensors(
         scene, bvh, grid, gt, rovers, scfg, lidar=cfg.rover_lidar, ranges_m=tuple(args.ranges),
         elevations_deg=tuple(args.elevations), azimuth_deg=args.azimuth, masks=masks,
-        batch=args.batch)
+        batch=args.batch, check=not args.no_checks)
     res["scenarios"] = base
     if args.timing_views > 0 and "informed" in rovers:
         res["timing"] = _timing(bvh, scene, grid, gt, rovers["informed"][0],

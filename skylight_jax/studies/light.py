@@ -186,7 +186,7 @@ def _subset(poses, idx):
 
 
 def _stereo_pass(bvh, surface, grid, heads, cfg: stereo.StereoConfig, sun, key, *, backend,
-                 batch, timings):
+                 batch, timings, check: bool = True):
     """All views of one rover at one sun: the stereo model, the finest-GSD field and the
     checks against the ray caster."""
     m = int(np.shape(heads.pan)[0])
@@ -214,10 +214,11 @@ def _stereo_pass(bvh, surface, grid, heads, cfg: stereo.StereoConfig, sun, key, 
         gsd = pixel_gsd(t, cfg.camera.fov_deg, cols)
         finest = finest_gsd(grid, pts.reshape(-1, 3), gsd, (fr.radiance > 0).reshape(-1),
                             finest)
-        truth_d, both = stereo.true_disparity(bvh, sub, fr.depth, cfg, backend=backend)
-        z = cfg.focal_px * cfg.baseline_m / truth_d
-        checks.add(sc.disparity, truth_d, both, fr.radiance, fr.left, z,
-                   np.isfinite(sc.disparity) & both, cfg)
+        if check:
+            truth_d, both = stereo.true_disparity(bvh, sub, fr.depth, cfg, backend=backend)
+            z = cfg.focal_px * cfg.baseline_m / truth_d
+            checks.add(sc.disparity, truth_d, both, fr.radiance, fr.left, z,
+                       np.isfinite(sc.disparity) & both, cfg)
         t_check += time.perf_counter() - t2
         t_scan += t1 - t0
         t_carve += t2 - t1
@@ -233,7 +234,7 @@ def compare_sensors(scene, bvh, grid: VoxelGrid, truth, rovers: dict, cfg: stere
                     ranges_m=LIDAR_RANGES_M, elevations_deg=SUN_ELEVATIONS_DEG,
                     azimuth_deg: float = 180.0, albedo: camera.AlbedoConfig = stereo.ROVER_ALBEDO,
                     masks: dict | None = None, backend: str = "auto", batch: int = 16,
-                    key=None, progress=print) -> dict:
+                    key=None, check: bool = True, progress=print) -> dict:
     """The sensor comparison for each rover: {"rovers": {name: {"lidar": {range: {metrics,
     "scan_s", "carve_s"}}, "stereo": {elevation: {metrics, "appearance", "checks",
     timings}}, "both": {range: {elevation: metrics}}, "views": m}}, "settings": ...}.
@@ -243,6 +244,9 @@ def compare_sensors(scene, bvh, grid: VoxelGrid, truth, rovers: dict, cfg: stere
     (the lander's for an informed rover). ranges_m: LIDAR max ranges; elevations_deg: suns,
     all from azimuth_deg (degrees clockwise from north). masks: regions for coverage
     (`traversal.region_masks`). key: the cameras' noise (None: ``PRNGKey(cfg.seed)``).
+    check: also check every pair against the ray caster (`StereoChecks`; one more cast per
+    pixel). "appearance_1000px" scales the GSDs to the paper's 1000 px camera (the voxels
+    those pixels saw, at 1000 px's finer GSD: what a run at a lower resolution stands for).
     """
     key = jax.random.PRNGKey(cfg.seed) if key is None else key
     surface = camera.make_surface(scene, bvh, albedo)
@@ -268,9 +272,11 @@ def compare_sensors(scene, bvh, grid: VoxelGrid, truth, rovers: dict, cfg: stere
             timings = {}
             smod, finest, checks = _stereo_pass(
                 bvh, surface, grid, heads, cfg, sun, jax.random.fold_in(key, 100 * r_i + e_i),
-                backend=backend, batch=batch, timings=timings)
+                backend=backend, batch=batch, timings=timings, check=check)
             stereo_models[el] = np.maximum(smod, prior)
+            scale = cfg.camera.spec.shape[1] / stereo.ROVER_STEREO_CAMERA.spec.shape[1]
             rec["stereo"][el] = {"appearance": appearance_shares(finest, truth),
+                                 "appearance_1000px": appearance_shares(finest * scale, truth),
                                  "checks": checks, **timings}
             progress(f"{name}: stereo sun {el:g} deg: within 1 px "
                      f"{checks['within_1px']:.3f} ({timings['stereo_scan_s']:.1f} s scan)")
