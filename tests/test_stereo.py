@@ -87,7 +87,7 @@ def test_depth_on_plane_matches_error_model(plane):
         valid = scan.valid[i * n:(i + 1) * n]
         assert valid.mean() > 0.5
         err = (h - scan.points[i * n:(i + 1) * n][valid, 2]) - h  # depth = height drop
-        assert abs(float(np.median(err))) < float(stereo.depth_sigma(h, CFG))
+        assert abs(float(np.median(err))) < 2 * float(stereo.depth_sigma(h, CFG))
         rms.append(float(np.sqrt(np.mean(err ** 2))))
         assert 0.5 <= rms[-1] / float(stereo.depth_sigma(h, CFG)) <= 2.0
     d = scan.disparity[0][np.isfinite(scan.disparity[0])]

@@ -93,8 +93,9 @@ class StereoConfig:
     max_sigma_m: return only depths whose model error sigma_z is at most this, metres
         (default 0.5, the paper's voxel; None: no limit): `range_limit_m`.
     sigma_d_px: disparity error (px, 1 sigma) of the error model (`depth_sigma`); the default
-        0.3 px: the robust (MAD) disparity error measured with `experiments/rover_stereo.py`
-        on `mission` (0.28 px at 256 px, 0.39 px at 1000 px; 8 views, sun 30 deg).
+        0.13 px is the robust (MAD) error measured by `experiments/rover_stereo.py` at
+        1000 px (`mission`, the first 16 informed views, sun 30 deg: 0.12-0.14 px in every
+        depth bin from 2 to 40 m); 0.9 % gross mismatches come on top of it.
     block_size: SGBM's matching block, odd, 3-11 px. mode: one of `SGBM_MODES`; default
         "hh", the full 8-path SGBM (measured on `mission`, 256 px: 90.3 % of lit, textured
         pixels within 1 px of the truth, against 72.2 % for the 5-path "sgbm", whose
@@ -112,7 +113,7 @@ class StereoConfig:
     min_range_m: float = 2.0
     max_range_m: float = 40.0
     max_sigma_m: float | None = 0.5
-    sigma_d_px: float = 0.3
+    sigma_d_px: float = 0.13
     block_size: int = 5
     mode: str = "hh"
     uniqueness: int = 10
