@@ -97,7 +97,8 @@ class StereoConfig:
         1000 px (`mission`, the first 16 informed views, sun 30 deg: 0.12-0.14 px in every
         depth bin from 2 to 40 m); 0.9 % gross mismatches come on top of it.
     block_size: SGBM's matching block, odd, 3-11 px. mode: one of `SGBM_MODES`; default
-        "hh", the full 8-path SGBM (measured on `mission`, 256 px: 90.3 % of lit, textured
+        "hh", the full 8-path SGBM (measured on `mission`, 256 px, 4 views, the lander's
+        albedo with 4 hit-point octaves: 90.3 % of lit, textured
         pixels within 1 px of the truth, against 72.2 % for the 5-path "sgbm", whose
         disparities on the slanted ground near the rover are biased low by ~0.6 px).
     uniqueness: SGBM's uniqueness ratio, percent. disp12_max_diff: its left-right check, px.
