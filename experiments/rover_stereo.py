@@ -28,12 +28,14 @@ import argparse
 import dataclasses
 import json
 import pathlib
+import sys
 import time
 
 import jax
 import numpy as np
 
 from skylight_jax.core import files
+from skylight_jax.core.errors import ConfigError
 from skylight_jax.experiment import presets, scenarios
 from skylight_jax.raycast.bvh import LazyBvh
 from skylight_jax.scene.generate import make_scene
@@ -63,9 +65,9 @@ def _rover_views(cfg, scene, grid, gt, bvh):
              "informed_carve_s": informed.timings.get("carve_s")})
 
 
-def _timing(bvh, scene, grid, gt, heads, n, sun_el, azimuth, lidar):
+def _timing(bvh, scene, grid, gt, heads, n, sun_el, azimuth, lidar, baseline_m):
     """The paper's 1000 px pair on the first n informed views, against the LIDAR's."""
-    cfg = stereo.StereoConfig()
+    cfg = stereo.StereoConfig(baseline_m=baseline_m)
     surface = camera.make_surface(scene, bvh, stereo.ROVER_ALBEDO)
     sub = jax.tree_util.tree_map(lambda x: np.asarray(x)[:n], heads)
     sun = illumination.sun_direction(azimuth, sun_el)
@@ -167,6 +169,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--elevations", type=float, nargs="+", default=light.SUN_ELEVATIONS_DEG)
     ap.add_argument("--ranges", type=float, nargs="+", default=light.LIDAR_RANGES_M)
     ap.add_argument("--azimuth", type=float, default=180.0)
+    ap.add_argument("--baseline", type=float, default=stereo.StereoConfig().baseline_m,
+                    help="stereo baseline, metres (> 0)")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--timing-views", type=int, default=16)
     ap.add_argument("--rovers", nargs="+", default=["naive", "informed"])
@@ -175,6 +179,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--timing-only", action="store_true",
                     help="only the 1000 px views of the targets, no table")
     args = ap.parse_args(argv)
+    # Bad settings fail here, before any work: one line naming the field, exit 2.
+    scfg = stereo.StereoConfig(camera=dataclasses.replace(stereo.ROVER_STEREO_CAMERA,
+                                                          resolution=args.resolution),
+                               baseline_m=args.baseline)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()
@@ -189,8 +197,6 @@ def main(argv=None) -> dict:
                                    tuple(np.asarray(scene.pit_center)[:2]),
                                    undercut=float(scene.config.pit_undercut))
     masks = {k: masks[k] for k in ("pit_floor", "pit_wall") if k in masks}
-    scfg = stereo.StereoConfig(camera=dataclasses.replace(stereo.ROVER_STEREO_CAMERA,
-                                                          resolution=args.resolution))
     res = {"rovers": {}} if args.timing_only else light.compare_sensors(
         scene, bvh, grid, gt, rovers, scfg, lidar=cfg.rover_lidar, ranges_m=tuple(args.ranges),
         elevations_deg=tuple(args.elevations), azimuth_deg=args.azimuth, masks=masks,
@@ -200,7 +206,7 @@ def main(argv=None) -> dict:
         res["timing"] = _timing(bvh, scene, grid, gt, rovers["informed"][0],
                                 min(args.timing_views,
                                     int(np.shape(rovers["informed"][0].pan)[0])),
-                                30.0, args.azimuth, cfg.rover_lidar)
+                                30.0, args.azimuth, cfg.rover_lidar, args.baseline)
     res["preset"] = args.preset
     res["total_s"] = time.perf_counter() - t_all
     res = _keys_to_str(res)
@@ -212,4 +218,8 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except ConfigError as e:
+        print(f"rover_stereo: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
