@@ -110,6 +110,10 @@ def test_call_is_compiled_and_equals_the_jitted_function():
     assert runtime.compile_count(f) == before + 2
     with pytest.raises(TypeError, match="made by runtime.jit"):
         runtime.call(jax.jit(lambda a: a), a)
+    # typed PRNG key arrays (no weak_type) are arguments like any other
+    g = runtime.jit(lambda k: jax.random.normal(k, (3,)))
+    key = jax.random.key(0)
+    assert np.array_equal(runtime.call(g, key), g(key))
 
 
 def test_run_batch_keeps_one_jit_per_batch_function():

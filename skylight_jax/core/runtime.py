@@ -402,7 +402,8 @@ def _leaf_key(x):
         if isinstance(sharding, SingleDeviceSharding) and \
                 sharding.device_set == {_default_device()}:
             sharding = None  # where a numpy argument goes too: one executable for both
-        return ("array", x.shape, x.dtype, x.weak_type, sharding)
+        # (typed PRNG key arrays have no weak_type)
+        return ("array", x.shape, x.dtype, getattr(x, "weak_type", False), sharding)
     if isinstance(x, np.ndarray | np.generic):
         return ("array", x.shape, jax.dtypes.canonicalize_dtype(x.dtype), False, None)
     # A Python scalar passed as a dynamic argument: a weakly typed 0-d array of its kind.
