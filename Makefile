@@ -50,8 +50,9 @@ lint: $(VENV)/.installed-dev
 TEST_WORKERS ?= 2
 PYTEST_WORKERS := $(if $(filter 1,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 
-# The whole suite (CI runs this). Measured on the 2-core machine from a cold compilation
-# cache: 40 min in one process (2026-12-20, quiet); `make test-fast` is the inner loop.
+# The whole suite (CI runs this). Measured on the 2-core machine from a fresh clone, quiet:
+# 15 min on two workers (2026-12-24; 41 min in one process); `make test-fast` (2 min 48 s) is
+# the inner loop.
 test: lint
 	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q $(PYTEST_WORKERS)
 
