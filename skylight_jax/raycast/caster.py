@@ -629,9 +629,11 @@ def _bucket(n: int, block: int) -> int:
 
 def _pad_rays(o, d, n_pad):
     """Pad (n, 3) rays to n_pad with zero-direction rays (a miss that costs one step).
-    Host arrays are padded on the host: an eager `jnp.pad` would compile once per ray count,
-    which is every call for callers whose counts vary (the light tests of the clock)."""
-    if not isinstance(o, jax.Array) and not isinstance(d, jax.Array):
+    Host arrays, and any arrays on the CPU, are padded on the host (a memcpy): an eager
+    `jnp.pad` would compile once per ray count, which is every call for callers whose counts
+    vary (the light tests of the clock)."""
+    on_host = not isinstance(o, jax.Array) and not isinstance(d, jax.Array)
+    if on_host or runtime.policy().platform == "cpu":
         o, d = np.asarray(o, np.float32), np.asarray(d, np.float32)
         pad = np.pad
     else:
